@@ -1,0 +1,59 @@
+"""The ``siloquake`` console command: one parser, one subcommand per job.
+
+Each subcommand lives beside the code it drives and exposes ``register(subparsers)``;
+modules are imported only for the subcommand that runs, so ``siloquake --help`` stays quick.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# (subcommand, module exposing register(subparsers)); order is the order shown in --help.
+SUBCOMMANDS: list[tuple[str, str]] = [
+    ("sim", "drivers.sim_cli"),
+]
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="siloquake",
+        description=(
+            "Streaming monitoring of silo quaking on iron-ore Train Load Out bins: simulated "
+            "drivers, recording and replay over Eclipse Zenoh, online estimation and alerts."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module in SUBCOMMANDS:
+        if only is not None and name != only:
+            # Cheap placeholder so --help still lists every subcommand.
+            sub.add_parser(name, help=_HELP.get(name, ""), add_help=False)
+            continue
+        importlib.import_module(module).register(sub)
+    return parser
+
+
+_HELP = {
+    "sim": "run the discharge simulator and publish the simulated NI and HBM drivers",
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    known = {name for name, _ in SUBCOMMANDS}
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(command if command in known else None)
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 0 if not argv else 2
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,137 @@
+"""Publish wire blocks on Zenoh, serve channel metadata to late joiners, and pace by the clock.
+
+Used by the simulated drivers and by the replayer, so a subscriber sees the same thing from both.
+Publishers are reliable with blocking congestion control: at ``--speed max`` a slow subscriber slows
+the publisher down instead of losing blocks.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable, Iterator
+from typing import TypeVar
+
+import zenoh
+
+from drivers import wire
+
+BLOCK_ENCODING = zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(wire.SAMPLE_BLOCK_TYPE)
+INFO_ENCODING = zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(wire.CHANNEL_INFO_TYPE)
+RUN_ENCODING = zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(wire.RUN_INFO_TYPE)
+
+T = TypeVar("T")
+
+
+class BlockPublisher:
+    """Puts encoded blocks on their keys and answers ``silo/<bin>/meta/**`` queries.
+
+    ``run`` is the run context served on ``silo/<bin>/meta/run``; its ``channels`` are served one
+    per key on ``silo/<bin>/meta/<source>/<quantity>/<channel>``.
+    """
+
+    def __init__(self, session: zenoh.Session, run: wire.RunInfo) -> None:
+        self.session = session
+        self.run = run
+        self.bytes_sent = 0
+        self.blocks_sent = 0
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._meta: list[tuple[zenoh.KeyExpr, bytes, zenoh.Encoding]] = [
+            (zenoh.KeyExpr(wire.run_key(run.bin_id)), wire.encode_run_info(run), RUN_ENCODING)
+        ]
+        self._meta += [
+            (zenoh.KeyExpr(ch.meta_key), wire.encode_channel_info(ch), INFO_ENCODING)
+            for ch in run.channels
+        ]
+        self._queryable = session.declare_queryable(
+            wire.meta_selector(run.bin_id), self._answer, complete=True
+        )
+
+    def _answer(self, query: zenoh.Query) -> None:
+        # Runs on a Zenoh thread: only cheap look-ups of pre-encoded payloads here.
+        for key, payload, encoding in self._meta:
+            if query.key_expr.intersects(key):
+                query.reply(key, payload, encoding=encoding)
+
+    def put_payload(self, key: str, payload: bytes) -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._publishers[key] = self.session.declare_publisher(
+                key,
+                encoding=BLOCK_ENCODING,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+        pub.put(payload)
+        self.bytes_sent += len(payload)
+        self.blocks_sent += 1
+
+    def put(self, block: wire.Block) -> None:
+        self.put_payload(block.key, wire.encode_block(block))
+
+    def close(self) -> None:
+        for pub in self._publishers.values():
+            pub.undeclare()
+        self._publishers.clear()
+        self._queryable.undeclare()
+
+    def __enter__(self) -> BlockPublisher:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def paced(items: Iterable[tuple[float, T]], speed: float | None) -> Iterator[T]:
+    """Yield each ``(t_s, item)`` no earlier than ``t_s / speed`` after the first.
+
+    ``speed=None`` means as fast as possible. Sleeping to an absolute deadline keeps the long-run
+    pace exact even when single sleeps overshoot.
+    """
+    if speed is not None and not speed > 0:
+        raise ValueError(f"speed must be positive, got {speed}")
+    wall0 = time.monotonic()
+    t0: float | None = None
+    for t_s, item in items:
+        if speed is not None:
+            if t0 is None:
+                t0 = t_s
+            delay = wall0 + (t_s - t0) / speed - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        yield item
+
+
+def parse_speed(text: str) -> float | None:
+    """``"max"`` -> None (as fast as subscribers allow), else a positive factor."""
+    if str(text).lower() == "max":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"speed must be a positive number or 'max', not {text!r}") from None
+    if not value > 0:
+        raise ValueError(f"speed must be a positive number or 'max', not {text!r}")
+    return value
+
+
+def fetch_metadata(
+    session: zenoh.Session, bin_id: str = "*", timeout_s: float = 2.0
+) -> tuple[list[wire.RunInfo], list[wire.ChannelInfo], list[str]]:
+    """Ask the network for run contexts and channel metadata; returns (runs, channels, problems)."""
+    runs: list[wire.RunInfo] = []
+    channels: list[wire.ChannelInfo] = []
+    problems: list[str] = []
+    for reply in session.get(wire.meta_selector(bin_id), timeout=timeout_s):
+        if reply.ok is None:
+            problems.append(f"metadata query error: {reply.err.payload.to_string()}")
+            continue
+        key = str(reply.ok.key_expr)
+        payload = reply.ok.payload.to_bytes()
+        try:
+            if key.endswith("/meta/run"):
+                runs.append(wire.decode_run_info(payload))
+            else:
+                channels.append(wire.decode_channel_info(payload))
+        except wire.WireError as exc:
+            problems.append(f"{key}: {exc}")
+    return runs, channels, problems

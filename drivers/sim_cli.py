@@ -1,0 +1,156 @@
+"""``siloquake sim``: run a scenario and publish the simulated NI and HBM drivers on Zenoh."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import sys
+import time
+
+from drivers import wire
+from drivers.publisher import BlockPublisher, paced, parse_speed
+from drivers.scenarios import DEFAULT_SCENARIO, SCENARIOS, get_scenario
+from drivers.sim_drivers import SimulatedDrivers
+from drivers.transport import (
+    TransportError,
+    ZenohOptions,
+    add_zenoh_arguments,
+    open_session,
+    options_from_args,
+)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "sim",
+        help="run the discharge simulator and publish the simulated NI and HBM drivers",
+        description=(
+            "Simulate a TLO bin discharging (ore flow, structure, NI-9234 accelerometers, HBM "
+            "load cells and tray beams) and publish every channel on "
+            "silo/<bin>/<source>/<quantity>/<channel>. Channel metadata and run context are "
+            "served on silo/<bin>/meta/**."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--list", action="store_true", help="list the scenarios and exit")
+    p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario name (see --list)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="simulated seconds to run (default: the scenario's own duration)")
+    p.add_argument("--speed", default="1", metavar="X|max",
+                   help="pace: 1 = real time, 10 = ten times faster, max = as fast as "
+                   "subscribers take the blocks (reliable, no drops)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same data)")
+    p.add_argument("--bin-id", default="tlo1", help="bin identifier used in key expressions")
+    p.add_argument("--accel-rate", type=float, default=2048.0, metavar="HZ",
+                   help="NI-9234 sample rate in S/s (e.g. 2400 for the EOM experiments)")
+    p.add_argument("--block", type=float, default=0.1, metavar="S",
+                   help="duration of one device read / published block, s")
+    p.add_argument("--start-ns", type=int, default=None, metavar="NS",
+                   help="acquisition-clock time of the first sample, ns since the Unix epoch "
+                   "(default: now)")
+    p.add_argument("--truth", action="store_true",
+                   help="also publish the simulator's ground truth under silo/<bin>/truth/...")
+    p.add_argument("--wait-subscriber", type=float, default=5.0, metavar="S",
+                   help="wait up to S seconds for a subscriber before publishing (0: don't wait)")
+    p.add_argument("--watch", action="store_true",
+                   help="also subscribe in this process and print a live per-channel summary")
+    add_zenoh_arguments(p, role="publisher")
+    p.set_defaults(func=run)
+
+
+def list_scenarios() -> str:
+    width = max(len(n) for n in SCENARIOS)
+    return "\n".join(
+        f"{name:<{width}}  {s.duration_s:6.0f} s  {s.description}"
+        + ("  (default)" if name == DEFAULT_SCENARIO else "")
+        for name, s in SCENARIOS.items()
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.list:
+        print(list_scenarios())
+        return 0
+    try:
+        speed = parse_speed(args.speed)
+        scenario = get_scenario(args.scenario)
+        options = options_from_args(args)
+        options.check()
+        wire.check_name("bin_id", args.bin_id)
+        if args.duration is not None and not args.duration > 0:
+            raise ValueError(f"--duration must be positive, got {args.duration}")
+    except (ValueError, TransportError) as exc:
+        print(f"siloquake sim: {exc}", file=sys.stderr)
+        return 2
+    drivers = SimulatedDrivers(
+        scenario, seed=args.seed, bin_id=args.bin_id, accel_rate_hz=args.accel_rate,
+        block_s=args.block, start_ns=time.time_ns() if args.start_ns is None else args.start_ns,
+        truth=args.truth,
+    )
+    duration = scenario.duration_s if args.duration is None else args.duration
+    print(f"simulating {scenario.name} ({scenario.description}) for {duration:g} s, seed "
+          f"{args.seed}, speed {args.speed}, bin {args.bin_id}, endpoints "
+          f"{options.listen + options.connect}", flush=True)
+    return publish(drivers, duration, speed, options, args.wait_subscriber, args.watch)
+
+
+def publish(
+    drivers: SimulatedDrivers,
+    duration_s: float,
+    speed: float | None,
+    options: ZenohOptions,
+    wait_subscriber_s: float = 0.0,
+    watch: bool = False,
+) -> int:
+    """Publish the whole run; returns a process exit code."""
+    with contextlib.ExitStack() as stack:
+        session = stack.enter_context(open_session(options))
+        pub = stack.enter_context(BlockPublisher(session, drivers.run_info()))
+        watcher = None
+        if watch:
+            from agent.watch import Watcher  # consumer side, only when asked for
+
+            endpoints = options.listen or options.connect
+            peer = stack.enter_context(open_session(ZenohOptions(connect=endpoints)))
+            watcher = Watcher(peer, f"silo/{drivers.bin_id}/**")
+        if wait_subscriber_s > 0:
+            _wait_for_subscriber(session, drivers, wait_subscriber_s)
+        t_wall = last_status = time.monotonic()
+        try:
+            for batch in paced(_timed(drivers.blocks(duration_s), drivers.start_ns), speed):
+                for block in batch:
+                    pub.put(block)
+                if watcher is not None and time.monotonic() - last_status > 2.0:
+                    last_status = time.monotonic()
+                    print("  " + watcher.status_line(), flush=True)
+        except KeyboardInterrupt:
+            print("interrupted", file=sys.stderr)
+        elapsed = time.monotonic() - t_wall
+        print(f"published {pub.blocks_sent} blocks, {pub.bytes_sent / 1e6:.1f} MB in "
+              f"{elapsed:.1f} s ({duration_s / max(elapsed, 1e-9):.1f}x real time)", flush=True)
+        if watcher is not None:
+            watcher.stop()
+            print(watcher.table(), flush=True)
+    return 0
+
+
+def _timed(batches, start_ns: int):
+    """Pair each batch with the simulated time at which its last block completes (s)."""
+    for batch in batches:
+        if batch:
+            yield (max(b.end_ns for b in batch) - start_ns) / 1e9, batch
+
+
+def _wait_for_subscriber(session, drivers: SimulatedDrivers, timeout_s: float) -> bool:
+    key = drivers.channel_infos()[0].key
+    probe = session.declare_publisher(key)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if probe.matching_status.matching:
+                return True
+            time.sleep(0.02)
+        print(f"no subscriber after {timeout_s:g} s; publishing anyway", flush=True)
+        return False
+    finally:
+        probe.undeclare()

@@ -1,0 +1,196 @@
+"""Zenoh sessions with safe defaults, and the command-line options that configure them.
+
+Defaults keep everything on this machine: peer mode, multicast scouting off, and only explicit
+``tcp/127.0.0.1:PORT`` endpoints. Listening on another interface needs ``--allow-network``; for a
+plant network use a Zenoh config file with TLS and authentication (``--zenoh-config``, see
+``docs/security.md``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ipaddress
+import json
+import re
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import zenoh
+
+DEFAULT_PORT = 7447
+DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
+_ENDPOINT = re.compile(r"^(?P<proto>[a-z]+)/(?P<host>\[[^\]]+\]|[^:/]+):(?P<port>\d+)")
+
+
+class TransportError(ValueError):
+    """A Zenoh option that is malformed or would open more than the user asked for."""
+
+
+@dataclass
+class ZenohOptions:
+    """How a process joins the Zenoh network. ``listen``/``connect`` are Zenoh endpoints."""
+
+    mode: str = "peer"
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    allow_network: bool = False
+    config_file: str | None = None
+
+    def check(self) -> None:
+        if self.mode not in ("peer", "client"):
+            raise TransportError(f"--mode must be 'peer' or 'client', not {self.mode!r}")
+        for endpoint in self.listen:
+            host = _endpoint_host(endpoint)
+            if not self.allow_network and not _is_loopback(host):
+                raise TransportError(
+                    f"refusing to listen on {endpoint!r}: it is not a loopback address. "
+                    "Pass --allow-network to open this process to a network (and read "
+                    "docs/security.md for TLS and authentication)."
+                )
+        for endpoint in self.connect:
+            _endpoint_host(endpoint)
+        if self.mode == "client" and not self.connect:
+            raise TransportError("client mode needs at least one --connect endpoint")
+
+    def config(self) -> zenoh.Config:
+        self.check()
+        if self.config_file:
+            try:
+                cfg = zenoh.Config.from_file(self.config_file)
+            except Exception as exc:  # zenoh raises its own error type for bad files
+                raise TransportError(f"cannot read Zenoh config {self.config_file!r}: {exc}") from None
+        else:
+            cfg = zenoh.Config()
+            cfg.insert_json5("scouting/multicast/enabled", "false")
+        cfg.insert_json5("mode", json.dumps(self.mode))
+        if self.listen or not self.config_file:
+            cfg.insert_json5("listen/endpoints", json.dumps(self.listen))
+        if self.connect or not self.config_file:
+            cfg.insert_json5("connect/endpoints", json.dumps(self.connect))
+        return cfg
+
+
+def _endpoint_host(endpoint: str) -> str:
+    m = _ENDPOINT.match(endpoint)
+    if not m:
+        raise TransportError(
+            f"endpoint {endpoint!r} is not of the form PROTO/HOST:PORT, e.g. {DEFAULT_ENDPOINT}"
+        )
+    return m.group("host").strip("[]")
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser, role: str) -> None:
+    """Add ``--mode/--listen/--connect/--allow-network/--zenoh-config``.
+
+    ``role`` is ``"publisher"`` (listens on the default endpoint unless told otherwise) or
+    ``"subscriber"`` (connects to it), so ``siloquake sim`` and ``siloquake record`` meet with no
+    options at all.
+    """
+    g = parser.add_argument_group("Zenoh network")
+    default = "listen on" if role == "publisher" else "connect to"
+    g.add_argument("--mode", choices=("peer", "client"), default="peer",
+                   help="Zenoh session mode")
+    g.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help=f"endpoint to listen on, repeatable (publisher default: {DEFAULT_ENDPOINT}; "
+                   "non-loopback needs --allow-network)")
+    g.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help=f"endpoint to connect to, repeatable (subscriber default: {DEFAULT_ENDPOINT})")
+    g.add_argument("--allow-network", action="store_true",
+                   help="permit listening on non-loopback interfaces (plant network)")
+    g.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="Zenoh JSON5 config file (TLS, authentication, routers); CLI endpoints "
+                   "override its listen/connect lists")
+    parser.set_defaults(_zenoh_role=role, _zenoh_default=default)
+
+
+def options_from_args(args: argparse.Namespace) -> ZenohOptions:
+    role = getattr(args, "_zenoh_role", "subscriber")
+    listen = list(args.listen or [])
+    connect = list(args.connect or [])
+    if not listen and not connect and not args.zenoh_config:
+        (listen if role == "publisher" else connect).append(DEFAULT_ENDPOINT)
+    return ZenohOptions(mode=args.mode, listen=listen, connect=connect,
+                        allow_network=args.allow_network, config_file=args.zenoh_config)
+
+
+@contextlib.contextmanager
+def open_session(options: ZenohOptions) -> Iterator[zenoh.Session]:
+    """Open a session and always close it (an unclosed session can hang interpreter exit)."""
+    session = zenoh.open(options.config())
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now (for tests and the one-command demo)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def loopback_pair(port: int | None = None) -> tuple[ZenohOptions, ZenohOptions]:
+    """Options for one listening and one connecting session on a fresh loopback port."""
+    endpoint = f"tcp/127.0.0.1:{port or free_port()}"
+    return ZenohOptions(listen=[endpoint]), ZenohOptions(connect=[endpoint])
+
+
+@dataclass
+class Received:
+    """One payload as it arrived: key expression, bytes, and receive time (ns, wall clock)."""
+
+    key: str
+    payload: bytes
+    receive_ns: int
+
+
+class PayloadSubscription:
+    """A subscriber whose samples wait in Zenoh's FIFO channel until a worker takes them.
+
+    Keeping the Zenoh callback thread free of work is what lets a blocking-congestion publisher run
+    at full speed; when the FIFO is full Zenoh applies back-pressure rather than dropping.
+    """
+
+    def __init__(self, session: zenoh.Session, selector: str, capacity: int = 65536) -> None:
+        self._sub = session.declare_subscriber(selector, zenoh.handlers.FifoChannel(capacity))
+
+    def poll(self, timeout_s: float = 0.1) -> Received | None:
+        """Next payload, or None if nothing arrived within ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            sample = self._sub.try_recv()
+            if sample is not None:
+                return Received(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(0.0005)
+
+    def drain(self) -> list[Received]:
+        """Everything waiting right now, without blocking."""
+        out = []
+        while (sample := self._sub.try_recv()) is not None:
+            out.append(Received(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        return out
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+    def __enter__(self) -> PayloadSubscription:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

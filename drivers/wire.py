@@ -1,0 +1,570 @@
+"""The wire contract: the one place that defines key expressions and payloads.
+
+Everything that publishes, subscribes, records or replays goes through this module.
+
+Key expressions (Zenoh)
+-----------------------
+``silo/<bin_id>/<source>/<quantity>/<channel>``, for example ``silo/tlo1/ni/accel/SN44328``,
+``silo/tlo1/hbm/force/LC1`` or ``silo/tlo1/hbm/tray_mass/TRAY``; so ``silo/tlo1/**`` selects a bin and
+``silo/*/ni/accel/*`` every accelerometer. Reserved sources: ``truth`` (simulator ground truth),
+``agent`` (derived results), ``meta`` (queryable channel metadata and run context, never put).
+
+Payloads
+--------
+Protocol Buffers, package ``siloquake.v1`` (see ``docs/wire.md`` for the ``.proto`` text). The schema
+is built here as a ``FileDescriptorProto`` so no code generation step is needed; the serialized
+``FileDescriptorSet`` is what recordings embed, so any protobuf reader can decode them without us.
+
+* ``SampleBlock``: one block of samples of one channel, as one device read produces it.
+* ``ChannelInfo``: what a channel is (sensor, location, direction, sensitivity, range, DAQ slot,
+  instrument response). Served to late joiners by a queryable on ``silo/<bin>/meta/...``.
+* ``RunInfo``: run context (scenario, seed, software version, replay marker, injected events).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field
+from importlib import metadata as _metadata
+
+import numpy as np
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from google.protobuf.message import DecodeError
+
+SCHEMA_VERSION = 1
+PACKAGE = "siloquake.v1"
+KEY_ROOT = "silo"
+
+# Per-block quality flags (bit mask in SampleBlock.quality).
+SATURATED = 1  # at least one sample at the sensor/DAQ clipping level
+OVER_RANGE = 2  # at least one sample beyond the sensor's rated range
+SENSOR_FAULT = 4  # sensor reported faulty (open circuit, dropout: samples are NaN)
+QUALITY_BITS = {"saturated": SATURATED, "over_range": OVER_RANGE, "sensor_fault": SENSOR_FAULT}
+
+# SI unit of every quantity that may appear on the wire. Adding a quantity means adding it here.
+QUANTITY_UNITS: dict[str, str] = {
+    "accel": "m/s^2",
+    "vel": "m/s",
+    "disp": "m",
+    "force": "N",
+    "tray_mass": "kg",
+    "mass": "kg",
+    "flow": "kg/s",
+    "freq": "Hz",
+    "stiffness": "N/m",
+    "angle": "rad",
+    "ratio": "1",
+}
+
+_NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+class WireError(ValueError):
+    """A payload or key expression that does not follow the wire contract."""
+
+
+# --------------------------------------------------------------------------------------------
+# Schema, built once from a FileDescriptorProto.
+# --------------------------------------------------------------------------------------------
+_F = descriptor_pb2.FieldDescriptorProto
+_TYPES = {
+    "uint32": _F.TYPE_UINT32,
+    "uint64": _F.TYPE_UINT64,
+    "int64": _F.TYPE_INT64,
+    "double": _F.TYPE_DOUBLE,
+    "float": _F.TYPE_FLOAT,
+    "string": _F.TYPE_STRING,
+    "bool": _F.TYPE_BOOL,
+}
+
+# (name, number, type, repeated) per message; a message-typed field names its message.
+_MESSAGES: dict[str, list[tuple[str, int, str, bool]]] = {
+    "SampleBlock": [
+        ("schema_version", 1, "uint32", False),
+        ("bin_id", 2, "string", False),
+        ("source", 3, "string", False),
+        ("device_id", 4, "string", False),
+        ("channel_id", 5, "string", False),
+        ("quantity", 6, "string", False),
+        ("unit", 7, "string", False),
+        ("sample_rate_hz", 8, "double", False),
+        ("t0_ns", 9, "int64", False),
+        ("seq", 10, "uint64", False),
+        ("first_sample_index", 11, "uint64", False),
+        ("quality", 12, "uint32", False),
+        ("samples_f32", 13, "float", True),
+        ("samples_f64", 14, "double", True),
+    ],
+    "ChannelInfo": [
+        ("schema_version", 1, "uint32", False),
+        ("bin_id", 2, "string", False),
+        ("source", 3, "string", False),
+        ("device_id", 4, "string", False),
+        ("channel_id", 5, "string", False),
+        ("quantity", 6, "string", False),
+        ("unit", 7, "string", False),
+        ("sample_rate_hz", 8, "double", False),
+        ("sensor_model", 9, "string", False),
+        ("sensor_serial", 10, "string", False),
+        ("location", 11, "string", False),
+        ("position_m", 12, "double", True),
+        ("direction", 13, "string", False),
+        ("sensitivity", 14, "double", False),
+        ("sensitivity_unit", 15, "string", False),
+        ("range_min", 16, "double", False),
+        ("range_max", 17, "double", False),
+        ("daq_module", 18, "string", False),
+        ("daq_slot", 19, "uint32", False),
+        ("daq_channel", 20, "uint32", False),
+        ("highpass_corners_hz", 21, "double", True),
+        ("noise_rms", 22, "double", False),
+        ("beside_load_cell", 23, "string", False),
+    ],
+    "Event": [
+        ("kind", 1, "string", False),
+        ("t_start_s", 2, "double", False),
+        ("t_end_s", 3, "double", False),
+        ("has_end", 4, "bool", False),
+        ("detail", 5, "string", False),
+    ],
+    "RunInfo": [
+        ("schema_version", 1, "uint32", False),
+        ("bin_id", 2, "string", False),
+        ("scenario", 3, "string", False),
+        ("seed", 4, "uint64", False),
+        ("software_version", 5, "string", False),
+        ("start_ns", 6, "int64", False),
+        ("is_replay", 7, "bool", False),
+        ("replay_source", 8, "string", False),
+        ("events", 9, "Event", True),
+        ("channels", 10, "ChannelInfo", True),
+        ("description", 11, "string", False),
+    ],
+}
+
+
+def _build_file_descriptor() -> descriptor_pb2.FileDescriptorProto:
+    fdp = descriptor_pb2.FileDescriptorProto(
+        name="siloquake/v1/siloquake.proto", package=PACKAGE, syntax="proto3"
+    )
+    for msg_name, fields in _MESSAGES.items():
+        msg = fdp.message_type.add(name=msg_name)
+        for name, number, type_name, repeated in fields:
+            f = msg.field.add(name=name, number=number)
+            f.label = _F.LABEL_REPEATED if repeated else _F.LABEL_OPTIONAL
+            if type_name in _TYPES:
+                f.type = _TYPES[type_name]
+            else:
+                f.type = _F.TYPE_MESSAGE
+                f.type_name = f".{PACKAGE}.{type_name}"
+    return fdp
+
+
+FILE_DESCRIPTOR = _build_file_descriptor()
+_POOL = descriptor_pool.DescriptorPool()
+_POOL.Add(FILE_DESCRIPTOR)
+SampleBlockMsg = message_factory.GetMessageClass(_POOL.FindMessageTypeByName(f"{PACKAGE}.SampleBlock"))
+ChannelInfoMsg = message_factory.GetMessageClass(_POOL.FindMessageTypeByName(f"{PACKAGE}.ChannelInfo"))
+RunInfoMsg = message_factory.GetMessageClass(_POOL.FindMessageTypeByName(f"{PACKAGE}.RunInfo"))
+
+SAMPLE_BLOCK_TYPE = f"{PACKAGE}.SampleBlock"
+CHANNEL_INFO_TYPE = f"{PACKAGE}.ChannelInfo"
+RUN_INFO_TYPE = f"{PACKAGE}.RunInfo"
+
+
+def file_descriptor_set() -> bytes:
+    """Serialized ``FileDescriptorSet`` of the schema: what MCAP's protobuf profile embeds."""
+    return descriptor_pb2.FileDescriptorSet(file=[FILE_DESCRIPTOR]).SerializeToString()
+
+
+def software_version() -> str:
+    try:
+        return _metadata.version("siloquake")
+    except _metadata.PackageNotFoundError:  # running from a source tree that is not installed
+        return "0+unknown"
+
+
+# --------------------------------------------------------------------------------------------
+# Key expressions.
+# --------------------------------------------------------------------------------------------
+def check_name(what: str, value: str) -> str:
+    """Return ``value`` if it is usable as one key-expression segment, else raise WireError."""
+    if not value or not _NAME.match(value):
+        raise WireError(f"{what} {value!r} must be non-empty and use only letters, digits, _ . -")
+    return value
+
+
+def data_key(bin_id: str, source: str, quantity: str, channel_id: str) -> str:
+    """``silo/<bin_id>/<source>/<quantity>/<channel>``."""
+    parts = (("bin_id", bin_id), ("source", source), ("quantity", quantity), ("channel", channel_id))
+    return "/".join([KEY_ROOT, *(check_name(w, v) for w, v in parts)])
+
+
+def meta_key(bin_id: str, source: str, quantity: str, channel_id: str) -> str:
+    """Key under which a channel's ``ChannelInfo`` is served: ``silo/<bin>/meta/<src>/<q>/<ch>``."""
+    return f"{KEY_ROOT}/{check_name('bin_id', bin_id)}/meta/{source}/{quantity}/{channel_id}"
+
+
+def run_key(bin_id: str) -> str:
+    """Key under which the run's ``RunInfo`` is served."""
+    return f"{KEY_ROOT}/{check_name('bin_id', bin_id)}/meta/run"
+
+
+def meta_selector(bin_id: str = "*") -> str:
+    return f"{KEY_ROOT}/{bin_id}/meta/**"
+
+
+@dataclass(frozen=True)
+class KeyParts:
+    bin_id: str
+    source: str
+    quantity: str
+    channel_id: str
+
+
+def parse_data_key(key: str) -> KeyParts:
+    parts = str(key).split("/")
+    if len(parts) != 5 or parts[0] != KEY_ROOT or not all(parts):
+        raise WireError(f"key {key!r} is not silo/<bin_id>/<source>/<quantity>/<channel>")
+    return KeyParts(*parts[1:])
+
+
+# --------------------------------------------------------------------------------------------
+# Sample blocks.
+# --------------------------------------------------------------------------------------------
+@dataclass
+class Block:
+    """One block of samples of one channel.
+
+    ``samples`` is a 1-D float32 or float64 array in the SI ``unit`` of ``quantity``; sample ``i`` was
+    taken at ``t0_ns + round(i * 1e9 / sample_rate_hz)`` on the acquisition clock. ``seq`` counts
+    blocks per channel from 0 (monotonic: a jump is a lost block); ``first_sample_index`` counts
+    samples per channel since the stream started.
+    """
+
+    bin_id: str
+    source: str
+    device_id: str
+    channel_id: str
+    quantity: str
+    sample_rate_hz: float
+    t0_ns: int
+    seq: int
+    samples: np.ndarray
+    first_sample_index: int = 0
+    quality: int = 0
+    unit: str = ""
+    schema_version: int = SCHEMA_VERSION
+
+    def __post_init__(self) -> None:
+        if not self.unit:
+            self.unit = QUANTITY_UNITS.get(self.quantity, "")
+
+    @property
+    def key(self) -> str:
+        return data_key(self.bin_id, self.source, self.quantity, self.channel_id)
+
+    @property
+    def n(self) -> int:
+        return int(self.samples.shape[0])
+
+    @property
+    def duration_ns(self) -> int:
+        return round(self.n * 1e9 / self.sample_rate_hz)
+
+    @property
+    def end_ns(self) -> int:
+        """Time the sample after the last one would be taken: the next block's ``t0_ns``."""
+        return self.t0_ns + self.duration_ns
+
+    def flag_names(self) -> list[str]:
+        return [name for name, bit in QUALITY_BITS.items() if self.quality & bit]
+
+
+def _validate_fields(
+    bin_id: str, source: str, channel_id: str, quantity: str, unit: str, rate: float
+) -> None:
+    check_name("bin_id", bin_id)
+    check_name("source", source)
+    check_name("channel_id", channel_id)
+    if quantity not in QUANTITY_UNITS:
+        raise WireError(f"unknown quantity {quantity!r}; known: {', '.join(QUANTITY_UNITS)}")
+    if unit != QUANTITY_UNITS[quantity]:
+        raise WireError(f"quantity {quantity!r} must be in {QUANTITY_UNITS[quantity]!r}, not {unit!r}")
+    if not (math.isfinite(rate) and rate > 0):
+        raise WireError(f"sample_rate_hz must be a positive finite number, got {rate!r}")
+
+
+def encode_block(block: Block) -> bytes:
+    """Serialize a block. float32 samples stay float32 on the wire; anything else goes as float64."""
+    _validate_fields(
+        block.bin_id, block.source, block.channel_id, block.quantity, block.unit,
+        block.sample_rate_hz,
+    )
+    samples = np.asarray(block.samples)
+    if samples.ndim != 1 or samples.size == 0:
+        raise WireError(f"samples must be a non-empty 1-D array, got shape {samples.shape}")
+    msg = SampleBlockMsg(
+        schema_version=block.schema_version,
+        bin_id=block.bin_id,
+        source=block.source,
+        device_id=block.device_id,
+        channel_id=block.channel_id,
+        quantity=block.quantity,
+        unit=block.unit,
+        sample_rate_hz=float(block.sample_rate_hz),
+        t0_ns=int(block.t0_ns),
+        seq=int(block.seq),
+        first_sample_index=int(block.first_sample_index),
+        quality=int(block.quality),
+    )
+    head = msg.SerializeToString()
+    # Appending the packed field ourselves is valid protobuf (a message is the concatenation of its
+    # fields) and avoids a per-sample Python conversion on the publishing hot path.
+    if samples.dtype == np.float32:
+        tag, raw = 13, samples.astype("<f4", copy=False).tobytes()
+    else:
+        tag, raw = 14, samples.astype("<f8", copy=False).tobytes()
+    return head + _varint((tag << 3) | 2) + _varint(len(raw)) + raw
+
+
+def _varint(value: int) -> bytes:
+    out = bytearray()
+    while True:
+        bits = value & 0x7F
+        value >>= 7
+        if value:
+            out.append(bits | 0x80)
+        else:
+            out.append(bits)
+            return bytes(out)
+
+
+def decode_block(payload: bytes | bytearray | memoryview) -> Block:
+    """Parse and validate a ``SampleBlock``; raises :class:`WireError` naming what is wrong."""
+    data = bytes(payload)
+    if not data:
+        raise WireError("empty payload")
+    msg = SampleBlockMsg()
+    try:
+        msg.ParseFromString(data)
+    except (DecodeError, RuntimeError, ValueError) as exc:
+        raise WireError(f"payload is not a SampleBlock ({len(data)} bytes): {exc}") from None
+    if msg.schema_version != SCHEMA_VERSION:
+        raise WireError(
+            f"SampleBlock schema version {msg.schema_version} is not supported (expected "
+            f"{SCHEMA_VERSION})"
+        )
+    _validate_fields(
+        msg.bin_id, msg.source, msg.channel_id, msg.quantity, msg.unit, msg.sample_rate_hz
+    )
+    n32, n64 = len(msg.samples_f32), len(msg.samples_f64)
+    if n32 and n64:
+        raise WireError("SampleBlock carries both float32 and float64 samples")
+    if not (n32 or n64):
+        raise WireError("SampleBlock carries no samples")
+    samples = np.array(msg.samples_f32 if n32 else msg.samples_f64,
+                       dtype=np.float32 if n32 else np.float64)
+    if msg.t0_ns < 0:
+        raise WireError(f"t0_ns must not be negative, got {msg.t0_ns}")
+    return Block(
+        bin_id=msg.bin_id,
+        source=msg.source,
+        device_id=msg.device_id,
+        channel_id=msg.channel_id,
+        quantity=msg.quantity,
+        unit=msg.unit,
+        sample_rate_hz=msg.sample_rate_hz,
+        t0_ns=msg.t0_ns,
+        seq=msg.seq,
+        first_sample_index=msg.first_sample_index,
+        quality=msg.quality,
+        samples=samples,
+        schema_version=msg.schema_version,
+    )
+
+
+def sample_time_ns(t_start_ns: int, index: int, sample_rate_hz: float) -> int:
+    """Acquisition time of sample ``index`` of a stream that started at ``t_start_ns``.
+
+    Computed from the index, never accumulated, so block timestamps do not drift.
+    """
+    return int(t_start_ns) + round(int(index) * 1e9 / sample_rate_hz)
+
+
+# --------------------------------------------------------------------------------------------
+# Channel metadata and run context.
+# --------------------------------------------------------------------------------------------
+@dataclass
+class ChannelInfo:
+    """What a channel is: sensor, mounting, calibration, range, DAQ slot, instrument response."""
+
+    bin_id: str
+    source: str
+    device_id: str
+    channel_id: str
+    quantity: str
+    sample_rate_hz: float
+    sensor_model: str = ""
+    sensor_serial: str = ""
+    location: str = ""
+    position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    direction: str = ""
+    sensitivity: float = 0.0
+    sensitivity_unit: str = ""
+    range_min: float = -math.inf
+    range_max: float = math.inf
+    daq_module: str = ""
+    daq_slot: int = 0
+    daq_channel: int = 0
+    highpass_corners_hz: tuple[float, ...] = ()
+    noise_rms: float = 0.0
+    beside_load_cell: str = ""
+    unit: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.unit:
+            self.unit = QUANTITY_UNITS.get(self.quantity, "")
+        self.position_m = tuple(float(v) for v in self.position_m)
+        self.highpass_corners_hz = tuple(float(v) for v in self.highpass_corners_hz)
+
+    @property
+    def key(self) -> str:
+        return data_key(self.bin_id, self.source, self.quantity, self.channel_id)
+
+    @property
+    def meta_key(self) -> str:
+        return meta_key(self.bin_id, self.source, self.quantity, self.channel_id)
+
+    def to_msg(self):  # -> ChannelInfoMsg
+        _validate_fields(
+            self.bin_id, self.source, self.channel_id, self.quantity, self.unit,
+            self.sample_rate_hz,
+        )
+        values = {k: getattr(self, k) for k in _field_names("ChannelInfo") if k != "schema_version"}
+        return ChannelInfoMsg(schema_version=SCHEMA_VERSION, **values)
+
+    @classmethod
+    def from_msg(cls, msg) -> ChannelInfo:
+        if msg.schema_version != SCHEMA_VERSION:
+            raise WireError(f"ChannelInfo schema version {msg.schema_version} is not supported")
+        values = {k: getattr(msg, k) for k in _field_names("ChannelInfo") if k != "schema_version"}
+        values["position_m"] = tuple(values["position_m"]) or (0.0, 0.0, 0.0)
+        values["highpass_corners_hz"] = tuple(values["highpass_corners_hz"])
+        info = cls(**values)
+        _validate_fields(
+            info.bin_id, info.source, info.channel_id, info.quantity, info.unit,
+            info.sample_rate_hz,
+        )
+        return info
+
+
+def _field_names(message: str) -> list[str]:
+    return [f[0] for f in _MESSAGES[message]]
+
+
+def encode_channel_info(info: ChannelInfo) -> bytes:
+    return info.to_msg().SerializeToString()
+
+
+def decode_channel_info(payload: bytes | bytearray | memoryview) -> ChannelInfo:
+    msg = ChannelInfoMsg()
+    try:
+        msg.ParseFromString(bytes(payload))
+    except (DecodeError, RuntimeError, ValueError) as exc:
+        raise WireError(f"payload is not a ChannelInfo: {exc}") from None
+    return ChannelInfo.from_msg(msg)
+
+
+@dataclass
+class Event:
+    """Something that happens in a run at a known time (scenario truth or operator action)."""
+
+    kind: str
+    t_start_s: float
+    t_end_s: float | None = None
+    detail: str = ""
+
+
+@dataclass
+class RunInfo:
+    """Context of one run: where the data come from and what was injected into it."""
+
+    bin_id: str
+    scenario: str = ""
+    seed: int = 0
+    software_version: str = field(default_factory=software_version)
+    start_ns: int = 0
+    is_replay: bool = False
+    replay_source: str = ""
+    description: str = ""
+    events: list[Event] = field(default_factory=list)
+    channels: list[ChannelInfo] = field(default_factory=list)
+
+
+def encode_run_info(run: RunInfo) -> bytes:
+    check_name("bin_id", run.bin_id)
+    msg = RunInfoMsg(
+        schema_version=SCHEMA_VERSION,
+        bin_id=run.bin_id,
+        scenario=run.scenario,
+        seed=int(run.seed),
+        software_version=run.software_version,
+        start_ns=int(run.start_ns),
+        is_replay=run.is_replay,
+        replay_source=run.replay_source,
+        description=run.description,
+    )
+    for ev in run.events:
+        msg.events.add(
+            kind=ev.kind,
+            t_start_s=ev.t_start_s,
+            t_end_s=ev.t_end_s if ev.t_end_s is not None else 0.0,
+            has_end=ev.t_end_s is not None,
+            detail=ev.detail,
+        )
+    msg.channels.extend(ch.to_msg() for ch in run.channels)
+    return msg.SerializeToString()
+
+
+def decode_run_info(payload: bytes | bytearray | memoryview) -> RunInfo:
+    msg = RunInfoMsg()
+    try:
+        msg.ParseFromString(bytes(payload))
+    except (DecodeError, RuntimeError, ValueError) as exc:
+        raise WireError(f"payload is not a RunInfo: {exc}") from None
+    if msg.schema_version != SCHEMA_VERSION:
+        raise WireError(f"RunInfo schema version {msg.schema_version} is not supported")
+    return RunInfo(
+        bin_id=msg.bin_id,
+        scenario=msg.scenario,
+        seed=msg.seed,
+        software_version=msg.software_version,
+        start_ns=msg.start_ns,
+        is_replay=msg.is_replay,
+        replay_source=msg.replay_source,
+        description=msg.description,
+        events=[
+            Event(e.kind, e.t_start_s, e.t_end_s if e.has_end else None, e.detail)
+            for e in msg.events
+        ],
+        channels=[ChannelInfo.from_msg(c) for c in msg.channels],
+    )
+
+
+def proto_text() -> str:
+    """The schema as ``.proto`` source, for code generation in other languages.
+
+    ``docs/siloquake.proto`` is this text; a test keeps the two equal.
+    """
+    names = {v: k for k, v in _TYPES.items()}
+    lines = ['syntax = "proto3";', "", f"package {PACKAGE};", ""]
+    for msg in FILE_DESCRIPTOR.message_type:
+        lines.append(f"message {msg.name} {{")
+        for f in msg.field:
+            label = "repeated " if f.label == _F.LABEL_REPEATED else ""
+            type_name = f.type_name.rsplit(".", 1)[-1] if f.type == _F.TYPE_MESSAGE else names[f.type]
+            lines.append(f"  {label}{type_name} {f.name} = {f.number};")
+        lines += ["}", ""]
+    return "\n".join(lines)
