@@ -1,0 +1,291 @@
+"""Alert rules with explicit raise/clear levels, and an alarm lifecycle like industrial systems.
+
+Pure logic: values in, transitions out; no Zenoh, no Rerun. The detectors follow the shape of
+ObsPy's ``trigger_onset`` (separate on and off thresholds), extended with what alarm management
+practice (ISA-18.2 / EEMUA 191) expects of a plant alarm:
+
+* hysteresis: an alert is raised when its value has stayed beyond ``raise_level`` for
+  ``min_duration_s`` and cleared when it has stayed on the safe side of ``clear_level`` for
+  ``clear_duration_s``;
+* severities ``advisory < warning < alarm``; alarms **latch**: a cleared alarm stays on the list
+  until acknowledged, and an acknowledged alarm that is still active clears by itself;
+* a vote across channels, so one loose sensor cannot raise a structure-wide alarm: each channel
+  has its own hysteresis state and the rule is active while the weights of the channels beyond
+  their raise level add up to ``vote``;
+* an alarm-rate monitor: more than ``flood_count`` alarms in ``flood_window_s`` is a flood, reported
+  as an alert of its own.
+
+Every transition is an :class:`AlertEvent` carrying the onset time, the rule, the values that
+triggered it and the channels, so a journal of events replays transition for transition.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+
+class Severity(IntEnum):
+    ADVISORY = 1
+    WARNING = 2
+    ALARM = 3
+
+    @classmethod
+    def parse(cls, text: str) -> Severity:
+        try:
+            return cls[str(text).upper()]
+        except KeyError:
+            names = ", ".join(s.name.lower() for s in cls)
+            raise ValueError(f"severity {text!r} is not one of {names}") from None
+
+
+@dataclass(frozen=True)
+class RuleConfig:
+    """One rule. ``above=True`` raises on high values (levels), ``False`` on low (stiffness)."""
+
+    name: str
+    raise_level: float
+    clear_level: float
+    severity: Severity = Severity.WARNING
+    min_duration_s: float = 0.0
+    clear_duration_s: float = 1.0
+    above: bool = True
+    vote: float = 0.0  # summed channel weight needed; 0 = any one channel
+    weights: Mapping[str, float] = field(default_factory=dict)  # default weight 1
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        for what in ("raise_level", "clear_level", "min_duration_s", "clear_duration_s", "vote"):
+            if not math.isfinite(getattr(self, what)):
+                raise ValueError(f"rule {self.name!r}: {what} must be finite")
+        if self.above and self.clear_level > self.raise_level:
+            raise ValueError(f"rule {self.name!r}: clear_level must be <= raise_level")
+        if not self.above and self.clear_level < self.raise_level:
+            raise ValueError(f"rule {self.name!r}: clear_level must be >= raise_level")
+        if self.min_duration_s < 0 or self.clear_duration_s < 0 or self.vote < 0:
+            raise ValueError(f"rule {self.name!r}: durations and vote must not be negative")
+
+
+@dataclass(frozen=True)
+class AlertEvent:
+    """A transition of an alert: ``raised``, ``updated``, ``cleared``, ``acknowledged``."""
+
+    t_s: float
+    kind: str
+    rule: str
+    severity: Severity
+    alert_id: int
+    onset_s: float
+    values: dict[str, float]
+    channels: tuple[str, ...]
+    message: str = ""
+
+
+@dataclass
+class _ChannelState:
+    beyond: bool = False
+
+
+class Rule:
+    """Hysteresis detector for one rule over any number of channels (with a weighted vote)."""
+
+    def __init__(self, config: RuleConfig) -> None:
+        self.config = config
+        self._channels: dict[str, _ChannelState] = {}
+        self.condition = False  # vote satisfied right now
+        self._since: float | None = None  # when the condition last changed
+        self.active = False
+        self.onset_s = math.nan
+        self.peak: dict[str, float] = {}
+
+    def _beyond(self, value: float, level: float) -> bool:
+        return value > level if self.config.above else value < level
+
+    def update(self, t_s: float, values: Mapping[str, float]) -> str | None:
+        """Feed the latest value per channel (non-finite values are ignored: no data, no vote).
+
+        Returns ``"raise"``, ``"clear"`` or ``"update"`` when the alert changes, else ``None``.
+        """
+        c = self.config
+        for ch, v in values.items():
+            if not math.isfinite(v):
+                continue
+            st = self._channels.setdefault(ch, _ChannelState())
+            if not st.beyond and self._beyond(v, c.raise_level):
+                st.beyond = True
+            elif st.beyond and not self._beyond(v, c.clear_level):
+                st.beyond = False
+        weight = sum(c.weights.get(ch, 1.0) for ch, st in self._channels.items() if st.beyond)
+        condition = weight > 0 and weight >= c.vote
+        if condition != self.condition:
+            self.condition = condition
+            self._since = t_s
+        # Times come as floats (block times); a nanosecond of slack keeps 0.1 s steps exact.
+        held = t_s - (self._since if self._since is not None else t_s) + 1e-9
+        if self.active:
+            for ch, v in values.items():
+                if math.isfinite(v) and self._channels.get(ch, _ChannelState()).beyond:
+                    worse = v > self.peak.get(ch, -math.inf) if c.above else (
+                        v < self.peak.get(ch, math.inf))
+                    if worse:
+                        self.peak[ch] = float(v)
+            if not condition and held >= c.clear_duration_s:
+                self.active = False
+                return "clear"
+            return None
+        if condition and held >= c.min_duration_s:
+            self.active = True
+            self.onset_s = self._since if self._since is not None else t_s
+            self.peak = {
+                ch: float(values[ch]) for ch, st in self._channels.items()
+                if st.beyond and ch in values and math.isfinite(values[ch])
+            }
+            return "raise"
+        return None
+
+    def channels_beyond(self) -> tuple[str, ...]:
+        return tuple(sorted(ch for ch, st in self._channels.items() if st.beyond))
+
+
+@dataclass
+class Alert:
+    alert_id: int
+    rule: str
+    severity: Severity
+    onset_s: float
+    active: bool = True
+    acknowledged: bool = False
+    cleared_s: float | None = None
+    values: dict[str, float] = field(default_factory=dict)
+    channels: tuple[str, ...] = ()
+
+    @property
+    def on_list(self) -> bool:
+        """Still shown to the operator: active, or an alarm that cleared but was not acknowledged."""
+        return self.active or (self.severity == Severity.ALARM and not self.acknowledged)
+
+
+FLOOD_RULE = "alarm_flood"
+
+
+class AlertManager:
+    """Runs the rules, keeps the alert list and the journal, watches the alarm rate."""
+
+    def __init__(
+        self,
+        rules: list[RuleConfig],
+        flood_count: int = 10,
+        flood_window_s: float = 600.0,
+        history: int = 1000,
+    ) -> None:
+        names = [r.name for r in rules]
+        if len(set(names)) != len(names):
+            raise ValueError(f"rule names must be unique: {names}")
+        self.rules = {r.name: Rule(r) for r in rules}
+        self.alerts: dict[int, Alert] = {}
+        self.journal: deque[AlertEvent] = deque(maxlen=history)
+        self._by_rule: dict[str, int] = {}
+        self._next_id = 1
+        self._alarm_times: deque[float] = deque()
+        self.flood_count = flood_count
+        self.flood_window_s = flood_window_s
+        self._flood_id: int | None = None
+
+    def update(self, t_s: float, rule: str, values: Mapping[str, float]) -> list[AlertEvent]:
+        """Feed one rule's current values at time ``t_s`` (s); returns the transitions."""
+        r = self.rules[rule]
+        change = r.update(t_s, values)
+        events: list[AlertEvent] = []
+        if change == "raise":
+            events.append(self._raise(t_s, r))
+        elif change == "clear":
+            events += self._clear(t_s, rule)
+        elif r.active and rule in self._by_rule:
+            alert = self.alerts[self._by_rule[rule]]
+            channels = tuple(sorted(set(alert.channels) | set(r.channels_beyond())))
+            if channels != alert.channels:
+                alert.channels = channels
+                alert.values.update(r.peak)
+                events.append(self._event(t_s, "updated", alert, "more channels joined"))
+        self._record(events)
+        return events
+
+    def _raise(self, t_s: float, r: Rule) -> AlertEvent:
+        c = r.config
+        alert = Alert(self._next_id, c.name, c.severity, r.onset_s, values=dict(r.peak),
+                      channels=r.channels_beyond())
+        self._next_id += 1
+        self.alerts[alert.alert_id] = alert
+        self._by_rule[c.name] = alert.alert_id
+        event = self._event(t_s, "raised", alert, c.description)
+        if c.severity == Severity.ALARM:
+            self._count_alarm(t_s)
+        return event
+
+    def _clear(self, t_s: float, rule: str) -> list[AlertEvent]:
+        alert_id = self._by_rule.pop(rule, None)
+        if alert_id is None:
+            return []
+        alert = self.alerts[alert_id]
+        alert.active = False
+        alert.cleared_s = t_s
+        if not alert.on_list:
+            del self.alerts[alert_id]
+        return [self._event(t_s, "cleared", alert, "")]
+
+    def acknowledge(self, t_s: float, alert_id: int | None = None, who: str = "") -> list[AlertEvent]:
+        """Acknowledge one alert (or all with ``None``); returns the transitions."""
+        ids = [alert_id] if alert_id is not None else list(self.alerts)
+        events = []
+        for i in ids:
+            alert = self.alerts.get(i)
+            if alert is None or alert.acknowledged:
+                continue
+            alert.acknowledged = True
+            events.append(self._event(t_s, "acknowledged", alert, who))
+            if not alert.on_list:
+                del self.alerts[i]
+        self._record(events)
+        return events
+
+    def _count_alarm(self, t_s: float) -> None:
+        self._alarm_times.append(t_s)
+        while self._alarm_times and self._alarm_times[0] < t_s - self.flood_window_s:
+            self._alarm_times.popleft()
+
+    def _flood_check(self, t_s: float) -> list[AlertEvent]:
+        while self._alarm_times and self._alarm_times[0] < t_s - self.flood_window_s:
+            self._alarm_times.popleft()
+        n = len(self._alarm_times)
+        if self._flood_id is None and n > self.flood_count:
+            alert = Alert(self._next_id, FLOOD_RULE, Severity.WARNING, t_s,
+                          values={"alarms_in_window": float(n)})
+            self._next_id += 1
+            self.alerts[alert.alert_id] = alert
+            self._flood_id = alert.alert_id
+            return [self._event(t_s, "raised", alert,
+                                f"{n} alarms in {self.flood_window_s:g} s: alarm flood")]
+        if self._flood_id is not None and n <= self.flood_count // 2:
+            alert = self.alerts.pop(self._flood_id)
+            alert.active = False
+            self._flood_id = None
+            return [self._event(t_s, "cleared", alert, "alarm rate back to normal")]
+        return []
+
+    def _record(self, events: list[AlertEvent]) -> None:
+        if events:
+            events += self._flood_check(events[-1].t_s)
+        self.journal.extend(events)
+
+    def _event(self, t_s: float, kind: str, alert: Alert, message: str) -> AlertEvent:
+        return AlertEvent(
+            t_s=t_s, kind=kind, rule=alert.rule, severity=alert.severity,
+            alert_id=alert.alert_id, onset_s=alert.onset_s, values=dict(alert.values),
+            channels=alert.channels, message=message,
+        )
+
+    def active_alerts(self) -> list[Alert]:
+        return sorted((a for a in self.alerts.values() if a.on_list), key=lambda a: a.alert_id)
