@@ -128,8 +128,11 @@ class Rule:
         if self.active:
             for ch, v in values.items():
                 if math.isfinite(v) and self._channels.get(ch, _ChannelState()).beyond:
-                    worse = v > self.peak.get(ch, -math.inf) if c.above else (
-                        v < self.peak.get(ch, math.inf))
+                    worse = (
+                        v > self.peak.get(ch, -math.inf)
+                        if c.above
+                        else (v < self.peak.get(ch, math.inf))
+                    )
                     if worse:
                         self.peak[ch] = float(v)
             if not condition and held >= c.clear_duration_s:
@@ -140,7 +143,8 @@ class Rule:
             self.active = True
             self.onset_s = self._since if self._since is not None else t_s
             self.peak = {
-                ch: float(values[ch]) for ch, st in self._channels.items()
+                ch: float(values[ch])
+                for ch, st in self._channels.items()
                 if st.beyond and ch in values and math.isfinite(values[ch])
             }
             return "raise"
@@ -215,8 +219,14 @@ class AlertManager:
 
     def _raise(self, t_s: float, r: Rule) -> AlertEvent:
         c = r.config
-        alert = Alert(self._next_id, c.name, c.severity, r.onset_s, values=dict(r.peak),
-                      channels=r.channels_beyond())
+        alert = Alert(
+            self._next_id,
+            c.name,
+            c.severity,
+            r.onset_s,
+            values=dict(r.peak),
+            channels=r.channels_beyond(),
+        )
         self._next_id += 1
         self.alerts[alert.alert_id] = alert
         self._by_rule[c.name] = alert.alert_id
@@ -236,7 +246,9 @@ class AlertManager:
             del self.alerts[alert_id]
         return [self._event(t_s, "cleared", alert, "")]
 
-    def acknowledge(self, t_s: float, alert_id: int | None = None, who: str = "") -> list[AlertEvent]:
+    def acknowledge(
+        self, t_s: float, alert_id: int | None = None, who: str = ""
+    ) -> list[AlertEvent]:
         """Acknowledge one alert (or all with ``None``); returns the transitions."""
         ids = [alert_id] if alert_id is not None else list(self.alerts)
         events = []
@@ -261,13 +273,21 @@ class AlertManager:
             self._alarm_times.popleft()
         n = len(self._alarm_times)
         if self._flood_id is None and n > self.flood_count:
-            alert = Alert(self._next_id, FLOOD_RULE, Severity.WARNING, t_s,
-                          values={"alarms_in_window": float(n)})
+            alert = Alert(
+                self._next_id,
+                FLOOD_RULE,
+                Severity.WARNING,
+                t_s,
+                values={"alarms_in_window": float(n)},
+            )
             self._next_id += 1
             self.alerts[alert.alert_id] = alert
             self._flood_id = alert.alert_id
-            return [self._event(t_s, "raised", alert,
-                                f"{n} alarms in {self.flood_window_s:g} s: alarm flood")]
+            return [
+                self._event(
+                    t_s, "raised", alert, f"{n} alarms in {self.flood_window_s:g} s: alarm flood"
+                )
+            ]
         if self._flood_id is not None and n <= self.flood_count // 2:
             alert = self.alerts.pop(self._flood_id)
             alert.active = False
@@ -282,9 +302,15 @@ class AlertManager:
 
     def _event(self, t_s: float, kind: str, alert: Alert, message: str) -> AlertEvent:
         return AlertEvent(
-            t_s=t_s, kind=kind, rule=alert.rule, severity=alert.severity,
-            alert_id=alert.alert_id, onset_s=alert.onset_s, values=dict(alert.values),
-            channels=alert.channels, message=message,
+            t_s=t_s,
+            kind=kind,
+            rule=alert.rule,
+            severity=alert.severity,
+            alert_id=alert.alert_id,
+            onset_s=alert.onset_s,
+            values=dict(alert.values),
+            channels=alert.channels,
+            message=message,
         )
 
     def active_alerts(self) -> list[Alert]:

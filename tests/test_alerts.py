@@ -50,8 +50,10 @@ def test_min_duration_and_onset_time():
 
 
 def test_alarms_latch_until_acknowledged_warnings_do_not():
-    rules = [RuleConfig("a", 1.0, 0.5, Severity.ALARM, clear_duration_s=0.0),
-             RuleConfig("w", 1.0, 0.5, Severity.WARNING, clear_duration_s=0.0)]
+    rules = [
+        RuleConfig("a", 1.0, 0.5, Severity.ALARM, clear_duration_s=0.0),
+        RuleConfig("w", 1.0, 0.5, Severity.WARNING, clear_duration_s=0.0),
+    ]
     mgr = AlertManager(rules)
     for name in ("a", "w"):
         mgr.update(0.0, name, {"c": 2.0})
@@ -68,14 +70,27 @@ def test_alarms_latch_until_acknowledged_warnings_do_not():
     mgr.update(4.0, "a", {"c": 0.0})
     assert mgr.active_alerts() == []
     kinds = [(e.rule, e.kind) for e in mgr.journal]
-    assert kinds == [("a", "raised"), ("a", "cleared"), ("w", "raised"), ("w", "cleared"),
-                     ("a", "acknowledged"), ("a", "raised"), ("a", "acknowledged"),
-                     ("a", "cleared")]
+    assert kinds == [
+        ("a", "raised"),
+        ("a", "cleared"),
+        ("w", "raised"),
+        ("w", "cleared"),
+        ("a", "acknowledged"),
+        ("a", "raised"),
+        ("a", "acknowledged"),
+        ("a", "cleared"),
+    ]
 
 
 def test_one_loose_sensor_cannot_raise_a_voted_alarm():
-    rule = RuleConfig("quake", 1.0, 0.5, Severity.ALARM, vote=2.0,
-                      weights={"hopper1": 1.0, "hopper2": 1.0, "frame1": 0.5, "frame2": 0.5})
+    rule = RuleConfig(
+        "quake",
+        1.0,
+        0.5,
+        Severity.ALARM,
+        vote=2.0,
+        weights={"hopper1": 1.0, "hopper2": 1.0, "frame1": 0.5, "frame2": 0.5},
+    )
     mgr = AlertManager([rule])
     quiet = {"hopper1": 0.1, "hopper2": 0.1, "frame1": 0.1, "frame2": 0.1}
     loose = dict(quiet, hopper1=50.0)
@@ -108,8 +123,9 @@ def test_alarm_flood_is_reported():
 
 def test_same_input_gives_the_same_journal():
     def run():
-        mgr = AlertManager([RuleConfig("level", 2.0, 1.0, min_duration_s=0.2,
-                                        clear_duration_s=0.2)])
+        mgr = AlertManager(
+            [RuleConfig("level", 2.0, 1.0, min_duration_s=0.2, clear_duration_s=0.2)]
+        )
         rng = np.random.default_rng(4)
         for t in np.arange(0, 60, 0.1):
             level = 2.5 if math.sin(t) > 0 else 0.5
@@ -120,9 +136,14 @@ def test_same_input_gives_the_same_journal():
     assert a == b and len(a) > 2
 
 
-@pytest.mark.parametrize("kw", [dict(raise_level=1.0, clear_level=2.0),
-                                dict(raise_level=math.nan, clear_level=0.0),
-                                dict(raise_level=1.0, clear_level=0.5, min_duration_s=-1)])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(raise_level=1.0, clear_level=2.0),
+        dict(raise_level=math.nan, clear_level=0.0),
+        dict(raise_level=1.0, clear_level=0.5, min_duration_s=-1),
+    ],
+)
 def test_bad_rule_configs_are_refused(kw):
     with pytest.raises(ValueError, match="rule 'x'"):
         RuleConfig("x", **kw)

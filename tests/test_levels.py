@@ -15,7 +15,7 @@ def run(x, tracker=None):
     tracker = tracker or LevelTracker(FS)
     out = []
     for k in range(0, x.size - BLOCK + 1, BLOCK):
-        out.append(tracker.update((k + BLOCK) / FS, x[k:k + BLOCK]))
+        out.append(tracker.update((k + BLOCK) / FS, x[k : k + BLOCK]))
     return out
 
 
@@ -45,8 +45,10 @@ def test_peak_velocity_is_the_integral_of_the_sine(f_hz):
 
 
 def test_din_4150_3_line_1_guideline_values():
-    np.testing.assert_allclose(din4150_3_limit_m_s(np.array([0.5, 5, 10, 30, 50, 75, 100, 200])),
-                               [0.02, 0.02, 0.02, 0.03, 0.04, 0.045, 0.05, 0.05])
+    np.testing.assert_allclose(
+        din4150_3_limit_m_s(np.array([0.5, 5, 10, 30, 50, 75, 100, 200])),
+        [0.02, 0.02, 0.02, 0.03, 0.04, 0.045, 0.05, 0.05],
+    )
 
 
 def test_gap_and_nan_reset_the_filters_and_mark_levels_invalid():
