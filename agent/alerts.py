@@ -168,7 +168,7 @@ class Alert:
 
     @property
     def on_list(self) -> bool:
-        """Still shown to the operator: active, or an alarm that cleared but was not acknowledged."""
+        """Still listed for the operator: active, or a cleared alarm not yet acknowledged."""
         return self.active or (self.severity == Severity.ALARM and not self.acknowledged)
 
 

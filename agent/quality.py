@@ -4,7 +4,7 @@ States, worst first: ``malformed`` (payloads that do not decode), ``silent`` (no
 ``silent_after_s`` of acquisition time while other channels go on: a stopped or late driver),
 ``fault`` (sensor-fault flag or non-finite samples), ``flat`` (no variation for ``flat_after_s``),
 ``saturated`` (clipping or over-range flag), ``gap`` (blocks lost, see the continuity tracker),
-``restarted`` (sequence back to 0), ``ok``. Time is the acquisition clock of the data, never the wall
+``restarted`` (sequence back to 0), ``ok``. Time is the acquisition clock of the data, never wall
 clock, so a replay at any speed reports exactly what the live run reported.
 """
 
