@@ -138,4 +138,4 @@ def test_watch_prints_a_summary_of_every_channel():
     rows = [line for line in out.stdout.splitlines() if line.startswith("silo/tlo1/")]
     assert len(rows) >= 20
     blocks = np.array([int(r.split()[2]) for r in rows])
-    assert (blocks >= 20).all()  # 2 s of 0.1 s blocks (tray: 10 S/s, one sample a block)
+    assert (blocks >= 19).all()  # 2 s of 0.1 s reads: 19 full 205-sample blocks at 2048 S/s
