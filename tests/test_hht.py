@@ -1,0 +1,243 @@
+"""EMD, EEMD, CEEMDAN and instantaneous frequency against closed forms and PyEMD (thesis 3.6).
+
+PyEMD (package EMD-signal) is a test-only, independent implementation; comparisons run on short
+signals to keep the file fast. Envelope checks use scipy's CubicSpline, not our spline kernel.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.interpolate import CubicSpline
+
+from agent.hht import HHTInputError, Sifting, ceemdan, eemd, emd, instantaneous
+
+PyEMD = pytest.importorskip("PyEMD")
+
+FS = 1024.0
+
+
+def _t(n: int) -> np.ndarray:
+    return np.arange(n) / FS
+
+
+def _extrema_zc(c: np.ndarray) -> tuple[int, int]:
+    """Independent count of strict local extrema and sign changes (numpy only)."""
+    d = np.diff(c)
+    n_ext = int(np.sum((d[:-1] > 0) & (d[1:] < 0)) + np.sum((d[:-1] < 0) & (d[1:] > 0)))
+    s = np.sign(c)
+    s = s[s != 0]
+    return n_ext, int(np.sum(s[1:] != s[:-1]))
+
+
+def _envelope_mean_ratio(c: np.ndarray, trim: float = 0.1) -> float:
+    """mean|(U + L)/2| / mean((U - L)/2) over the interior, U, L natural splines (scipy)."""
+    d = np.diff(c)
+    imax = np.nonzero((d[:-1] > 0) & (d[1:] < 0))[0] + 1
+    imin = np.nonzero((d[:-1] < 0) & (d[1:] > 0))[0] + 1
+    i = np.arange(c.size)
+    lo, hi = int(trim * c.size), int((1 - trim) * c.size)
+    sel = (i >= max(imax[0], imin[0], lo)) & (i <= min(imax[-1], imin[-1], hi))
+    up = CubicSpline(imax, c[imax], bc_type="natural")(i[sel])
+    dn = CubicSpline(imin, c[imin], bc_type="natural")(i[sel])
+    return float(np.mean(np.abs(up + dn) / 2) / np.mean((up - dn) / 2))
+
+
+def _separation_error(imfs: np.ndarray, comp: np.ndarray, trim: int) -> float:
+    """Relative L2 error of the IMF (or sum of two adjacent IMFs) best matching ``comp``."""
+    best = np.inf
+    core = slice(trim, comp.size - trim)
+    cands = list(imfs) + [imfs[k] + imfs[k + 1] for k in range(len(imfs) - 1)]
+    for c in cands:
+        e = np.linalg.norm(c[core] - comp[core]) / np.linalg.norm(comp[core])
+        best = min(best, e)
+    return float(best)
+
+
+def _pyemd_emd(x: np.ndarray) -> np.ndarray:
+    return PyEMD.EMD()(x)
+
+
+@pytest.fixture(scope="module")
+def mixed() -> np.ndarray:
+    rng = np.random.default_rng(3)
+    t = _t(4096)
+    return (
+        np.sin(2 * np.pi * 3 * t)
+        + 0.5 * np.sin(2 * np.pi * 40 * t + 0.4)
+        + 0.1 * rng.standard_normal(t.size)
+        + 0.2 * t
+    )
+
+
+@pytest.mark.parametrize("stop", ["cauchy", "snumber", "rilling", "fixed"])
+def test_emd_complete_and_imfs_valid(mixed: np.ndarray, stop: str) -> None:
+    parts, info = emd(mixed, stop=stop, return_info=True)
+    assert parts.shape[1] == mixed.size and parts.shape[0] >= 3
+    err = np.linalg.norm(parts.sum(axis=0) - mixed) / np.linalg.norm(mixed)
+    assert err < 1e-10
+    for k, c in enumerate(parts[:-1]):
+        n_ext, n_zc = _extrema_zc(c)
+        if stop != "fixed" and info.converged[k]:
+            assert abs(n_ext - n_zc) <= 1, (k, n_ext, n_zc)
+    # residue: fewer than three extrema, or the IMF limit was hit
+    n_ext, _ = _extrema_zc(parts[-1])
+    assert n_ext < 3 or parts.shape[0] - 1 == int(np.log2(mixed.size))
+
+
+def test_every_imf_meets_both_conditions(mixed: np.ndarray) -> None:
+    parts, info = emd(mixed, return_info=True)
+    assert info.converged.all()
+    ref = _pyemd_emd(mixed)
+    for c in parts[:-1]:
+        n_ext, n_zc = _extrema_zc(c)
+        assert abs(n_ext - n_zc) <= 1
+        if n_ext >= 8:  # the envelope mean needs a few oscillations to be defined
+            assert _envelope_mean_ratio(c) < 0.1
+    # and they are at least as symmetric as PyEMD's on the same signal
+    ours = np.median([_envelope_mean_ratio(c) for c in parts[:-1] if _extrema_zc(c)[0] >= 8])
+    theirs = np.median([_envelope_mean_ratio(c) for c in ref[:-1] if _extrema_zc(c)[0] >= 8])
+    assert ours <= 1.25 * theirs + 0.01
+
+
+def test_separates_tones_at_least_as_well_as_pyemd() -> None:
+    t = _t(4096)
+    a = np.sin(2 * np.pi * 5 * t)
+    b = 0.5 * np.sin(2 * np.pi * 60 * t + 1.0)
+    x = a + b
+    ours = emd(x)
+    ref = _pyemd_emd(x)
+    for comp in (a, b):
+        e_ours = _separation_error(ours[:-1], comp, 200)
+        e_ref = _separation_error(ref[:-1], comp, 200)
+        assert e_ours < 0.05
+        assert e_ours <= 1.1 * e_ref + 0.005
+
+
+def test_separates_am_fm_signal() -> None:
+    t = _t(4096)
+    amfm = (1 + 0.4 * np.cos(2 * np.pi * 1.5 * t)) * np.cos(
+        2 * np.pi * 80 * t + 3 * np.sin(2 * np.pi * 2 * t)
+    )
+    slow = 0.8 * np.cos(2 * np.pi * 6 * t)
+    x = amfm + slow
+    ours = emd(x)
+    ref = _pyemd_emd(x)
+    for comp in (amfm, slow):
+        e_ours = _separation_error(ours[:-1], comp, 200)
+        e_ref = _separation_error(ref[:-1], comp, 200)
+        assert e_ours < 0.1
+        assert e_ours <= 1.1 * e_ref + 0.005
+    # the AM/FM mode's instantaneous frequency follows 80 + 6 cos(2 pi 2 t) Hz
+    k = int(np.argmin([np.linalg.norm(c - amfm) for c in ours[:-1]]))
+    amp, f = instantaneous(ours[k], FS)
+    f_true = 80 + 6 * np.cos(2 * np.pi * 2 * t)
+    core = slice(200, -200)
+    assert np.median(np.abs(f[0, core] - f_true[core]) / f_true[core]) < 0.01
+    a_true = 1 + 0.4 * np.cos(2 * np.pi * 1.5 * t)
+    assert np.median(np.abs(amp[0, core] - a_true[core])) < 0.05
+
+
+@pytest.mark.parametrize("method", ["nht", "hilbert"])
+def test_chirp_instantaneous_frequency_within_one_percent(method: str) -> None:
+    n = 8192
+    t = _t(n)
+    f0, f1 = 20.0, 80.0
+    dur = n / FS
+    x = 2.5 * np.cos(2 * np.pi * (f0 * t + 0.5 * (f1 - f0) / dur * t**2))
+    f_true = f0 + (f1 - f0) / dur * t
+    amp, f = instantaneous(x, FS, method)
+    edge = 32  # 31 ms (under one period at 20 Hz): the end zone of the transform
+    rel = np.abs(f[0, edge:-edge] - f_true[edge:-edge]) / f_true[edge:-edge]
+    assert rel.max() < 0.01
+    assert np.max(np.abs(amp[0, edge:-edge] - 2.5)) < 0.05 * 2.5
+    # and through EMD: a pure chirp is one IMF
+    parts = emd(x)
+    _, f2 = instantaneous(parts[0], FS, method)
+    rel2 = np.abs(f2[0, 64:-64] - f_true[64:-64]) / f_true[64:-64]
+    assert np.percentile(rel2, 99) < 0.01
+
+
+def test_nht_is_stable_at_low_amplitude() -> None:
+    # a tone whose amplitude falls to 1e-6 of its peak: the normalised transform keeps the
+    # frequency (the carrier has unit amplitude), the plain one loses it.
+    t = _t(4096)
+    env = np.exp(-3.5 * t)  # 1 -> 1e-6 over 4 s
+    x = env * np.cos(2 * np.pi * 30 * t)
+    core = slice(100, -100)
+    amp, f = instantaneous(x, FS, "nht")
+    assert np.max(np.abs(f[0, core] - 30.0)) < 0.02 * 30.0
+    assert np.max(np.abs(amp[0, core] / env[core] - 1.0)) < 0.02
+    amp_p, f_p = instantaneous(x, FS, "hilbert")
+    assert np.max(np.abs(f_p[0, core] - 30.0)) > 10 * np.max(np.abs(f[0, core] - 30.0))
+
+
+def test_eemd_ceemdan_complete_reproducible_and_worker_independent(mixed: np.ndarray) -> None:
+    x = mixed[:2048]
+    for fn, kw in ((eemd, {"noise_std": 0.2}), (ceemdan, {"epsilon": 0.2})):
+        a = fn(x, trials=12, seed=7, workers=1, **kw)
+        b = fn(x, trials=12, seed=7, workers=2, **kw)
+        c = fn(x, trials=12, seed=8, workers=2, **kw)
+        assert np.array_equal(a, b), fn.__name__  # bit-identical whatever the worker count
+        assert a.shape != c.shape or not np.array_equal(a, c)
+        err = np.linalg.norm(a.sum(axis=0) - x) / np.linalg.norm(x)
+        assert err < 1e-10, fn.__name__
+
+
+def test_every_trial_gets_its_own_noise() -> None:
+    from agent.hht.ensemble import trial_noise
+
+    w = trial_noise(5, 6, 1000)
+    c = np.corrcoef(w)
+    assert np.all(np.abs(c[np.triu_indices(6, 1)]) < 0.15)
+    # trial i's noise depends on (seed, i) only
+    assert np.array_equal(trial_noise(5, 2, 1000, start=3), w[3:5])
+
+
+def test_ceemdan_separates_at_least_as_well_as_pyemd() -> None:
+    t = _t(2048)
+    a = np.sin(2 * np.pi * 4 * t)
+    b = 0.6 * np.sin(2 * np.pi * 50 * t)
+    x = a + b
+    # same noise level in both (PyEMD's default epsilon; the residual noise of a mode scales
+    # with epsilon / sqrt(trials), so unequal levels would compare the settings, not the code)
+    ours = ceemdan(x, trials=20, seed=1, epsilon=0.005)
+    ref = PyEMD.CEEMDAN(trials=20, seed=1, parallel=False, epsilon=0.005)(x)
+    for comp in (a, b):
+        e_ours = _separation_error(ours[:-1], comp, 150)
+        e_ref = _separation_error(ref[:-1], comp, 150)
+        assert e_ours < 0.1
+        assert e_ours <= 1.1 * e_ref + 0.01
+
+
+def test_eemd_separates_tones_at_least_as_well_as_pyemd() -> None:
+    t = _t(2048)
+    a = np.sin(2 * np.pi * 4 * t)
+    b = 0.6 * np.sin(2 * np.pi * 50 * t)
+    x = a + b
+    width = 0.05  # PyEMD: noise std = width * range(x); ours: noise_std * std(x), matched
+    ref_eemd = PyEMD.EEMD(trials=20, noise_width=width, parallel=False)
+    ref_eemd.noise_seed(2)
+    ref = ref_eemd(x)
+    ours = eemd(x, trials=20, seed=2, noise_std=width * np.ptp(x) / np.std(x))
+    for comp in (a, b):
+        e_ours = _separation_error(ours[:-1], comp, 150)
+        e_ref = _separation_error(ref[:-1], comp, 150)
+        assert e_ours < 0.2
+        assert e_ours <= 1.1 * e_ref + 0.01
+
+
+def test_bad_input_raises() -> None:
+    x = np.sin(np.arange(100.0))
+    x[10] = np.nan
+    with pytest.raises(HHTInputError, match="non-finite"):
+        emd(x)
+    with pytest.raises(HHTInputError, match="1-D"):
+        emd(np.zeros((3, 10)))
+    with pytest.raises(HHTInputError, match="stop"):
+        Sifting(stop="bogus")
+    with pytest.raises(HHTInputError):
+        eemd(np.sin(np.arange(100.0)), trials=0)
+    # a constant or monotonic signal has no IMF: only the residue row
+    parts = emd(np.linspace(0, 1, 200))
+    assert parts.shape == (1, 200)
