@@ -13,6 +13,11 @@ import sys
 # (subcommand, module exposing register(subparsers)); order is the order shown in --help.
 SUBCOMMANDS: list[tuple[str, str]] = [
     ("sim", "drivers.sim_cli"),
+    ("record", "replay.record_cli"),
+    ("replay", "replay.replay_cli"),
+    ("info", "replay.info_cli"),
+    ("repair", "replay.repair_cli"),
+    ("respond", "agent.respond_cli"),
 ]
 
 
@@ -37,6 +42,10 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 _HELP = {
     "sim": "run the discharge simulator and publish the simulated NI and HBM drivers",
+    "record": "record Zenoh streams (or a simulated run) into MCAP files",
+    "replay": "republish a recording on its original key expressions and timing",
+    "info": "duration, channels, rates, message counts, gaps and metadata of a recording",
+    "repair": "rewrite a truncated (killed recorder) or damaged recording into a valid file",
 }
 
 

@@ -1,0 +1,134 @@
+"""Rewrite a truncated or damaged recording into a valid, indexed MCAP file.
+
+Everything the reader can still recover (every message of every intact chunk, every metadata
+record, the channel and schema definitions) is written, bytes and timestamps unchanged, into a new
+file with summary, index and footer, plus a ``siloquake.repair`` record that says what was lost and
+a continuity report recomputed from the recovered blocks. The new file is written beside the
+target and moved into place only when complete, so a crash during repair never leaves a half file.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+from drivers import wire
+from drivers.continuity import ContinuityTracker
+from replay import metadata as md
+from replay.blocks import peek_block
+from replay.mcap_reader import Recording, Recovery
+from replay.mcap_writer import DEFAULT_CHUNK_BYTES, RecordingError, RecordingWriter
+from replay.recorder import continuity_metadata
+
+_WRITER_FIELDS = (
+    "format_version",
+    "library",
+    "compression",
+    "chunk_size_bytes",
+    "flush_every_s",
+    "fsync",
+)
+
+
+class RepairError(RecordingError):
+    """Repair refused or impossible (nothing readable, output exists, input is already fine)."""
+
+
+@dataclass
+class RepairResult:
+    source: str
+    output: str
+    recovery: Recovery
+    messages: int
+    metadata_records: int
+    summary: list[str]
+
+
+def default_output(path: str) -> str:
+    stem, ext = os.path.splitext(path)
+    return f"{stem}.repaired{ext or '.mcap'}"
+
+
+def repair(
+    src: str,
+    dst: str | None = None,
+    *,
+    compression: str = "zstd",
+    chunk_size: int = DEFAULT_CHUNK_BYTES,
+    force: bool = False,
+    overwrite: bool = False,
+) -> RepairResult:
+    """Write the recoverable content of ``src`` into ``dst`` (default ``<stem>.repaired.mcap``).
+
+    ``dst == src`` repairs in place (the original is replaced only after the new file is
+    complete). A complete file is rewritten only with ``force``; an existing ``dst`` other than
+    ``src`` is replaced only with ``overwrite``.
+    """
+    dst = default_output(src) if dst is None else dst
+    in_place = os.path.abspath(dst) == os.path.abspath(src)
+    if os.path.exists(dst) and not (in_place or overwrite):
+        raise RepairError(f"{dst} exists; choose another output or allow overwriting")
+    tmp = f"{dst}.tmp-{os.getpid()}"
+    with Recording(src) as rec:
+        if rec.recovery.status == "not-mcap":
+            raise RepairError(f"{src} is not an MCAP file: nothing to repair")
+        if rec.recovery.status == "complete" and not force:
+            raise RepairError(
+                f"{src} is complete and valid: nothing to repair (use force to rewrite it anyway)"
+            )
+        original = dict(next(iter(rec.metadata_named(md.RECORDING)), {}))
+        recording = {k: v for k, v in original.items() if k not in _WRITER_FIELDS}
+        recording["repaired_from"] = os.path.basename(src)
+        tracker = ContinuityTracker()
+        n = 0
+        try:
+            writer = RecordingWriter(
+                tmp,
+                compression=compression,
+                chunk_size=chunk_size,
+                flush_every_s=None,
+                fsync=True,
+                recording=recording,
+            )
+            n_meta = 0
+            for name, data in rec.metadata:
+                if name != md.RECORDING:
+                    writer.add_metadata(name, data)
+                    n_meta += 1
+            for m in rec.messages():
+                block = None
+                if not m.raw:
+                    try:
+                        block = peek_block(m.payload)
+                    except wire.WireError:
+                        block = None
+                if block is not None:
+                    tracker.observe(block)
+                writer.write(m.key, m.payload, m.log_time_ns, m.publish_time_ns, m.sequence, block)
+                n += 1
+            r = rec.recovery
+            repair_record = {
+                "source": os.path.basename(src),
+                "source_status": r.status,
+                "source_bytes": str(r.file_bytes),
+                "readable_bytes": str(r.valid_bytes - r.skipped_bytes),
+                "lost_bytes": str(r.lost_bytes),
+                "intact_chunks": str(r.chunks - r.bad_chunks),
+                "bad_chunks": str(r.bad_chunks),
+                "recovered_messages": str(n),
+                "problems": "\n".join(r.problems),
+                "software_version": wire.software_version(),
+            }
+            writer.close(
+                [
+                    (md.CONTINUITY, continuity_metadata(tracker, "repaired")),
+                    (md.REPAIR, repair_record),
+                ]
+            )
+        except BaseException:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+            raise
+        recovery = rec.recovery
+    os.replace(tmp, dst)
+    return RepairResult(src, dst, recovery, n, n_meta, tracker.summary_lines())

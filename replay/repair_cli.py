@@ -1,0 +1,71 @@
+"""``siloquake repair``: rewrite a truncated or damaged recording into a valid MCAP file."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from replay.mcap_reader import RecordingReadError
+from replay.mcap_writer import COMPRESSIONS
+from replay.repair import RepairError, default_output, repair
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "repair",
+        help="rewrite a truncated (killed recorder) or damaged recording into a valid file",
+        description=(
+            "Copy everything still readable (messages of all intact chunks, metadata, channel "
+            "definitions; bytes and timestamps unchanged) into a new indexed MCAP file with a "
+            "siloquake.repair record saying what was lost. The input is left untouched unless "
+            "--in-place."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("input", metavar="IN.mcap")
+    p.add_argument(
+        "-o",
+        "--output",
+        default=None,
+        metavar="OUT.mcap",
+        help="output file (None: IN.repaired.mcap)",
+    )
+    p.add_argument(
+        "--in-place",
+        action="store_true",
+        help="replace the input (only once the repaired file is complete)",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="rewrite even a complete file; overwrite an existing output",
+    )
+    p.add_argument(
+        "--compression",
+        choices=tuple(COMPRESSIONS),
+        default="zstd",
+        help="chunk compression of the output",
+    )
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.in_place and args.output:
+        print("siloquake repair: --in-place and --output exclude each other", file=sys.stderr)
+        return 2
+    dst = args.input if args.in_place else (args.output or default_output(args.input))
+    try:
+        result = repair(
+            args.input, dst, compression=args.compression, force=args.force, overwrite=args.force
+        )
+    except (RepairError, RecordingReadError) as exc:
+        print(f"siloquake repair: {exc}", file=sys.stderr)
+        return 2
+    print(result.recovery.summary_line())
+    print(
+        f"wrote {result.output}: {result.messages} messages, {result.metadata_records} "
+        "metadata records, with summary and index"
+    )
+    for line in result.summary:
+        print(f"  {line}")
+    return 0
