@@ -30,6 +30,8 @@ class BinConfig:
     damping_ratio: float = 0.02  # Table 6-2
     capacity_kg: float = 2500.0  # ore the bin holds when full
     tare_from_data: bool = False  # calibrate the tare from an empty-bin period instead
+    lateral_stiffness_ratio: float = 0.1  # lateral / vertical stiffness (DOMAIN: about 1/10)
+    resonance_min_m_s2: float = 0.05  # HHT band amplitude below which resonance is not judged
 
 
 @dataclass(frozen=True)
@@ -65,12 +67,13 @@ def _rule(name, raise_level, clear_level, severity, min_s, clear_s, above, vote,
 
 # Levels are in the units of the value each rule watches (see docs/agent.md).
 DEFAULT_RULES: tuple[RuleConfig, ...] = (
+    # fmt: off
     _rule(
         "quake_level",
-        1.0,
-        0.5,
-        Severity.ALARM,
+        0.6,
         0.3,
+        Severity.ALARM,
+        0.0,
         3.0,
         True,
         3.0,
@@ -81,7 +84,7 @@ DEFAULT_RULES: tuple[RuleConfig, ...] = (
         0.5,
         0.25,
         Severity.WARNING,
-        0.3,
+        0.5,
         3.0,
         True,
         3.0,
@@ -96,7 +99,7 @@ DEFAULT_RULES: tuple[RuleConfig, ...] = (
         3.0,
         False,
         0.0,
-        "dominant pulsation frequency within this fraction of the natural frequency",
+        "dominant pulsation frequency within this fraction of a natural frequency",
     ),
     _rule(
         "stiffness_loss",
@@ -124,7 +127,7 @@ DEFAULT_RULES: tuple[RuleConfig, ...] = (
         "din4150",
         1.0,
         0.8,
-        Severity.ALARM,
+        Severity.WARNING,
         0.0,
         5.0,
         True,
@@ -142,6 +145,7 @@ DEFAULT_RULES: tuple[RuleConfig, ...] = (
         0.0,
         "channels in a bad data-quality state (flat, NaN, saturated, silent)",
     ),
+    # fmt: on
 )
 
 
@@ -192,6 +196,10 @@ def parse_config(raw: dict[str, Any]) -> AgentConfig:
     for name in ("stationary_mass_kg", "stiffness_n_per_m", "capacity_kg"):
         if not getattr(b, name) > 0:
             raise ConfigError(f"bin.{name} must be positive, got {getattr(b, name)}")
+    if not 0 < b.lateral_stiffness_ratio <= 10:
+        raise ConfigError(
+            f"bin.lateral_stiffness_ratio must be in (0, 10], got {b.lateral_stiffness_ratio}"
+        )
     if not 0 <= b.damping_ratio < 1:
         raise ConfigError(f"bin.damping_ratio must be in [0, 1), got {b.damping_ratio}")
     h = cfg.hht

@@ -10,8 +10,8 @@ Per block (a DAQ read, typically 0.1 s) :class:`LevelTracker` returns
   industrial buildings (Table 1, line 1) at that frequency, so the rule can compare the two.
 
 Filters keep their state across blocks and are reset on a gap or a non-finite sample, like ObsPy's
-``RtTrace``: samples across a gap are never mixed. Filtering is scipy's ``sosfilt`` with carried
-state, i.e. vectorised C, no per-sample Python.
+``RtTrace``: samples across a gap are never mixed. Filtering is a numba second-order-section
+kernel with carried state (``agent.sosfilt``), no per-sample Python.
 """
 
 from __future__ import annotations
@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import signal
+
+from agent.sosfilt import sosfilt
 
 # DIN 4150-3:1999 Table 1, line 1 (commercial/industrial buildings), foundation, short-term:
 # (frequency Hz, guideline peak velocity m/s), linear in between, constant outside.
@@ -100,13 +102,13 @@ class LevelTracker:
         if not np.all(np.isfinite(x)):
             self.reset()
             return Level(t_end_s, np.nan, np.nan, np.nan, np.nan, np.nan, False)
-        quake, self._zlp = signal.sosfilt(self._lp, x, zi=self._zlp)
-        band, self._zbp = signal.sosfilt(self._bp, x, zi=self._zbp)
+        quake = sosfilt(self._lp, x, self._zlp)
+        band = sosfilt(self._bp, x, self._zbp)
         # Trapezoidal integration to velocity, then a high-pass against integration drift.
         inc = 0.5 * (band + np.concatenate(([self._acc_prev], band[:-1]))) / self.fs
         vel_raw = self._vel_sum + np.cumsum(inc)
         self._vel_sum, self._acc_prev = float(vel_raw[-1]), float(band[-1])
-        vel, self._zhp = signal.sosfilt(self._hp, vel_raw, zi=self._zhp)
+        vel = sosfilt(self._hp, vel_raw, self._zhp)
         self._seen += x.size
         self._push(quake, vel)
         q = np.concatenate(self._quake)

@@ -18,6 +18,7 @@ from drivers import wire
 
 STATES = ("malformed", "silent", "fault", "flat", "saturated", "gap", "restarted", "ok")
 BAD_STATES = frozenset(STATES[:5])  # states that make a channel unusable for estimation
+FLAT_CHECKED = frozenset({"accel", "force"})
 
 
 @dataclass(frozen=True)
@@ -54,35 +55,41 @@ class QualityMonitor:
         end_s = t0_s + block.n / block.sample_rate_hz
         ch.last_end_s = max(ch.last_end_s, end_s)
         self.latest_s = max(self.latest_s, end_s)
-        x = block.samples
-        finite = np.isfinite(x)
-        if block.quality & wire.SENSOR_FAULT or not finite.all():
+        if block.quality & wire.SENSOR_FAULT or not np.isfinite(block.samples).all():
             state, detail = "fault", "sensor fault flag or non-finite samples"
+        elif (flat := self._flat(block, ch, t0_s, end_s)) is not None:
+            state, detail = "flat", flat
+        elif block.quality & (wire.SATURATED | wire.OVER_RANGE):
+            state, detail = "saturated", ", ".join(block.flag_names())
+        elif continuity_note and "restarted" in continuity_note:
+            state, detail, ch.hold_s = "restarted", continuity_note, end_s + self.sticky_s
+        elif continuity_note and ("lost" in continuity_note or "timing" in continuity_note):
+            state, detail, ch.hold_s = "gap", continuity_note, end_s + self.sticky_s
+        elif ch.state in ("gap", "restarted") and end_s < ch.hold_s:
+            return []
         else:
-            lo, hi = float(x.min()), float(x.max())
-            same = hi == lo and (ch.flat_since_s is not None or lo == ch.last_value)
-            if same:
-                if ch.flat_since_s is None:
-                    ch.flat_since_s = t0_s
-            else:
-                ch.flat_since_s = None
-            ch.last_value = float(x[-1])
-            if ch.flat_since_s is not None and end_s - ch.flat_since_s >= self.flat_after_s:
-                state, detail = (
-                    "flat",
-                    f"constant at {lo:.6g} {block.unit} since {ch.flat_since_s:.1f} s",
-                )
-            elif block.quality & (wire.SATURATED | wire.OVER_RANGE):
-                state, detail = "saturated", ", ".join(block.flag_names())
-            elif continuity_note and "restarted" in continuity_note:
-                state, detail, ch.hold_s = "restarted", continuity_note, end_s + self.sticky_s
-            elif continuity_note and ("lost" in continuity_note or "timing" in continuity_note):
-                state, detail, ch.hold_s = "gap", continuity_note, end_s + self.sticky_s
-            elif ch.state in ("gap", "restarted") and end_s < ch.hold_s:
-                return []
-            else:
-                state, detail = "ok", ""
+            state, detail = "ok", ""
         return self._set(end_s, block.key, ch, state, detail)
+
+    def _flat(self, block: wire.Block, ch: _Channel, t0_s: float, end_s: float) -> str | None:
+        """Detail text if the channel has not varied for ``flat_after_s``, else None.
+
+        Only sensors whose own noise always moves the reading are judged (accelerometers, load
+        cells); the tray beams legitimately read a constant while nothing falls on them.
+        """
+        if block.quantity not in FLAT_CHECKED:
+            return None
+        x = block.samples
+        lo, hi = float(x.min()), float(x.max())
+        if hi == lo and (ch.flat_since_s is not None or lo == ch.last_value):
+            if ch.flat_since_s is None:
+                ch.flat_since_s = t0_s
+        else:
+            ch.flat_since_s = None
+        ch.last_value = float(x[-1])
+        if ch.flat_since_s is not None and end_s - ch.flat_since_s >= self.flat_after_s:
+            return f"constant at {lo:.6g} {block.unit} since {ch.flat_since_s:.1f} s"
+        return None
 
     def observe_malformed(self, t_s: float, key: str, error: str) -> list[QualityChange]:
         ch = self.channels.setdefault(key, _Channel())

@@ -467,7 +467,7 @@ def _build() -> dict[str, Scenario]:
             "x sway mode (large amplitude); onset/end in the truth"
         ),
         quakes=(
-            QuakeEpisode(t_start_s=10.0, t_end_s=16.0, mode="x", gain=2.0, axis_fraction=0.25),
+            QuakeEpisode(t_start_s=10.0, t_end_s=16.0, mode="x", gain=6.0, axis_fraction=0.75),
         ),
     )
     sc["model-400-stiffness-loss"] = replace(

@@ -69,3 +69,32 @@ def test_level_rises_within_a_second_of_an_onset():
     levels = run(x)
     above = [lv.t_s for lv in levels if lv.valid and lv.quake_rms_m_s2 > 0.2]
     assert above and above[0] - 10.0 < 1.0
+
+
+def test_sos_kernel_matches_scipy_across_blocks():
+    from scipy import signal
+
+    from agent.sosfilt import sosfilt
+
+    sos = signal.butter(4, (0.5, 80.0), "bandpass", fs=FS, output="sos")
+    x = np.random.default_rng(3).normal(size=5000)
+    want = signal.sosfilt(sos, x)
+    zi = np.zeros((sos.shape[0], 2))
+    got = np.concatenate([sosfilt(sos, part, zi) for part in np.array_split(x, 7)])
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_decimator_output_does_not_depend_on_block_cuts():
+    from agent.decimate import Decimator
+
+    x = np.random.default_rng(5).normal(size=4096)
+    whole, first = Decimator(16, FS).update(x)
+    d = Decimator(16, FS)
+    parts = [d.update(p) for p in np.array_split(x, 13)]
+    np.testing.assert_allclose(np.concatenate([p[0] for p in parts]), whole, rtol=1e-12)
+    assert first == 0 and parts[1][1] % 16 == 0
+    # Anti-aliasing: a tone above the new Nyquist (64 Hz) is gone, one below is kept.
+    t = np.arange(8192) / FS
+    hi, _ = Decimator(16, FS).update(np.sin(2 * np.pi * 100 * t))
+    lo, _ = Decimator(16, FS).update(np.sin(2 * np.pi * 5 * t))
+    assert np.std(hi[64:]) < 1e-2 and np.std(lo[64:]) > 0.69  # -40 dB at 100 Hz

@@ -1,0 +1,388 @@
+"""One bin's processing: decoded blocks in, estimates, spectra, data quality and alerts out.
+
+No Zenoh, MCAP or Rerun here: :class:`BinPipeline` takes :class:`drivers.wire.Block` objects in
+the order they arrive and returns what each one completed (a :class:`Step`). Everything is timed
+on the acquisition clock, and anything that combines channels waits until every live channel has
+delivered the same block (same sequence number), so the same recording gives the same results
+and the same alert journal whatever the arrival order or replay speed.
+
+Data flow per block:
+
+* every block: continuity (lost/late blocks) and data quality per channel;
+* accelerometers: quake-band level and DIN 4150-3 velocity per channel (``agent.levels``), the
+  sliding-window Hilbert-Huang spectrum on a decimated copy (``agent.hht_stream``), and, for the
+  four beside the load cells, their mean into the support monitor;
+* load cells (summed over LC1..LC4 block by block) and tray: the support monitor
+  (``agent.residual.SupportMonitor``): remaining mass, flow, state, motion, support residual,
+  reconstructed excitation, thesis comparison, identified stiffness and natural frequency;
+* rules (``agent.alerts``) on the structure channels' levels (weighted vote), on the identified
+  stiffness and residual, on HHT dominant frequency against the natural frequencies, and on
+  sensor health.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from agent.alerts import AlertEvent, AlertManager
+from agent.config import AgentConfig
+from agent.decimate import Decimator
+from agent.hht_stream import HHTStream, WindowResult
+from agent.levels import Level, LevelTracker
+from agent.quality import BAD_STATES, QualityChange, QualityMonitor
+from agent.residual import MonitorBlock, MonitorConfig, SupportMonitor
+from drivers import wire
+from drivers.continuity import ContinuityTracker
+
+LOAD_CELLS = ("LC1", "LC2", "LC3", "LC4")
+HHT_RATE_HZ = 128.0  # decimated rate of the HHT copy (quake band and global modes < 50 Hz)
+LEVEL_WINDOW_S = 0.2  # short, so a quake alarm can follow its onset within a second
+RULE_TICK_S = 0.1  # cadence of the rules fed from the support monitor
+
+
+@dataclass
+class Series:
+    """A regularly sampled result: ``values[i]`` at ``t0_s + i / rate_hz`` (run clock, s)."""
+
+    name: str
+    quantity: str
+    t0_s: float
+    rate_hz: float
+    values: np.ndarray
+
+
+@dataclass
+class Step:
+    """What one block completed."""
+
+    series: list[Series] = field(default_factory=list)
+    levels: dict[str, Level] = field(default_factory=dict)  # channel id -> latest level
+    spectra: list[tuple[str, WindowResult]] = field(default_factory=list)
+    alerts: list[AlertEvent] = field(default_factory=list)
+    quality: list[QualityChange] = field(default_factory=list)
+    accel: list[wire.Block] = field(default_factory=list)  # raw accelerograms, for display
+
+    def extend(self, other: Step) -> None:
+        self.series += other.series
+        self.levels.update(other.levels)
+        self.spectra += other.spectra
+        self.alerts += other.alerts
+        self.quality += other.quality
+        self.accel += other.accel
+
+
+@dataclass
+class _Accel:
+    info: wire.ChannelInfo
+    levels: LevelTracker
+    hht: HHTStream | None
+    decimator: Decimator | None
+    weight: float
+    eom: bool
+    last_seq: int = -1
+    level_t_s: float = 0.0
+
+
+class BinPipeline:
+    """Processing of one bin from its channel metadata and the agent configuration.
+
+    ``start_ns`` is the run's time origin (``RunInfo.start_ns``); without it, the first block's
+    first-sample time is used.
+    """
+
+    def __init__(
+        self,
+        config: AgentConfig,
+        channels: list[wire.ChannelInfo],
+        start_ns: int | None = None,
+        hht: bool = True,
+    ) -> None:
+        self.config = config
+        self.start_ns = start_ns
+        self.continuity = ContinuityTracker()
+        self.quality = QualityMonitor()
+        self.infos = {c.channel_id: c for c in channels}
+        cmap = config.channels
+        eom_ids = set(cmap.eom.values()) or {
+            c.channel_id for c in channels if c.quantity == "accel" and c.beside_load_cell
+        }
+        self.accels: dict[str, _Accel] = {}
+        for c in channels:
+            if c.quantity != "accel" or c.channel_id in cmap.ignore:
+                continue
+            weight = cmap.structure.get(c.channel_id, 1.0) if cmap.structure else 1.0
+            factor = max(1, round(c.sample_rate_hz / HHT_RATE_HZ))
+            n_hht = sum(1 for a in self.accels.values() if a.hht)
+            use_hht = hht and n_hht < config.hht.max_channels
+            self.accels[c.channel_id] = _Accel(
+                info=c,
+                levels=LevelTracker(c.sample_rate_hz, config.hht.quake_band_hz, LEVEL_WINDOW_S),
+                hht=HHTStream(
+                    window_s=config.hht.window_s,
+                    hop_s=config.hht.hop_s,
+                    quake_band_hz=(0.1, config.hht.quake_band_hz),
+                )
+                if use_hht
+                else None,
+                decimator=Decimator(factor, c.sample_rate_hz) if use_hht else None,
+                weight=weight,
+                eom=c.channel_id in eom_ids,
+            )
+        self.eom_ids = sorted(a for a in self.accels if self.accels[a].eom)
+        weights = {cid: a.weight for cid, a in self.accels.items()}
+        self.alerts = AlertManager(
+            [
+                replace(r, weights=weights)
+                if r.name.startswith("quake_level") and not r.weights
+                else r
+                for r in config.rules
+            ]
+        )
+        self.monitor = self._make_monitor(channels)
+        self._lc: dict[int, dict[str, wire.Block]] = defaultdict(dict)
+        self._eom: dict[int, dict[str, wire.Block]] = defaultdict(dict)
+        self._tick: dict[int, dict[str, Level]] = defaultdict(dict)
+        self._tray: list[wire.Block] = []
+        self._last_tick = -1
+        self._lc_started = False
+        self._live: set[str] = set()
+        self._seen_keys: set[str] = set()
+        self._natural_hz = math.nan
+        self.latest: dict[str, float] = {}  # latest value of every published series
+
+    # ---------------------------------------------------------------- setup
+    def _make_monitor(self, channels: list[wire.ChannelInfo]) -> SupportMonitor | None:
+        by_id = {c.channel_id: c for c in channels}
+        if not all(lc in by_id for lc in LOAD_CELLS) or not self.eom_ids:
+            return None
+        b = self.config.bin
+        accel = by_id[self.eom_ids[0]]
+        return SupportMonitor(
+            MonitorConfig(
+                stationary_mass_kg=b.stationary_mass_kg,
+                stiffness_n_m=b.stiffness_n_per_m,
+                damping_ratio=b.damping_ratio,
+                capacity_kg=b.capacity_kg,
+                tare_kg=None if b.tare_from_data else b.stationary_mass_kg,
+            ),
+            force_rate_hz=by_id["LC1"].sample_rate_hz,
+            accel_rate_hz=accel.sample_rate_hz,
+            highpass_corners_hz=accel.highpass_corners_hz,
+            tray_rate_hz=by_id["TRAY"].sample_rate_hz if "TRAY" in by_id else 10.0,
+        )
+
+    def _t(self, t_ns: int) -> float:
+        if self.start_ns is None:
+            self.start_ns = int(t_ns)
+        return (int(t_ns) - self.start_ns) / 1e9
+
+    # ---------------------------------------------------------------- input
+    def ingest(self, block: wire.Block) -> Step:
+        """Process one decoded block; returns everything it completed."""
+        step = Step()
+        if block.source not in ("ni", "hbm"):
+            return step
+        t0_s = self._t(block.t0_ns)
+        note = self.continuity.observe(block)
+        step.quality += self.quality.observe(block, t0_s, note)
+        step.quality += self.quality.tick()
+        if note is not None and ("duplicate" in note or "out of order" in note):
+            return step  # never feed a filter twice or backwards
+        cid = block.channel_id
+        if cid in self.accels:
+            step.extend(self._accel(block, t0_s))
+        elif cid in LOAD_CELLS:
+            self._lc[block.first_sample_index][cid] = block
+            step.extend(self._force())
+        elif block.quantity == "tray_mass":
+            self._tray.append(block)
+        if step.quality or block.key not in self._seen_keys:
+            self._seen_keys.add(block.key)
+            self._update_live()
+        if step.quality:
+            step.alerts += self._health(t0_s)
+        return step
+
+    def _update_live(self) -> None:
+        self._live = {
+            cid
+            for cid, a in self.accels.items()
+            if self.quality.state(a.info.key) not in BAD_STATES
+        }
+
+    def ingest_malformed(self, key: str, error: str) -> Step:
+        step = Step(quality=self.quality.observe_malformed(self.quality.latest_s, key, error))
+        if step.quality:
+            self._update_live()
+            step.alerts += self._health(self.quality.latest_s)
+        return step
+
+    # ---------------------------------------------------------------- accelerometers
+    def _accel(self, block: wire.Block, t0_s: float) -> Step:
+        step = Step(accel=[block])
+        a = self.accels[block.channel_id]
+        contiguous = a.last_seq < 0 or block.seq == a.last_seq + 1
+        a.last_seq = block.seq
+        x = block.samples.astype(np.float64)
+        end_s = t0_s + block.n / block.sample_rate_hz
+        level = a.levels.update(end_s, x, contiguous)
+        step.levels[block.channel_id] = level
+        if a.hht is not None:
+            if not contiguous:
+                a.decimator.reset()
+            y, first = a.decimator.update(x)
+            if y.size:
+                t_first_ns = block.t0_ns + round(first * 1e9 / block.sample_rate_hz)
+                # The engine finds gaps from t0 itself (the decimated blocks have no seq).
+                for res in a.hht.update(t_first_ns, a.decimator.rate_out_hz, y):
+                    step.spectra.append((block.channel_id, res))
+            step.alerts += self._resonance(step.spectra)
+        if a.eom:
+            self._eom[block.first_sample_index][block.channel_id] = block
+            step.extend(self._force())
+        self._tick[block.seq][block.channel_id] = level
+        step.alerts += self._level_rules()
+        return step
+
+    def _level_rules(self) -> list[AlertEvent]:
+        """Evaluate the vote rules for every block number all live channels have delivered."""
+        events: list[AlertEvent] = []
+        live = self._live
+        newest = max(self._tick) if self._tick else -1
+        for seq in sorted(self._tick):
+            got = self._tick[seq]
+            if not live <= set(got) and seq > newest - 20:  # wait up to 2 s for stragglers
+                break
+            levels = {cid: lv for cid, lv in got.items() if cid in live and lv.valid}
+            del self._tick[seq]
+            if not levels:
+                continue
+            t_s = max(lv.t_s for lv in got.values())
+            rms = {cid: lv.quake_rms_m_s2 for cid, lv in levels.items()}
+            din = {cid: lv.ppv_m_s / lv.din_limit_m_s for cid, lv in levels.items()}
+            for rule in ("quake_level", "quake_level_warning"):
+                events += self.alerts.update(t_s, rule, rms)
+            events += self.alerts.update(t_s, "din4150", din)
+        return events
+
+    def _resonance(self, spectra: list[tuple[str, WindowResult]]) -> list[AlertEvent]:
+        events: list[AlertEvent] = []
+        if not math.isfinite(self._natural_hz):
+            return events
+        lateral = self._natural_hz * math.sqrt(self.config.bin.lateral_stiffness_ratio)
+        for cid, res in spectra:
+            f = res.dominant_freq_hz
+            if not (math.isfinite(f) and res.band_amplitude > self.config.bin.resonance_min_m_s2):
+                continue
+            gap = min(abs(f - fn) / fn for fn in (self._natural_hz, lateral))
+            events += self.alerts.update(self._t(res.t_end_ns), "resonance", {cid: gap})
+        return events
+
+    # ---------------------------------------------------------------- load cells + EOM
+    def _force(self) -> Step:
+        step = Step()
+        if self.monitor is None:
+            return step
+        for idx in sorted(self._lc):
+            group = self._lc[idx]
+            if len(group) < len(LOAD_CELLS):
+                if len(self._lc) < 20:
+                    break  # wait for the other cells of this read
+                del self._lc[idx]  # a cell lost this block: skip it (flagged as a gap)
+                continue
+            del self._lc[idx]
+            blocks = [group[lc] for lc in LOAD_CELLS]
+            lc_sum = np.sum([b.samples.astype(np.float64) for b in blocks], axis=0)
+            t0 = self._t(blocks[0].t0_ns)
+            tray = self._take_tray(t0 + blocks[0].n / blocks[0].sample_rate_hz)
+            out = self.monitor.update(lc_sum, t0, np.empty(0), 0.0, *tray)
+            self._lc_started = True
+            step.extend(self._monitor_step(out))
+        if not self._lc_started:
+            return step  # the monitor's clock starts with the first load-cell read
+        for idx in sorted(self._eom):
+            group = self._eom[idx]
+            if len(group) < len(self.eom_ids):
+                if len(self._eom) < 20:
+                    break
+                del self._eom[idx]
+                continue
+            del self._eom[idx]
+            blocks = [group[c] for c in self.eom_ids]
+            acc = np.mean([b.samples.astype(np.float64) for b in blocks], axis=0)
+            out = self.monitor.update(np.empty(0), 0.0, acc, self._t(blocks[0].t0_ns))
+            step.extend(self._monitor_step(out))
+        return step
+
+    def _take_tray(self, until_s: float) -> tuple[np.ndarray | None, float | None]:
+        ready = [b for b in self._tray if self._t(b.t0_ns) < until_s]
+        if not ready:
+            return None, None
+        self._tray = [b for b in self._tray if self._t(b.t0_ns) >= until_s]
+        x = np.concatenate([b.samples.astype(np.float64) for b in ready])
+        return x, self._t(ready[0].t0_ns)
+
+    def _monitor_step(self, out: MonitorBlock) -> Step:
+        step = Step()
+        n = out.time_s.size
+        if n:
+            rate = self.monitor.grid_rate_hz
+            t0 = float(out.time_s[0])
+            for name, quantity, values in (
+                ("total_mass", "mass", out.mass_kg),
+                ("acc_eom", "accel", out.acc_m_s2),
+                ("thesis_acc", "accel", out.thesis_acc_m_s2),
+                ("reaction", "force", out.reaction_n),
+                ("support_residual", "force", out.residual_n),
+                ("support_residual_norm", "ratio", out.residual_norm),
+                ("excitation", "force", out.excitation_n),
+                ("load_factor", "ratio", out.load_factor_rms),
+                ("thesis_error_norm", "ratio", out.thesis_error_norm),
+                ("stiffness", "stiffness", out.stiffness_n_m),
+                ("natural_freq", "freq", out.natural_freq_hz),
+                ("natural_freq_nominal", "freq", out.natural_freq_nominal_hz),
+            ):
+                step.series.append(Series(name, quantity, t0, rate, values))
+                self.latest[name] = float(values[-1])
+            self._natural_hz = float(out.natural_freq_nominal_hz[-1])
+            step.alerts += self._monitor_rules(out)
+        mb = out.mass_block
+        if mb is not None and mb.time_s.size:
+            rate = self.monitor.mass.fe
+            for name, quantity, values in (
+                ("ore_mass", "mass", mb.ore_mass_kg),
+                ("ore_mass_sigma", "mass", mb.ore_mass_sigma_kg),
+                ("flow", "flow", mb.flow_kg_s),
+                ("flow_sigma", "flow", mb.flow_sigma_kg_s),
+                ("state", "ratio", mb.state.astype(np.float64)),
+            ):
+                step.series.append(Series(name, quantity, float(mb.time_s[0]), rate, values))
+                self.latest[name] = float(values[-1])
+        return step
+
+    def _monitor_rules(self, out: MonitorBlock) -> list[AlertEvent]:
+        """Rules on the monitor's grid, evaluated at the first grid sample of each RULE_TICK_S."""
+        events: list[AlertEvent] = []
+        k_nominal = self.config.bin.stiffness_n_per_m
+        tick = np.floor(out.time_s / RULE_TICK_S).astype(np.int64)
+        new = np.flatnonzero(np.diff(np.concatenate(([self._last_tick], tick))) > 0)
+        self._last_tick = int(tick[-1])
+        for j in new:
+            if not out.excited[j]:
+                continue  # too little motion to identify anything: no vote
+            t = float(out.time_s[j])
+            events += self.alerts.update(
+                t, "stiffness_loss", {"support": float(out.stiffness_n_m[j] / k_nominal)}
+            )
+            events += self.alerts.update(
+                t, "support_residual", {"support": float(out.residual_norm[j])}
+            )
+        return events
+
+    def _health(self, t_s: float) -> list[AlertEvent]:
+        bad = self.quality.bad_channels()
+        return self.alerts.update(t_s, "sensor_health", {"channels": float(len(bad))})
