@@ -1,0 +1,915 @@
+"""Remaining ore mass, flow rate and bin state from the silo load cells.
+
+The four load cells between the silo legs and the frame read ``sum = M g + R``: ``M`` is the
+stationary (tare) mass plus the ore, ``R = k y + c y'`` the dynamic reaction of the supports
+(thesis 4.5, 6.3; DOMAIN.md). The thesis took a moving average of the sum and forced it to be
+non-increasing during discharge (6.3, steps 1-2). Why nothing better than a smoother of the sum is
+possible, and why the accelerometers beside the load cells do not help here, is in
+docs/estimator.md ("Remaining mass"): the load cells already read ``k u + c u'`` of the total
+support deflection ``u``, so subtracting ``k B(u) + c B(u')`` computed from the accelerometers
+through any band filter ``B`` just low-passes the sum with ``1 - B``.
+
+Pipeline per block of load-cell samples (all SI):
+
+1. Block means to ``est_rate_hz`` (50 Hz) of ``z = sum / g - tare`` (kg).
+2. Live (causal) estimate: Kalman filter with state (ore mass, dM/dt) and white flow-acceleration
+   noise (constant-velocity model; Bar-Shalom, Li & Kirubarajan 2001, 6.3.2), process noise tied
+   to the running noise estimate so that its bandwidth is ``live_bandwidth_hz`` on any bin,
+   innovations winsorised at ``clip_sigma``. Its signed rate drives the state machine idle /
+   filling / discharging (threshold, significance, hold); within a discharge the rate is projected
+   onto ``dM/dt <= 0`` (Simon & Chia 2002, active-set projection), within a filling onto
+   ``>= 0``. Transition times are refined by a least-squares hinge fit over the last seconds.
+3. Settled estimate (fixed lag ``smooth_half_width_s + settle_margin_s``, 3.5 s by default):
+   weighted local quadratic regression
+   (Epanechnikov weights, Cleveland & Devlin 1988, J. Am. Stat. Assoc. 83, 596-610) centred on
+   ``t - lag``, its window cut at the refined state transitions so that no fit straddles a gate
+   opening or the bin running empty; reported mass non-increasing within a discharge
+   (non-decreasing within a filling), flow clipped to the state's sign.
+4. Uncertainty: the noise power spectral density near the smoother's cut-off is measured
+   continuously (band-pass of ``z``), and ``sigma^2 = S0 fe / 2 * sum(K_i^2)`` for the fit's own
+   weights ``K``: honest for the dynamic force, which is coloured but broad around the cut-off.
+   The estimand is the mass (flow) *seen through the kernel*: flow fluctuations faster than the
+   kernel (the simulator's ~0.6 s flow noise) are not resolvable, because the pulse force occupies
+   the same band; see docs/estimator.md.
+5. Mass conservation against the tray weighing beams (App. A): ``bin + tray`` must stay constant
+   while not filling (a falling stream's impact on the tray, W t_f, equals the mass in flight);
+   a departure beyond the tolerance for ``tray_hold_s`` sets ``QUALITY_TRAY_MISMATCH``, which
+   also catches a drifting load cell.
+
+Flow rate is the outflow ``flow_kg_s = -dM/dt`` (positive while discharging; for a bin fed while
+it discharges it is the net outflow).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+from scipy import signal
+
+GRAVITY_M_S2 = 9.80665
+
+STATE_IDLE = 0
+STATE_FILLING = 1
+STATE_DISCHARGING = 2
+STATE_NAMES = {STATE_IDLE: "idle", STATE_FILLING: "filling", STATE_DISCHARGING: "discharging"}
+
+QUALITY_OK = 0
+QUALITY_TRAY_MISMATCH = 1
+QUALITY_NO_TRAY = 2
+QUALITY_LOAD_CELL_GAP = 4
+QUALITY_NAMES = {
+    QUALITY_TRAY_MISMATCH: "tray_mismatch",
+    QUALITY_NO_TRAY: "no_tray",
+    QUALITY_LOAD_CELL_GAP: "load_cell_gap",
+}
+
+
+class MassConfigError(ValueError):
+    """Invalid mass-estimator settings or input."""
+
+
+# --------------------------------------------------------------------------------------------
+# Live Kalman filter + state machine (estimator rate)
+# --------------------------------------------------------------------------------------------
+
+_R_HAT, _NU2, _REP, _HOLD, _STATE, _CAND, _INIT, _SEG_FLOW, _SEG_N = range(9)
+_N_STATE = 9
+
+
+@njit(cache=True)
+def _kf_kernel(
+    z: np.ndarray,
+    dt: float,
+    omega_b: float,
+    r_floor: float,
+    a_r: float,
+    clip_sigma: float,
+    thr_on: float,
+    thr_off: float,
+    rel_off: float,
+    nsig: float,
+    hold_n: int,
+    x: np.ndarray,
+    p: np.ndarray,
+    st: np.ndarray,
+    out_m: np.ndarray,
+    out_md: np.ndarray,
+    out_smd: np.ndarray,
+    out_state: np.ndarray,
+    out_switch: np.ndarray,
+    out_zw: np.ndarray,
+) -> None:
+    """Constant-velocity Kalman filter and state machine over block means ``z`` (kg, NaN =
+    missing). ``x`` (2,), ``p`` (2, 2), ``st`` (_N_STATE,) carry the state between calls.
+    ``out_switch[n]`` is 1 where the state changed at sample n; ``out_zw`` is ``z`` winsorised
+    at ``clip_sigma`` innovation sigmas about the prediction (input of the settled fits)."""
+    w4 = omega_b**4
+    for n in range(z.shape[0]):
+        zn = z[n]
+        out_switch[n] = 0
+        out_zw[n] = zn
+        if st[_INIT] == 0.0:
+            if np.isfinite(zn):
+                x[0] = zn
+                x[1] = 0.0
+                p[0, 0] = st[_R_HAT]
+                p[0, 1] = 0.0
+                p[1, 0] = 0.0
+                p[1, 1] = st[_R_HAT] * omega_b * omega_b
+                st[_INIT] = 1.0
+            out_m[n] = x[0]
+            out_md[n] = x[1]
+            out_smd[n] = np.sqrt(p[1, 1])
+            out_state[n] = st[_STATE]
+            continue
+        r = st[_R_HAT]
+        qc = r * dt * w4
+        x[0] += dt * x[1]
+        p00 = p[0, 0] + 2.0 * dt * p[0, 1] + dt * dt * p[1, 1] + qc * dt**3 / 3.0
+        p01 = p[0, 1] + dt * p[1, 1] + qc * dt * dt / 2.0
+        p11 = p[1, 1] + qc * dt
+        if np.isfinite(zn):
+            nu = zn - x[0]
+            s = p00 + r
+            st[_R_HAT] = max((1.0 - a_r) * r + a_r * (nu * nu - p00), r_floor)
+            lim = clip_sigma * np.sqrt(s)
+            if nu > lim:
+                nu = lim
+            elif nu < -lim:
+                nu = -lim
+            out_zw[n] = x[0] + nu
+            k0 = p00 / s
+            k1 = p01 / s
+            x[0] += k0 * nu
+            x[1] += k1 * nu
+            p11 = p11 - k1 * p01
+            p01 = p01 - k0 * p01
+            p00 = p00 - k0 * p00
+        p[0, 0] = p00
+        p[0, 1] = p01
+        p[1, 0] = p01
+        p[1, 1] = p11
+        sig_md = np.sqrt(max(p11, 0.0))
+        flow = -x[1]
+        cur = st[_STATE]
+        off = max(thr_off, rel_off * st[_SEG_FLOW]) if cur != 0.0 else thr_off
+        lim_on = max(thr_on, nsig * sig_md)
+        cand = cur
+        if cur == 2.0:
+            if flow < off:
+                cand = 0.0
+        elif cur == 1.0:
+            if -flow < off:
+                cand = 0.0
+        else:
+            if flow > lim_on:
+                cand = 2.0
+            elif -flow > lim_on:
+                cand = 1.0
+        if cand != cur:
+            if cand == st[_CAND]:
+                st[_HOLD] += 1.0
+            else:
+                st[_CAND] = cand
+                st[_HOLD] = 1.0
+            if st[_HOLD] >= hold_n:
+                st[_STATE] = cand
+                st[_HOLD] = 0.0
+                st[_SEG_FLOW] = 0.0
+                st[_SEG_N] = 0.0
+                out_switch[n] = 1
+        else:
+            st[_HOLD] = 0.0
+            st[_CAND] = cand
+        # running mean |flow| of the current segment (relative off-threshold)
+        st[_SEG_N] += 1.0
+        st[_SEG_FLOW] += (abs(flow) - st[_SEG_FLOW]) / min(st[_SEG_N], 500.0)
+        viol = (st[_STATE] == 2.0 and x[1] > 0.0) or (st[_STATE] == 1.0 and x[1] < 0.0)
+        if viol and p[1, 1] > 0.0:
+            g = p[0, 1] / p[1, 1]
+            x[0] -= g * x[1]
+            x[1] = 0.0
+        out_m[n] = x[0]
+        out_md[n] = x[1]
+        out_smd[n] = sig_md
+        out_state[n] = st[_STATE]
+
+
+# --------------------------------------------------------------------------------------------
+# Settled (fixed-lag) local quadratic regression
+# --------------------------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def _solve3(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
+    """Solve the leading n x n block of a x = b (n <= 3) by Gaussian elimination."""
+    m = a[:n, :n].copy()
+    v = b[:n].copy()
+    for i in range(n):
+        piv = m[i, i]
+        if abs(piv) < 1e-300:
+            piv = 1e-300
+        for j in range(i + 1, n):
+            f = m[j, i] / piv
+            for k in range(i, n):
+                m[j, k] -= f * m[i, k]
+            v[j] -= f * v[i]
+    out = np.zeros(3)
+    for i in range(n - 1, -1, -1):
+        s = v[i]
+        for k in range(i + 1, n):
+            s -= m[i, k] * out[k]
+        out[i] = s / (m[i, i] if abs(m[i, i]) > 1e-300 else 1e-300)
+    return out
+
+
+@njit(cache=True)
+def _smooth_kernel(
+    z: np.ndarray,
+    g0: int,
+    j_start: int,
+    j_end: int,
+    half_n: int,
+    dt: float,
+    seg_pos: np.ndarray,
+    seg_state: np.ndarray,
+    st: np.ndarray,
+    out_m: np.ndarray,
+    out_md: np.ndarray,
+    out_km2: np.ndarray,
+    out_kv2: np.ndarray,
+    out_state: np.ndarray,
+) -> None:
+    """Local weighted quadratic fits centred on global sample indices j in [j_start, j_end).
+
+    ``z`` holds global samples g0 .. g0 + len(z) - 1. Segment i starts at global position
+    ``seg_pos[i]`` (float, sample units) with state ``seg_state[i]``; a fit only uses samples of
+    the segment of its centre. ``st`` = (running reported mass, start of its segment).
+    Outputs: mass, dM/dt, sums of squared mass / slope kernel weights (noise variance), state.
+    """
+    n_seg = seg_pos.shape[0]
+    ata = np.zeros((3, 3))
+    atb = np.zeros(3)
+    bw = np.zeros((3, 3))
+    for j in range(j_start, j_end):
+        o = j - j_start
+        seg = 0
+        for s in range(n_seg):
+            if seg_pos[s] <= j:
+                seg = s
+        lo = j - half_n
+        hi = j + half_n
+        s_lo = int(np.ceil(seg_pos[seg]))
+        if s_lo > lo:
+            lo = s_lo
+        if seg + 1 < n_seg:
+            s_hi = int(np.ceil(seg_pos[seg + 1])) - 1
+            if s_hi < hi:
+                hi = s_hi
+        if lo < g0:
+            lo = g0
+        last = g0 + z.shape[0] - 1
+        if hi > last:
+            hi = last
+        ata[:, :] = 0.0
+        atb[:] = 0.0
+        bw[:, :] = 0.0
+        cnt = 0
+        for i in range(lo, hi + 1):
+            zi = z[i - g0]
+            if not np.isfinite(zi):
+                continue
+            u = (i - j) / (half_n + 1.0)
+            w = 1.0 - u * u
+            x1 = (i - j) * dt
+            x2 = x1 * x1
+            xs = (1.0, x1, x2)
+            for a in range(3):
+                atb[a] += w * xs[a] * zi
+                for b in range(3):
+                    ata[a, b] += w * xs[a] * xs[b]
+                    bw[a, b] += w * w * xs[a] * xs[b]
+            cnt += 1
+        left = j - lo
+        right = hi - j
+        order = 2
+        if cnt < 5 or min(left, right) < half_n // 4:
+            order = 1
+        if cnt < 3 or seg_state[seg] == 0:
+            order = 0  # idle: the mass is constant by definition
+        npar = order + 1
+        if cnt == 0:
+            out_m[o] = np.nan
+            out_md[o] = np.nan
+            out_km2[o] = np.nan
+            out_kv2[o] = np.nan
+            out_state[o] = seg_state[seg]
+            continue
+        coef = _solve3(ata, atb, npar)
+        # kernel weight norms: e^T A^-1 B A^-1 e for e = e0 (mass) and e1 (slope)
+        e0 = np.zeros(3)
+        e0[0] = 1.0
+        g_m = _solve3(ata, e0, npar)
+        km2 = 0.0
+        for a in range(npar):
+            for b in range(npar):
+                km2 += g_m[a] * bw[a, b] * g_m[b]
+        kv2 = np.inf
+        nv = max(npar, 2)  # idle: slope sigma of a linear fit, the flow itself is reported 0
+        if cnt >= 3:
+            e1 = np.zeros(3)
+            e1[1] = 1.0
+            g_v = _solve3(ata, e1, nv)
+            kv2 = 0.0
+            for a in range(nv):
+                for b in range(nv):
+                    kv2 += g_v[a] * bw[a, b] * g_v[b]
+        m = coef[0]
+        md = coef[1] if npar > 1 else 0.0
+        state = seg_state[seg]
+        if state == 2:
+            if md > 0.0:
+                md = 0.0
+            if st[1] == seg_pos[seg] and m > st[0]:
+                m = st[0]
+        elif state == 1:
+            if md < 0.0:
+                md = 0.0
+            if st[1] == seg_pos[seg] and m < st[0]:
+                m = st[0]
+        st[0] = m
+        st[1] = seg_pos[seg]
+        out_m[o] = m
+        out_md[o] = md
+        out_km2[o] = km2
+        out_kv2[o] = kv2
+        out_state[o] = state
+
+
+def _refine_transition(
+    z: np.ndarray,
+    t_detect_idx: int,
+    g0: int,
+    search_n: int,
+    min_pos: float,
+    flat_side: int,
+) -> float:
+    """Change-point (global sample units) of a detected state transition.
+
+    Least-squares fit of a continuous hinge ``z = a + b1 d_- + b2 d_+`` (``d = i - p``) to the
+    samples in ``[t_detect - search_n, t_detect]``, minimised over the candidate ``p``. The idle
+    side of the hinge has no slope: ``flat_side`` = -1 (left idle: start of a discharge or
+    filling), +1 (right idle: end), 0 (no idle side)."""
+    i1 = t_detect_idx - g0 + 1
+    i0 = max(0, i1 - search_n, int(np.ceil(min_pos)) - g0 + 1)
+    seg = z[i0:i1]
+    good = np.isfinite(seg)
+    if good.sum() < 10:
+        return float(t_detect_idx)
+    idx = np.arange(i0, i1, dtype=float)[good] + g0
+    zz = seg[good]
+    cands = idx[2:-2]
+    d = idx[None, :] - cands[:, None]
+    cols = [np.ones_like(d)]
+    if flat_side != -1:
+        cols.append(np.minimum(d, 0.0))
+    if flat_side != 1:
+        cols.append(np.maximum(d, 0.0))
+    x = np.stack(cols, axis=-1)  # (candidates, samples, parameters)
+    ata = np.einsum("cni,cnj->cij", x, x)
+    atb = np.einsum("cni,n->ci", x, zz)
+    ata += np.eye(x.shape[-1])[None] * 1e-9 * np.trace(ata, axis1=1, axis2=2)[:, None, None]
+    try:
+        coef = np.linalg.solve(ata, atb[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        return float(t_detect_idx)
+    sse = ((np.einsum("cni,ci->cn", x, coef) - zz[None, :]) ** 2).sum(1)
+    k = int(np.argmin(sse))
+    return float(cands[k]) if np.isfinite(sse[k]) else float(t_detect_idx)
+
+
+def _interior_kernels(half_n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Weights of the untruncated Epanechnikov local quadratic fit: mass and slope (1/s)."""
+    i = np.arange(-half_n, half_n + 1)
+    u = i / (half_n + 1.0)
+    w = 1.0 - u * u
+    x = i * dt
+    xm = np.vander(x, 3, increasing=True)
+    a = np.linalg.solve(xm.T @ (w[:, None] * xm), (xm * w[:, None]).T)
+    return a[0], a[1]
+
+
+# --------------------------------------------------------------------------------------------
+# Tray cross-check kernel (tray rate)
+# --------------------------------------------------------------------------------------------
+
+_T_REF, _T_HAVE_REF, _T_PREV_TRAY, _T_HOLD, _T_FLAG = range(5)
+
+
+@njit(cache=True)
+def _tray_kernel(
+    tray: np.ndarray,
+    bin_m: np.ndarray,
+    bin_sigma: np.ndarray,
+    flow: np.ndarray,
+    state: np.ndarray,
+    fall_time_s: float,
+    tol_kg: float,
+    reset_drop_kg: float,
+    hold_n: int,
+    st: np.ndarray,
+    out_balance: np.ndarray,
+    out_flag: np.ndarray,
+) -> None:
+    """Mass balance ``bin + tray`` against its reference, per tray sample.
+
+    The tray reading includes the impact of the falling stream (W t_f), which equals the mass in
+    flight, so the balance needs no in-flight term; the tolerance still grows by ``W t_f`` to
+    cover flow changes during the fall and 3 sigma of the bin estimate."""
+    for j in range(tray.shape[0]):
+        tj = tray[j]
+        if not (np.isfinite(tj) and np.isfinite(bin_m[j])):
+            out_balance[j] = np.nan
+            out_flag[j] = st[_T_FLAG]
+            continue
+        in_flight = abs(flow[j]) * fall_time_s
+        b = bin_m[j] + tj
+        out_balance[j] = b
+        emptied = st[_T_HAVE_REF] > 0.0 and tj < st[_T_PREV_TRAY] - reset_drop_kg
+        st[_T_PREV_TRAY] = tj
+        if state[j] == 1 or emptied:  # filling or tray emptied: start a new reference
+            st[_T_HAVE_REF] = 0.0
+            st[_T_HOLD] = 0.0
+            st[_T_FLAG] = 0.0
+            out_flag[j] = 0.0
+            continue
+        if st[_T_HAVE_REF] == 0.0:
+            st[_T_REF] = b
+            st[_T_HAVE_REF] = 1.0
+        tol = tol_kg + in_flight + 3.0 * bin_sigma[j]
+        if abs(b - st[_T_REF]) > tol:
+            st[_T_HOLD] += 1.0
+            if st[_T_HOLD] >= hold_n:
+                st[_T_FLAG] = 1.0
+        else:
+            st[_T_HOLD] = 0.0
+            st[_T_FLAG] = 0.0
+        out_flag[j] = st[_T_FLAG]
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration and outputs
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MassConfig:
+    """Settings (SI units); ``capacity_kg`` scales the default thresholds and tolerances.
+
+    tare_kg : load-cell reading with the bin empty (stationary mass), kg; ``None``: calibrate as
+        the mean of the first ``tare_calibration_s`` of data, which must be an empty-bin period.
+    est_rate_hz : rate of the estimates (block means of the load-cell sum), Hz.
+    smooth_half_width_s : half-width of the settled local-quadratic fits, s. It sets the
+        averaging of the flow (about 0.6 of it is the effective averaging time).
+    settle_margin_s : extra delay of the settled outputs, s, so that a state change is detected
+        (and the fits cut at it) before the outputs next to it are final. Latency of the
+        settled outputs = ``smooth_half_width_s + settle_margin_s``.
+    live_bandwidth_hz : bandwidth of the live Kalman filter, Hz.
+    noise_floor_kg : floor of the noise standard deviation at the estimator rate, kg.
+    noise_time_s : time constant of the running noise statistics, s.
+    clip_sigma : innovations of the live filter beyond this many sigma are winsorised.
+    flow_on_kg_s / flow_off_kg_s : rate thresholds to enter / leave a state (defaults 2e-4 and
+        1e-4 of capacity per second); leaving also happens below ``flow_off_relative`` of the
+        segment's mean rate.
+    significance : the live rate must exceed this many of its sigmas to enter a state.
+    hold_s : a new state must persist this long (s).
+    transition_search_s : how far back a detected transition is looked for (s).
+    calibration_sigma_kg : systematic 1-sigma of the mass (load-cell zero and gain, jet thrust
+        of the outflow), added to the noise term; default 1e-3 of capacity.
+    tray_tolerance_kg : allowed mass-balance departure (default 2 % of capacity), kg.
+    fall_time_s : outlet-to-tray fall time (s), widens the tolerance by ``flow * fall_time``.
+    tray_hold_s : a departure must persist this long to be flagged (s).
+    """
+
+    capacity_kg: float
+    tare_kg: float | None = None
+    tare_calibration_s: float = 2.0
+    est_rate_hz: float = 50.0
+    smooth_half_width_s: float = 2.5
+    settle_margin_s: float = 1.0
+    live_bandwidth_hz: float = 0.3
+    noise_floor_kg: float | None = None
+    noise_time_s: float = 10.0
+    clip_sigma: float = 3.0
+    flow_on_kg_s: float | None = None
+    flow_off_kg_s: float | None = None
+    flow_off_relative: float = 0.25
+    significance: float = 3.0
+    hold_s: float = 0.3
+    transition_search_s: float = 4.0
+    calibration_sigma_kg: float | None = None
+    tray_tolerance_kg: float | None = None
+    fall_time_s: float = 0.35
+    tray_hold_s: float = 1.0
+    gravity_m_s2: float = GRAVITY_M_S2
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.capacity_kg) and self.capacity_kg > 0):
+            raise MassConfigError(f"capacity_kg must be positive, got {self.capacity_kg}")
+        if self.tare_kg is not None and not (np.isfinite(self.tare_kg) and self.tare_kg >= 0):
+            raise MassConfigError(f"tare_kg must be >= 0, got {self.tare_kg}")
+        for name in ("est_rate_hz", "smooth_half_width_s", "live_bandwidth_hz", "noise_time_s",
+                     "clip_sigma", "hold_s", "tare_calibration_s", "gravity_m_s2",
+                     "transition_search_s", "tray_hold_s"):  # fmt: skip
+            val = getattr(self, name)
+            if not (np.isfinite(val) and val > 0):
+                raise MassConfigError(f"{name} must be positive, got {val}")
+
+    @classmethod
+    def full_scale(cls, capacity_kg: float, tare_kg: float | None, **kw: float) -> MassConfig:
+        """Settings for a full-scale TLO (2000 t class): its pulse force lies at 0.1-2 Hz
+        (against 0.5-4 Hz on the 1:10 model), so the smoothing is longer (8 s) and the live
+        filter slower (0.05 Hz). Keyword arguments override."""
+        base = dict(smooth_half_width_s=8.0, live_bandwidth_hz=0.05, transition_search_s=10.0)
+        base.update(kw)
+        return cls(capacity_kg=capacity_kg, tare_kg=tare_kg, **base)
+
+    @property
+    def flow_on(self) -> float:
+        return self.flow_on_kg_s if self.flow_on_kg_s is not None else 2e-4 * self.capacity_kg
+
+    @property
+    def flow_off(self) -> float:
+        return self.flow_off_kg_s if self.flow_off_kg_s is not None else 1e-4 * self.capacity_kg
+
+    @property
+    def noise_floor(self) -> float:
+        return self.noise_floor_kg if self.noise_floor_kg is not None else 1e-5 * self.capacity_kg
+
+    @property
+    def calibration_sigma(self) -> float:
+        if self.calibration_sigma_kg is not None:
+            return self.calibration_sigma_kg
+        return 1e-3 * self.capacity_kg
+
+    @property
+    def tray_tolerance(self) -> float:
+        if self.tray_tolerance_kg is not None:
+            return self.tray_tolerance_kg
+        return 0.02 * self.capacity_kg
+
+
+_ARRAYS_SETTLED = ("time_s", "ore_mass_kg", "ore_mass_sigma_kg", "flow_kg_s", "flow_sigma_kg_s",
+                   "state", "quality")  # fmt: skip
+_ARRAYS_LIVE = ("live_time_s", "live_ore_mass_kg", "live_flow_kg_s", "live_flow_sigma_kg_s",
+                "live_state", "observed_mass_kg")  # fmt: skip
+_ARRAYS_TRAY = ("tray_time_s", "tray_balance_kg", "tray_flag")
+
+
+@dataclass
+class MassBlock:
+    """Outputs completed by one update.
+
+    Settled (fixed lag, :attr:`MassEstimator.latency_s`): ``time_s`` (s) with ore mass (kg),
+    its 1-sigma, outflow (kg/s), its 1-sigma, ``state`` (uint8 STATE_*), ``quality`` (uint8
+    QUALITY_* bits).
+    Live (causal): ``live_*`` at ``live_time_s``; ``observed_mass_kg`` are the block means of
+    ``sum / g - tare``. Tray check: balance ``bin + tray`` (kg) and mismatch flag per tray sample.
+    """
+
+    time_s: np.ndarray
+    ore_mass_kg: np.ndarray
+    ore_mass_sigma_kg: np.ndarray
+    flow_kg_s: np.ndarray
+    flow_sigma_kg_s: np.ndarray
+    state: np.ndarray
+    quality: np.ndarray
+    live_time_s: np.ndarray
+    live_ore_mass_kg: np.ndarray
+    live_flow_kg_s: np.ndarray
+    live_flow_sigma_kg_s: np.ndarray
+    live_state: np.ndarray
+    observed_mass_kg: np.ndarray
+    tray_time_s: np.ndarray = field(default_factory=lambda: np.empty(0))
+    tray_balance_kg: np.ndarray = field(default_factory=lambda: np.empty(0))
+    tray_flag: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=bool))
+
+    @staticmethod
+    def concat(blocks: list[MassBlock]) -> MassBlock:
+        names = list(MassBlock.__dataclass_fields__)
+        return MassBlock(**{n: np.concatenate([getattr(b, n) for b in blocks]) for n in names})
+
+    @staticmethod
+    def empty() -> MassBlock:
+        e = np.empty(0)
+        u = np.empty(0, np.uint8)
+        return MassBlock(e, e, e, e, e, u, u.copy(), e, e, e, e, u.copy(), e)
+
+
+# --------------------------------------------------------------------------------------------
+# Streaming estimator
+# --------------------------------------------------------------------------------------------
+
+
+class MassEstimator:
+    """Streaming remaining-mass / flow / state estimator (see module docstring).
+
+    ``update(load_cell_sum_n, t0_s, tray_kg=None, tray_t0_s=None)``: a contiguous block of the
+    load-cell sum (N) at ``force_rate_hz`` whose first sample is at ``t0_s`` (s), and optionally
+    tray samples (kg) at ``tray_rate_hz`` starting at ``tray_t0_s``. Non-finite load-cell samples
+    are gaps (flagged ``QUALITY_LOAD_CELL_GAP`` when a whole estimator sample is lost).
+    """
+
+    def __init__(
+        self, config: MassConfig, force_rate_hz: float = 2400.0, tray_rate_hz: float = 10.0
+    ) -> None:
+        self.cfg = config
+        if not (np.isfinite(force_rate_hz) and force_rate_hz >= config.est_rate_hz):
+            raise MassConfigError(
+                f"force_rate_hz ({force_rate_hz}) must be >= est_rate_hz ({config.est_rate_hz})"
+            )
+        if not (np.isfinite(tray_rate_hz) and tray_rate_hz > 0):
+            raise MassConfigError(f"tray_rate_hz must be positive, got {tray_rate_hz}")
+        self.force_rate_hz = float(force_rate_hz)
+        self.tray_rate_hz = float(tray_rate_hz)
+        self.decim = max(1, round(self.force_rate_hz / config.est_rate_hz))
+        self.dt = self.decim / self.force_rate_hz
+        self.fe = 1.0 / self.dt
+        self.half_n = max(2, round(config.smooth_half_width_s / self.dt))
+        self.margin_n = max(0, round(config.settle_margin_s / self.dt))
+        self.search_n = max(8, round(config.transition_search_s / self.dt))
+        self.tare_kg = config.tare_kg
+        self._pending_kg = np.empty(0)
+        self._pending_t0 = 0.0
+        self._buf = np.empty(0)  # force-rate remainder of the decimation
+        self._t_first: float | None = None  # time of estimator sample 0
+        self._g_next = 0  # global index of the next estimator sample
+        # live filter
+        self._x = np.zeros(2)
+        self._p = np.eye(2)
+        self._st = np.zeros(_N_STATE)
+        self._st[_R_HAT] = max(config.noise_floor, 1e-3 * config.capacity_kg) ** 2
+        # observation history (global index g0 ..)
+        self._z = np.empty(0)
+        self._g0 = 0
+        self._seg_pos = np.array([-1e18])
+        self._seg_state = np.array([STATE_IDLE], dtype=np.int64)
+        self._j_out = 0
+        self._smooth_st = np.array([0.0, np.nan])
+        # noise PSD around the smoother's cut-off: two octave band-passes of z, running
+        # variances, power-law fit S(f) ~ f^alpha (0 <= alpha <= 2) extrapolated under the
+        # interior kernels' responses (zero-mean pulses have S ~ f^2 near DC; white: alpha = 0)
+        fc = 0.7 / config.smooth_half_width_s  # ~ cut-off of the Epanechnikov quadratic fit
+        self._bands = [(fc, 2 * fc), (2 * fc, min(4 * fc, 0.45 * self.fe))]
+        self._bp = [signal.butter(2, b, "bandpass", fs=self.fe, output="sos") for b in self._bands]
+        self._bp_zi: list[np.ndarray] | None = None
+        v0 = float(self._st[_R_HAT])
+        self._bp_var = [v0, v0]
+        self._a_noise = min(1.0, self.dt / config.noise_time_s)
+        km, kv = _interior_kernels(self.half_n, self.dt)
+        self._k2 = (float(np.sum(km**2)), float(np.sum(kv**2)))
+        nfft = 4096
+        self._f_grid = np.fft.rfftfreq(nfft, self.dt)
+        self._hk = (np.abs(np.fft.rfft(km, nfft)) ** 2, np.abs(np.fft.rfft(kv, nfft)) ** 2)
+        # tray
+        self._tray_st = np.zeros(5)
+        self._tray_buf = np.empty(0)
+        self._tray_t0 = 0.0
+        self._tray_seen = False
+        self._hist_t = np.empty(0)
+        self._hist = np.empty((0, 4))  # settled mass, sigma, flow, state
+
+    # ---------------------------------------------------------------------------------------
+    @property
+    def latency_s(self) -> float:
+        """Delay of the settled outputs behind the newest load-cell sample (s)."""
+        return (self.half_n + self.margin_n + 0.5) * self.dt
+
+    def _decimate(self, kg: np.ndarray, t0: float) -> np.ndarray:
+        if self._t_first is None:
+            self._t_first = t0 + 0.5 * (self.decim - 1) / self.force_rate_hz
+        if self._buf.size:
+            kg = np.concatenate([self._buf, kg])
+        d = self.decim
+        n_full = kg.size // d
+        self._buf = kg[n_full * d :].copy()
+        blocks = kg[: n_full * d].reshape(n_full, d)
+        good = np.isfinite(blocks)
+        cnt = good.sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            means = np.where(good, blocks, 0.0).sum(axis=1) / cnt
+        means[cnt < d // 2 + 1] = np.nan
+        return means
+
+    def _time(self, g: np.ndarray | int) -> np.ndarray:
+        return self._t_first + np.asarray(g, dtype=float) * self.dt
+
+    def update(
+        self,
+        load_cell_sum_n: np.ndarray,
+        t0_s: float,
+        tray_kg: np.ndarray | None = None,
+        tray_t0_s: float | None = None,
+    ) -> MassBlock:
+        s = np.asarray(load_cell_sum_n, dtype=np.float64)
+        if s.ndim != 1:
+            raise MassConfigError(f"load-cell sum must be 1-D, got shape {s.shape}")
+        self._queue_tray(tray_kg, tray_t0_s)
+        kg = s / self.cfg.gravity_m_s2
+        if self.tare_kg is None:
+            if not self._pending_kg.size:
+                self._pending_t0 = float(t0_s)
+            self._pending_kg = np.concatenate([self._pending_kg, kg])
+            need = int(self.cfg.tare_calibration_s * self.force_rate_hz)
+            if self._pending_kg.size < need:
+                return MassBlock.empty()
+            tare = float(np.nanmean(self._pending_kg[:need]))
+            if not np.isfinite(tare):
+                raise MassConfigError("tare calibration period holds no valid load-cell samples")
+            self.tare_kg = tare
+            kg, t0_s = self._pending_kg, self._pending_t0
+            self._pending_kg = np.empty(0)
+        z = self._decimate(kg - self.tare_kg, float(t0_s))
+        n = z.size
+        g_first = self._g_next
+        self._g_next += n
+        # --- live filter and state machine
+        m_l, md_l, smd_l = np.empty(n), np.empty(n), np.empty(n)
+        st_l, sw, zw = np.empty(n), np.empty(n), np.empty(n)
+        c = self.cfg
+        _kf_kernel(
+            z, self.dt, 2 * np.pi * c.live_bandwidth_hz, c.noise_floor**2,
+            min(1.0, self.dt / c.noise_time_s), c.clip_sigma, c.flow_on, c.flow_off,
+            c.flow_off_relative, c.significance, max(1, round(c.hold_s / self.dt)),
+            self._x, self._p, self._st, m_l, md_l, smd_l, st_l, sw, zw,
+        )  # fmt: skip
+        # --- history and noise level
+        self._z = np.concatenate([self._z, z])
+        if n:
+            zf = np.where(np.isfinite(z), z, 0.0)
+            if self._bp_zi is None:
+                self._bp_zi = [signal.sosfilt_zi(b) * 0.0 for b in self._bp]
+            good = np.isfinite(z)
+            wb = 1.0 - (1.0 - self._a_noise) ** int(good.sum())
+            for i, sos in enumerate(self._bp):
+                bp, self._bp_zi[i] = signal.sosfilt(sos, zf, zi=self._bp_zi[i])
+                if good.any() and self._g_next > 2 * self.half_n:  # skip the filter start-up
+                    self._bp_var[i] = (1 - wb) * self._bp_var[i] + wb * float(
+                        np.mean(bp[good] ** 2)
+                    )
+        # --- refine transitions detected in this block
+        for i in np.flatnonzero(sw > 0):
+            g_det = g_first + int(i)
+            new_state, old_state = int(st_l[i]), int(self._seg_state[-1])
+            flat = -1 if old_state == STATE_IDLE else (1 if new_state == STATE_IDLE else 0)
+            pos = _refine_transition(self._z, g_det, self._g0, self.search_n,
+                                     float(self._seg_pos[-1]), flat)  # fmt: skip
+            pos = max(pos, float(self._seg_pos[-1]) + 1.0)
+            self._seg_pos = np.append(self._seg_pos, pos)
+            self._seg_state = np.append(self._seg_state, int(st_l[i]))
+        # --- settled outputs for centres up to g_last - half_n
+        j_end = self._g_next - self.half_n - self.margin_n
+        settled = self._settle(j_end)
+        # --- trim history
+        keep_from = min(
+            self._j_out - self.half_n - self.search_n - 2, self._g_next - self.search_n - 2
+        )
+        if keep_from > self._g0:
+            self._z = self._z[keep_from - self._g0 :]
+            self._g0 = keep_from
+        if self._seg_pos.size > 8:
+            self._seg_pos = self._seg_pos[-8:]
+            self._seg_state = self._seg_state[-8:]
+        live_t = self._time(np.arange(g_first, g_first + n))
+        block = MassBlock(
+            *settled,
+            live_time_s=live_t, live_ore_mass_kg=m_l, live_flow_kg_s=-md_l,
+            live_flow_sigma_kg_s=smd_l, live_state=st_l.astype(np.uint8), observed_mass_kg=z,
+        )  # fmt: skip
+        self._check_tray(block)
+        return block
+
+    def _settle(self, j_end: int) -> tuple[np.ndarray, ...]:
+        j0 = self._j_out
+        n = max(0, j_end - j0)
+        m, md, km2, kv2, st = (np.empty(n) for _ in range(5))
+        if n:
+            _smooth_kernel(
+                self._z, self._g0, j0, j_end, self.half_n, self.dt, self._seg_pos,
+                self._seg_state, self._smooth_st, m, md, km2, kv2, st,
+            )  # fmt: skip
+            self._j_out = j_end
+        var_m, var_v = self._interior_variances()
+        sig_m = np.sqrt(var_m * km2 / self._k2[0] + self.cfg.calibration_sigma**2)
+        sig_v = np.sqrt(var_v * kv2 / self._k2[1])
+        times = self._time(np.arange(j0, j0 + n))
+        g_rel = np.arange(j0, j0 + n) - self._g0
+        zz = self._z[np.clip(g_rel, 0, max(self._z.size - 1, 0))] if self._z.size else m
+        quality = np.where(np.isfinite(zz), QUALITY_OK, QUALITY_LOAD_CELL_GAP).astype(np.uint8)
+        return times, m, sig_m, -md, sig_v, st.astype(np.uint8), quality
+
+    def _interior_variances(self) -> tuple[float, float]:
+        """Noise variance of the interior mass and slope fits from the power-law noise PSD."""
+        (f1a, f1b), (f2a, f2b) = self._bands
+        s1 = self._bp_var[0] / (f1b - f1a)
+        s2 = self._bp_var[1] / (f2b - f2a)
+        fm1, fm2 = np.sqrt(f1a * f1b), np.sqrt(f2a * f2b)
+        alpha = float(np.clip(np.log(max(s2, 1e-30) / max(s1, 1e-30)) / np.log(fm2 / fm1), 0, 2))
+        f = self._f_grid
+        psd = s1 * (np.maximum(f, f[1]) / fm1) ** alpha  # one-sided, kg^2/Hz
+        psd = np.minimum(psd, max(s1, s2) * (f2b / fm1) ** alpha)
+        df = f[1] - f[0]
+        var_m = float(np.sum(self._hk[0] * psd) * df)
+        var_v = float(np.sum(self._hk[1] * psd) * df)
+        floor = self.cfg.noise_floor**2
+        return max(var_m, floor * self._k2[0]), max(var_v, floor * self._k2[1])
+
+    # ---------------------------------------------------------------------------------------
+    def _queue_tray(self, tray_kg: np.ndarray | None, tray_t0_s: float | None) -> None:
+        if tray_kg is None:
+            return
+        if tray_t0_s is None:
+            raise MassConfigError("tray_t0_s is required with tray samples")
+        tr = np.asarray(tray_kg, dtype=np.float64)
+        if not self._tray_buf.size:
+            self._tray_t0 = float(tray_t0_s)
+        self._tray_seen = True
+        self._tray_buf = np.concatenate([self._tray_buf, tr])
+
+    def _check_tray(self, block: MassBlock) -> None:
+        if block.time_s.size:
+            self._hist_t = np.concatenate([self._hist_t, block.time_s])[-512:]
+            self._hist = np.concatenate(
+                [self._hist, np.column_stack([block.ore_mass_kg, block.ore_mass_sigma_kg,
+                                              block.flow_kg_s, block.state])], axis=0,
+            )[-512:]  # fmt: skip
+        if not self._tray_seen:
+            block.quality |= QUALITY_NO_TRAY
+            return
+        if not self._tray_buf.size or not self._hist_t.size:
+            return
+        t_tr = self._tray_t0 + np.arange(self._tray_buf.size) / self.tray_rate_hz
+        n = int(np.count_nonzero(t_tr <= self._hist_t[-1]))
+        if n == 0:
+            return
+        tt = t_tr[:n]
+        tray = self._tray_buf[:n]
+        self._tray_buf = self._tray_buf[n:]
+        self._tray_t0 += n / self.tray_rate_hz
+        cols = [np.interp(tt, self._hist_t, self._hist[:, i]) for i in range(3)]
+        idx = np.clip(np.searchsorted(self._hist_t, tt), 0, self._hist_t.size - 1)
+        state = self._hist[idx, 3].astype(np.int64)
+        bal = np.empty(n)
+        flag = np.empty(n)
+        c = self.cfg
+        _tray_kernel(
+            tray, cols[0], cols[1], cols[2], state, c.fall_time_s, c.tray_tolerance,
+            c.tray_tolerance, max(1, round(c.tray_hold_s * self.tray_rate_hz)),
+            self._tray_st, bal, flag,
+        )  # fmt: skip
+        block.tray_time_s = tt
+        block.tray_balance_kg = bal
+        block.tray_flag = flag > 0
+        if block.time_s.size:
+            j = np.searchsorted(tt, block.time_s, side="right") - 1
+            fl = np.where(j >= 0, block.tray_flag[np.clip(j, 0, n - 1)], False)
+            block.quality |= np.where(fl, QUALITY_TRAY_MISMATCH, 0).astype(np.uint8)
+
+
+# --------------------------------------------------------------------------------------------
+# Batch
+# --------------------------------------------------------------------------------------------
+
+
+def estimate_mass(
+    load_cell_sum_n: np.ndarray,
+    force_rate_hz: float,
+    config: MassConfig,
+    *,
+    t0_s: float = 0.0,
+    tray_kg: np.ndarray | None = None,
+    tray_rate_hz: float = 10.0,
+    tray_t0_s: float = 0.0,
+    block_s: float = 0.1,
+) -> MassBlock:
+    """Run :class:`MassEstimator` over a record in ``block_s`` blocks, exactly as live; the tray
+    samples are fed in matching time blocks. The last ``latency_s`` of settled output is missing
+    (no future data), as it would be live."""
+    est = MassEstimator(config, force_rate_hz, tray_rate_hz)
+    s = np.asarray(load_cell_sum_n, dtype=np.float64)
+    n_blk = max(1, round(block_s * force_rate_hz))
+    tray = None if tray_kg is None else np.asarray(tray_kg, dtype=np.float64)
+    out = []
+    j0 = 0
+    for i0 in range(0, s.size, n_blk):
+        i1 = min(i0 + n_blk, s.size)
+        tr, tr_t0 = None, None
+        if tray is not None:
+            t_end = t0_s + i1 / force_rate_hz
+            j1 = int(np.clip(np.ceil((t_end - tray_t0_s) * tray_rate_hz - 1e-9), j0, tray.size))
+            tr, tr_t0 = tray[j0:j1], tray_t0_s + j0 / tray_rate_hz
+            j0 = j1
+        out.append(est.update(s[i0:i1], t0_s + i0 / force_rate_hz, tr, tr_t0))
+    return MassBlock.concat(out)
