@@ -10,7 +10,8 @@ import argparse
 import importlib
 import sys
 
-# (subcommand, module exposing register(subparsers)); order is the order shown in --help.
+# (subcommand, "module[:function]"); the function (default ``register``) adds the subparser.
+# Order is the order shown in --help.
 SUBCOMMANDS: list[tuple[str, str]] = [
     ("sim", "drivers.sim_cli"),
     ("record", "replay.record_cli"),
@@ -18,6 +19,8 @@ SUBCOMMANDS: list[tuple[str, str]] = [
     ("info", "replay.info_cli"),
     ("repair", "replay.repair_cli"),
     ("respond", "agent.respond_cli"),
+    ("agent", "agent.agent_cli:register_agent"),
+    ("demo", "agent.agent_cli:register_demo"),
 ]
 
 
@@ -36,7 +39,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
             # Cheap placeholder so --help still lists every subcommand.
             sub.add_parser(name, help=_HELP.get(name, ""), add_help=False)
             continue
-        importlib.import_module(module).register(sub)
+        module_name, _, func = module.partition(":")
+        getattr(importlib.import_module(module_name), func or "register")(sub)
     return parser
 
 
@@ -46,6 +50,10 @@ _HELP = {
     "replay": "republish a recording on its original key expressions and timing",
     "info": "duration, channels, rates, message counts, gaps and metadata of a recording",
     "repair": "rewrite a truncated (killed recorder) or damaged recording into a valid file",
+    "respond": "solve the equation of silo quaking for given mass and force histories (CSV)",
+    "agent": "monitor a bin: mass, flow, spectra, equation-of-motion residual, quake alerts",
+    "demo": "simulated drivers + agent + recorder in one command, with a summary",
+    "analyze": "thesis chapter 5 pipeline on recordings: marginal spectra, Eq 5-1 fits",
 }
 
 

@@ -17,7 +17,8 @@ from agent.sosfilt import sosfilt
 
 class Decimator:
     """Low-pass (8th-order Butterworth at 0.8 x the new Nyquist) then keep every ``factor``-th
-    sample. ``update`` returns the output samples and the input index of the first of them."""
+    sample. ``update`` returns the output samples and the position of the first of them in the
+    input block (0 <= offset < factor)."""
 
     def __init__(self, factor: int, sample_rate_hz: float) -> None:
         if factor < 1:
@@ -35,15 +36,13 @@ class Decimator:
     def reset(self) -> None:
         self._zi = None if self._sos is None else np.zeros((self._sos.shape[0], 2))
         self._phase = 0  # input samples to skip before the next kept one
-        self._seen = 0
 
     def update(self, x: np.ndarray) -> tuple[np.ndarray, int]:
-        """Filter and decimate one block; returns (samples, input index of samples[0])."""
+        """Filter and decimate one block; returns (samples, offset of samples[0] in ``x``)."""
         x = np.asarray(x, dtype=np.float64)
         if self._sos is not None:
             x = sosfilt(self._sos, x, self._zi)
-        first = self._seen + self._phase
-        out = x[self._phase :: self.factor]
-        self._phase = (self._phase - x.size) % self.factor
-        self._seen += x.size
-        return out, first
+        offset = self._phase
+        out = x[offset :: self.factor]
+        self._phase = (offset - x.size) % self.factor
+        return out, offset

@@ -234,9 +234,9 @@ class BinPipeline:
         if a.hht is not None:
             if not contiguous:
                 a.decimator.reset()
-            y, first = a.decimator.update(x)
+            y, offset = a.decimator.update(x)
             if y.size:
-                t_first_ns = block.t0_ns + round(first * 1e9 / block.sample_rate_hz)
+                t_first_ns = block.t0_ns + round(offset * 1e9 / block.sample_rate_hz)
                 # The engine finds gaps from t0 itself (the decimated blocks have no seq).
                 for res in a.hht.update(t_first_ns, a.decimator.rate_out_hz, y):
                     step.spectra.append((block.channel_id, res))

@@ -101,8 +101,13 @@ def publish(
     options: ZenohOptions,
     wait_subscriber_s: float = 0.0,
     watch: bool = False,
+    min_peers: int = 0,
 ) -> int:
-    """Publish the whole run; returns a process exit code."""
+    """Publish the whole run; returns a process exit code.
+
+    ``min_peers``: also wait (within ``wait_subscriber_s``) until that many sessions are connected,
+    so every one of several subscribers gets the run from its first block.
+    """
     with contextlib.ExitStack() as stack:
         session = stack.enter_context(open_session(options))
         pub = stack.enter_context(BlockPublisher(session, drivers.run_info()))
@@ -114,7 +119,7 @@ def publish(
             peer = stack.enter_context(open_session(ZenohOptions(connect=endpoints)))
             watcher = Watcher(peer, f"silo/{drivers.bin_id}/**")
         if wait_subscriber_s > 0:
-            _wait_for_subscriber(session, drivers, wait_subscriber_s)
+            _wait_for_subscriber(session, drivers, wait_subscriber_s, min_peers)
         t_wall = last_status = time.monotonic()
         try:
             for batch in paced(_timed(drivers.blocks(duration_s), drivers.start_ns), speed):
@@ -141,13 +146,17 @@ def _timed(batches, start_ns: int):
             yield (max(b.end_ns for b in batch) - start_ns) / 1e9, batch
 
 
-def _wait_for_subscriber(session, drivers: SimulatedDrivers, timeout_s: float) -> bool:
+def _wait_for_subscriber(
+    session, drivers: SimulatedDrivers, timeout_s: float, min_peers: int = 0
+) -> bool:
     key = drivers.channel_infos()[0].key
     probe = session.declare_publisher(key)
     try:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if probe.matching_status.matching:
+            peers = len(list(session.info.peers_zid())) if min_peers else 0
+            if probe.matching_status.matching and peers >= min_peers:
+                time.sleep(0.2 if min_peers else 0.0)  # let every peer's declarations land
                 return True
             time.sleep(0.02)
         print(f"no subscriber after {timeout_s:g} s; publishing anyway", flush=True)

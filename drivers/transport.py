@@ -99,7 +99,11 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, role: str) -> None:
     """
     g = parser.add_argument_group("Zenoh network")
     default = "listen on" if role == "publisher" else "connect to"
-    g.add_argument("--mode", choices=("peer", "client"), default="peer",
+    # Subscribers are clients of the publisher they connect to: a peer does not route between
+    # the sessions connected to it, a client's traffic is routed, so an operator's
+    # acknowledgement reaches the agent through the drivers' session.
+    g.add_argument("--mode", choices=("peer", "client"),
+                   default="peer" if role == "publisher" else "client",
                    help="Zenoh session mode")
     g.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                    help=f"endpoint to listen on, repeatable (publisher default: {DEFAULT_ENDPOINT}; "

@@ -141,6 +141,48 @@ _MESSAGES: dict[str, list[tuple[str, int, str, bool]]] = {
         ("channels", 10, "ChannelInfo", True),
         ("description", 11, "string", False),
     ],
+    # Agent results that are not sample series (see "Agent records" below).
+    "AlertRecord": [
+        ("schema_version", 1, "uint32", False),
+        ("bin_id", 2, "string", False),
+        ("t_ns", 3, "int64", False),
+        ("kind", 4, "string", False),
+        ("rule", 5, "string", False),
+        ("severity", 6, "string", False),
+        ("alert_id", 7, "uint64", False),
+        ("onset_ns", 8, "int64", False),
+        ("value_names", 9, "string", True),
+        ("values", 10, "double", True),
+        ("channels", 11, "string", True),
+        ("message", 12, "string", False),
+    ],
+    "QualityRecord": [
+        ("schema_version", 1, "uint32", False),
+        ("bin_id", 2, "string", False),
+        ("t_ns", 3, "int64", False),
+        ("key", 4, "string", False),
+        ("state", 5, "string", False),
+        ("previous", 6, "string", False),
+        ("detail", 7, "string", False),
+    ],
+    "SpectrumRecord": [
+        ("schema_version", 1, "uint32", False),
+        ("bin_id", 2, "string", False),
+        ("channel_id", 3, "string", False),
+        ("t_start_ns", 4, "int64", False),
+        ("t_end_ns", 5, "int64", False),
+        ("freq_edges_hz", 6, "double", True),
+        ("marginal", 7, "double", True),
+        ("dominant_freq_hz", 8, "double", False),
+        ("band_amplitude", 9, "double", False),
+        ("n_imfs", 10, "uint32", False),
+    ],
+    "Ack": [
+        ("schema_version", 1, "uint32", False),
+        ("alert_id", 2, "uint64", False),  # 0 acknowledges every alert on the list
+        ("who", 3, "string", False),
+        ("t_ns", 4, "int64", False),
+    ],
 }
 
 
@@ -164,13 +206,26 @@ def _build_file_descriptor() -> descriptor_pb2.FileDescriptorProto:
 FILE_DESCRIPTOR = _build_file_descriptor()
 _POOL = descriptor_pool.DescriptorPool()
 _POOL.Add(FILE_DESCRIPTOR)
-SampleBlockMsg = message_factory.GetMessageClass(_POOL.FindMessageTypeByName(f"{PACKAGE}.SampleBlock"))
-ChannelInfoMsg = message_factory.GetMessageClass(_POOL.FindMessageTypeByName(f"{PACKAGE}.ChannelInfo"))
-RunInfoMsg = message_factory.GetMessageClass(_POOL.FindMessageTypeByName(f"{PACKAGE}.RunInfo"))
+
+def _message_class(name: str):
+    return message_factory.GetMessageClass(_POOL.FindMessageTypeByName(f"{PACKAGE}.{name}"))
+
+
+SampleBlockMsg = _message_class("SampleBlock")
+ChannelInfoMsg = _message_class("ChannelInfo")
+RunInfoMsg = _message_class("RunInfo")
+AlertRecordMsg = _message_class("AlertRecord")
+QualityRecordMsg = _message_class("QualityRecord")
+SpectrumRecordMsg = _message_class("SpectrumRecord")
+AckMsg = _message_class("Ack")
 
 SAMPLE_BLOCK_TYPE = f"{PACKAGE}.SampleBlock"
 CHANNEL_INFO_TYPE = f"{PACKAGE}.ChannelInfo"
 RUN_INFO_TYPE = f"{PACKAGE}.RunInfo"
+ALERT_RECORD_TYPE = f"{PACKAGE}.AlertRecord"
+QUALITY_RECORD_TYPE = f"{PACKAGE}.QualityRecord"
+SPECTRUM_RECORD_TYPE = f"{PACKAGE}.SpectrumRecord"
+ACK_TYPE = f"{PACKAGE}.Ack"
 
 
 def file_descriptor_set() -> bytes:
@@ -551,6 +606,80 @@ def decode_run_info(payload: bytes | bytearray | memoryview) -> RunInfo:
         ],
         channels=[ChannelInfo.from_msg(c) for c in msg.channels],
     )
+
+
+# --------------------------------------------------------------------------------------------
+# Agent records: keys under silo/<bin>/agent/..., and the messages that are not sample series.
+# --------------------------------------------------------------------------------------------
+def agent_series_key(bin_id: str, quantity: str, name: str) -> str:
+    """Key of a regularly sampled agent result, e.g. ``silo/tlo1/agent/mass/ore_mass``."""
+    return data_key(bin_id, "agent", quantity, name)
+
+
+def alert_key(bin_id: str) -> str:
+    """Alert transitions are put here (``AlertRecord``)."""
+    return f"{KEY_ROOT}/{check_name('bin_id', bin_id)}/agent/alert/event"
+
+
+def alert_history_key(bin_id: str) -> str:
+    """Queryable: the alert journal, one ``AlertRecord`` reply per transition, oldest first."""
+    return f"{KEY_ROOT}/{check_name('bin_id', bin_id)}/agent/alert/history"
+
+
+def ack_key(bin_id: str) -> str:
+    """Operators acknowledge alerts by a put (or a query with payload) of an ``Ack`` here."""
+    return f"{KEY_ROOT}/{check_name('bin_id', bin_id)}/agent/alert/ack"
+
+
+def health_key(bin_id: str, channel_key: str) -> str:
+    """Data-quality state of one input channel (``QualityRecord``)."""
+    parts = parse_data_key(channel_key)
+    name = f"{parts.source}.{parts.quantity}.{parts.channel_id}"
+    return f"{KEY_ROOT}/{check_name('bin_id', bin_id)}/agent/health/{name}"
+
+
+def spectrum_key(bin_id: str, channel_id: str) -> str:
+    """Window summary of the sliding Hilbert-Huang spectrum of one channel (``SpectrumRecord``)."""
+    return f"{KEY_ROOT}/{check_name('bin_id', bin_id)}/agent/spectrum/{check_name('channel', channel_id)}"
+
+
+def _parse(cls, payload: bytes | bytearray | memoryview, what: str):
+    msg = cls()
+    try:
+        msg.ParseFromString(bytes(payload))
+    except (DecodeError, RuntimeError, ValueError) as exc:
+        raise WireError(f"payload is not a {what}: {exc}") from None
+    if msg.schema_version != SCHEMA_VERSION:
+        raise WireError(f"{what} schema version {msg.schema_version} is not supported")
+    return msg
+
+
+def encode_record(msg) -> bytes:
+    """Serialize an agent record message (``AlertRecordMsg(...)`` etc.), stamping the version."""
+    msg.schema_version = SCHEMA_VERSION
+    return msg.SerializeToString()
+
+
+def decode_alert(payload: bytes | bytearray | memoryview):
+    msg = _parse(AlertRecordMsg, payload, "AlertRecord")
+    if len(msg.value_names) != len(msg.values):
+        raise WireError("AlertRecord value_names and values differ in length")
+    return msg
+
+
+def decode_quality(payload: bytes | bytearray | memoryview):
+    return _parse(QualityRecordMsg, payload, "QualityRecord")
+
+
+def decode_spectrum(payload: bytes | bytearray | memoryview):
+    msg = _parse(SpectrumRecordMsg, payload, "SpectrumRecord")
+    if len(msg.freq_edges_hz) != len(msg.marginal) + 1:
+        raise WireError("SpectrumRecord needs one more frequency edge than spectrum values")
+    return msg
+
+
+def decode_ack(payload: bytes | bytearray | memoryview):
+    return _parse(AckMsg, payload, "Ack")
 
 
 def proto_text() -> str:

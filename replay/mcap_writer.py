@@ -106,7 +106,8 @@ class RecordingWriter:
             encoding=md.SCHEMA_ENCODING,
             data=wire.file_descriptor_set(),
         )
-        self._channels: dict[tuple[str, bool], int] = {}
+        self._channels: dict[tuple[str, bool | str], int] = {}
+        self._record_schemas: dict[str, int] = {}
         self._channel_infos: dict[str, bytes] = {}
         self._last_flush = self._last_sync = clock()
         self._pending = 0  # messages not yet in a complete chunk
@@ -199,6 +200,25 @@ class RecordingWriter:
             self._clock() - self._last_flush >= self.flush_every_s
         ):
             self.flush()
+
+    def write_record(self, key: str, payload: bytes, log_time_ns: int, type_name: str) -> None:
+        """Append a non-sample wire record (e.g. ``wire.ALERT_RECORD_TYPE``) with its schema."""
+        self._check_open()
+        channel_id = self._channels.get((key, type_name))
+        if channel_id is None:
+            schema_id = self._record_schemas.get(type_name)
+            if schema_id is None:
+                schema_id = self._record_schemas[type_name] = self._writer.register_schema(
+                    name=type_name, encoding=md.SCHEMA_ENCODING, data=wire.file_descriptor_set()
+                )
+            channel_id = self._writer.register_channel(key, md.MESSAGE_ENCODING, schema_id, {})
+            self._channels[(key, type_name)] = channel_id
+        self._writer.add_message(channel_id=channel_id, log_time=int(log_time_ns),
+                                 data=payload, publish_time=int(log_time_ns))
+        self.messages += 1
+        self._pending += 1
+        self.payload_bytes += len(payload)
+        self.flush()  # journal records are rare and precious: make each durable at once
 
     def _chunk_done(self, force_sync: bool = False) -> None:
         self.chunks_written += 1

@@ -92,7 +92,10 @@ def test_decimator_output_does_not_depend_on_block_cuts():
     d = Decimator(16, FS)
     parts = [d.update(p) for p in np.array_split(x, 13)]
     np.testing.assert_allclose(np.concatenate([p[0] for p in parts]), whole, rtol=1e-12)
-    assert first == 0 and parts[1][1] % 16 == 0
+    sizes = [p.size for p in np.array_split(x, 13)]
+    starts = np.cumsum([0] + sizes[:-1])
+    # Each block's first output sits on the global 16-sample grid.
+    assert first == 0 and all((s + p[1]) % 16 == 0 for s, p in zip(starts, parts, strict=True))
     # Anti-aliasing: a tone above the new Nyquist (64 Hz) is gone, one below is kept.
     t = np.arange(8192) / FS
     hi, _ = Decimator(16, FS).update(np.sin(2 * np.pi * 100 * t))

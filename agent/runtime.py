@@ -1,0 +1,310 @@
+"""The agent process: a bin's streams in over Zenoh, the pipeline, results and alerts out.
+
+Everything heavy happens on this module's own loop, never in a Zenoh callback: samples wait in
+Zenoh FIFO channels, acknowledgements and history queries are queued or answered from a copy.
+Results are published under ``silo/<bin>/agent/...`` in the wire contract's encoding, alert
+transitions also go to an MCAP journal, and each :class:`agent.pipeline.Step` is handed to an
+optional viewer that must not block (``submit``).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import zenoh
+
+from agent.alerts import AlertEvent, Severity
+from agent.config import AgentConfig
+from agent.pipeline import BinPipeline, Step
+from drivers import wire
+from drivers.publisher import BLOCK_ENCODING, fetch_metadata
+from drivers.transport import PayloadSubscription
+
+RECORD_ENCODINGS = {
+    t: zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(t)
+    for t in (wire.ALERT_RECORD_TYPE, wire.QUALITY_RECORD_TYPE, wire.SPECTRUM_RECORD_TYPE,
+              wire.ACK_TYPE)
+}
+
+
+class Viewer(Protocol):
+    def submit(self, step: Step) -> None: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass
+class AgentSummary:
+    """What a run of the agent saw: for the console and for tests."""
+
+    blocks: int = 0
+    bad_payloads: int = 0
+    journal: list[AlertEvent] = field(default_factory=list)
+    quality: list[str] = field(default_factory=list)
+    peak_quake_rms_m_s2: dict[str, float] = field(default_factory=dict)
+    peak_ppv_m_s: dict[str, float] = field(default_factory=dict)
+    latest: dict[str, float] = field(default_factory=dict)
+    start_ns: int | None = None
+    processing_s: float = 0.0
+
+    def alarms(self) -> list[AlertEvent]:
+        return [e for e in self.journal if e.kind == "raised" and e.severity == Severity.ALARM]
+
+
+def alert_record(bin_id: str, start_ns: int, e: AlertEvent) -> bytes:
+    names = sorted(e.values)
+    return wire.encode_record(wire.AlertRecordMsg(
+        bin_id=bin_id, t_ns=start_ns + round(e.t_s * 1e9), kind=e.kind, rule=e.rule,
+        severity=e.severity.name.lower(), alert_id=e.alert_id,
+        onset_ns=start_ns + round(e.onset_s * 1e9) if np.isfinite(e.onset_s) else 0,
+        value_names=names, values=[float(e.values[n]) for n in names],
+        channels=list(e.channels), message=e.message,
+    ))
+
+
+class AgentRuntime:
+    """Run one bin's agent on a Zenoh session until stopped, idle, or a duration has passed."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        bin_id: str,
+        config: AgentConfig,
+        viewer: Viewer | None = None,
+        journal_path: str | Path | None = None,
+        hht: bool = True,
+        publish: bool = True,
+        metadata_timeout_s: float = 10.0,
+    ) -> None:
+        self.session = session
+        self.bin_id = wire.check_name("bin_id", bin_id)
+        self.config = config
+        self.viewer = viewer
+        self.hht = hht
+        self.publish = publish
+        self.metadata_timeout_s = metadata_timeout_s
+        self.summary = AgentSummary()
+        self.pipeline: BinPipeline | None = None
+        self._stop = threading.Event()
+        self._acks: deque[tuple[int, str]] = deque()
+        self._history: list[bytes] = []
+        self._history_lock = threading.Lock()
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._seqs: dict[str, int] = {}
+        self._first_data_t: float | None = None
+        self._closed = False
+        self._journal = None
+        if journal_path is not None:
+            from replay.mcap_writer import RecordingWriter
+
+            self._journal = RecordingWriter(str(journal_path), flush_every_s=None,
+                                            recording={"content": "siloquake agent alert journal"})
+        self._sub = PayloadSubscription(session, f"silo/{self.bin_id}/**")
+        self._ack_sub = session.declare_subscriber(wire.ack_key(self.bin_id), self._on_ack_put)
+        self._ack_q = session.declare_queryable(wire.ack_key(self.bin_id), self._on_ack_query)
+        self._hist_q = session.declare_queryable(wire.alert_history_key(self.bin_id),
+                                                 self._on_history)
+
+    # ------------------------------------------------------------ Zenoh callbacks (cheap only)
+    def _queue_ack(self, payload: bytes) -> str:
+        try:
+            ack = wire.decode_ack(payload)
+        except wire.WireError as exc:
+            return f"refused: {exc}"
+        self._acks.append((int(ack.alert_id), ack.who or "operator"))
+        return "queued"
+
+    def _on_ack_put(self, sample: zenoh.Sample) -> None:
+        self._queue_ack(sample.payload.to_bytes())
+
+    def _on_ack_query(self, query: zenoh.Query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        query.reply(query.key_expr, self._queue_ack(payload).encode())
+
+    def _on_history(self, query: zenoh.Query) -> None:
+        with self._history_lock:
+            records = list(self._history)
+        for rec in records:
+            query.reply(query.key_expr, rec, encoding=RECORD_ENCODINGS[wire.ALERT_RECORD_TYPE])
+
+    # ------------------------------------------------------------ main loop
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run(self, duration_s: float | None = None, idle_timeout_s: float | None = None,
+            on_step=None) -> AgentSummary:
+        """Process until :meth:`stop`, ``duration_s`` of data, or ``idle_timeout_s`` of silence."""
+        last_data = time.monotonic()
+        pending: list = []
+        try:
+            while not self._stop.is_set():
+                batch = self._sub.drain()
+                if not batch:
+                    rec = self._sub.poll(0.05)
+                    batch = [rec] if rec is not None else []
+                if batch:
+                    last_data = time.monotonic()
+                elif idle_timeout_s is not None and time.monotonic() - last_data > idle_timeout_s:
+                    break
+                if self.pipeline is None:
+                    pending += batch
+                    self._start_pipeline(pending)
+                    if self.pipeline is None:
+                        del pending[:-20000]  # bounded while waiting for metadata
+                        continue
+                    batch, pending = pending, []
+                t = time.process_time()
+                for rec in batch:
+                    self._handle(rec.key, rec.payload, on_step)
+                self._handle_acks(on_step)
+                self.summary.processing_s += time.process_time() - t
+                if duration_s is not None and self._data_time_s() >= duration_s:
+                    break
+        finally:
+            self.close()
+        return self.summary
+
+    def _data_time_s(self) -> float:
+        return self.pipeline.quality.latest_s if self.pipeline is not None else 0.0
+
+    def _start_pipeline(self, pending: list) -> None:
+        data = [r for r in pending if _is_input(r.key)]
+        if not data:
+            return
+        if self._first_data_t is None:
+            self._first_data_t = time.monotonic()
+        runs, channels, _ = fetch_metadata(self.session, self.bin_id, timeout_s=1.0)
+        if not channels and time.monotonic() - self._first_data_t < self.metadata_timeout_s:
+            return  # drivers usually answer within a second; keep the data meanwhile
+        start_ns = runs[0].start_ns if runs else None
+        if not channels:
+            channels = _infos_from_blocks(data)
+        self.summary.start_ns = start_ns
+        self.pipeline = BinPipeline(self.config, channels, start_ns=start_ns, hht=self.hht)
+
+    def _handle(self, key: str, payload: bytes, on_step) -> None:
+        if not _is_input(key):
+            return
+        try:
+            block = wire.decode_block(payload)
+        except wire.WireError as exc:
+            self.summary.bad_payloads += 1
+            step = self.pipeline.ingest_malformed(key, str(exc))
+        else:
+            self.summary.blocks += 1
+            step = self.pipeline.ingest(block)
+        self._emit(step, on_step)
+
+    def _handle_acks(self, on_step) -> None:
+        while self._acks:
+            alert_id, who = self._acks.popleft()
+            t_s = self._data_time_s()
+            events = self.pipeline.alerts.acknowledge(t_s, alert_id or None, who=who)
+            self._emit(Step(alerts=events), on_step)
+
+    def _emit(self, step: Step, on_step) -> None:
+        pipe = self.pipeline
+        start_ns = pipe.start_ns or 0
+        s = self.summary
+        for cid, lv in step.levels.items():
+            if lv.valid:
+                s.peak_quake_rms_m_s2[cid] = max(s.peak_quake_rms_m_s2.get(cid, 0.0),
+                                                 lv.quake_rms_m_s2)
+                s.peak_ppv_m_s[cid] = max(s.peak_ppv_m_s.get(cid, 0.0), lv.ppv_m_s)
+        for q in step.quality:
+            s.quality.append(f"{q.t_s:8.2f} s  {q.key}: {q.previous} -> {q.state} {q.detail}")
+        for e in step.alerts:
+            s.journal.append(e)
+            rec = alert_record(self.bin_id, start_ns, e)
+            with self._history_lock:
+                self._history.append(rec)
+            if self._journal is not None:
+                self._journal.write_record(wire.alert_key(self.bin_id), rec,
+                                           start_ns + round(e.t_s * 1e9), wire.ALERT_RECORD_TYPE)
+            self._put(wire.alert_key(self.bin_id), rec, wire.ALERT_RECORD_TYPE)
+        if self.publish:
+            self._publish(step, start_ns)
+        s.latest = dict(pipe.latest)
+        if self.viewer is not None:
+            self.viewer.submit(step)
+        if on_step is not None:
+            on_step(step)
+
+    def _publish(self, step: Step, start_ns: int) -> None:
+        for ser in step.series:
+            block = wire.Block(
+                bin_id=self.bin_id, source="agent", device_id="siloquake-agent",
+                channel_id=ser.name, quantity=ser.quantity, sample_rate_hz=ser.rate_hz,
+                t0_ns=start_ns + round(ser.t0_s * 1e9), seq=self._next_seq(ser.name),
+                samples=np.asarray(ser.values, dtype=np.float64),
+            )
+            self._put(block.key, wire.encode_block(block), None)
+        for q in step.quality:
+            rec = wire.encode_record(wire.QualityRecordMsg(
+                bin_id=self.bin_id, t_ns=start_ns + round(q.t_s * 1e9), key=q.key,
+                state=q.state, previous=q.previous, detail=q.detail))
+            self._put(wire.health_key(self.bin_id, q.key), rec, wire.QUALITY_RECORD_TYPE)
+        for cid, res in step.spectra:
+            rec = wire.encode_record(wire.SpectrumRecordMsg(
+                bin_id=self.bin_id, channel_id=cid, t_start_ns=res.t_start_ns,
+                t_end_ns=res.t_end_ns, freq_edges_hz=res.freq_edges_hz.tolist(),
+                marginal=res.marginal.tolist(), dominant_freq_hz=res.dominant_freq_hz,
+                band_amplitude=res.band_amplitude, n_imfs=res.n_imfs))
+            self._put(wire.spectrum_key(self.bin_id, cid), rec, wire.SPECTRUM_RECORD_TYPE)
+
+    def _next_seq(self, name: str) -> int:
+        self._seqs[name] = self._seqs.get(name, -1) + 1
+        return self._seqs[name]
+
+    def _put(self, key: str, payload: bytes, type_name: str | None) -> None:
+        pub = self._pubs.get(key)
+        if pub is None:
+            encoding = BLOCK_ENCODING if type_name is None else RECORD_ENCODINGS[type_name]
+            pub = self._pubs[key] = self.session.declare_publisher(key, encoding=encoding)
+        pub.put(payload)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for ent in (self._sub, self._ack_sub, self._ack_q, self._hist_q, *self._pubs.values()):
+            (ent.close if hasattr(ent, "close") else ent.undeclare)()
+        if self._journal is not None:
+            self._journal.close()
+        if self.viewer is not None:
+            self.viewer.close()
+
+
+def fetch_alert_history(session: zenoh.Session, bin_id: str, timeout_s: float = 5.0) -> list:
+    """The agent's alert journal, oldest first, as decoded ``AlertRecord`` messages.
+
+    All replies share one key, so consolidation must be off or Zenoh keeps only the last one.
+    """
+    replies = session.get(wire.alert_history_key(bin_id), timeout=timeout_s,
+                          consolidation=zenoh.ConsolidationMode.NONE)
+    return [wire.decode_alert(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+
+
+def _is_input(key: str) -> bool:
+    """Driver data only: the agent's own results and the simulator's truth are not inputs."""
+    parts = key.split("/")
+    return len(parts) == 5 and parts[2] not in ("agent", "truth", "meta")
+
+
+def _infos_from_blocks(received: list) -> list[wire.ChannelInfo]:
+    """Minimal channel metadata from the blocks themselves, when no driver answers queries."""
+    infos: dict[str, wire.ChannelInfo] = {}
+    for rec in received:
+        try:
+            b = wire.decode_block(rec.payload)
+        except wire.WireError:
+            continue
+        infos.setdefault(b.key, wire.ChannelInfo(
+            b.bin_id, b.source, b.device_id, b.channel_id, b.quantity, b.sample_rate_hz))
+    return list(infos.values())

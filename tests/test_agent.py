@@ -1,0 +1,152 @@
+"""The agent end to end: simulated drivers over Zenoh -> agent -> alerts, and replay determinism."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from agent.alerts import Severity
+from agent.config import AgentConfig, ConfigError, load_config
+from agent.pipeline import BinPipeline
+from agent.runtime import AgentRuntime, fetch_alert_history
+from drivers import wire
+from drivers.publisher import BlockPublisher
+from drivers.sim_drivers import SimulatedDrivers
+from drivers.transport import ZenohOptions, free_port, open_session
+from replay.mcap_reader import Recording
+
+START_NS = 1_760_000_000_000_000_000
+
+
+def offline_journal(scenario, seed, duration_s, hht=False):
+    drivers = SimulatedDrivers(scenario, seed=seed, start_ns=START_NS)
+    pipe = BinPipeline(AgentConfig(), drivers.channel_infos(), start_ns=START_NS, hht=hht)
+    events = []
+    for batch in drivers.blocks(duration_s):
+        for block in batch:
+            events += pipe.ingest(block).alerts
+    return events
+
+
+def quake_onset(scenario="model-400-quake"):
+    from drivers.scenarios import get_scenario, scenario_events
+
+    ev = [e for e in scenario_events(get_scenario(scenario)) if e.kind == "quake"]
+    return ev[0].t_start_s, ev[0].t_end_s
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_quake_alarm_within_one_second_of_onset_and_cleared_after(seed):
+    onset, end = quake_onset()
+    events = offline_journal("model-400-quake", seed, 30.0)
+    alarms = [e for e in events if e.rule == "quake_level" and e.kind == "raised"]
+    assert len(alarms) == 1, [(e.t_s, e.rule, e.kind) for e in events]
+    assert onset <= alarms[0].t_s <= onset + 1.0
+    assert alarms[0].severity == Severity.ALARM and len(alarms[0].channels) >= 3
+    cleared = [e for e in events if e.rule == "quake_level" and e.kind == "cleared"]
+    # The structure rings down for a few time constants 1/(zeta omega) ~ 3 s after the episode.
+    assert cleared and end < cleared[0].t_s < 30.0
+
+
+@pytest.mark.parametrize("scenario, seed", [("quiet", 1), ("model-400", 1), ("model-400", 2),
+                                            ("model-300", 3)])
+def test_no_alarm_on_quiet_or_ordinary_discharge(scenario, seed):
+    events = offline_journal(scenario, seed, 30.0)
+    alarms = [(e.t_s, e.rule) for e in events
+              if e.kind == "raised" and e.severity == Severity.ALARM]
+    assert alarms == []
+    if scenario == "quiet":
+        assert [e for e in events if e.kind == "raised"] == []
+
+
+def test_journal_does_not_depend_on_arrival_order():
+    # Zenoh orders samples per key only: shuffle the channels within each batch.
+    import random
+
+    drivers = SimulatedDrivers("model-400-quake", seed=2, start_ns=START_NS)
+    infos = drivers.channel_infos()
+    a = BinPipeline(AgentConfig(), infos, start_ns=START_NS, hht=False)
+    b = BinPipeline(AgentConfig(), infos, start_ns=START_NS, hht=False)
+    rng = random.Random(0)
+    ja, jb = [], []
+    for batch in drivers.blocks(20.0):
+        for block in batch:
+            ja += a.ingest(block).alerts
+        shuffled = list(batch)
+        rng.shuffle(shuffled)
+        for block in shuffled:
+            jb += b.ingest(block).alerts
+    assert ja and ja == jb
+
+
+def test_live_agent_over_zenoh_publishes_results_acks_and_history(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    drivers = SimulatedDrivers("model-400-quake", seed=1, start_ns=START_NS)
+    journal = tmp_path / "alerts.mcap"
+    got_results: dict[str, int] = {}
+    with open_session(ZenohOptions(listen=[endpoint])) as pub_s, \
+            open_session(ZenohOptions(mode="client", connect=[endpoint])) as agent_s, \
+            open_session(ZenohOptions(mode="client", connect=[endpoint])) as op_s:
+        results = op_s.declare_subscriber(
+            "silo/tlo1/agent/**",
+            lambda s: got_results.__setitem__(str(s.key_expr),
+                                              got_results.get(str(s.key_expr), 0) + 1))
+        runtime = AgentRuntime(agent_s, "tlo1", AgentConfig(), journal_path=journal, hht=True)
+        worker = threading.Thread(target=runtime.run, kwargs=dict(idle_timeout_s=3.0))
+        worker.start()
+        with BlockPublisher(pub_s, drivers.run_info()) as pub:
+            probe = pub_s.declare_publisher("silo/tlo1/ni/accel/SN44328")
+            deadline = time.monotonic() + 20
+            while not probe.matching_status.matching and time.monotonic() < deadline:
+                time.sleep(0.02)
+            probe.undeclare()
+            for batch in drivers.blocks(14.0):
+                for block in batch:
+                    pub.put(block)
+            # Acknowledge every alert with a query on the ack key (the reply confirms it was
+            # queued), then ask for the history.
+            ack = wire.encode_record(wire.AckMsg(alert_id=0, who="test"))
+            replies = []
+            while not replies and time.monotonic() < deadline + 30:
+                replies = [r.ok.payload.to_bytes() for r in
+                           op_s.get(wire.ack_key("tlo1"), payload=ack, timeout=2.0) if r.ok]
+            assert replies == [b"queued"]
+            while not any(e.kind == "acknowledged" for e in runtime.summary.journal):
+                assert time.monotonic() < deadline + 60, "acknowledgement never processed"
+                time.sleep(0.05)
+            history = fetch_alert_history(op_s, "tlo1")
+            n_journal = len(runtime.summary.journal)
+            worker.join(timeout=60)
+
+        results.undeclare()
+    assert not worker.is_alive()
+    s = runtime.summary
+    assert s.blocks > 0 and s.bad_payloads == 0
+    alarm = [e for e in s.journal if e.rule == "quake_level" and e.kind == "raised"]
+    assert alarm and 10.0 <= alarm[0].t_s <= 11.0
+    kinds = [(e.rule, e.kind) for e in s.journal]
+    assert ("quake_level", "acknowledged") in kinds
+    assert [h.kind for h in history] == [e.kind for e in s.journal[: len(history)]]
+    assert len(history) >= n_journal - 5  # a few transitions may land between query and count
+    assert history[0].onset_ns >= START_NS
+    for key in ("silo/tlo1/agent/mass/ore_mass", "silo/tlo1/agent/flow/flow",
+                "silo/tlo1/agent/freq/natural_freq", "silo/tlo1/agent/alert/event"):
+        assert got_results.get(key, 0) > 0, (key, sorted(got_results))
+    assert any(k.startswith("silo/tlo1/agent/spectrum/") for k in got_results)
+    # The journal MCAP holds every transition with its schema.
+    rec = Recording(str(journal))
+    msgs = list(rec.messages())
+    assert len(msgs) == len(s.journal)
+    assert [wire.decode_alert(m.payload).kind for m in msgs] == [e.kind for e in s.journal]
+
+
+def test_bad_config_is_refused_naming_the_field(tmp_path):
+    bad = tmp_path / "agent.toml"
+    bad.write_text("[alerts.quake_level]\nraise = 'high'\n")
+    with pytest.raises(ConfigError, match=r"alerts\.quake_level\.raise"):
+        load_config(bad)
+    from agent.cli import main
+
+    assert main(["agent", "--config", str(bad)]) == 2
