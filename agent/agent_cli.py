@@ -1,8 +1,9 @@
-"""``siloquake agent`` and ``siloquake demo``: the monitoring agent, alone or with simulated drivers."""
+"""``siloquake agent`` and ``siloquake demo``: the agent alone, or with simulated drivers."""
 
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import threading
@@ -27,32 +28,54 @@ def _viewer_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("Rerun visualisation (pick one; default: none)")
     g.add_argument("--rrd", metavar="PATH", help="write a headless Rerun recording (.rrd)")
     g.add_argument("--spawn", action="store_true", help="spawn a local Rerun viewer")
-    g.add_argument("--connect-viewer", metavar="URL",
-                   help="send to a running Rerun viewer (gRPC URL, e.g. "
-                   "rerun+http://127.0.0.1:9876/proxy)")
-    g.add_argument("--web", action="store_true",
-                   help="serve the live views to browsers via Rerun's web viewer (loopback)")
-    p.add_argument("--no-hht", action="store_true",
-                   help="skip the sliding-window Hilbert-Huang spectrum (saves CPU)")
+    g.add_argument(
+        "--connect-viewer",
+        metavar="URL",
+        help="send to a running Rerun viewer (gRPC URL, e.g. rerun+http://127.0.0.1:9876/proxy)",
+    )
+    g.add_argument(
+        "--web",
+        action="store_true",
+        help="serve the live views to browsers via Rerun's web viewer (loopback)",
+    )
+    p.add_argument(
+        "--no-hht",
+        action="store_true",
+        help="skip the sliding-window Hilbert-Huang spectrum (saves CPU)",
+    )
     p.add_argument("--journal", metavar="PATH", help="MCAP file for the alert journal")
 
 
 def register_agent(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
-        "agent", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "agent",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         help="monitor a bin: mass, flow, spectra, equation-of-motion residual, quake alerts",
         description="Subscribe to silo/<bin>/** (live drivers or a replay), run the estimators "
         "and alert rules, and publish results under silo/<bin>/agent/...; alerts are "
         "acknowledged by a put or query on silo/<bin>/agent/alert/ack.",
     )
     p.add_argument("--bin-id", default="tlo1", help="bin to monitor")
-    p.add_argument("--config", metavar="FILE",
-                   help="TOML config (bin, channel map, alert thresholds); see "
-                   "docs/agent-config.toml. Default: the 1:10 model bin")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="stop after S seconds of acquisition time (default: run until Ctrl-C)")
-    p.add_argument("--idle-timeout", type=float, default=None, metavar="S",
-                   help="stop after S wall-clock seconds without data")
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML config (bin, channel map, alert thresholds); see "
+        "docs/agent-config.toml. Default: the 1:10 model bin",
+    )
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after S seconds of acquisition time (default: run until Ctrl-C)",
+    )
+    p.add_argument(
+        "--idle-timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after S wall-clock seconds without data",
+    )
     _viewer_options(p)
     add_zenoh_arguments(p, role="subscriber")
     p.set_defaults(func=run_agent)
@@ -60,15 +83,21 @@ def register_agent(subparsers: argparse._SubParsersAction) -> None:
 
 def register_demo(subparsers: argparse._SubParsersAction) -> None:
     d = subparsers.add_parser(
-        "demo", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "demo",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         help="simulated drivers + agent + recorder in one command, with a summary",
         description="Start the simulated drivers, the agent and a recorder on loopback Zenoh, "
         "run a scenario with a quake episode, write the MCAP recording (and the .rrd with "
         "--rrd) and print what happened.",
     )
     d.add_argument("--scenario", default=DEMO_SCENARIO, help="scenario (siloquake sim --list)")
-    d.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="simulated seconds (default: the scenario's duration)")
+    d.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="simulated seconds (default: the scenario's duration)",
+    )
     d.add_argument("--seed", type=int, default=1, help="simulator seed")
     d.add_argument("--speed", default="4", metavar="X|max", help="simulation pace")
     d.add_argument("--out", default="out", metavar="DIR", help="folder for the files written")
@@ -77,13 +106,25 @@ def register_demo(subparsers: argparse._SubParsersAction) -> None:
     d.set_defaults(func=run_demo)
 
 
-def _make_viewer(args, channels_hint=None):
+def _viewer_factory(args, bin_id: str):
+    """A function making the Rerun view once the channels are known, or None for no view."""
     if not (args.rrd or args.spawn or args.connect_viewer or args.web):
         return None
-    from agent.viewer import RerunView  # rerun is imported only when a view is wanted
 
-    return RerunView(bin_id=getattr(args, "bin_id", "tlo1"), rrd=args.rrd, spawn=args.spawn,
-                     connect=args.connect_viewer, web=args.web)
+    def make(channels, start_ns: int):
+        from agent.viewer import RerunView  # rerun is imported only when a view is wanted
+
+        return RerunView(
+            channels,
+            bin_id,
+            start_ns=start_ns,
+            rrd=args.rrd,
+            spawn=args.spawn,
+            connect=args.connect_viewer,
+            web=args.web,
+        )
+
+    return make
 
 
 def run_agent(args: argparse.Namespace) -> int:
@@ -94,12 +135,21 @@ def run_agent(args: argparse.Namespace) -> int:
     except (ConfigError, TransportError) as exc:
         print(f"siloquake agent: {exc}", file=sys.stderr)
         return 2
-    with open_session(options) as session:
-        runtime = AgentRuntime(session, args.bin_id, config, viewer=_make_viewer(args),
-                               journal_path=args.journal, hht=not args.no_hht)
+    with open_session(options, wait_s=math.inf) as session:
+        runtime = AgentRuntime(
+            session,
+            args.bin_id,
+            config,
+            make_viewer=_viewer_factory(args, args.bin_id),
+            journal_path=args.journal,
+            hht=not args.no_hht,
+        )
         _stop_on_signals(runtime)
-        print(f"agent on bin {args.bin_id}: waiting for silo/{args.bin_id}/** "
-              f"({options.connect or options.listen})", flush=True)
+        print(
+            f"agent on bin {args.bin_id}: waiting for silo/{args.bin_id}/** "
+            f"({options.connect or options.listen})",
+            flush=True,
+        )
         summary = runtime.run(args.duration, args.idle_timeout, on_step=_print_alerts)
     print(format_summary(summary))
     return 0
@@ -116,29 +166,40 @@ def _print_alerts(step) -> None:
         if e.kind == "updated":
             continue  # in the journal and on Zenoh; the console shows the lifecycle only
         chans = ",".join(e.channels[:4]) + ("..." if len(e.channels) > 4 else "")
-        print(f"  {e.t_s:8.2f} s  {e.severity.name:<8} {e.kind:<12} {e.rule:<20} "
-              f"onset {e.onset_s:7.2f} s  {chans} {e.message}", flush=True)
+        print(
+            f"  {e.t_s:8.2f} s  {e.severity.name:<8} {e.kind:<12} {e.rule:<20} "
+            f"onset {e.onset_s:7.2f} s  {chans} {e.message}",
+            flush=True,
+        )
 
 
 def format_summary(s: AgentSummary) -> str:
-    lines = [f"agent processed {s.blocks} blocks ({s.bad_payloads} malformed) in "
-             f"{s.processing_s:.1f} s of CPU"]
+    lines = [
+        f"agent processed {s.blocks} blocks ({s.bad_payloads} malformed) in "
+        f"{s.processing_s:.1f} s of CPU"
+    ]
     raised = [e for e in s.journal if e.kind == "raised"]
     lines.append(f"alerts raised: {len(raised)}" + (":" if raised else " (none)"))
     for e in raised:
-        cleared = next((c for c in s.journal if c.alert_id == e.alert_id and c.kind == "cleared"),
-                       None)
+        cleared = next(
+            (c for c in s.journal if c.alert_id == e.alert_id and c.kind == "cleared"), None
+        )
         until = f"cleared at {cleared.t_s:.2f} s" if cleared else "still active"
-        lines.append(f"  {e.severity.name:<8} {e.rule:<20} onset {e.onset_s:7.2f} s, raised "
-                     f"{e.t_s:7.2f} s, {until}; channels {', '.join(e.channels)}")
+        lines.append(
+            f"  {e.severity.name:<8} {e.rule:<20} onset {e.onset_s:7.2f} s, raised "
+            f"{e.t_s:7.2f} s, {until}; channels {', '.join(e.channels)}"
+        )
     if s.peak_quake_rms_m_s2:
         top = sorted(s.peak_quake_rms_m_s2.items(), key=lambda kv: -kv[1])[:4]
-        lines.append("peak quake-band RMS (m/s^2): " +
-                     ", ".join(f"{k} {v:.3f}" for k, v in top))
+        lines.append("peak quake-band RMS (m/s^2): " + ", ".join(f"{k} {v:.3f}" for k, v in top))
         top = sorted(s.peak_ppv_m_s.items(), key=lambda kv: -kv[1])[:4]
         lines.append("peak velocity (mm/s): " + ", ".join(f"{k} {v * 1e3:.1f}" for k, v in top))
-    for name, unit in (("ore_mass", "kg"), ("flow", "kg/s"), ("natural_freq", "Hz"),
-                       ("stiffness", "N/m")):
+    for name, unit in (
+        ("ore_mass", "kg"),
+        ("flow", "kg/s"),
+        ("natural_freq", "Hz"),
+        ("stiffness", "N/m"),
+    ):
         if name in s.latest:
             lines.append(f"final {name}: {s.latest[name]:.4g} {unit}")
     if s.quality:
@@ -150,7 +211,7 @@ def format_summary(s: AgentSummary) -> str:
 def run_demo(args: argparse.Namespace) -> int:
     from drivers.publisher import parse_speed
     from drivers.scenarios import get_scenario
-    from drivers.sim_cli import publish
+    from drivers.sim_cli import publish_on
     from drivers.sim_drivers import SimulatedDrivers
     from replay.recorder import RecordingSink, ZenohRecorder
 
@@ -169,22 +230,38 @@ def run_demo(args: argparse.Namespace) -> int:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     sub_opts = ZenohOptions(mode="client", connect=[endpoint])
     drivers = SimulatedDrivers(scenario, seed=args.seed, start_ns=time.time_ns())
-    print(f"demo: {scenario.name} ({scenario.description}), {duration:g} s at speed "
-          f"{args.speed}, seed {args.seed}, Zenoh on {endpoint}", flush=True)
-    with open_session(sub_opts) as agent_session, open_session(sub_opts) as rec_session:
-        runtime = AgentRuntime(agent_session, drivers.bin_id, config, viewer=_make_viewer(args),
-                               journal_path=journal_path)
-        recorder = ZenohRecorder(rec_session, RecordingSink(str(mcap_path)),
-                                 selector=f"silo/{drivers.bin_id}/**", console=lambda _m: None)
+    print(
+        f"demo: {scenario.name} ({scenario.description}), {duration:g} s at speed "
+        f"{args.speed}, seed {args.seed}, Zenoh on {endpoint}",
+        flush=True,
+    )
+    with (
+        open_session(ZenohOptions(listen=[endpoint])) as drivers_session,
+        open_session(sub_opts, wait_s=10) as agent_session,
+        open_session(sub_opts, wait_s=10) as rec_session,
+    ):
+        runtime = AgentRuntime(
+            agent_session,
+            drivers.bin_id,
+            config,
+            make_viewer=_viewer_factory(args, drivers.bin_id),
+            journal_path=journal_path,
+        )
+        recorder = ZenohRecorder(
+            rec_session,
+            RecordingSink(str(mcap_path)),
+            selector=f"silo/{drivers.bin_id}/**",
+            console=lambda _m: None,
+        )
         threads = [
-            threading.Thread(target=runtime.run, kwargs=dict(idle_timeout_s=3.0,
-                                                             on_step=_print_alerts)),
+            threading.Thread(
+                target=runtime.run, kwargs=dict(idle_timeout_s=3.0, on_step=_print_alerts)
+            ),
             threading.Thread(target=recorder.run, kwargs=dict(idle_timeout_s=3.0)),
         ]
         for t in threads:
             t.start()
-        publish(drivers, duration, speed, ZenohOptions(listen=[endpoint]), wait_subscriber_s=20,
-                min_peers=2)
+        publish_on(drivers_session, drivers, duration, speed, wait_subscriber_s=20, min_peers=2)
         for t in threads:
             t.join()
     print(format_summary(runtime.summary))

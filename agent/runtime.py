@@ -12,6 +12,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -28,8 +29,12 @@ from drivers.transport import PayloadSubscription
 
 RECORD_ENCODINGS = {
     t: zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(t)
-    for t in (wire.ALERT_RECORD_TYPE, wire.QUALITY_RECORD_TYPE, wire.SPECTRUM_RECORD_TYPE,
-              wire.ACK_TYPE)
+    for t in (
+        wire.ALERT_RECORD_TYPE,
+        wire.QUALITY_RECORD_TYPE,
+        wire.SPECTRUM_RECORD_TYPE,
+        wire.ACK_TYPE,
+    )
 }
 
 
@@ -59,13 +64,21 @@ class AgentSummary:
 
 def alert_record(bin_id: str, start_ns: int, e: AlertEvent) -> bytes:
     names = sorted(e.values)
-    return wire.encode_record(wire.AlertRecordMsg(
-        bin_id=bin_id, t_ns=start_ns + round(e.t_s * 1e9), kind=e.kind, rule=e.rule,
-        severity=e.severity.name.lower(), alert_id=e.alert_id,
-        onset_ns=start_ns + round(e.onset_s * 1e9) if np.isfinite(e.onset_s) else 0,
-        value_names=names, values=[float(e.values[n]) for n in names],
-        channels=list(e.channels), message=e.message,
-    ))
+    return wire.encode_record(
+        wire.AlertRecordMsg(
+            bin_id=bin_id,
+            t_ns=start_ns + round(e.t_s * 1e9),
+            kind=e.kind,
+            rule=e.rule,
+            severity=e.severity.name.lower(),
+            alert_id=e.alert_id,
+            onset_ns=start_ns + round(e.onset_s * 1e9) if np.isfinite(e.onset_s) else 0,
+            value_names=names,
+            values=[float(e.values[n]) for n in names],
+            channels=list(e.channels),
+            message=e.message,
+        )
+    )
 
 
 class AgentRuntime:
@@ -76,7 +89,7 @@ class AgentRuntime:
         session: zenoh.Session,
         bin_id: str,
         config: AgentConfig,
-        viewer: Viewer | None = None,
+        make_viewer: Callable[[list[wire.ChannelInfo], int], Viewer] | None = None,
         journal_path: str | Path | None = None,
         hht: bool = True,
         publish: bool = True,
@@ -85,7 +98,8 @@ class AgentRuntime:
         self.session = session
         self.bin_id = wire.check_name("bin_id", bin_id)
         self.config = config
-        self.viewer = viewer
+        self.make_viewer = make_viewer
+        self.viewer: Viewer | None = None
         self.hht = hht
         self.publish = publish
         self.metadata_timeout_s = metadata_timeout_s
@@ -103,13 +117,17 @@ class AgentRuntime:
         if journal_path is not None:
             from replay.mcap_writer import RecordingWriter
 
-            self._journal = RecordingWriter(str(journal_path), flush_every_s=None,
-                                            recording={"content": "siloquake agent alert journal"})
+            self._journal = RecordingWriter(
+                str(journal_path),
+                flush_every_s=None,
+                recording={"content": "siloquake agent alert journal"},
+            )
         self._sub = PayloadSubscription(session, f"silo/{self.bin_id}/**")
         self._ack_sub = session.declare_subscriber(wire.ack_key(self.bin_id), self._on_ack_put)
         self._ack_q = session.declare_queryable(wire.ack_key(self.bin_id), self._on_ack_query)
-        self._hist_q = session.declare_queryable(wire.alert_history_key(self.bin_id),
-                                                 self._on_history)
+        self._hist_q = session.declare_queryable(
+            wire.alert_history_key(self.bin_id), self._on_history
+        )
 
     # ------------------------------------------------------------ Zenoh callbacks (cheap only)
     def _queue_ack(self, payload: bytes) -> str:
@@ -137,8 +155,9 @@ class AgentRuntime:
     def stop(self) -> None:
         self._stop.set()
 
-    def run(self, duration_s: float | None = None, idle_timeout_s: float | None = None,
-            on_step=None) -> AgentSummary:
+    def run(
+        self, duration_s: float | None = None, idle_timeout_s: float | None = None, on_step=None
+    ) -> AgentSummary:
         """Process until :meth:`stop`, ``duration_s`` of data, or ``idle_timeout_s`` of silence."""
         last_data = time.monotonic()
         pending: list = []
@@ -182,11 +201,13 @@ class AgentRuntime:
         runs, channels, _ = fetch_metadata(self.session, self.bin_id, timeout_s=1.0)
         if not channels and time.monotonic() - self._first_data_t < self.metadata_timeout_s:
             return  # drivers usually answer within a second; keep the data meanwhile
-        start_ns = runs[0].start_ns if runs else None
         if not channels:
             channels = _infos_from_blocks(data)
+        start_ns = runs[0].start_ns if runs else _first_t0_ns(data)
         self.summary.start_ns = start_ns
         self.pipeline = BinPipeline(self.config, channels, start_ns=start_ns, hht=self.hht)
+        if self.make_viewer is not None:
+            self.viewer = self.make_viewer(channels, start_ns)
 
     def _handle(self, key: str, payload: bytes, on_step) -> None:
         if not _is_input(key):
@@ -214,8 +235,9 @@ class AgentRuntime:
         s = self.summary
         for cid, lv in step.levels.items():
             if lv.valid:
-                s.peak_quake_rms_m_s2[cid] = max(s.peak_quake_rms_m_s2.get(cid, 0.0),
-                                                 lv.quake_rms_m_s2)
+                s.peak_quake_rms_m_s2[cid] = max(
+                    s.peak_quake_rms_m_s2.get(cid, 0.0), lv.quake_rms_m_s2
+                )
                 s.peak_ppv_m_s[cid] = max(s.peak_ppv_m_s.get(cid, 0.0), lv.ppv_m_s)
         for q in step.quality:
             s.quality.append(f"{q.t_s:8.2f} s  {q.key}: {q.previous} -> {q.state} {q.detail}")
@@ -225,8 +247,12 @@ class AgentRuntime:
             with self._history_lock:
                 self._history.append(rec)
             if self._journal is not None:
-                self._journal.write_record(wire.alert_key(self.bin_id), rec,
-                                           start_ns + round(e.t_s * 1e9), wire.ALERT_RECORD_TYPE)
+                self._journal.write_record(
+                    wire.alert_key(self.bin_id),
+                    rec,
+                    start_ns + round(e.t_s * 1e9),
+                    wire.ALERT_RECORD_TYPE,
+                )
             self._put(wire.alert_key(self.bin_id), rec, wire.ALERT_RECORD_TYPE)
         if self.publish:
             self._publish(step, start_ns)
@@ -239,23 +265,43 @@ class AgentRuntime:
     def _publish(self, step: Step, start_ns: int) -> None:
         for ser in step.series:
             block = wire.Block(
-                bin_id=self.bin_id, source="agent", device_id="siloquake-agent",
-                channel_id=ser.name, quantity=ser.quantity, sample_rate_hz=ser.rate_hz,
-                t0_ns=start_ns + round(ser.t0_s * 1e9), seq=self._next_seq(ser.name),
+                bin_id=self.bin_id,
+                source="agent",
+                device_id="siloquake-agent",
+                channel_id=ser.name,
+                quantity=ser.quantity,
+                sample_rate_hz=ser.rate_hz,
+                t0_ns=start_ns + round(ser.t0_s * 1e9),
+                seq=self._next_seq(ser.name),
                 samples=np.asarray(ser.values, dtype=np.float64),
             )
             self._put(block.key, wire.encode_block(block), None)
         for q in step.quality:
-            rec = wire.encode_record(wire.QualityRecordMsg(
-                bin_id=self.bin_id, t_ns=start_ns + round(q.t_s * 1e9), key=q.key,
-                state=q.state, previous=q.previous, detail=q.detail))
+            rec = wire.encode_record(
+                wire.QualityRecordMsg(
+                    bin_id=self.bin_id,
+                    t_ns=start_ns + round(q.t_s * 1e9),
+                    key=q.key,
+                    state=q.state,
+                    previous=q.previous,
+                    detail=q.detail,
+                )
+            )
             self._put(wire.health_key(self.bin_id, q.key), rec, wire.QUALITY_RECORD_TYPE)
         for cid, res in step.spectra:
-            rec = wire.encode_record(wire.SpectrumRecordMsg(
-                bin_id=self.bin_id, channel_id=cid, t_start_ns=res.t_start_ns,
-                t_end_ns=res.t_end_ns, freq_edges_hz=res.freq_edges_hz.tolist(),
-                marginal=res.marginal.tolist(), dominant_freq_hz=res.dominant_freq_hz,
-                band_amplitude=res.band_amplitude, n_imfs=res.n_imfs))
+            rec = wire.encode_record(
+                wire.SpectrumRecordMsg(
+                    bin_id=self.bin_id,
+                    channel_id=cid,
+                    t_start_ns=res.t_start_ns,
+                    t_end_ns=res.t_end_ns,
+                    freq_edges_hz=res.freq_edges_hz.tolist(),
+                    marginal=res.marginal.tolist(),
+                    dominant_freq_hz=res.dominant_freq_hz,
+                    band_amplitude=res.band_amplitude,
+                    n_imfs=res.n_imfs,
+                )
+            )
             self._put(wire.spectrum_key(self.bin_id, cid), rec, wire.SPECTRUM_RECORD_TYPE)
 
     def _next_seq(self, name: str) -> int:
@@ -286,8 +332,11 @@ def fetch_alert_history(session: zenoh.Session, bin_id: str, timeout_s: float = 
 
     All replies share one key, so consolidation must be off or Zenoh keeps only the last one.
     """
-    replies = session.get(wire.alert_history_key(bin_id), timeout=timeout_s,
-                          consolidation=zenoh.ConsolidationMode.NONE)
+    replies = session.get(
+        wire.alert_history_key(bin_id),
+        timeout=timeout_s,
+        consolidation=zenoh.ConsolidationMode.NONE,
+    )
     return [wire.decode_alert(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
 
 
@@ -295,6 +344,17 @@ def _is_input(key: str) -> bool:
     """Driver data only: the agent's own results and the simulator's truth are not inputs."""
     parts = key.split("/")
     return len(parts) == 5 and parts[2] not in ("agent", "truth", "meta")
+
+
+def _first_t0_ns(received: list) -> int:
+    """Earliest first-sample time among the decodable blocks (the run clock's origin)."""
+    t0s = []
+    for rec in received:
+        try:
+            t0s.append(wire.decode_block(rec.payload).t0_ns)
+        except wire.WireError:
+            continue
+    return min(t0s) if t0s else time.time_ns()
 
 
 def _infos_from_blocks(received: list) -> list[wire.ChannelInfo]:
@@ -305,6 +365,10 @@ def _infos_from_blocks(received: list) -> list[wire.ChannelInfo]:
             b = wire.decode_block(rec.payload)
         except wire.WireError:
             continue
-        infos.setdefault(b.key, wire.ChannelInfo(
-            b.bin_id, b.source, b.device_id, b.channel_id, b.quantity, b.sample_rate_hz))
+        infos.setdefault(
+            b.key,
+            wire.ChannelInfo(
+                b.bin_id, b.source, b.device_id, b.channel_id, b.quantity, b.sample_rate_hz
+            ),
+        )
     return list(infos.values())

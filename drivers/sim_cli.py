@@ -34,26 +34,60 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--list", action="store_true", help="list the scenarios and exit")
     p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario name (see --list)")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="simulated seconds to run (default: the scenario's own duration)")
-    p.add_argument("--speed", default="1", metavar="X|max",
-                   help="pace: 1 = real time, 10 = ten times faster, max = as fast as "
-                   "subscribers take the blocks (reliable, no drops)")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="simulated seconds to run (default: the scenario's own duration)",
+    )
+    p.add_argument(
+        "--speed",
+        default="1",
+        metavar="X|max",
+        help="pace: 1 = real time, 10 = ten times faster, max = as fast as "
+        "subscribers take the blocks (reliable, no drops)",
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same data)")
     p.add_argument("--bin-id", default="tlo1", help="bin identifier used in key expressions")
-    p.add_argument("--accel-rate", type=float, default=2048.0, metavar="HZ",
-                   help="NI-9234 sample rate in S/s (e.g. 2400 for the EOM experiments)")
-    p.add_argument("--block", type=float, default=0.1, metavar="S",
-                   help="duration of one device read / published block, s")
-    p.add_argument("--start-ns", type=int, default=None, metavar="NS",
-                   help="acquisition-clock time of the first sample, ns since the Unix epoch "
-                   "(default: now)")
-    p.add_argument("--truth", action="store_true",
-                   help="also publish the simulator's ground truth under silo/<bin>/truth/...")
-    p.add_argument("--wait-subscriber", type=float, default=5.0, metavar="S",
-                   help="wait up to S seconds for a subscriber before publishing (0: don't wait)")
-    p.add_argument("--watch", action="store_true",
-                   help="also subscribe in this process and print a live per-channel summary")
+    p.add_argument(
+        "--accel-rate",
+        type=float,
+        default=2048.0,
+        metavar="HZ",
+        help="NI-9234 sample rate in S/s (e.g. 2400 for the EOM experiments)",
+    )
+    p.add_argument(
+        "--block",
+        type=float,
+        default=0.1,
+        metavar="S",
+        help="duration of one device read / published block, s",
+    )
+    p.add_argument(
+        "--start-ns",
+        type=int,
+        default=None,
+        metavar="NS",
+        help="acquisition-clock time of the first sample, ns since the Unix epoch (default: now)",
+    )
+    p.add_argument(
+        "--truth",
+        action="store_true",
+        help="also publish the simulator's ground truth under silo/<bin>/truth/...",
+    )
+    p.add_argument(
+        "--wait-subscriber",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="wait up to S seconds for a subscriber before publishing (0: don't wait)",
+    )
+    p.add_argument(
+        "--watch",
+        action="store_true",
+        help="also subscribe in this process and print a live per-channel summary",
+    )
     add_zenoh_arguments(p, role="publisher")
     p.set_defaults(func=run)
 
@@ -83,14 +117,21 @@ def run(args: argparse.Namespace) -> int:
         print(f"siloquake sim: {exc}", file=sys.stderr)
         return 2
     drivers = SimulatedDrivers(
-        scenario, seed=args.seed, bin_id=args.bin_id, accel_rate_hz=args.accel_rate,
-        block_s=args.block, start_ns=time.time_ns() if args.start_ns is None else args.start_ns,
+        scenario,
+        seed=args.seed,
+        bin_id=args.bin_id,
+        accel_rate_hz=args.accel_rate,
+        block_s=args.block,
+        start_ns=time.time_ns() if args.start_ns is None else args.start_ns,
         truth=args.truth,
     )
     duration = scenario.duration_s if args.duration is None else args.duration
-    print(f"simulating {scenario.name} ({scenario.description}) for {duration:g} s, seed "
-          f"{args.seed}, speed {args.speed}, bin {args.bin_id}, endpoints "
-          f"{options.listen + options.connect}", flush=True)
+    print(
+        f"simulating {scenario.name} ({scenario.description}) for {duration:g} s, seed "
+        f"{args.seed}, speed {args.speed}, bin {args.bin_id}, endpoints "
+        f"{options.listen + options.connect}",
+        flush=True,
+    )
     return publish(drivers, duration, speed, options, args.wait_subscriber, args.watch)
 
 
@@ -101,16 +142,10 @@ def publish(
     options: ZenohOptions,
     wait_subscriber_s: float = 0.0,
     watch: bool = False,
-    min_peers: int = 0,
 ) -> int:
-    """Publish the whole run; returns a process exit code.
-
-    ``min_peers``: also wait (within ``wait_subscriber_s``) until that many sessions are connected,
-    so every one of several subscribers gets the run from its first block.
-    """
+    """Open a session, publish the whole run; returns a process exit code."""
     with contextlib.ExitStack() as stack:
         session = stack.enter_context(open_session(options))
-        pub = stack.enter_context(BlockPublisher(session, drivers.run_info()))
         watcher = None
         if watch:
             from agent.watch import Watcher  # consumer side, only when asked for
@@ -118,6 +153,25 @@ def publish(
             endpoints = options.listen or options.connect
             peer = stack.enter_context(open_session(ZenohOptions(connect=endpoints)))
             watcher = Watcher(peer, f"silo/{drivers.bin_id}/**")
+        publish_on(session, drivers, duration_s, speed, wait_subscriber_s, watcher=watcher)
+    return 0
+
+
+def publish_on(
+    session,
+    drivers: SimulatedDrivers,
+    duration_s: float,
+    speed: float | None,
+    wait_subscriber_s: float = 0.0,
+    min_peers: int = 0,
+    watcher=None,
+) -> None:
+    """Publish the whole run on an open session (metadata served while it runs).
+
+    ``min_peers``: also wait (within ``wait_subscriber_s``) until that many sessions are connected,
+    so every one of several subscribers gets the run from its first block.
+    """
+    with BlockPublisher(session, drivers.run_info()) as pub:
         if wait_subscriber_s > 0:
             _wait_for_subscriber(session, drivers, wait_subscriber_s, min_peers)
         t_wall = last_status = time.monotonic()
@@ -131,12 +185,14 @@ def publish(
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)
         elapsed = time.monotonic() - t_wall
-        print(f"published {pub.blocks_sent} blocks, {pub.bytes_sent / 1e6:.1f} MB in "
-              f"{elapsed:.1f} s ({duration_s / max(elapsed, 1e-9):.1f}x real time)", flush=True)
+        print(
+            f"published {pub.blocks_sent} blocks, {pub.bytes_sent / 1e6:.1f} MB in "
+            f"{elapsed:.1f} s ({duration_s / max(elapsed, 1e-9):.1f}x real time)",
+            flush=True,
+        )
         if watcher is not None:
             watcher.stop()
             print(watcher.table(), flush=True)
-    return 0
 
 
 def _timed(batches, start_ns: int):
@@ -154,9 +210,9 @@ def _wait_for_subscriber(
     try:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            peers = len(list(session.info.peers_zid())) if min_peers else 0
+            peers = len(list(session.info.transports())) if min_peers else 0
             if probe.matching_status.matching and peers >= min_peers:
-                time.sleep(0.2 if min_peers else 0.0)  # let every peer's declarations land
+                time.sleep(0.2 if min_peers else 0.0)  # let every session's declarations land
                 return True
             time.sleep(0.02)
         print(f"no subscriber after {timeout_s:g} s; publishing anyway", flush=True)

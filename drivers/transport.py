@@ -60,7 +60,9 @@ class ZenohOptions:
             try:
                 cfg = zenoh.Config.from_file(self.config_file)
             except Exception as exc:  # zenoh raises its own error type for bad files
-                raise TransportError(f"cannot read Zenoh config {self.config_file!r}: {exc}") from None
+                raise TransportError(
+                    f"cannot read Zenoh config {self.config_file!r}: {exc}"
+                ) from None
         else:
             cfg = zenoh.Config()
             cfg.insert_json5("scouting/multicast/enabled", "false")
@@ -102,19 +104,39 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, role: str) -> None:
     # Subscribers are clients of the publisher they connect to: a peer does not route between
     # the sessions connected to it, a client's traffic is routed, so an operator's
     # acknowledgement reaches the agent through the drivers' session.
-    g.add_argument("--mode", choices=("peer", "client"),
-                   default="peer" if role == "publisher" else "client",
-                   help="Zenoh session mode")
-    g.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                   help=f"endpoint to listen on, repeatable (publisher default: {DEFAULT_ENDPOINT}; "
-                   "non-loopback needs --allow-network)")
-    g.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                   help=f"endpoint to connect to, repeatable (subscriber default: {DEFAULT_ENDPOINT})")
-    g.add_argument("--allow-network", action="store_true",
-                   help="permit listening on non-loopback interfaces (plant network)")
-    g.add_argument("--zenoh-config", default=None, metavar="FILE",
-                   help="Zenoh JSON5 config file (TLS, authentication, routers); CLI endpoints "
-                   "override its listen/connect lists")
+    g.add_argument(
+        "--mode",
+        choices=("peer", "client"),
+        default="peer" if role == "publisher" else "client",
+        help="Zenoh session mode",
+    )
+    g.add_argument(
+        "--listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"endpoint to listen on, repeatable (publisher default: {DEFAULT_ENDPOINT}; "
+        "non-loopback needs --allow-network)",
+    )
+    g.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"endpoint to connect to, repeatable (subscriber default: {DEFAULT_ENDPOINT})",
+    )
+    g.add_argument(
+        "--allow-network",
+        action="store_true",
+        help="permit listening on non-loopback interfaces (plant network)",
+    )
+    g.add_argument(
+        "--zenoh-config",
+        default=None,
+        metavar="FILE",
+        help="Zenoh JSON5 config file (TLS, authentication, routers); CLI endpoints "
+        "override its listen/connect lists",
+    )
     parser.set_defaults(_zenoh_role=role, _zenoh_default=default)
 
 
@@ -124,14 +146,37 @@ def options_from_args(args: argparse.Namespace) -> ZenohOptions:
     connect = list(args.connect or [])
     if not listen and not connect and not args.zenoh_config:
         (listen if role == "publisher" else connect).append(DEFAULT_ENDPOINT)
-    return ZenohOptions(mode=args.mode, listen=listen, connect=connect,
-                        allow_network=args.allow_network, config_file=args.zenoh_config)
+    return ZenohOptions(
+        mode=args.mode,
+        listen=listen,
+        connect=connect,
+        allow_network=args.allow_network,
+        config_file=args.zenoh_config,
+    )
 
 
 @contextlib.contextmanager
-def open_session(options: ZenohOptions) -> Iterator[zenoh.Session]:
-    """Open a session and always close it (an unclosed session can hang interpreter exit)."""
-    session = zenoh.open(options.config())
+def open_session(options: ZenohOptions, wait_s: float = 0.0) -> Iterator[zenoh.Session]:
+    """Open a session and always close it (an unclosed session can hang interpreter exit).
+
+    A client cannot open before what it connects to listens; with ``wait_s`` > 0 the open is
+    retried for that long (``math.inf``: until interrupted), saying once that it waits.
+    """
+    config = options.config()
+    deadline = time.monotonic() + wait_s
+    told = False
+    while True:
+        try:
+            session = zenoh.open(config)
+            break
+        except zenoh.ZError as exc:
+            if time.monotonic() >= deadline:
+                raise TransportError(f"cannot join Zenoh at {options.connect}: {exc}") from None
+            if not told:
+                print(f"waiting for {', '.join(options.connect)} ...", flush=True)
+                told = True
+            time.sleep(0.5)
+            config = options.config()  # a config is consumed by a failed open
     try:
         yield session
     finally:

@@ -50,12 +50,14 @@ def test_quake_alarm_within_one_second_of_onset_and_cleared_after(seed):
     assert cleared and end < cleared[0].t_s < 30.0
 
 
-@pytest.mark.parametrize("scenario, seed", [("quiet", 1), ("model-400", 1), ("model-400", 2),
-                                            ("model-300", 3)])
+@pytest.mark.parametrize(
+    "scenario, seed", [("quiet", 1), ("model-400", 1), ("model-400", 2), ("model-300", 3)]
+)
 def test_no_alarm_on_quiet_or_ordinary_discharge(scenario, seed):
     events = offline_journal(scenario, seed, 30.0)
-    alarms = [(e.t_s, e.rule) for e in events
-              if e.kind == "raised" and e.severity == Severity.ALARM]
+    alarms = [
+        (e.t_s, e.rule) for e in events if e.kind == "raised" and e.severity == Severity.ALARM
+    ]
     assert alarms == []
     if scenario == "quiet":
         assert [e for e in events if e.kind == "raised"] == []
@@ -86,15 +88,20 @@ def test_live_agent_over_zenoh_publishes_results_acks_and_history(tmp_path):
     drivers = SimulatedDrivers("model-400-quake", seed=1, start_ns=START_NS)
     journal = tmp_path / "alerts.mcap"
     got_results: dict[str, int] = {}
-    with open_session(ZenohOptions(listen=[endpoint])) as pub_s, \
-            open_session(ZenohOptions(mode="client", connect=[endpoint])) as agent_s, \
-            open_session(ZenohOptions(mode="client", connect=[endpoint])) as op_s:
+    with (
+        open_session(ZenohOptions(listen=[endpoint])) as pub_s,
+        open_session(ZenohOptions(mode="client", connect=[endpoint])) as agent_s,
+        open_session(ZenohOptions(mode="client", connect=[endpoint])) as op_s,
+    ):
         results = op_s.declare_subscriber(
             "silo/tlo1/agent/**",
-            lambda s: got_results.__setitem__(str(s.key_expr),
-                                              got_results.get(str(s.key_expr), 0) + 1))
+            lambda s: got_results.__setitem__(
+                str(s.key_expr), got_results.get(str(s.key_expr), 0) + 1
+            ),
+        )
         runtime = AgentRuntime(agent_s, "tlo1", AgentConfig(), journal_path=journal, hht=True)
-        worker = threading.Thread(target=runtime.run, kwargs=dict(idle_timeout_s=3.0))
+        # Stopped explicitly below; the idle timeout only guards against a hung test.
+        worker = threading.Thread(target=runtime.run, kwargs=dict(idle_timeout_s=120.0))
         worker.start()
         with BlockPublisher(pub_s, drivers.run_info()) as pub:
             probe = pub_s.declare_publisher("silo/tlo1/ni/accel/SN44328")
@@ -110,14 +117,18 @@ def test_live_agent_over_zenoh_publishes_results_acks_and_history(tmp_path):
             ack = wire.encode_record(wire.AckMsg(alert_id=0, who="test"))
             replies = []
             while not replies and time.monotonic() < deadline + 30:
-                replies = [r.ok.payload.to_bytes() for r in
-                           op_s.get(wire.ack_key("tlo1"), payload=ack, timeout=2.0) if r.ok]
+                replies = [
+                    r.ok.payload.to_bytes()
+                    for r in op_s.get(wire.ack_key("tlo1"), payload=ack, timeout=2.0)
+                    if r.ok
+                ]
             assert replies == [b"queued"]
             while not any(e.kind == "acknowledged" for e in runtime.summary.journal):
                 assert time.monotonic() < deadline + 60, "acknowledgement never processed"
                 time.sleep(0.05)
             history = fetch_alert_history(op_s, "tlo1")
             n_journal = len(runtime.summary.journal)
+            runtime.stop()
             worker.join(timeout=60)
 
         results.undeclare()
@@ -131,8 +142,12 @@ def test_live_agent_over_zenoh_publishes_results_acks_and_history(tmp_path):
     assert [h.kind for h in history] == [e.kind for e in s.journal[: len(history)]]
     assert len(history) >= n_journal - 5  # a few transitions may land between query and count
     assert history[0].onset_ns >= START_NS
-    for key in ("silo/tlo1/agent/mass/ore_mass", "silo/tlo1/agent/flow/flow",
-                "silo/tlo1/agent/freq/natural_freq", "silo/tlo1/agent/alert/event"):
+    for key in (
+        "silo/tlo1/agent/mass/ore_mass",
+        "silo/tlo1/agent/flow/flow",
+        "silo/tlo1/agent/freq/natural_freq",
+        "silo/tlo1/agent/alert/event",
+    ):
         assert got_results.get(key, 0) > 0, (key, sorted(got_results))
     assert any(k.startswith("silo/tlo1/agent/spectrum/") for k in got_results)
     # The journal MCAP holds every transition with its schema.
