@@ -165,3 +165,53 @@ def test_bad_config_is_refused_naming_the_field(tmp_path):
     from agent.cli import main
 
     assert main(["agent", "--config", str(bad)]) == 2
+
+
+def test_replaying_the_recording_gives_the_live_run_alert_journal(tmp_path):
+    import subprocess
+    import sys
+
+    from drivers.sim_cli import publish_on
+    from replay.recorder import RecordingSink, ZenohRecorder
+
+    def journal_of(runtime):
+        return [(round(e.t_s, 6), e.kind, e.rule, e.alert_id, e.channels)
+                for e in runtime.summary.journal]
+
+    rec_path = tmp_path / "live.mcap"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    client = ZenohOptions(mode="client", connect=[endpoint])
+    drivers = SimulatedDrivers("model-400-quake", seed=3, start_ns=START_NS)
+    with open_session(ZenohOptions(listen=[endpoint])) as drv_s, \
+            open_session(client, wait_s=10) as agent_s, open_session(client, wait_s=10) as rec_s:
+        live = AgentRuntime(agent_s, "tlo1", AgentConfig())
+        recorder = ZenohRecorder(rec_s, RecordingSink(str(rec_path)), selector="silo/tlo1/**",
+                                 console=lambda _m: None)
+        threads = [threading.Thread(target=live.run, kwargs=dict(idle_timeout_s=3.0)),
+                   threading.Thread(target=recorder.run, kwargs=dict(idle_timeout_s=3.0))]
+        for t in threads:
+            t.start()
+        publish_on(drv_s, drivers, 14.0, None, wait_subscriber_s=20, min_peers=2)
+        for t in threads:
+            t.join(timeout=120)
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    player = subprocess.Popen(
+        [sys.executable, "-m", "agent.cli", "replay", str(rec_path), "--speed", "max",
+         "--listen", endpoint, "--wait-subscriber", "30"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    with open_session(ZenohOptions(mode="client", connect=[endpoint]), wait_s=30) as s:
+        replayed = AgentRuntime(s, "tlo1", AgentConfig())
+        replayed.run(idle_timeout_s=3.0)
+    out, _ = player.communicate(timeout=120)
+    assert player.returncode == 0, out
+    assert live.summary.blocks == replayed.summary.blocks > 0
+    assert any(k == "raised" and r == "quake_level" for _, k, r, _, _ in journal_of(live))
+    assert journal_of(replayed) == journal_of(live)
+
+
+def test_documented_config_is_complete_and_equals_the_defaults():
+    from pathlib import Path
+
+    doc = Path(__file__).resolve().parents[1] / "docs" / "agent-config.toml"
+    assert load_config(doc) == AgentConfig()
