@@ -66,7 +66,8 @@ class Watcher:
             self.bytes += len(payload)
             self.continuity.observe(block)
             st = self.stats.setdefault(block.key, ChannelStats())
-            st.quantity, st.unit, st.sample_rate_hz = block.quantity, block.unit, block.sample_rate_hz
+            st.quantity, st.unit = block.quantity, block.unit
+            st.sample_rate_hz = block.sample_rate_hz
             if finite.size:
                 st.rms = float(np.sqrt(np.mean((finite - finite.mean()) ** 2)))
                 st.peak = max(st.peak, float(np.max(np.abs(finite))))
@@ -93,13 +94,17 @@ class Watcher:
     def status_line(self) -> str:
         with self._lock:
             lost = sum(c.missing_blocks for c in self.continuity.channels.values())
-            return (f"{len(self.stats)} channels, {self.blocks} blocks, "
-                    f"{self.bytes / 1e6:.1f} MB, {lost} lost, {len(self.bad_payloads)} bad keys")
+            return (
+                f"{len(self.stats)} channels, {self.blocks} blocks, "
+                f"{self.bytes / 1e6:.1f} MB, {lost} lost, {len(self.bad_payloads)} bad keys"
+            )
 
     def table(self) -> str:
         with self._lock:
-            rows = [f"{'key':<40} {'rate S/s':>9} {'blocks':>7} {'samples':>9} "
-                    f"{'rms':>11} {'peak':>11} {'last':>11}  unit   flags"]
+            rows = [
+                f"{'key':<40} {'rate S/s':>9} {'blocks':>7} {'samples':>9} "
+                f"{'rms':>11} {'peak':>11} {'last':>11}  unit   flags"
+            ]
             for key in sorted(self.stats):
                 st, ch = self.stats[key], self.continuity.channels[key]
                 rows.append(

@@ -74,8 +74,12 @@ def reference_rng(n_samples: int) -> float:
 def bench_publish(keys: list[str], payloads: list[bytes]) -> tuple[float, float]:
     port = free_port()
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.getcwd(), *sys.path]))
-    sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, str(port), str(len(payloads))],
-                           stdout=subprocess.PIPE, text=True, env=env)
+    sub = subprocess.Popen(
+        [sys.executable, "-c", SUBSCRIBER, str(port), str(len(payloads))],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     with open_session(ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"])) as session:
         pub = BlockPublisher(session, wire.RunInfo("tlo1"))
         assert sub.stdout.readline().strip() == "ready"
@@ -109,15 +113,22 @@ def main() -> None:
     live_mb_per_s = sum(len(p) for p in payloads) / 1e6 / args.duration
     print(f"simulator + drivers, {args.scenario}, {args.duration:g} s simulated, one core:")
     print(f"  {cpu_factor:8.1f}x real time (CPU time), {wall_factor:.1f}x (wall)")
-    print(f"  reference: drawing the same number of normal samples with numpy takes "
-          f"{ref_s * 1e3:.1f} ms, i.e. {args.duration / ref_s:.0f}x real time")
+    print(
+        f"  reference: drawing the same number of normal samples with numpy takes "
+        f"{ref_s * 1e3:.1f} ms, i.e. {args.duration / ref_s:.0f}x real time"
+    )
     mb_s, blocks_s = bench_publish(keys, payloads)
     print("zenoh publish over loopback to another process, blocking congestion control:")
     print(f"  {mb_s:8.1f} MB/s, {blocks_s:.0f} blocks/s, no block lost")
-    print(f"  reference: live data rate of this run {live_mb_per_s:.2f} MB/s -> "
-          f"{mb_s / live_mb_per_s:.0f}x headroom")
-    print(json.dumps({"sim_realtime_factor": round(cpu_factor, 1),
-                      "publish_mb_per_s": round(mb_s, 2)}))
+    print(
+        f"  reference: live data rate of this run {live_mb_per_s:.2f} MB/s -> "
+        f"{mb_s / live_mb_per_s:.0f}x headroom"
+    )
+    print(
+        json.dumps(
+            {"sim_realtime_factor": round(cpu_factor, 1), "publish_mb_per_s": round(mb_s, 2)}
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -117,7 +117,9 @@ class ContinuityTracker:
         if not self.channels:
             return ["no blocks received"]
         if lost == ooo == dup == 0 and all(c.clean for c in self.channels.values()):
-            lines.append(f"all {len(self.channels)} channels contiguous: no dropped or out-of-order blocks")
+            lines.append(
+                f"all {len(self.channels)} channels contiguous: no dropped or out-of-order blocks"
+            )
         else:
             lines.append(f"{lost} block(s) dropped, {ooo} out of order, {dup} duplicated")
             for c in self.channels.values():
@@ -143,8 +145,12 @@ class ContinuityTracker:
                 "end_ns": c.end_ns,
                 "missing_blocks": c.missing_blocks,
                 "gaps": [
-                    {"seq_before": g.seq_before, "seq_after": g.seq_after, "t_ns": g.t_ns,
-                     "missing": g.missing}
+                    {
+                        "seq_before": g.seq_before,
+                        "seq_after": g.seq_after,
+                        "t_ns": g.t_ns,
+                        "missing": g.missing,
+                    }
                     for g in c.gaps
                 ],
                 "out_of_order": c.out_of_order,

@@ -1,10 +1,10 @@
 """Simulated NI-9234 and HBM QuantumX drivers: the simulator's streams cut into wire blocks.
 
 A real DAQmx or QuantumX read returns a fixed number of samples per channel; these drivers do the
-same (``block_s`` of samples, default 0.1 s), stamp each block with the acquisition time of its first
-sample (from its sample index, so timestamps never drift) and a per-channel sequence number, and OR
-the per-sample flags of the simulator into the block's quality bits. Nothing here touches Zenoh: the
-same blocks feed the publisher, the recorder's offline generator and the tests.
+same (``block_s`` of samples, default 0.1 s), stamp each block with the acquisition time of its
+first sample (from its sample index, so timestamps never drift) and a per-channel sequence number,
+and OR the per-sample flags of the simulator into the block's quality bits. Nothing here touches
+Zenoh: the same blocks feed the publisher, the recorder's offline generator and the tests.
 """
 
 from __future__ import annotations
@@ -90,14 +90,24 @@ class SimulatedDrivers:
         for spec in self.sim.sensors:
             rate = self.sim.rates[spec.channel_id]
             self._streams[spec.channel_id] = _Stream(
-                spec.source, spec.device_id, spec.channel_id, spec.quantity, rate,
-                max(1, round(rate * self.block_s)), np.float32,
+                spec.source,
+                spec.device_id,
+                spec.channel_id,
+                spec.quantity,
+                rate,
+                max(1, round(rate * self.block_s)),
+                np.float32,
             )
         if truth:
             for name, quantity in TRUTH_QUANTITIES.items():
                 self._streams["truth:" + name] = _Stream(
-                    "truth", TRUTH_DEVICE, name, quantity, self.sim.truth_rate_hz,
-                    max(1, round(self.sim.truth_rate_hz * self.block_s)), np.float64,
+                    "truth",
+                    TRUTH_DEVICE,
+                    name,
+                    quantity,
+                    self.sim.truth_rate_hz,
+                    max(1, round(self.sim.truth_rate_hz * self.block_s)),
+                    np.float64,
                 )
 
     # ---------------------------------------------------------------- metadata
@@ -106,15 +116,28 @@ class SimulatedDrivers:
 
     def _info(self, spec: SensorSpec) -> wire.ChannelInfo:
         return wire.ChannelInfo(
-            bin_id=self.bin_id, source=spec.source, device_id=spec.device_id,
-            channel_id=spec.channel_id, quantity=spec.quantity, unit=spec.unit,
-            sample_rate_hz=self.sim.rates[spec.channel_id], sensor_model=spec.sensor_model,
-            sensor_serial=spec.sensor_serial, location=spec.location, position_m=spec.position_m,
-            direction=spec.direction, sensitivity=spec.sensitivity,
-            sensitivity_unit=spec.sensitivity_unit, range_min=spec.range_min,
-            range_max=spec.range_max, daq_module=spec.daq_module, daq_slot=spec.daq_slot,
-            daq_channel=spec.daq_channel, highpass_corners_hz=spec.highpass_corners_hz,
-            noise_rms=spec.noise_rms, beside_load_cell=spec.beside_load_cell or "",
+            bin_id=self.bin_id,
+            source=spec.source,
+            device_id=spec.device_id,
+            channel_id=spec.channel_id,
+            quantity=spec.quantity,
+            unit=spec.unit,
+            sample_rate_hz=self.sim.rates[spec.channel_id],
+            sensor_model=spec.sensor_model,
+            sensor_serial=spec.sensor_serial,
+            location=spec.location,
+            position_m=spec.position_m,
+            direction=spec.direction,
+            sensitivity=spec.sensitivity,
+            sensitivity_unit=spec.sensitivity_unit,
+            range_min=spec.range_min,
+            range_max=spec.range_max,
+            daq_module=spec.daq_module,
+            daq_slot=spec.daq_slot,
+            daq_channel=spec.daq_channel,
+            highpass_corners_hz=spec.highpass_corners_hz,
+            noise_rms=spec.noise_rms,
+            beside_load_cell=spec.beside_load_cell or "",
         )
 
     def run_info(self) -> wire.RunInfo:
@@ -170,10 +193,16 @@ class SimulatedDrivers:
         for i in range(n_full):
             sl = slice(i * s.block_n, (i + 1) * s.block_n)
             yield wire.Block(
-                bin_id=self.bin_id, source=s.source, device_id=s.device_id,
-                channel_id=s.channel_id, quantity=s.quantity, sample_rate_hz=s.rate_hz,
+                bin_id=self.bin_id,
+                source=s.source,
+                device_id=s.device_id,
+                channel_id=s.channel_id,
+                quantity=s.quantity,
+                sample_rate_hz=s.rate_hz,
                 t0_ns=wire.sample_time_ns(self.start_ns, s.next_index, s.rate_hz),
-                seq=s.seq, first_sample_index=s.next_index, samples=samples[sl].copy(),
+                seq=s.seq,
+                first_sample_index=s.next_index,
+                samples=samples[sl].copy(),
                 quality=int(np.bitwise_or.reduce(flags[sl])),
             )
             s.seq += 1

@@ -5,15 +5,17 @@ Everything that publishes, subscribes, records or replays goes through this modu
 Key expressions (Zenoh)
 -----------------------
 ``silo/<bin_id>/<source>/<quantity>/<channel>``, for example ``silo/tlo1/ni/accel/SN44328``,
-``silo/tlo1/hbm/force/LC1`` or ``silo/tlo1/hbm/tray_mass/TRAY``; so ``silo/tlo1/**`` selects a bin and
-``silo/*/ni/accel/*`` every accelerometer. Reserved sources: ``truth`` (simulator ground truth),
-``agent`` (derived results), ``meta`` (queryable channel metadata and run context, never put).
+``silo/tlo1/hbm/force/LC1`` or ``silo/tlo1/hbm/tray_mass/TRAY``; so ``silo/tlo1/**`` selects a
+bin and ``silo/*/ni/accel/*`` every accelerometer. Reserved sources: ``truth`` (simulator ground
+truth), ``agent`` (derived results), ``meta`` (queryable channel metadata and run context, never
+put).
 
 Payloads
 --------
-Protocol Buffers, package ``siloquake.v1`` (see ``docs/wire.md`` for the ``.proto`` text). The schema
-is built here as a ``FileDescriptorProto`` so no code generation step is needed; the serialized
-``FileDescriptorSet`` is what recordings embed, so any protobuf reader can decode them without us.
+Protocol Buffers, package ``siloquake.v1`` (``docs/siloquake.proto`` is the ``.proto`` text). The
+schema is built here as a ``FileDescriptorProto`` so no code generation step is needed; the
+serialized ``FileDescriptorSet`` is what recordings embed, so any protobuf reader can decode them
+without us.
 
 * ``SampleBlock``: one block of samples of one channel, as one device read produces it.
 * ``ChannelInfo``: what a channel is (sensor, location, direction, sensitivity, range, DAQ slot,
@@ -207,6 +209,7 @@ FILE_DESCRIPTOR = _build_file_descriptor()
 _POOL = descriptor_pool.DescriptorPool()
 _POOL.Add(FILE_DESCRIPTOR)
 
+
 def _message_class(name: str):
     return message_factory.GetMessageClass(_POOL.FindMessageTypeByName(f"{PACKAGE}.{name}"))
 
@@ -252,7 +255,12 @@ def check_name(what: str, value: str) -> str:
 
 def data_key(bin_id: str, source: str, quantity: str, channel_id: str) -> str:
     """``silo/<bin_id>/<source>/<quantity>/<channel>``."""
-    parts = (("bin_id", bin_id), ("source", source), ("quantity", quantity), ("channel", channel_id))
+    parts = (
+        ("bin_id", bin_id),
+        ("source", source),
+        ("quantity", quantity),
+        ("channel", channel_id),
+    )
     return "/".join([KEY_ROOT, *(check_name(w, v) for w, v in parts)])
 
 
@@ -292,10 +300,10 @@ def parse_data_key(key: str) -> KeyParts:
 class Block:
     """One block of samples of one channel.
 
-    ``samples`` is a 1-D float32 or float64 array in the SI ``unit`` of ``quantity``; sample ``i`` was
-    taken at ``t0_ns + round(i * 1e9 / sample_rate_hz)`` on the acquisition clock. ``seq`` counts
-    blocks per channel from 0 (monotonic: a jump is a lost block); ``first_sample_index`` counts
-    samples per channel since the stream started.
+    ``samples`` is a 1-D float32 or float64 array in the SI ``unit`` of ``quantity``; sample ``i``
+    was taken at ``t0_ns + round(i * 1e9 / sample_rate_hz)`` on the acquisition clock. ``seq``
+    counts blocks per channel from 0 (monotonic: a jump is a lost block); ``first_sample_index``
+    counts samples per channel since the stream started.
     """
 
     bin_id: str
@@ -346,15 +354,21 @@ def _validate_fields(
     if quantity not in QUANTITY_UNITS:
         raise WireError(f"unknown quantity {quantity!r}; known: {', '.join(QUANTITY_UNITS)}")
     if unit != QUANTITY_UNITS[quantity]:
-        raise WireError(f"quantity {quantity!r} must be in {QUANTITY_UNITS[quantity]!r}, not {unit!r}")
+        raise WireError(
+            f"quantity {quantity!r} must be in {QUANTITY_UNITS[quantity]!r}, not {unit!r}"
+        )
     if not (math.isfinite(rate) and rate > 0):
         raise WireError(f"sample_rate_hz must be a positive finite number, got {rate!r}")
 
 
 def encode_block(block: Block) -> bytes:
-    """Serialize a block. float32 samples stay float32 on the wire; anything else goes as float64."""
+    """Serialize a block: float32 samples stay float32 on the wire, anything else is float64."""
     _validate_fields(
-        block.bin_id, block.source, block.channel_id, block.quantity, block.unit,
+        block.bin_id,
+        block.source,
+        block.channel_id,
+        block.quantity,
+        block.unit,
         block.sample_rate_hz,
     )
     samples = np.asarray(block.samples)
@@ -396,8 +410,13 @@ def _varint(value: int) -> bytes:
             return bytes(out)
 
 
-def decode_block(payload: bytes | bytearray | memoryview) -> Block:
-    """Parse and validate a ``SampleBlock``; raises :class:`WireError` naming what is wrong."""
+def decode_block(payload: bytes | bytearray | memoryview, *, with_samples: bool = True) -> Block:
+    """Parse and validate a ``SampleBlock``; raises :class:`WireError` naming what is wrong.
+
+    ``with_samples=False`` skips converting the samples (the recorder and the player need only
+    the header): ``samples`` is then an uninitialised array of the right length and dtype, good
+    for ``n`` and ``end_ns``, never for values.
+    """
     data = bytes(payload)
     if not data:
         raise WireError("empty payload")
@@ -419,8 +438,11 @@ def decode_block(payload: bytes | bytearray | memoryview) -> Block:
         raise WireError("SampleBlock carries both float32 and float64 samples")
     if not (n32 or n64):
         raise WireError("SampleBlock carries no samples")
-    samples = np.array(msg.samples_f32 if n32 else msg.samples_f64,
-                       dtype=np.float32 if n32 else np.float64)
+    dtype = np.float32 if n32 else np.float64
+    if with_samples:
+        samples = np.array(msg.samples_f32 if n32 else msg.samples_f64, dtype=dtype)
+    else:
+        samples = np.empty(n32 or n64, dtype=dtype)
     if msg.t0_ns < 0:
         raise WireError(f"t0_ns must not be negative, got {msg.t0_ns}")
     return Block(
@@ -494,7 +516,11 @@ class ChannelInfo:
 
     def to_msg(self):  # -> ChannelInfoMsg
         _validate_fields(
-            self.bin_id, self.source, self.channel_id, self.quantity, self.unit,
+            self.bin_id,
+            self.source,
+            self.channel_id,
+            self.quantity,
+            self.unit,
             self.sample_rate_hz,
         )
         values = {k: getattr(self, k) for k in _field_names("ChannelInfo") if k != "schema_version"}
@@ -509,7 +535,11 @@ class ChannelInfo:
         values["highpass_corners_hz"] = tuple(values["highpass_corners_hz"])
         info = cls(**values)
         _validate_fields(
-            info.bin_id, info.source, info.channel_id, info.quantity, info.unit,
+            info.bin_id,
+            info.source,
+            info.channel_id,
+            info.quantity,
+            info.unit,
             info.sample_rate_hz,
         )
         return info
@@ -640,7 +670,8 @@ def health_key(bin_id: str, channel_key: str) -> str:
 
 def spectrum_key(bin_id: str, channel_id: str) -> str:
     """Window summary of the sliding Hilbert-Huang spectrum of one channel (``SpectrumRecord``)."""
-    return f"{KEY_ROOT}/{check_name('bin_id', bin_id)}/agent/spectrum/{check_name('channel', channel_id)}"
+    channel = check_name("channel", channel_id)
+    return f"{KEY_ROOT}/{check_name('bin_id', bin_id)}/agent/spectrum/{channel}"
 
 
 def _parse(cls, payload: bytes | bytearray | memoryview, what: str):
@@ -693,7 +724,9 @@ def proto_text() -> str:
         lines.append(f"message {msg.name} {{")
         for f in msg.field:
             label = "repeated " if f.label == _F.LABEL_REPEATED else ""
-            type_name = f.type_name.rsplit(".", 1)[-1] if f.type == _F.TYPE_MESSAGE else names[f.type]
+            type_name = (
+                f.type_name.rsplit(".", 1)[-1] if f.type == _F.TYPE_MESSAGE else names[f.type]
+            )
             lines.append(f"  {label}{type_name} {f.name} = {f.number};")
         lines += ["}", ""]
     return "\n".join(lines)

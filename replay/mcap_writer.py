@@ -213,8 +213,12 @@ class RecordingWriter:
                 )
             channel_id = self._writer.register_channel(key, md.MESSAGE_ENCODING, schema_id, {})
             self._channels[(key, type_name)] = channel_id
-        self._writer.add_message(channel_id=channel_id, log_time=int(log_time_ns),
-                                 data=payload, publish_time=int(log_time_ns))
+        self._writer.add_message(
+            channel_id=channel_id,
+            log_time=int(log_time_ns),
+            data=payload,
+            publish_time=int(log_time_ns),
+        )
         self.messages += 1
         self._pending += 1
         self.payload_bytes += len(payload)

@@ -175,20 +175,28 @@ def test_replaying_the_recording_gives_the_live_run_alert_journal(tmp_path):
     from replay.recorder import RecordingSink, ZenohRecorder
 
     def journal_of(runtime):
-        return [(round(e.t_s, 6), e.kind, e.rule, e.alert_id, e.channels)
-                for e in runtime.summary.journal]
+        return [
+            (round(e.t_s, 6), e.kind, e.rule, e.alert_id, e.channels)
+            for e in runtime.summary.journal
+        ]
 
     rec_path = tmp_path / "live.mcap"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     client = ZenohOptions(mode="client", connect=[endpoint])
     drivers = SimulatedDrivers("model-400-quake", seed=3, start_ns=START_NS)
-    with open_session(ZenohOptions(listen=[endpoint])) as drv_s, \
-            open_session(client, wait_s=10) as agent_s, open_session(client, wait_s=10) as rec_s:
+    with (
+        open_session(ZenohOptions(listen=[endpoint])) as drv_s,
+        open_session(client, wait_s=10) as agent_s,
+        open_session(client, wait_s=10) as rec_s,
+    ):
         live = AgentRuntime(agent_s, "tlo1", AgentConfig())
-        recorder = ZenohRecorder(rec_s, RecordingSink(str(rec_path)), selector="silo/tlo1/**",
-                                 console=lambda _m: None)
-        threads = [threading.Thread(target=live.run, kwargs=dict(idle_timeout_s=3.0)),
-                   threading.Thread(target=recorder.run, kwargs=dict(idle_timeout_s=3.0))]
+        recorder = ZenohRecorder(
+            rec_s, RecordingSink(str(rec_path)), selector="silo/tlo1/**", console=lambda _m: None
+        )
+        threads = [
+            threading.Thread(target=live.run, kwargs=dict(idle_timeout_s=3.0)),
+            threading.Thread(target=recorder.run, kwargs=dict(idle_timeout_s=3.0)),
+        ]
         for t in threads:
             t.start()
         publish_on(drv_s, drivers, 14.0, None, wait_subscriber_s=20, min_peers=2)
@@ -197,9 +205,23 @@ def test_replaying_the_recording_gives_the_live_run_alert_journal(tmp_path):
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     player = subprocess.Popen(
-        [sys.executable, "-m", "agent.cli", "replay", str(rec_path), "--speed", "max",
-         "--listen", endpoint, "--wait-subscriber", "30"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        [
+            sys.executable,
+            "-m",
+            "agent.cli",
+            "replay",
+            str(rec_path),
+            "--speed",
+            "max",
+            "--listen",
+            endpoint,
+            "--wait-subscriber",
+            "30",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     with open_session(ZenohOptions(mode="client", connect=[endpoint]), wait_s=30) as s:
         replayed = AgentRuntime(s, "tlo1", AgentConfig())
         replayed.run(idle_timeout_s=3.0)

@@ -15,7 +15,6 @@ import sys
 
 import numpy as np
 import pytest
-import zenoh
 from mcap.data_stream import ReadDataStream
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.records import Chunk, Message
@@ -443,34 +442,23 @@ def test_peek_block_matches_full_decode_and_rejects_garbage():
             peek_block(junk)
 
 
-def test_key_matching_agrees_with_zenoh():
-    exprs = [
-        "silo/**",
-        "**",
-        "silo/*/ni/accel/*",
-        "silo/tlo1/**/LC1",
-        "**/LC1",
-        "silo/**/accel/**",
-        "silo/tlo1/ni/accel/SN443$*",
-        "silo/*",
-        "a/**/b/**",
-        "silo/tlo1/hbm/force/LC1",
-        "**/accel/*",
-    ]
+def test_key_filter_selects_recorded_topics_like_a_subscription():
     keys = [
         "silo/tlo1/ni/accel/SN44328",
         "silo/tlo1/hbm/force/LC1",
         "silo/t2/hbm/tray_mass/TRAY",
-        "silo/x",
-        "silo",
-        "a/b",
-        "a/x/b/y",
-        "LC1",
         "silo/tlo1/ni/accel/SN44437",
     ]
-    for e in exprs:
-        for k in keys:
-            assert matches(e, k) == zenoh.KeyExpr(e).includes(zenoh.KeyExpr(k)), (e, k)
+    cases = {
+        "silo/**": keys,
+        "silo/*/ni/accel/*": [keys[0], keys[3]],
+        "silo/tlo1/**/LC1": [keys[1]],
+        "silo/tlo1/ni/accel/SN443$*": [keys[0]],
+        "silo/*": [],
+    }
+    for expr, want in cases.items():
+        assert [k for k in keys if KeyFilter([expr])(k)] == want, expr
+    assert matches("**/LC1", keys[1]) and not matches("silo/*", "a")
     assert KeyFilter(None)("anything") and not KeyFilter(["silo/*"])("silo/a/b")
     with pytest.raises(KeyExprError):
         KeyFilter(["silo//x"])

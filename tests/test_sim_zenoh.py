@@ -21,8 +21,17 @@ START_NS = 1_750_000_000_000_000_000
 
 
 def _sim_cmd(port: int, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "agent.cli", "sim", "--listen", f"tcp/127.0.0.1:{port}",
-            "--start-ns", str(START_NS), *extra]
+    return [
+        sys.executable,
+        "-m",
+        "agent.cli",
+        "sim",
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+        "--start-ns",
+        str(START_NS),
+        *extra,
+    ]
 
 
 def test_subscriber_in_another_process_receives_every_block_of_a_60_s_discharge():
@@ -30,9 +39,22 @@ def test_subscriber_in_another_process_receives_every_block_of_a_60_s_discharge(
     with open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])) as session:
         watcher = Watcher(session, "silo/tlo1/**")
         proc = subprocess.Popen(
-            _sim_cmd(port, "--scenario", "model-400", "--duration", str(DURATION_S),
-                     "--speed", "max", "--seed", "11", "--wait-subscriber", "20"),
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            _sim_cmd(
+                port,
+                "--scenario",
+                "model-400",
+                "--duration",
+                str(DURATION_S),
+                "--speed",
+                "max",
+                "--seed",
+                "11",
+                "--wait-subscriber",
+                "20",
+            ),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
         )
         # A late joiner can ask for the metadata while the run goes on.
         runs, channels = [], []
@@ -74,9 +96,23 @@ def test_published_bytes_equal_the_offline_drivers():
 
         sub = PayloadSubscription(session, "silo/tlo1/**")
         proc = subprocess.Popen(
-            _sim_cmd(port, "--scenario", "model-400-quake", "--duration", "3", "--speed", "max",
-                     "--seed", "5", "--truth", "--wait-subscriber", "20"),
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            _sim_cmd(
+                port,
+                "--scenario",
+                "model-400-quake",
+                "--duration",
+                "3",
+                "--speed",
+                "max",
+                "--seed",
+                "5",
+                "--truth",
+                "--wait-subscriber",
+                "20",
+            ),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
         )
         deadline = time.monotonic() + 120
         while proc.poll() is None and time.monotonic() < deadline:
@@ -106,8 +142,17 @@ def test_cli_help_lists_options_with_units_and_defaults(capsys):
         main(["sim", "--help"])
     assert exc.value.code == 0
     text = capsys.readouterr().out
-    for needle in ("--scenario", "--duration", "S/s", "default", "--speed", "--truth",
-                   "--listen", "--allow-network", "127.0.0.1"):
+    for needle in (
+        "--scenario",
+        "--duration",
+        "S/s",
+        "default",
+        "--speed",
+        "--truth",
+        "--listen",
+        "--allow-network",
+        "127.0.0.1",
+    ):
         assert needle in text, needle
 
 
@@ -116,9 +161,12 @@ def test_cli_lists_scenarios_and_refuses_bad_options(capsys):
     listing = capsys.readouterr().out
     for name in ("model-200", "model-400", "fullscale-loadout", "quiet"):
         assert name in listing
-    assert "(default)" in listing.splitlines()[
-        [i for i, line in enumerate(listing.splitlines()) if line.startswith("model-400 ")][0]
-    ]
+    assert (
+        "(default)"
+        in listing.splitlines()[
+            [i for i, line in enumerate(listing.splitlines()) if line.startswith("model-400 ")][0]
+        ]
+    )
     assert main(["sim", "--scenario", "nope"]) == 2
     assert "nope" in capsys.readouterr().err
     assert main(["sim", "--speed", "0"]) == 2
@@ -130,7 +178,9 @@ def test_watch_prints_a_summary_of_every_channel():
     port = free_port()
     out = subprocess.run(
         _sim_cmd(port, "--duration", "2", "--speed", "max", "--watch", "--wait-subscriber", "10"),
-        capture_output=True, text=True, timeout=120,
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert out.returncode == 0, out.stderr
     assert "silo/tlo1/ni/accel/SN44328" in out.stdout

@@ -82,8 +82,17 @@ def test_speed_parsing_and_pacing():
 
 
 def test_late_joiner_gets_channel_metadata_and_run_context():
-    info = wire.ChannelInfo("tlo9", "hbm", "MX840A-1", "LC1", "force", 2400.0,
-                            sensor_model="HBM RSCC3/5T", range_min=0.0, range_max=49033.0)
+    info = wire.ChannelInfo(
+        "tlo9",
+        "hbm",
+        "MX840A-1",
+        "LC1",
+        "force",
+        2400.0,
+        sensor_model="HBM RSCC3/5T",
+        range_min=0.0,
+        range_max=49033.0,
+    )
     run = wire.RunInfo("tlo9", scenario="model-400", seed=3, channels=[info])
     listen, connect = loopback_pair()
     with open_session(listen) as a, BlockPublisher(a, run):

@@ -19,9 +19,16 @@ ROOT = Path(__file__).resolve().parents[1]
 def make_block(dtype=np.float32, n=205, **kw) -> wire.Block:
     rng = np.random.default_rng(1)
     args = dict(
-        bin_id="tlo1", source="ni", device_id="NI-9234-M1", channel_id="SN44328",
-        quantity="accel", sample_rate_hz=2048.0, t0_ns=1_700_000_000_123_456_789, seq=42,
-        samples=rng.normal(size=n).astype(dtype), first_sample_index=42 * n,
+        bin_id="tlo1",
+        source="ni",
+        device_id="NI-9234-M1",
+        channel_id="SN44328",
+        quantity="accel",
+        sample_rate_hz=2048.0,
+        t0_ns=1_700_000_000_123_456_789,
+        seq=42,
+        samples=rng.normal(size=n).astype(dtype),
+        first_sample_index=42 * n,
         quality=wire.SATURATED,
     )
     args.update(kw)
@@ -34,8 +41,19 @@ def test_block_round_trip_keeps_every_field_and_dtype(dtype):
     back = wire.decode_block(wire.encode_block(block))
     assert back.samples.dtype == dtype
     np.testing.assert_array_equal(back.samples, block.samples)
-    for name in ("bin_id", "source", "device_id", "channel_id", "quantity", "unit",
-                 "sample_rate_hz", "t0_ns", "seq", "first_sample_index", "quality"):
+    for name in (
+        "bin_id",
+        "source",
+        "device_id",
+        "channel_id",
+        "quantity",
+        "unit",
+        "sample_rate_hz",
+        "t0_ns",
+        "seq",
+        "first_sample_index",
+        "quality",
+    ):
         assert getattr(back, name) == getattr(block, name), name
     assert back.unit == "m/s^2"
     assert back.flag_names() == ["saturated"]
@@ -130,16 +148,34 @@ def test_key_expressions_select_naturally():
 
 def test_channel_info_and_run_info_round_trip():
     info = wire.ChannelInfo(
-        bin_id="tlo1", source="ni", device_id="NI-9234-M2", channel_id="SN44328",
-        quantity="accel", sample_rate_hz=2048.0, sensor_model="PCB 393B04",
-        sensor_serial="44328", location="hopper", position_m=(0.5, -0.2, 1.8), direction="z",
-        sensitivity=0.102, sensitivity_unit="V/(m/s^2)", range_min=-49.0, range_max=49.0,
-        daq_module="NI-9234-M2", daq_slot=2, daq_channel=1, highpass_corners_hz=(0.5, 0.02),
-        noise_rms=3e-5, beside_load_cell="LC2",
+        bin_id="tlo1",
+        source="ni",
+        device_id="NI-9234-M2",
+        channel_id="SN44328",
+        quantity="accel",
+        sample_rate_hz=2048.0,
+        sensor_model="PCB 393B04",
+        sensor_serial="44328",
+        location="hopper",
+        position_m=(0.5, -0.2, 1.8),
+        direction="z",
+        sensitivity=0.102,
+        sensitivity_unit="V/(m/s^2)",
+        range_min=-49.0,
+        range_max=49.0,
+        daq_module="NI-9234-M2",
+        daq_slot=2,
+        daq_channel=1,
+        highpass_corners_hz=(0.5, 0.02),
+        noise_rms=3e-5,
+        beside_load_cell="LC2",
     )
     assert wire.decode_channel_info(wire.encode_channel_info(info)) == info
     run = wire.RunInfo(
-        bin_id="tlo1", scenario="model-400-quake", seed=7, start_ns=123,
+        bin_id="tlo1",
+        scenario="model-400-quake",
+        seed=7,
+        start_ns=123,
         events=[wire.Event("quake", 12.0, 18.5, "lateral lock-in"), wire.Event("gate_open", 1.0)],
         channels=[info],
     )
@@ -176,8 +212,11 @@ VALID = wire.encode_block(make_block(n=32))
 
 
 @FUZZ
-@given(st.lists(st.tuples(st.integers(0, len(VALID) - 1), st.integers(0, 255)), max_size=8),
-       st.integers(0, len(VALID)), st.binary(max_size=16))
+@given(
+    st.lists(st.tuples(st.integers(0, len(VALID) - 1), st.integers(0, 255)), max_size=8),
+    st.integers(0, len(VALID)),
+    st.binary(max_size=16),
+)
 def test_fuzz_mutated_valid_blocks_never_crash_the_decoder(flips, cut, tail):
     data = bytearray(VALID)
     for pos, value in flips:
