@@ -162,7 +162,7 @@ class AgentRuntime:
         last_data = time.monotonic()
         pending: list = []
         try:
-            while not self._stop.is_set():
+            while not self._stop.is_set() and not self._sub.closed:
                 batch = self._sub.drain()
                 if not batch:
                     rec = self._sub.poll(0.05)

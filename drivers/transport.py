@@ -216,22 +216,31 @@ class PayloadSubscription:
 
     def __init__(self, session: zenoh.Session, selector: str, capacity: int = 65536) -> None:
         self._sub = session.declare_subscriber(selector, zenoh.handlers.FifoChannel(capacity))
+        self.closed = False  # set once the session went away under us
+
+    def _try_recv(self) -> zenoh.Sample | None:
+        try:
+            return self._sub.try_recv()
+        except zenoh.ZError:  # "channel is empty and closed": the session was closed
+            self.closed = True
+            return None
 
     def poll(self, timeout_s: float = 0.1) -> Received | None:
-        """Next payload, or None if nothing arrived within ``timeout_s``."""
+        """Next payload, or None if nothing arrived within ``timeout_s`` (or ``closed``)."""
         deadline = time.monotonic() + timeout_s
-        while True:
-            sample = self._sub.try_recv()
+        while not self.closed:
+            sample = self._try_recv()
             if sample is not None:
                 return Received(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
             if time.monotonic() >= deadline:
                 return None
             time.sleep(0.0005)
+        return None
 
     def drain(self) -> list[Received]:
         """Everything waiting right now, without blocking."""
         out = []
-        while (sample := self._sub.try_recv()) is not None:
+        while (sample := self._try_recv()) is not None:
             out.append(Received(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
         return out
 

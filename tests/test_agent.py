@@ -112,8 +112,12 @@ def test_live_agent_over_zenoh_publishes_results_acks_and_history(tmp_path):
             for batch in drivers.blocks(14.0):
                 for block in batch:
                     pub.put(block)
-            # Acknowledge every alert with a query on the ack key (the reply confirms it was
-            # queued), then ask for the history.
+            # Once the agent has raised the quake alarm (it may lag the publisher), acknowledge
+            # every alert with a query on the ack key (the reply confirms it was queued), then
+            # ask for the history.
+            while not any(e.rule == "quake_level" for e in runtime.summary.journal):
+                assert time.monotonic() < deadline + 120, "no quake alarm"
+                time.sleep(0.05)
             ack = wire.encode_record(wire.AckMsg(alert_id=0, who="test"))
             replies = []
             while not replies and time.monotonic() < deadline + 30:
@@ -124,7 +128,7 @@ def test_live_agent_over_zenoh_publishes_results_acks_and_history(tmp_path):
                 ]
             assert replies == [b"queued"]
             while not any(e.kind == "acknowledged" for e in runtime.summary.journal):
-                assert time.monotonic() < deadline + 60, "acknowledgement never processed"
+                assert time.monotonic() < deadline + 180, "acknowledgement never processed"
                 time.sleep(0.05)
             history = fetch_alert_history(op_s, "tlo1")
             n_journal = len(runtime.summary.journal)
