@@ -35,6 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
+from agent.sosfilt import sosfilt as sosfilt_kernel
+
 QUANTITIES = ("acc", "vel", "disp", "force")
 
 
@@ -161,6 +163,8 @@ class _SosStream:
                 self.zi = zi0.reshape(zi0.shape + (1,) * (x.ndim - 1)) * x[0]
             else:
                 self.zi = np.zeros((self.sos.shape[0], 2) + x.shape[1:])
+        if x.ndim == 1:  # the common case, through the numba kernel (state updated in place)
+            return sosfilt_kernel(self.sos, x, self.zi)
         y, self.zi = signal.sosfilt(self.sos, x, axis=0, zi=self.zi)
         return y
 

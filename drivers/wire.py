@@ -25,6 +25,7 @@ without us.
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from dataclasses import dataclass, field
@@ -324,8 +325,9 @@ class Block:
         if not self.unit:
             self.unit = QUANTITY_UNITS.get(self.quantity, "")
 
-    @property
+    @functools.cached_property
     def key(self) -> str:
+        # Cached: every consumer asks for it, and the names never change after decoding.
         return data_key(self.bin_id, self.source, self.quantity, self.channel_id)
 
     @property
