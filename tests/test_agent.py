@@ -241,3 +241,37 @@ def test_documented_config_is_complete_and_equals_the_defaults():
 
     doc = Path(__file__).resolve().parents[1] / "docs" / "agent-config.toml"
     assert load_config(doc) == AgentConfig()
+
+
+def test_bad_input_is_reported_once_per_channel_state_and_never_stops_the_agent():
+    drivers = SimulatedDrivers("model-400-sensor-faults", seed=1, start_ns=START_NS)
+    pipe = BinPipeline(AgentConfig(), drivers.channel_infos(), start_ns=START_NS, hht=False)
+    changes = []
+    injected = False
+    for batch in drivers.blocks(24.0):
+        for block in batch:
+            if block.channel_id == "SN44341" and 60 <= block.seq < 70:
+                continue  # a lost second of one channel (network gap)
+            if block.channel_id == "SN44342" and block.seq >= 150:
+                block.seq -= 150  # a driver restart: its sequence starts again
+                block.__dict__.pop("key", None)
+            changes += pipe.ingest(block).quality
+        if not injected and batch and batch[0].t0_ns - START_NS >= 15 * 10**9:
+            injected = True
+            changes += pipe.ingest_malformed("silo/tlo1/ni/accel/SN44343", "garbage").quality
+    by_key: dict[str, list[str]] = {}
+    for c in changes:
+        by_key.setdefault(c.key.rsplit("/", 1)[-1], []).append(c.state)
+    assert by_key["SN44329"][:2] == ["fault", "ok"]  # dropout 8-10 s: NaN, flagged once
+    assert by_key["SN44338"][:2] == ["flat", "ok"]  # flat 12-18 s
+    assert by_key["SN44345"][0] == "saturated"
+    assert by_key["SN44341"][:2] == ["gap", "ok"]
+    assert by_key["SN44342"][0] == "restarted"
+    assert by_key["SN44343"][0] == "malformed"
+    # Once per change: no state repeats back to back on any channel.
+    for states in by_key.values():
+        assert all(a != b for a, b in zip(states, states[1:], strict=False))
+    # The tray cross-check or the health rule said something, and the quake alarm stayed quiet.
+    events = [e for e in pipe.alerts.journal if e.kind == "raised"]
+    assert any(e.rule == "sensor_health" for e in events)
+    assert not any(e.rule == "quake_level" for e in events)
