@@ -114,7 +114,7 @@ def _viewer_factory(args, bin_id: str):
     def make(channels, start_ns: int):
         from agent.viewer import RerunView  # rerun is imported only when a view is wanted
 
-        return RerunView(
+        view = RerunView(
             channels,
             bin_id,
             start_ns=start_ns,
@@ -123,6 +123,16 @@ def _viewer_factory(args, bin_id: str):
             connect=args.connect_viewer,
             web=args.web,
         )
+        if args.web or args.spawn:
+            # Say at once if the viewer cannot start (no display, port in use), and where to look.
+            try:
+                view.wait_ready(30.0)
+            except ValueError as exc:
+                print(f"viewer: {exc} (monitoring goes on without it)", file=sys.stderr)
+            else:
+                if view.url:
+                    print(f"viewer: {view.url}", flush=True)
+        return view
 
     return make
 

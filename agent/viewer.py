@@ -2,9 +2,10 @@
 
 One job: draw what :class:`agent.pipeline.BinPipeline` produced. Nothing here feeds back into the
 estimates, and nothing here may slow them down: :meth:`RerunView.submit` appends the step to a
-bounded drop-oldest queue and returns at once; a worker thread decimates and logs. A viewer that
-is slow, gone or unreachable (Rerun's gRPC sink can block once its buffer is full, upstream issue
-12620) costs dropped display steps (counted in :attr:`RerunView.dropped`), never estimation time.
+bounded drop-oldest queue and returns at once; a worker thread connects, decimates and logs. A
+viewer that is slow, gone or unreachable (Rerun's gRPC sink can block, upstream issue 12620; in
+0.41 ``connect_grpc`` itself waits ~5 s when nothing listens) costs dropped display steps
+(counted in :attr:`RerunView.dropped`), never estimation time.
 Alerts and data-quality changes of dropped steps are kept (their own bounded queue), so the text
 logs stay complete unless far more than ``ViewerConfig.events_max`` of them pile up.
 
@@ -81,7 +82,8 @@ class ViewerConfig:
         and forces; running-RMS ratios; mass, flow, frequency, stiffness, state.
     batch_interval_s : minimum wall time between worker cycles (each takes the whole queue).
     send_interval_s : wall time between sends of the buffered series (each send is one Rerun
-        chunk per entity with ~1.4 kB of schema: longer = smaller files, later display).
+        chunk per entity with ~1 kB of schema: longer = smaller files, later display); default
+        5 s for an .rrd file, 1 s for a live viewer.
     level_every_s : cadence of the 3D sensor colours/labels.
     level_range_m_s2 : colour scale of the sensors' quake-band RMS (top = 2 x the default
         alarm level of 0.6 m/s^2).
@@ -106,7 +108,7 @@ class ViewerConfig:
     medium_bin_s: float = 0.05
     slow_bin_s: float = 0.1
     batch_interval_s: float = 0.05
-    send_interval_s: float = 1.0
+    send_interval_s: float | None = None
     level_every_s: float = 0.5
     level_range_m_s2: tuple[float, float] = (0.0, 1.2)
     spectrogram_history_s: float = 30.0
@@ -127,7 +129,7 @@ class ViewerConfig:
     def __post_init__(self) -> None:
         for name in (
             "accel_bin_s", "fast_bin_s", "medium_bin_s", "slow_bin_s", "level_every_s",
-            "spectrogram_history_s", "send_interval_s", "fit_n_starts",
+            "spectrogram_history_s", "fit_n_starts",
             "spectrogram_fmax_hz", "spectrogram_row_hz", "spectrogram_every_s", "fit_every_s",
             "marginal_tau_s", "plot_window_s", "accel_window_s",
         ):  # fmt: skip
@@ -141,6 +143,9 @@ class ViewerConfig:
         for name in ("queue_steps", "events_max"):
             if int(getattr(self, name)) < 1:
                 raise ViewerError(f"ViewerConfig.{name} must be >= 1, got {getattr(self, name)}")
+        si = self.send_interval_s
+        if si is not None and not (isinstance(si, int | float) and math.isfinite(si) and si > 0):
+            raise ViewerError(f"ViewerConfig.send_interval_s must be positive or None, got {si!r}")
         lo, hi = self.level_range_m_s2
         if not hi > lo:
             raise ViewerError(f"ViewerConfig.level_range_m_s2 must be (lo, hi), lo < hi: {lo, hi}")
@@ -435,6 +440,8 @@ class _Spectro:
     tags: np.ndarray
     newest: int = -(2**62)
     last_emit_t_s: float = -math.inf
+    col_s: float = 0.125
+    chan_newest: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass
@@ -533,6 +540,7 @@ class RerunView:
         self._cond = threading.Condition()
         self._paused = not start_worker
         self._busy = False
+        self._force_send = False
         self._stopping = False
         self._closed = False
         self._deadline = math.inf
@@ -548,21 +556,36 @@ class RerunView:
         self._marginal: dict[str, _Marginal] = {cid: _Marginal() for cid in self.focus}
         self._texts: dict[str, list[tuple[float, str, str]]] = collections.defaultdict(list)
         self._last_send = -math.inf
+        si = self.config.send_interval_s
+        self._send_interval_s = float(si) if si is not None else (5.0 if rrd is not None else 1.0)
 
         # ---- recording and sink
         self.rec = rr.RecordingStream(APPLICATION_ID)
         self.rec.set_log_time_enabled(False)  # one timeline: the run clock
         self.blueprint = self.make_blueprint()
+        self._geometry = geometry
+        self._server_lock = threading.Lock()
+        self._ready = threading.Event()
+        self.startup_error: ViewerError | None = None
+        self._sink: tuple = ()
         if rrd is not None:
-            self.rec.save(os.fspath(rrd), default_blueprint=self.blueprint)
+            try:  # a file sink opens at once and fails here if the path is not writable
+                self.rec.save(os.fspath(rrd), default_blueprint=self.blueprint)
+            except RuntimeError as exc:
+                raise ViewerError(f"cannot write the Rerun recording {rrd}: {exc}") from exc
         elif connect is not None:
-            self.rec.connect_grpc(str(connect), default_blueprint=self.blueprint)
+            self._sink = ("connect", str(connect))
             self.url = str(connect)
         else:
-            self._start_server(web=bool(web), grpc_port=int(grpc_port), web_port=int(web_port))
-        self.rec.send_recording_name(f"{self.bin_id} run")
-        self.rec.send_recording_start_time_nanos(self.start_ns)
-        self._log_static(geometry)
+            # Connecting and starting a viewer can take seconds (rerun's connect_grpc waits up to
+            # ~5 s for an unreachable viewer): the worker does it, never the caller.
+            self._sink = ("server", bool(web), int(grpc_port), int(web_port))
+            grpc_url = f"rerun+http://127.0.0.1:{int(grpc_port)}/proxy"
+            self.url = grpc_url
+            if web:
+                from urllib.parse import quote
+
+                self.url = f"http://127.0.0.1:{int(web_port)}/?url={quote(grpc_url, safe='')}"
         self._thread = threading.Thread(target=self._run, name="siloquake-rerun", daemon=True)
         self._thread.start()
 
@@ -598,6 +621,16 @@ class RerunView:
             self._paused = False
             self._cond.notify()
 
+    def wait_ready(self, timeout_s: float = 30.0) -> bool:
+        """Wait until the sink is open (viewer started/connected). Raises the
+        :class:`ViewerError` that stopped it; False on timeout. Never needed for correctness:
+        steps submitted meanwhile are queued."""
+        if not self._ready.wait(timeout_s):
+            return False
+        if self.startup_error is not None:
+            raise self.startup_error
+        return True
+
     def wait_idle(self, timeout_s: float = 30.0) -> bool:
         """Block until the worker has logged everything queued (offline use only: never call
         this on the estimation path). Returns False on timeout or while paused."""
@@ -609,6 +642,27 @@ class RerunView:
                     return False
                 self._cond.wait(min(left, 0.05))
             return True
+
+    def flush(self, timeout_s: float = 30.0) -> bool:
+        """Block until everything submitted so far has been handed to the sink (offline use and
+        tests; never on the estimation path). Returns False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        if not self.wait_idle(timeout_s):
+            return False
+        with self._cond:
+            self._force_send = True
+            self._cond.notify_all()
+            while self._force_send:
+                left = deadline - time.monotonic()
+                if left <= 0 or not self._thread.is_alive():
+                    return False
+                self._cond.wait(min(left, 0.05))
+        try:
+            self.rec.flush(timeout_sec=max(0.1, deadline - time.monotonic()))
+        except Exception as exc:
+            self._error(f"flush: {exc}")
+            return False
+        return True
 
     @property
     def queued(self) -> int:
@@ -631,7 +685,8 @@ class RerunView:
     def close(self, timeout_s: float = 10.0) -> bool:
         """Log what is queued (within ``timeout_s``; the rest is dropped and counted), flush,
         finalise the sink (an .rrd gets its footer) and stop a server started by this view.
-        Returns True if everything queued was logged and flushed in time."""
+        Returns True if the sink was open and everything queued was logged and flushed in
+        time."""
         t_end = time.monotonic() + max(0.0, timeout_s)
         with self._cond:
             if self._closed:
@@ -664,7 +719,7 @@ class RerunView:
         threading.Thread(target=_disconnect, name="siloquake-rerun-close", daemon=True).start()
         ok = done.wait(max(0.5, t_end - time.monotonic())) and ok
         self._stop_server()
-        return ok
+        return ok and self.startup_error is None
 
     def __enter__(self) -> RerunView:
         return self
@@ -780,6 +835,17 @@ class RerunView:
         )
 
     # ------------------------------------------------------------------------ sinks
+    def _open_sink(self) -> None:
+        """Worker thread: connect or start the viewer, then log the run's static content."""
+        if self._sink and self._sink[0] == "connect":
+            self.rec.connect_grpc(self._sink[1], default_blueprint=self.blueprint)
+        elif self._sink:
+            _, web, grpc_port, web_port = self._sink
+            self._start_server(web=web, grpc_port=grpc_port, web_port=web_port)
+        self.rec.send_recording_name(f"{self.bin_id} run")
+        self.rec.send_recording_start_time_nanos(self.start_ns)
+        self._log_static(self._geometry)
+
     def _start_server(self, *, web: bool, grpc_port: int, web_port: int) -> None:
         """Start ``rerun`` bound to loopback: a web viewer + gRPC server, or a native viewer."""
         exe = _rerun_executable()
@@ -790,55 +856,55 @@ class RerunView:
             args += ["--serve-web", "--web-viewer-port", str(web_port)]
         else:
             args += ["--memory-limit", c.memory_limit, "--expect-data-soon"]
-        try:
-            self._server = subprocess.Popen(
-                args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                stderr=subprocess.PIPE, start_new_session=True,
-            )  # fmt: skip
-        except OSError as exc:
-            raise ViewerError(f"could not start the rerun viewer ({exe}): {exc}") from exc
         ports = [grpc_port] + ([web_port] if web else [])
+        busy = [p for p in ports if _port_open(p)]
+        if busy:
+            raise ViewerError(f"port(s) {busy} on 127.0.0.1 already in use: choose free ports")
+        with self._server_lock:
+            if self._stopping:
+                raise ViewerError("closed before the viewer started")
+            try:
+                proc = self._server = subprocess.Popen(
+                    args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                    stderr=subprocess.PIPE, start_new_session=True,
+                )  # fmt: skip
+            except OSError as exc:
+                raise ViewerError(f"could not start the rerun viewer ({exe}): {exc}") from exc
         deadline = time.monotonic() + 15.0
         while not all(_port_open(p) for p in ports):
-            if self._server.poll() is not None:
-                err = (
-                    self._server.stderr.read().decode(errors="replace")
-                    if self._server.stderr
-                    else ""
-                )
-                rc, self._server = self._server.returncode, None
+            if proc.poll() is not None:
+                err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+                self._stop_server()
                 raise ViewerError(
-                    f"rerun exited with code {rc} before listening on "
-                    f"127.0.0.1:{ports} (port in use, or no display for spawn=True?): "
-                    f"{err.strip()[-400:]}"
+                    f"rerun exited with code {proc.returncode} before listening on 127.0.0.1:"
+                    f"{ports} (no display for spawn=True?): {err.strip()[-400:]}"
                 )
-            if time.monotonic() > deadline:
+            if time.monotonic() > deadline or self._stopping:
                 self._stop_server()
                 raise ViewerError(f"rerun did not listen on 127.0.0.1:{ports} within 15 s")
             time.sleep(0.05)
         # drain stderr so a chatty viewer never blocks on a full pipe
-        threading.Thread(target=_drain, args=(self._server.stderr,), daemon=True).start()
-        grpc_url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
-        self.rec.connect_grpc(grpc_url, default_blueprint=self.blueprint)
+        threading.Thread(target=_drain, args=(proc.stderr,), daemon=True).start()
+        self.rec.connect_grpc(
+            f"rerun+http://127.0.0.1:{grpc_port}/proxy", default_blueprint=self.blueprint
+        )
         if web:
-            from urllib.parse import quote
-
-            self.url = f"http://127.0.0.1:{web_port}/?url={quote(grpc_url, safe='')}"
             print(f"Rerun web viewer: {self.url}", flush=True)
-        else:
-            self.url = grpc_url
 
     def _stop_server(self) -> None:
-        p, self._server = self._server, None
+        with self._server_lock:
+            p, self._server = self._server, None
         if p is None:
             return
         if p.poll() is None:
-            p.terminate()
+            p.terminate()  # the server we started (its own session: nothing else is signalled)
             try:
                 p.wait(5.0)
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait(5.0)
+        if p.stderr is not None:
+            p.stderr.close()
 
     # ------------------------------------------------------------------------ static content
     def _log_static(self, geometry: Any | None) -> None:
@@ -939,11 +1005,24 @@ class RerunView:
         self._kept_levels.update(step.levels)  # the latest level per channel survives a drop
 
     def _run(self) -> None:
+        try:
+            self._open_sink()
+        except Exception as exc:
+            err = (
+                exc if isinstance(exc, ViewerError) else ViewerError(f"{type(exc).__name__}: {exc}")
+            )
+            self.startup_error = err
+            self._error(f"startup: {err}")
+            print(f"siloquake: Rerun view not started: {err}", file=sys.stderr, flush=True)
+            self._ready.set()
+            self._discard()
+            return
+        self._ready.set()
         last = 0.0
         while True:
             with self._cond:
                 while not self._stopping and (self._paused or not (self._queue or self._events)):
-                    if not self._paused and self._send_due():
+                    if not self._paused and (self._send_due() or self._force_send):
                         break  # buffered points waiting: send them even with no new steps
                     self._cond.wait(0.1)
                 if self._stopping and time.monotonic() > self._deadline:
@@ -975,8 +1054,21 @@ class RerunView:
                     time.sleep(wait)
             last = time.monotonic()
 
+    def _discard(self) -> None:
+        """No sink: count everything submitted as dropped until closed."""
+        with self._cond:
+            while True:
+                self.dropped += len(self._queue)
+                self.events_dropped += len(self._events)
+                self._queue.clear()
+                self._events.clear()
+                self._cond.notify_all()
+                if self._stopping:
+                    return
+                self._cond.wait(0.25)
+
     def _send_due(self) -> bool:
-        if time.monotonic() - self._last_send < self.config.send_interval_s:
+        if time.monotonic() - self._last_send < self._send_interval_s:
             return False
         return any(c.t for c in self._cols.values()) or any(self._texts.values())
 
@@ -986,6 +1078,9 @@ class RerunView:
 
     def _flush_pending(self) -> None:
         try:
+            for key, sp in self._spectro.items():
+                if sp.newest > -(2**61):
+                    self._spectro_emit(key, sp, sp.col_s, force=True)
             self._send_levels(force=True)
             self._send_columns()
             self._send_texts()
@@ -1019,10 +1114,20 @@ class RerunView:
                 self._event(ev)
         self._send_levels()
         now = time.monotonic()
-        if self._stopping or now - self._last_send >= self.config.send_interval_s:
+        force = self._force_send
+        if force or self._stopping or now - self._last_send >= self._send_interval_s:
             self._last_send = now
+            if force:
+                for key, sp in self._spectro.items():
+                    if sp.newest > -(2**61):
+                        self._spectro_emit(key, sp, sp.col_s, force=True)
+                self._send_levels(force=True)
             self._send_columns()
             self._send_texts()
+            if force:
+                with self._cond:
+                    self._force_send = False
+                    self._cond.notify_all()
 
     # ---- per item
     def _run_s(self, t_ns: int) -> float:
@@ -1080,14 +1185,14 @@ class RerunView:
         edges = np.asarray(res.freq_edges_hz, dtype=np.float64)
         cols = np.asarray(res.columns, dtype=np.float64)
         if cols.ndim == 2 and cols.shape[1] and edges.size == cols.shape[0] + 1:
-            self._spectro_add("max", edges, cols, res.columns_t0_ns, res.column_s, t_end)
+            self._spectro_add("max", cid, edges, cols, res.columns_t0_ns, res.column_s)
             if cid in self.focus:
-                self._spectro_add(_path(cid), edges, cols, res.columns_t0_ns, res.column_s, t_end)
+                self._spectro_add(_path(cid), cid, edges, cols, res.columns_t0_ns, res.column_s)
         if cid in self._marginal:
             self._marginal_add(cid, edges, np.asarray(res.marginal, dtype=np.float64), t_end)
 
     def _spectro_add(
-        self, key: str, edges: np.ndarray, cols: np.ndarray, t0_ns: int, col_s: float, t_end: float
+        self, key: str, cid: str, edges: np.ndarray, cols: np.ndarray, t0_ns: int, col_s: float
     ) -> None:
         c = self.config
         df = float(edges[1] - edges[0])
@@ -1108,21 +1213,38 @@ class RerunView:
         same = sp.tags[slots] == ks
         sp.data[:, slots] = np.where(same, np.maximum(sp.data[:, slots], rows), rows)
         sp.tags[slots] = ks
-        sp.newest = max(sp.newest, int(ks[-1]))
-        if t_end - sp.last_emit_t_s >= c.spectrogram_every_s:
-            sp.last_emit_t_s = t_end
-            ks_all = sp.newest - n_slots + 1 + np.arange(n_slots)
-            idx = ks_all % n_slots
-            img = np.where(sp.tags[idx] == ks_all, sp.data[:, idx], 0.0)
-            lo, hi = c.spectrogram_db_range
-            with np.errstate(divide="ignore"):
-                db = 20.0 * np.log10(np.maximum(img, 1e-12))
-            u8 = np.round(np.clip((db - lo) / (hi - lo), 0, 1) * 255).astype(np.uint8)
-            self.rec.set_time(TIMELINE, duration=(sp.newest + 1) * col_s)
-            self.rec.log(
-                f"hht/spectrogram/{key}",
-                rr.Tensor(u8[::-1], dim_names=["frequency", "time"], value_range=(0, 255)),
-            )
+        sp.col_s = col_s
+        sp.chan_newest[cid] = int(ks[-1])
+        newest = max(sp.chan_newest.values())
+        # Columns are complete up to the oldest "newest column" among the channels still
+        # reporting (a channel silent for more than 2 window lengths no longer holds it back).
+        live = [k for k in sp.chan_newest.values() if k >= newest - 2 * n_slots]
+        sp.newest = min(live)
+        self._spectro_emit(key, sp, col_s)
+
+    def _spectro_emit(self, key: str, sp: _Spectro, col_s: float, force: bool = False) -> None:
+        """Log the image of the last ``n_slots`` columns ending at ``sp.newest`` (dB re 1 m/s^2,
+        uint8 over ``spectrogram_db_range``, top row = highest frequency), at most every
+        ``spectrogram_every_s`` of run time unless ``force``."""
+        c = self.config
+        t = (sp.newest + 1) * col_s
+        if not force and t - sp.last_emit_t_s < c.spectrogram_every_s:
+            return
+        if t <= sp.last_emit_t_s:
+            return
+        sp.last_emit_t_s = t
+        n_slots = sp.tags.size
+        ks_all = sp.newest - n_slots + 1 + np.arange(n_slots)  # columns after newest: not shown
+        idx = ks_all % n_slots
+        img = np.where(sp.tags[idx] == ks_all, sp.data[:, idx], 0.0)
+        lo, hi = c.spectrogram_db_range
+        db = 20.0 * np.log10(np.maximum(img, 1e-12))
+        u8 = np.round(np.clip((db - lo) / (hi - lo), 0, 1) * 255).astype(np.uint8)
+        self.rec.set_time(TIMELINE, duration=t)
+        self.rec.log(
+            f"hht/spectrogram/{key}",
+            rr.Tensor(u8[::-1], dim_names=["frequency", "time"], value_range=(0, 255)),
+        )
 
     def _marginal_add(self, cid: str, edges: np.ndarray, marginal: np.ndarray, t_end: float):
         c = self.config
@@ -1232,15 +1354,29 @@ class RerunView:
 
 
 def _rerun_executable() -> str:
-    """The ``rerun`` CLI of the installed rerun-sdk (next to the interpreter, else on PATH)."""
-    cand = os.path.join(os.path.dirname(sys.executable), "rerun")
-    if os.path.isfile(cand) and os.access(cand, os.X_OK):
-        return cand
+    """The ``rerun`` binary of the installed rerun-sdk.
+
+    The binary itself, not the ``rerun`` console script: that script is a Python wrapper that
+    runs the binary as a child, and stopping the wrapper would leave the server running.
+    """
+    env = os.environ.get("RERUN_CLI_PATH")
+    if env:
+        return env
+    try:
+        import rerun_cli
+
+        cand = os.path.join(os.path.dirname(rerun_cli.__file__), "rerun")
+        if sys.platform.startswith("win"):
+            cand += ".exe"
+        if os.path.isfile(cand) and os.access(cand, os.X_OK):
+            return cand
+    except ImportError:
+        pass
     import shutil
 
     found = shutil.which("rerun")
     if not found:
-        raise ViewerError("the rerun command-line tool (rerun-sdk) is not on PATH")
+        raise ViewerError("the rerun command-line tool (rerun-sdk) is not installed")
     return found
 
 
