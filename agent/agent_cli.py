@@ -22,6 +22,7 @@ from drivers.transport import (
 )
 
 DEMO_SCENARIO = "model-400-quake"
+RERUN_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
 
 
 def _viewer_options(p: argparse.ArgumentParser) -> None:
@@ -31,7 +32,8 @@ def _viewer_options(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--connect-viewer",
         metavar="URL",
-        help="send to a running Rerun viewer (gRPC URL, e.g. rerun+http://127.0.0.1:9876/proxy)",
+        help="send to a running Rerun viewer (gRPC URL, e.g. rerun+http://127.0.0.1:9876/proxy); "
+        "for the agent, --connect rerun+http://... means the same",
     )
     g.add_argument(
         "--web",
@@ -137,7 +139,16 @@ def _viewer_factory(args, bin_id: str):
     return make
 
 
+def _split_connect(args: argparse.Namespace) -> None:
+    """``--connect`` takes Zenoh endpoints and, for the agent, a Rerun URL (told by its scheme)."""
+    viewer = [c for c in args.connect or [] if c.startswith(RERUN_SCHEMES)]
+    if viewer:
+        args.connect = [c for c in args.connect if not c.startswith(RERUN_SCHEMES)] or None
+        args.connect_viewer = args.connect_viewer or viewer[0]
+
+
 def run_agent(args: argparse.Namespace) -> int:
+    _split_connect(args)
     try:
         config = load_config(args.config)
         options = options_from_args(args)

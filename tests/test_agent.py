@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from agent.alerts import Severity
@@ -275,3 +276,86 @@ def test_bad_input_is_reported_once_per_channel_state_and_never_stops_the_agent(
     events = [e for e in pipe.alerts.journal if e.kind == "raised"]
     assert any(e.rule == "sensor_health" for e in events)
     assert not any(e.rule == "quake_level" for e in events)
+
+
+def test_agent_connect_option_tells_a_rerun_url_from_a_zenoh_endpoint():
+    import argparse
+
+    from agent.agent_cli import _split_connect
+
+    args = argparse.Namespace(
+        connect=["tcp/127.0.0.1:7447", "rerun+http://127.0.0.1:9876/proxy"], connect_viewer=None
+    )
+    _split_connect(args)
+    assert args.connect == ["tcp/127.0.0.1:7447"]
+    assert args.connect_viewer == "rerun+http://127.0.0.1:9876/proxy"
+
+
+@pytest.mark.parametrize("scenario", ["model-400-quake", "quiet"])
+def test_demo_end_to_end(tmp_path, scenario):
+    import re
+    import subprocess
+    import sys
+
+    import rerun as rr
+
+    onset, end = quake_onset()
+    rrd = tmp_path / "demo.rrd"
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "agent.cli",
+            "demo",
+            "--scenario",
+            scenario,
+            "--duration",
+            "30",
+            "--speed",
+            "max",
+            "--seed",
+            "2",
+            "--out",
+            str(tmp_path),
+            "--rrd",
+            str(rrd),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+    text = out.stdout
+    assert (tmp_path / f"{scenario}_seed2.mcap").exists()
+    assert (tmp_path / f"{scenario}_seed2_alerts.mcap").exists()
+    if scenario == "quiet":
+        assert "alerts raised: 0 (none)" in text
+    else:
+        m = re.search(
+            r"ALARM\s+quake_level\s+onset\s+([\d.]+) s, raised\s+([\d.]+) s, "
+            r"cleared at ([\d.]+) s",
+            text,
+        )
+        assert m, text
+        raised, cleared = float(m.group(2)), float(m.group(3))
+        assert onset <= raised <= onset + 1.0 and cleared > end
+    # The headless recording passes Rerun's own check and holds the views over the whole run.
+    verify = subprocess.run(
+        [sys.executable, "-m", "rerun", "rrd", "verify", str(rrd)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+    chunks = list(rr.chunk.RrdReader(str(rrd)).stream())
+    entities = {c.entity_path for c in chunks}
+    assert {"/accel/SN44328", "/mass/ore_mass", "/bin/sensors"} <= entities
+    assert ("/alerts" in entities) == (scenario != "quiet")
+    times = [
+        rb.column("time").cast("int64").to_numpy() / 1e9
+        for c in chunks
+        if c.entity_path == "/accel/SN44328" and not c.is_static
+        for rb in [c.to_record_batch()]
+    ]
+    t = np.concatenate(times)
+    assert t.min() < 0.1 and t.max() > 29.0
