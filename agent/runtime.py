@@ -327,6 +327,44 @@ class AgentRuntime:
             self.viewer.close()
 
 
+def replay_into_agent(
+    recording: str | Path,
+    bin_id: str = "tlo1",
+    config: AgentConfig | None = None,
+    wait_s: float = 60.0,
+    **runtime_kw,
+) -> AgentRuntime:
+    """Play a recording at max speed (``siloquake replay`` in another process) into an agent.
+
+    Returns the finished runtime (``.summary`` holds the journal). ``runtime_kw`` go to
+    :class:`AgentRuntime`, plus ``on_step`` for :meth:`AgentRuntime.run`.
+    """
+    import subprocess
+    import sys
+
+    from drivers.transport import ZenohOptions, free_port, open_session
+
+    on_step = runtime_kw.pop("on_step", None)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    player = subprocess.Popen(
+        [sys.executable, "-m", "agent.cli", "replay", str(recording), "--speed", "max",
+         "--listen", endpoint, "--wait-subscriber", str(wait_s)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        options = ZenohOptions(mode="client", connect=[endpoint])
+        with open_session(options, wait_s=wait_s) as session:
+            runtime = AgentRuntime(session, bin_id, config or AgentConfig(), **runtime_kw)
+            runtime.run(idle_timeout_s=2.0, on_step=on_step)
+        out, _ = player.communicate(timeout=600)
+    finally:
+        if player.poll() is None:
+            player.kill()
+    if player.returncode != 0:
+        raise RuntimeError(f"replay of {recording} failed: {out}")
+    return runtime
+
+
 def fetch_alert_history(session: zenoh.Session, bin_id: str, timeout_s: float = 5.0) -> list:
     """The agent's alert journal, oldest first, as decoded ``AlertRecord`` messages.
 

@@ -14,16 +14,12 @@ from __future__ import annotations
 import argparse
 import json
 import resource
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-from agent.config import AgentConfig
-from agent.runtime import AgentRuntime
+from agent.runtime import replay_into_agent
 from drivers import wire
-from drivers.transport import ZenohOptions, free_port, open_session
 from replay.mcap_reader import Recording
 from replay.recorder import record_from_sim
 
@@ -47,44 +43,16 @@ def main() -> None:
     def make_viewer(channels, start_ns):
         return RerunView(channels, "tlo1", start_ns=start_ns, rrd=str(tmp / "run.rrd"))
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    replay = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "agent.cli",
-            "replay",
-            str(rec_path),
-            "--speed",
-            "max",
-            "--listen",
-            endpoint,
-            "--wait-subscriber",
-            "60",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+    first: list[float] = []
+
+    def on_step(_step) -> None:
+        if not first:
+            first.append(time.perf_counter())
+
+    runtime = replay_into_agent(
+        rec_path, make_viewer=make_viewer, journal_path=tmp / "alerts.mcap", on_step=on_step
     )
-    with open_session(ZenohOptions(mode="client", connect=[endpoint]), wait_s=60) as session:
-        runtime = AgentRuntime(
-            session,
-            "tlo1",
-            AgentConfig(),
-            make_viewer=make_viewer,
-            journal_path=tmp / "alerts.mcap",
-        )
-        first: list[float] = []
-
-        def on_step(_step) -> None:
-            if not first:
-                first.append(time.perf_counter())
-
-        runtime.run(idle_timeout_s=2.0, on_step=on_step)
-        end = time.perf_counter() - 2.0  # the idle timeout is not work
-    replay.communicate(timeout=600)
-    if replay.returncode != 0:
-        raise SystemExit(f"replay failed: {replay.stderr}")
+    end = time.perf_counter() - 2.0  # the idle timeout is not work
     wall = end - first[0]
     s = runtime.summary
     rtf = args.duration / wall

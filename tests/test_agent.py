@@ -11,7 +11,7 @@ import pytest
 from agent.alerts import Severity
 from agent.config import AgentConfig, ConfigError, load_config
 from agent.pipeline import BinPipeline
-from agent.runtime import AgentRuntime, fetch_alert_history
+from agent.runtime import AgentRuntime, fetch_alert_history, replay_into_agent
 from drivers import wire
 from drivers.publisher import BlockPublisher
 from drivers.sim_drivers import SimulatedDrivers
@@ -173,8 +173,6 @@ def test_bad_config_is_refused_naming_the_field(tmp_path):
 
 
 def test_replaying_the_recording_gives_the_live_run_alert_journal(tmp_path):
-    import subprocess
-    import sys
 
     from drivers.sim_cli import publish_on
     from replay.recorder import RecordingSink, ZenohRecorder
@@ -208,30 +206,7 @@ def test_replaying_the_recording_gives_the_live_run_alert_journal(tmp_path):
         for t in threads:
             t.join(timeout=120)
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    player = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "agent.cli",
-            "replay",
-            str(rec_path),
-            "--speed",
-            "max",
-            "--listen",
-            endpoint,
-            "--wait-subscriber",
-            "30",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    with open_session(ZenohOptions(mode="client", connect=[endpoint]), wait_s=30) as s:
-        replayed = AgentRuntime(s, "tlo1", AgentConfig())
-        replayed.run(idle_timeout_s=3.0)
-    out, _ = player.communicate(timeout=120)
-    assert player.returncode == 0, out
+    replayed = replay_into_agent(rec_path)
     assert live.summary.blocks == replayed.summary.blocks > 0
     assert any(k == "raised" and r == "quake_level" for _, k, r, _, _ in journal_of(live))
     assert journal_of(replayed) == journal_of(live)
