@@ -676,6 +676,22 @@ def spectrum_key(bin_id: str, channel_id: str) -> str:
     return f"{KEY_ROOT}/{check_name('bin_id', bin_id)}/agent/spectrum/{channel}"
 
 
+_RECORD_KEYS = {
+    ("alert", "event"): ALERT_RECORD_TYPE,
+    ("alert", "ack"): ACK_TYPE,
+    ("health", None): QUALITY_RECORD_TYPE,
+    ("spectrum", None): SPECTRUM_RECORD_TYPE,
+}
+
+
+def record_type_for_key(key: str) -> str | None:
+    """The agent record message type published on ``key``, or None if it carries no record."""
+    parts = str(key).split("/")
+    if len(parts) != 5 or parts[0] != KEY_ROOT or parts[2] != "agent":
+        return None
+    return _RECORD_KEYS.get((parts[3], parts[4])) or _RECORD_KEYS.get((parts[3], None))
+
+
 def _parse(cls, payload: bytes | bytearray | memoryview, what: str):
     msg = cls()
     try:
@@ -713,6 +729,14 @@ def decode_spectrum(payload: bytes | bytearray | memoryview):
 
 def decode_ack(payload: bytes | bytearray | memoryview):
     return _parse(AckMsg, payload, "Ack")
+
+
+RECORD_DECODERS = {
+    ALERT_RECORD_TYPE: decode_alert,
+    QUALITY_RECORD_TYPE: decode_quality,
+    SPECTRUM_RECORD_TYPE: decode_spectrum,
+    ACK_TYPE: decode_ack,
+}
 
 
 def proto_text() -> str:

@@ -201,8 +201,13 @@ class RecordingWriter:
         ):
             self.flush()
 
-    def write_record(self, key: str, payload: bytes, log_time_ns: int, type_name: str) -> None:
-        """Append a non-sample wire record (e.g. ``wire.ALERT_RECORD_TYPE``) with its schema."""
+    def write_record(
+        self, key: str, payload: bytes, log_time_ns: int, type_name: str, durable: bool = True
+    ) -> None:
+        """Append a non-sample wire record (e.g. ``wire.ALERT_RECORD_TYPE``) with its schema.
+
+        ``durable``: close the chunk at once (the agent's journal: rare and precious records).
+        """
         self._check_open()
         channel_id = self._channels.get((key, type_name))
         if channel_id is None:
@@ -222,7 +227,8 @@ class RecordingWriter:
         self.messages += 1
         self._pending += 1
         self.payload_bytes += len(payload)
-        self.flush()  # journal records are rare and precious: make each durable at once
+        if durable:
+            self.flush()
 
     def _chunk_done(self, force_sync: bool = False) -> None:
         self.chunks_written += 1

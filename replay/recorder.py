@@ -205,7 +205,15 @@ class RecordingSink:
                     "split", os.path.basename(part_path(self.out_path, self._part_index + 1))
                 )
                 self._open_part()
+        record_type = wire.record_type_for_key(key)
         try:
+            if record_type is not None:
+                # An agent record (alert, health, spectrum): checked, stored with its schema.
+                wire.RECORD_DECODERS[record_type](payload)
+                self.writer.write_record(key, payload, log_time_ns, record_type, durable=False)
+                self.stats.messages += 1
+                self.stats.payload_bytes += len(payload)
+                return None
             block = peek_block(payload)
         except wire.WireError as exc:
             block = None

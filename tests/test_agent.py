@@ -334,3 +334,21 @@ def test_demo_end_to_end(tmp_path, scenario):
     ]
     t = np.concatenate(times)
     assert t.min() < 0.1 and t.max() > 29.0
+
+
+def test_recorder_keeps_agent_records_with_their_schema(tmp_path):
+    # The demo's recording holds the agent's alert records; a plain protobuf reader decodes them.
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    from agent.cli import main
+
+    assert main(["demo", "--duration", "12", "--speed", "max", "--out", str(tmp_path)]) == 0
+    with open(tmp_path / "model-400-quake_seed1.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        alerts = [
+            m.rule
+            for _, ch, _, m in reader.iter_decoded_messages()
+            if ch.topic == "silo/tlo1/agent/alert/event"
+        ]
+    assert "quake_level" in alerts
