@@ -40,6 +40,20 @@ def _viewer_options(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="serve the live views to browsers via Rerun's web viewer (loopback)",
     )
+    g.add_argument(
+        "--viewer-port",
+        type=int,
+        default=9876,
+        metavar="PORT",
+        help="gRPC port of the viewer started by --spawn or --web (127.0.0.1)",
+    )
+    g.add_argument(
+        "--web-port",
+        type=int,
+        default=9090,
+        metavar="PORT",
+        help="HTTP port of the web viewer page for --web (127.0.0.1)",
+    )
     p.add_argument(
         "--no-hht",
         action="store_true",
@@ -124,16 +138,15 @@ def _viewer_factory(args, bin_id: str):
             spawn=args.spawn,
             connect=args.connect_viewer,
             web=args.web,
+            grpc_port=args.viewer_port,
+            web_port=args.web_port,
         )
         if args.web or args.spawn:
             # Say at once if the viewer cannot start (no display, port in use), and where to look.
             try:
-                view.wait_ready(30.0)
+                view.wait_ready(30.0)  # the view prints its URL itself
             except ValueError as exc:
                 print(f"viewer: {exc} (monitoring goes on without it)", file=sys.stderr)
-            else:
-                if view.url:
-                    print(f"viewer: {view.url}", flush=True)
         return view
 
     return make
