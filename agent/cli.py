@@ -19,6 +19,7 @@ SUBCOMMANDS: list[tuple[str, str]] = [
     ("info", "replay.info_cli"),
     ("repair", "replay.repair_cli"),
     ("respond", "agent.respond_cli"),
+    ("analyze", "agent.analyze_cli"),
     ("agent", "agent.agent_cli:register_agent"),
     ("demo", "agent.agent_cli:register_demo"),
 ]

@@ -77,6 +77,7 @@ def marginal_spectrum(
     method: str = "nht",
     weight: str = "amplitude",
     normalize: str = "integral",
+    decimate: bool = False,
 ) -> MarginalSpectrum:
     """Hilbert marginal spectrum h(f) = integral_0^T H(f, t) dt (thesis Eq 3-183).
 
@@ -97,6 +98,12 @@ def marginal_spectrum(
     normalize : {"integral", "mean"}
         ``integral``: Eq 3-183 as written (unit x s); ``mean``: divided by the duration T, so
         windows of different length compare directly (unit of the signal).
+    decimate : bool
+        ``nht``: transform slow carriers on a power-of-two subsampled grid (>= 16 samples per
+        mean period) and interpolate their frequency back (see
+        :func:`agent.hht.hilbert.instantaneous`): about 1.5x faster, but the interpolation
+        smooths the instantaneous frequency, which moves 5-10 % of the amplitude between
+        neighbouring bins of a 0.1 Hz grid (the total is kept). Default: full rate.
 
     Returns
     -------
@@ -119,7 +126,7 @@ def marginal_spectrum(
         if weight not in ("amplitude", "energy"):
             raise SpectrumInputError(f"weight must be 'amplitude' or 'energy', got {weight!r}")
         edges = check_edges(freq_edges_hz, fs)
-        amp, freq = instantaneous(a, fs, method)
+        amp, freq = instantaneous(a, fs, method, decimate=decimate)
         w = amp if weight == "amplitude" else amp * amp
         h = bin_points(w, freq, edges, np.zeros(a.shape[1], np.int64), 1)[:, 0] / fs
         duration = a.shape[1] / fs
@@ -202,7 +209,8 @@ def fit_sqrs(
     The model is separable: for fixed decay rates (k2, k4) the amplitudes (k1, k3) follow from
     linear least squares. A grid over k2 <= k4 (sinh-spaced, both signs) gives starting values;
     the ``n_starts`` best distinct cells are refined by bounded trust-region least squares over
-    all four parameters (scipy ``least_squares``), and the lowest-SSE result is returned.
+    the two rates with the amplitudes solved linearly at every step (variable projection,
+    scipy ``least_squares``), and the lowest-SSE result is returned.
 
     Parameters
     ----------
@@ -264,26 +272,44 @@ def fit_sqrs(
     if not starts:
         raise SpectrumInputError("no finite starting point: check the data")
 
-    def resid(p):
-        return sqrs_model(f, *p) - y
+    def amplitudes(k2, k4):
+        """Best (k1, k3) for fixed rates: linear least squares (minimum norm if the two
+        exponentials are numerically collinear)."""
+        a = np.column_stack([np.exp(k2 * f), np.exp(k4 * f)])
+        c, *_ = np.linalg.lstsq(a, y, rcond=None)
+        return c, a @ c - y
 
-    amp_bound = np.inf
-    lo = np.array([-amp_bound, -bound, -amp_bound, -bound])
-    hi = np.array([amp_bound, bound, amp_bound, bound])
+    def resid(q):
+        with np.errstate(over="ignore", invalid="ignore"):
+            r = amplitudes(q[0], q[1])[1]
+        return np.where(np.isfinite(r), r, 1e150)
+
+    # Variable projection (Golub & Pereyra 1973): only the two rates are iterated, the
+    # amplitudes follow linearly, which is far better conditioned than iterating all four
+    # (the near-cancelling pairs k1 ~ -k3, k2 ~ k4 of rise-then-decay spectra otherwise send
+    # the four-parameter search along a long flat valley).
+    lo = np.array([-bound, -bound])
+    hi = np.array([bound, bound])
     best = None
     for idx in starts:
-        p0 = np.array([k1g[idx], k2g[idx], k3g[idx], k4g[idx]])
-        p0[[1, 3]] = np.clip(p0[[1, 3]], -bound * (1 - 1e-9), bound * (1 - 1e-9))
+        q0 = np.clip(np.array([k2g[idx], k4g[idx]]), -bound * (1 - 1e-9), bound * (1 - 1e-9))
         try:
             sol = scipy.optimize.least_squares(
-                resid, p0, bounds=(lo, hi), loss=loss, x_scale="jac", max_nfev=2000
+                resid, q0, bounds=(lo, hi), loss=loss, x_scale="jac", max_nfev=400
             )
-            p = sol.x
-        except (ValueError, FloatingPointError):
-            p = p0
-        sse = float(np.sum(resid(p) ** 2))
-        if best is None or sse < best[0]:
-            best = (sse, p)
+            q = sol.x
+        except (ValueError, FloatingPointError, np.linalg.LinAlgError):
+            q = q0
+        try:
+            with np.errstate(over="ignore", invalid="ignore"):
+                c, r = amplitudes(q[0], q[1])
+        except np.linalg.LinAlgError:
+            continue
+        sse = float(np.sum(r**2))
+        if np.isfinite(sse) and (best is None or sse < best[0]):
+            best = (sse, np.array([c[0], q[0], c[1], q[1]]))
+    if best is None:
+        raise SpectrumInputError("the fit did not converge from any starting point")
     sse, p = best
     k1, k2, k3, k4 = (float(v) for v in p)
     if k2 > k4:  # report the faster decay first, as in Table 5-2

@@ -5,7 +5,10 @@ separation-quality check, the time of EMD + Hilbert + marginal spectrum per chan
 the real-time factor of the 16-channel streaming engine; the last line is one JSON object.
 
 PyEMD's EEMD and CEEMDAN are timed on fewer trials and scaled linearly per trial (said in the
-output); our ensembles run the full 100 trials. Run: ``python bench/hht.py [--quick]``.
+output); our ensembles run the full 100 trials. CEEMDAN is reported three ways: first call
+(noise modes computed: the headline figure), first call of a new process with the noise modes
+already in the disk cache, and later calls with them in memory. Run:
+``python bench/hht.py [--quick]``.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import argparse
 import json
 import os
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -43,6 +47,18 @@ def best(fn, repeat: int) -> float:
         fn()
         ts.append(time.perf_counter() - t0)
     return min(ts)
+
+
+def imf_condition_ok(parts: np.ndarray) -> bool:
+    """Every IMF (not the residue) has extrema and zero crossings within one of each other."""
+    for c in parts[:-1]:
+        d = np.diff(c)
+        n_ext = int(np.sum((d[:-1] > 0) & (d[1:] < 0)) + np.sum((d[:-1] < 0) & (d[1:] > 0)))
+        sg = np.sign(c)
+        sg = sg[sg != 0]
+        if abs(n_ext - int(np.sum(sg[1:] != sg[:-1]))) > 1:
+            return False
+    return True
 
 
 def sep_error(parts: np.ndarray, comp: np.ndarray) -> float:
@@ -76,11 +92,25 @@ def main() -> int:
     print(
         f"EMD      ours {ours_emd * 1e3:8.1f} ms  PyEMD {ref_emd * 1e3:8.1f} ms  x{emd_ratio:6.1f}"
     )
+    sep = (sep_error(parts, slow), sep_error(parts, mode))
+    sep_ref = (sep_error(ref_parts, slow), sep_error(ref_parts, mode))
+    same = parts.shape == ref_parts.shape
+    diff = (
+        max(
+            np.linalg.norm(a - b) / np.linalg.norm(b) for a, b in zip(parts, ref_parts, strict=True)
+        )
+        if same
+        else float("nan")
+    )
     print(
-        f"         IMFs ours {parts.shape[0] - 1} (sifts {int(info.sifts.sum())}), "
-        f"PyEMD {ref_parts.shape[0] - 1}; separation error (1.3 Hz / 6.6 Hz components): "
-        f"ours {sep_error(parts, slow):.3f} / {sep_error(parts, mode):.3f}, "
-        f"PyEMD {sep_error(ref_parts, slow):.3f} / {sep_error(ref_parts, mode):.3f}"
+        f"         IMFs ours {parts.shape[0] - 1} (sifts {int(info.sifts.sum())}, all converged "
+        f"{bool(info.converged.all())}, IMF condition {imf_condition_ok(parts)}), "
+        f"PyEMD {ref_parts.shape[0] - 1} (IMF condition {imf_condition_ok(ref_parts)})"
+    )
+    print(
+        f"         separation error (1.3 Hz / 6.6 Hz components): ours {sep[0]:.3f} / "
+        f"{sep[1]:.3f}, PyEMD {sep_ref[0]:.3f} / {sep_ref[1]:.3f}; largest IMF difference to "
+        f"PyEMD's decomposition {diff:.1e} (relative L2)"
     )
 
     # ---- EMD + Hilbert + marginal per channel window ------------------------------------
@@ -107,18 +137,36 @@ def main() -> int:
     # ---- CEEMDAN ----------------------------------------------------------------------
     _NOISE_CACHE.clear()
     eps = 0.005  # PyEMD's default noise level, used by both
-    ours_ce_cold = best(lambda: ceemdan(x, trials=trials, seed=1, epsilon=eps), 1)
-    ours_ce_warm = best(lambda: ceemdan(x, trials=trials, seed=1, epsilon=eps), 1)
+    cache_dir = tempfile.mkdtemp(prefix="hht_bench_noise_")
+    try:
+        # first call: the noise modes E_k(w_i) are computed (and written to the disk cache)
+        ours_ce_cold = best(
+            lambda: ceemdan(x, trials=trials, seed=1, epsilon=eps, noise_cache_dir=cache_dir), 1
+        )
+        # first call of a new process with the disk cache: memory cache empty, modes loaded
+        _NOISE_CACHE.clear()
+        ours_ce_disk = best(
+            lambda: ceemdan(x, trials=trials, seed=1, epsilon=eps, noise_cache_dir=cache_dir), 1
+        )
+        # later calls in the same process (sliding windows): modes in memory
+        ours_ce_warm = best(lambda: ceemdan(x, trials=trials, seed=1, epsilon=eps), 1)
+    finally:
+        for f in os.listdir(cache_dir):
+            os.remove(os.path.join(cache_dir, f))
+        os.rmdir(cache_dir)
     pe_ce = PyEMD.CEEMDAN(trials=ref_trials, epsilon=eps, seed=1)
     ref_ce = best(lambda: pe_ce(x), 1) * trials / ref_trials
     ce_ratio = ref_ce / ours_ce_cold
+    ce_ratio_disk = ref_ce / ours_ce_disk
     ce_ratio_warm = ref_ce / ours_ce_warm
     print(
         f"CEEMDAN  ours {ours_ce_cold:8.2f} s   PyEMD {ref_ce:8.2f} s   x{ce_ratio:6.1f}"
-        f"   ({trials} trials, epsilon {eps}; PyEMD timed on {ref_trials} and scaled)"
+        f"   ({trials} trials, epsilon {eps}, first call computing the noise modes; PyEMD "
+        f"timed on {ref_trials} and scaled)"
     )
     print(
-        f"         with the noise modes E_k(w_i) reused (cached, signal-independent): "
+        f"         first call with the noise modes on disk (new process, cache filled before): "
+        f"{ours_ce_disk:.2f} s, x{ce_ratio_disk:.1f}; later calls (modes in memory): "
         f"{ours_ce_warm:.2f} s, x{ce_ratio_warm:.1f}"
     )
 
@@ -167,7 +215,10 @@ def main() -> int:
         "emd_speedup_vs_pyemd": round(emd_ratio, 2),
         "eemd_speedup_vs_pyemd": round(eemd_ratio, 2),
         "ceemdan_speedup_vs_pyemd": round(ce_ratio, 2),
+        "ceemdan_speedup_vs_pyemd_noise_modes_on_disk": round(ce_ratio_disk, 2),
         "ceemdan_speedup_vs_pyemd_noise_modes_reused": round(ce_ratio_warm, 2),
+        "emd_separation_error_slow_ours": round(sep[0], 4),
+        "emd_separation_error_slow_pyemd": round(sep_ref[0], 4),
         "emd_hilbert_marginal_ms_per_window": round(chain_s * 1e3, 2),
         "streaming_realtime_factor_16ch": round(rtf, 2),
         "streaming_realtime_factor_16ch_1thread": round(rtf1, 2),

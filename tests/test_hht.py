@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.interpolate import CubicSpline
 
-from agent.hht import HHTInputError, Sifting, ceemdan, eemd, emd, instantaneous
+from agent.hht import HHTInputError, Sifting, ceemdan, core, eemd, emd, instantaneous
 
 PyEMD = pytest.importorskip("PyEMD")
 
@@ -241,3 +241,123 @@ def test_bad_input_raises() -> None:
     # a constant or monotonic signal has no IMF: only the residue row
     parts = emd(np.linspace(0, 1, 200))
     assert parts.shape == (1, 200)
+
+
+def _quake_window(seed: int, n: int = 20480, fs: float = 2048.0):
+    """The benchmark signal: decaying 1.3 Hz pulse train, FM 6.6 Hz mode, broadband noise."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / fs
+    slow = 0.5 * np.sin(2 * np.pi * 1.3 * t) * np.exp(-0.1 * t)
+    mode = 0.2 * np.sin(2 * np.pi * 6.6 * t + 0.3 * np.sin(2 * np.pi * 0.2 * t))
+    return slow + mode + 0.05 * rng.standard_normal(n), slow, mode
+
+
+def test_emd_reproduces_pyemd_decomposition() -> None:
+    # same sifting rule (PyEMD's default), same mirrored-extrema ends, same not-a-knot
+    # envelopes: the IMFs agree with PyEMD's to rounding, row by row
+    for x in (_quake_window(0, n=8192)[0], _quake_window(5, n=6000)[0][::-1].copy()):
+        ours = emd(x)
+        ref = _pyemd_emd(x)
+        assert ours.shape == ref.shape
+        for k in range(ours.shape[0]):
+            err = np.linalg.norm(ours[k] - ref[k]) / np.linalg.norm(ref[k])
+            assert err < 1e-8, (k, err)
+
+
+def test_separation_of_the_benchmark_signal_at_least_pyemd() -> None:
+    # mode mixing with the noise makes single windows a lottery; over several noise draws our
+    # separation of the 1.3 Hz and 6.6 Hz components must be at least PyEMD's
+    e_ours, e_ref = [], []
+    for seed in range(4):
+        x, slow, mode = _quake_window(seed)
+        ours = emd(x)
+        ref = _pyemd_emd(x)
+        for comp in (slow, mode):
+            e_ours.append(_separation_error(ours[:-1], comp, 1024))
+            e_ref.append(_separation_error(ref[:-1], comp, 1024))
+    assert np.mean(e_ours) <= np.mean(e_ref) + 1e-6
+    assert np.mean(e_ours) < 0.3
+
+
+def test_envelope_spline_matches_scipy_not_a_knot() -> None:
+    rng = np.random.default_rng(11)
+    for k in (2, 3, 4, 5, 9, 40, 700, 2500):  # 700+ knots run the split elimination
+        t = np.cumsum(rng.integers(1, 7, k)).astype(float) - 4.0
+        y = rng.standard_normal(k)
+        n = int(t[-1]) + 3
+        e, g, out = np.empty(k), np.empty(k), np.empty(n + 4)
+        core.nak_spline_eval(t, y, k, e, g, out, n, 0.5)
+        xs = np.arange(n)
+        if k >= 4:
+            ref = CubicSpline(t, y)(xs)
+        elif k == 3:
+            ref = np.polyval(np.polyfit(t, y, 2), xs)
+        else:
+            ref = y[0] + (y[1] - y[0]) / (t[1] - t[0]) * (xs - t[0])
+        assert np.max(np.abs(2 * out[:n] - ref)) < 1e-9 * max(1.0, np.max(np.abs(ref))), k
+
+
+def test_extrema_scan_against_reference_with_plateaus_and_zeros() -> None:
+    rng = np.random.default_rng(2)
+    for trial in range(60):
+        n = int(rng.integers(5, 300))
+        x = np.round(rng.standard_normal(n), 1 if trial % 2 else 6)  # ties and zeros
+        imax = np.empty(n, np.int64)
+        imin = np.empty(n, np.int64)
+        flags = np.zeros(core.flags_len(n), np.uint8)
+        nmax, nmin, nzc, nbad = core.extrema_scan(x, imax, imin, flags)
+        # reference: plateau-aware scan in plain Python
+        rmax, rmin, i = [], [], 1
+        while i < n - 1:
+            if x[i] == x[i - 1]:
+                i += 1
+                continue
+            j = i
+            while j < n - 1 and x[j + 1] == x[i]:
+                j += 1
+            if j >= n - 1:
+                break
+            if x[i] > x[i - 1] and x[i] > x[j + 1]:
+                rmax.append((i + j) // 2)
+            elif x[i] < x[i - 1] and x[i] < x[j + 1]:
+                rmin.append((i + j) // 2)
+            i = j + 1
+        s = np.sign(x)
+        s = s[s != 0]
+        assert list(imax[:nmax]) == rmax and list(imin[:nmin]) == rmin
+        assert nzc == int(np.sum(s[1:] != s[:-1]))
+        assert nbad == int(np.sum(x[rmax] <= 0) + np.sum(x[rmin] >= 0))
+
+
+def test_ceemdan_noise_modes_cached_on_disk(tmp_path, monkeypatch) -> None:
+    from agent.hht import ensemble
+
+    x = _quake_window(3, n=1024)[0]
+    ensemble._NOISE_CACHE.clear()
+    a = ceemdan(x, trials=6, seed=4, noise_cache_dir=tmp_path)
+    files = list(tmp_path.glob("ceemdan_noise_*.npz"))
+    assert len(files) == 1
+    # a new process (empty memory cache) loads them instead of recomputing
+    ensemble._NOISE_CACHE.clear()
+    monkeypatch.setattr(ensemble, "_compute_noise_modes", lambda *a, **k: pytest.fail("recomputed"))
+    b = ceemdan(x, trials=6, seed=4, noise_cache_dir=tmp_path)
+    assert np.array_equal(a, b)
+    monkeypatch.undo()
+    # a damaged cache file is recomputed (same result) and rewritten
+    files[0].write_bytes(b"garbage")
+    ensemble._NOISE_CACHE.clear()
+    c = ceemdan(x, trials=6, seed=4, noise_cache_dir=tmp_path)
+    assert np.array_equal(a, c)
+    assert files[0].stat().st_size > 1000
+
+
+def test_decimated_marginal_spectrum_keeps_the_total_and_coarse_shape() -> None:
+    from agent.spectra import marginal_spectrum
+
+    x = _quake_window(7, n=16384)[0]
+    imfs = emd(x)[:-1]
+    edges = np.linspace(0, 20, 11)  # 2 Hz bins: the smoothing of the frequency stays inside
+    full = marginal_spectrum(imfs, 2048.0, freq_edges_hz=edges, normalize="mean")
+    dec = marginal_spectrum(imfs, 2048.0, freq_edges_hz=edges, normalize="mean", decimate=True)
+    assert dec.h.sum() == pytest.approx(full.h.sum(), rel=1e-3)
+    assert np.abs(dec.h - full.h).sum() < 0.02 * full.h.sum()

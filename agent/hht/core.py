@@ -7,22 +7,31 @@ this module only holds the hot loops, in the way stumpy keeps its kernels in ``c
 
 Kernels and what they implement
 -------------------------------
-* :func:`find_extrema` - strict local maxima and minima (flat plateaus count once, at their
-  middle) and the number of zero crossings, in one pass.
+* :func:`extrema_scan` / :func:`find_extrema` - strict local maxima and minima (flat plateaus
+  count once, at their middle), zero crossings and sign violations (maxima <= 0, minima >= 0),
+  in a vectorised flag pass plus a word-wise compaction.
 * :func:`mirror_knots` - boundary handling by mirrored extrema, the ``boundary_conditions`` rule
   of Rilling, Flandrin & Goncalves (2003) ``emd.m`` (``nbsym`` extrema mirrored about the first
   or last extremum, or about the end sample when the signal passes beyond that extremum there).
-* :func:`natural_spline` / :func:`spline_eval` - natural cubic spline (second derivative zero at
-  both end knots) through arbitrary increasing knots, evaluated on the integer sample grid.
+* :func:`nak_spline_eval` / :func:`nak_envelopes` - the envelopes: not-a-knot cubic splines
+  (scipy ``CubicSpline``'s default and PyEMD's) through knots on whole samples, evaluated on
+  the sample grid; tridiagonal elimination with one division per row, two envelopes (and, for
+  long knot sets, two halves of each) in interleaved chains.
+* :func:`natural_spline` / :func:`spline_eval` - natural cubic spline through arbitrary knots
+  (the amplitude envelope of the normalised Hilbert transform).
 * :func:`sift_imf` - the sifting of one IMF (Huang et al. 1998) with the stopping rules:
-  ``STOP_CAUCHY`` (Huang 1998 Cauchy-type SD, here sum((h_old - h)^2) / sum(h_old^2)),
-  ``STOP_SNUMBER`` (Huang et al. 2003 S-number), ``STOP_RILLING`` (Rilling et al. 2003 three
-  thresholds theta1, theta2, alpha) and ``STOP_FIXED`` (a fixed number of sifts, Wu & Huang 2009).
-  All but the fixed rule also demand the first IMF condition (extrema and zero crossings differ
-  by at most one); every rule is bounded by ``max_sifts``.
+  ``STOP_CAUCHY`` (Cauchy-type SD = sum((h_old - h)^2) / sum(h_old^2) <= threshold, with the
+  extrema / zero-crossing condition on the new candidate and the strict IMF shape - maxima > 0,
+  minima < 0 - on the previous one: PyEMD's default rule), ``STOP_SNUMBER`` (Huang et al. 2003
+  S-number), ``STOP_RILLING`` (Rilling et al. 2003 three thresholds theta1, theta2, alpha) and
+  ``STOP_FIXED`` (a fixed number of sifts, Wu & Huang 2009). All but the fixed rule demand that
+  extrema and zero crossings differ by at most one; every rule is bounded by ``max_sifts``.
+  One sift is one vectorised pass (subtract the mean envelope and flag the new extrema).
 * :func:`emd_into` - the whole decomposition x = sum of IMFs + residue (thesis Eq 3-161).
 * :func:`emd_batch` / :func:`local_mean_batch` - ``prange`` loops over ensemble trials; every
   trial writes its own output slot, so results do not depend on the number of threads.
+
+Every kernel is ``nogil``, so threads (one per channel) run in parallel.
 
 The stop parameters travel as one ``float64`` array ``params`` (see ``P_*`` indices) so that each
 kernel is compiled for a single signature.
@@ -32,6 +41,10 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit, prange
+
+# fastmath subset for the vectorisable loops: reassociation (vectorised sums) and fused
+# multiply-add, no assumptions about NaN or infinity
+FM = {"nsz", "contract", "reassoc"}
 
 STOP_CAUCHY = 0
 STOP_SNUMBER = 1
@@ -55,15 +68,6 @@ _NINV = 256
 _INV = np.empty(_NINV)
 _INV[0] = np.inf
 _INV[1:] = 1.0 / np.arange(1, _NINV)
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _inv(h):
-    """1 / h, from the table when h is a small integer."""
-    k = int(h)
-    if k == h and k < _NINV:
-        return _INV[k]
-    return 1.0 / h
 
 
 @njit(cache=True, nogil=True)
@@ -107,34 +111,121 @@ def _find_extrema_general(x, imax, imin):
     return nmax, nmin, nzc
 
 
-@njit(cache=True, nogil=True)
-def find_extrema(x, imax, imin):
-    """Local extrema and zero crossings of ``x``.
-
-    Writes maxima indices into ``imax`` and minima indices into ``imin`` (both preallocated with
-    at least ``len(x) // 2 + 1`` entries) and returns ``(n_max, n_min, n_zero_crossings)``.
-    A plateau x[i-1] < x[i] == ... == x[j] > x[j+1] is one maximum at (i + j) // 2 (minima alike);
-    the end samples are never extrema. Zero crossings count sign changes, exact zeros skipped.
-    The common case (no exact zeros, no equal neighbours) runs branch-free.
-    """
+@njit(cache=True, nogil=True, fastmath=FM)
+def _extrema_flags(x, flags):
+    """First pass of :func:`extrema_scan` (vectorised): flags[i] = 1 for a strict maximum,
+    2 for a strict minimum, 0 otherwise; returns (zero crossings, maxima <= 0 plus minima >= 0,
+    whether the signal has exact zeros or equal neighbours)."""
     n = x.shape[0]
-    nmax = 0
-    nmin = 0
     nzc = 0
-    special = (x[0] == 0.0) | (x[0] == x[1])
+    nbad = 0
+    special = False
     for i in range(1, n - 1):
         xp = x[i - 1]
         xi = x[i]
         xn = x[i + 1]
-        imax[nmax] = i
-        nmax += (xi > xp) & (xi > xn)
-        imin[nmin] = i
-        nmin += (xi < xp) & (xi < xn)
-        nzc += (xp * xi) < 0.0
+        mx = (xi > xp) & (xi > xn)
+        mn = (xi < xp) & (xi < xn)
+        flags[i] = np.uint8(mx) | (np.uint8(mn) << np.uint8(1))
+        nbad += (mx & (xi <= 0.0)) | (mn & (xi >= 0.0))
+        nzc += (xp < 0.0) != (xi < 0.0)
         special |= (xn == xi) | (xi == 0.0)
-    nzc += (x[n - 2] * x[n - 1]) < 0.0
-    if special or x[n - 1] == 0.0:
-        return _find_extrema_general(x, imax, imin)
+    nzc += (x[n - 2] < 0.0) != (x[n - 1] < 0.0)
+    special |= (x[0] == 0.0) | (x[n - 1] == 0.0) | (x[0] == x[1])
+    return nzc, nbad, special
+
+
+# For each byte mask m (bit b set: sample b of an 8-sample word is flagged), the positions of
+# its set bits (padded) and their number: the compaction needs no data-dependent branch.
+_POS = np.zeros((256, 8), np.int64)
+_CNT = np.zeros(256, np.int64)
+for _m in range(256):
+    _bits = [_b for _b in range(8) if (_m >> _b) & 1]
+    _CNT[_m] = len(_bits)
+    _POS[_m, : len(_bits)] = _bits
+del _m, _bits
+
+
+@njit(cache=True, nogil=True)
+def _extrema_compact(flags, n, imax, imin):
+    """Second pass of :func:`extrema_scan`: indices of the flagged samples. Flags are taken 8
+    at a time (one word); the maxima and minima of a word are gathered into bit masks and
+    written through a position table, so that runs without extrema (slow modes) cost one
+    test per 8 samples and dense extrema cause no branch mispredictions. ``imax`` and
+    ``imin`` need 8 entries of room beyond the last extremum."""
+    flags[0] = 0
+    for i in range(n - 1, flags.shape[0]):
+        flags[i] = 0
+    words = flags.view(np.uint64)
+    lo = np.uint64(0x0101010101010101)
+    gather = np.uint64(0x0102040810204080)  # moves byte b's low bit to bit 56 + b
+    s56 = np.uint64(56)
+    one = np.uint64(1)
+    nmax = 0
+    nmin = 0
+    for q in range((n + 7) // 8):
+        w = words[q]
+        if w != 0:
+            base = 8 * q
+            a = np.int64(((w & lo) * gather) >> s56)
+            b = np.int64((((w >> one) & lo) * gather) >> s56)
+            # unsigned indices: no wraparound check, so each loop becomes one vector store
+            ua = np.uint64(nmax)
+            ub = np.uint64(nmin)
+            for j in range(8):
+                imax[ua + np.uint64(j)] = base + _POS[a, j]
+            nmax += _CNT[a]
+            for j in range(8):
+                imin[ub + np.uint64(j)] = base + _POS[b, j]
+            nmin += _CNT[b]
+    return nmax, nmin
+
+
+@njit(cache=True, nogil=True)
+def _count_bad(x, imax, nmax, imin, nmin):
+    """Maxima that are <= 0 plus minima that are >= 0 (violations of the strict IMF shape)."""
+    nbad = 0
+    for j in range(nmax):
+        nbad += x[imax[j]] <= 0.0
+    for j in range(nmin):
+        nbad += x[imin[j]] >= 0.0
+    return nbad
+
+
+@njit(cache=True, nogil=True)
+def flags_len(n):
+    """Length of the uint8 scratch of :func:`extrema_scan` for n samples (whole words)."""
+    return 8 * ((n + 15) // 8)
+
+
+@njit(cache=True, nogil=True)
+def extrema_scan(x, imax, imin, flags):
+    """Local extrema, zero crossings and sign violations of ``x`` in two vectorised passes.
+
+    Writes maxima indices into ``imax`` and minima indices into ``imin`` (both of at least
+    n // 2 + 2 entries); ``flags`` is uint8 scratch of ``flags_len(n)`` entries. Returns
+    ``(n_max, n_min, n_zero_crossings, n_bad)`` where n_bad counts maxima <= 0 and minima >= 0.
+    Flat plateaus count as one extremum at their middle and exact zeros are skipped when
+    counting zero crossings (slow path, only taken when the signal has such samples).
+    """
+    n = x.shape[0]
+    nzc, nbad, special = _extrema_flags(x, flags)
+    if special:
+        nmax, nmin, nzc = _find_extrema_general(x, imax, imin)
+        return nmax, nmin, nzc, _count_bad(x, imax, nmax, imin, nmin)
+    nmax, nmin = _extrema_compact(flags, n, imax, imin)
+    return nmax, nmin, nzc, nbad
+
+
+@njit(cache=True, nogil=True)
+def find_extrema(x, imax, imin):
+    """Local extrema and zero crossings of ``x``: ``(n_max, n_min, n_zero_crossings)``.
+
+    Maxima indices go to ``imax``, minima to ``imin`` (each preallocated with at least
+    n // 2 + 2 entries). See :func:`extrema_scan` (which this calls with its own scratch).
+    """
+    flags = np.empty(flags_len(x.shape[0]), np.uint8)
+    nmax, nmin, nzc, _ = extrema_scan(x, imax, imin, flags)
     return nmax, nmin, nzc
 
 
@@ -275,13 +366,15 @@ def _assemble(x, left, nl, lsym, idx, ni, right, nr, rsym, kt, ky):
         kt[k] = t
         ky[k] = x[left[j]]
         k += 1
-    for j in range(ni):
-        t = float(idx[j])
-        if k > 0 and t <= kt[k - 1]:
-            continue
-        kt[k] = t
-        ky[k] = x[idx[j]]
-        k += 1
+    j0 = 0
+    while j0 < ni and k > 0 and float(idx[j0]) <= kt[k - 1]:
+        j0 += 1
+    # the interior extrema are strictly increasing: a plain (vectorisable) copy
+    base = np.uint64(k - j0)
+    for j in range(j0, ni):
+        kt[base + np.uint64(j)] = float(idx[j])
+        ky[base + np.uint64(j)] = x[idx[j]]
+    k += ni - j0
     for j in range(nr):
         t = 2.0 * rsym - right[j]
         if k > 0 and t <= kt[k - 1]:
@@ -343,75 +436,6 @@ def natural_spline(t, y, k, m2, work):
 
 
 @njit(cache=True, nogil=True)
-def natural_spline_pair(ta, ya, ka, ma, wa, tb, yb, kb, mb, wb):
-    """:func:`natural_spline` for two knot sets at once (upper and lower envelope).
-
-    The Thomas recursion is a serial chain of divisions; running the two independent chains in
-    one loop lets the CPU overlap their latencies (about 1.7x faster than two calls).
-    """
-    if ka < 3 or kb < 3:
-        natural_spline(ta, ya, ka, ma, wa)
-        natural_spline(tb, yb, kb, mb, wb)
-        return
-    ma[0] = 0.0
-    ma[ka - 1] = 0.0
-    mb[0] = 0.0
-    mb[kb - 1] = 0.0
-    ha = ta[1] - ta[0]
-    sa = (ya[1] - ya[0]) * _inv(ha)
-    hb = tb[1] - tb[0]
-    sb = (yb[1] - yb[0]) * _inv(hb)
-    ca = 0.0
-    da = 0.0
-    cb = 0.0
-    db = 0.0
-    kk = min(ka, kb)
-    for i in range(1, kk - 1):
-        ha1 = ta[i + 1] - ta[i]
-        sa1 = (ya[i + 1] - ya[i]) * _inv(ha1)
-        inva = 1.0 / (2.0 * (ha + ha1) - ha * ca)
-        ca = ha1 * inva
-        da = (6.0 * (sa1 - sa) - ha * da) * inva
-        wa[i] = ca
-        ma[i] = da
-        ha = ha1
-        sa = sa1
-        hb1 = tb[i + 1] - tb[i]
-        sb1 = (yb[i + 1] - yb[i]) * _inv(hb1)
-        invb = 1.0 / (2.0 * (hb + hb1) - hb * cb)
-        cb = hb1 * invb
-        db = (6.0 * (sb1 - sb) - hb * db) * invb
-        wb[i] = cb
-        mb[i] = db
-        hb = hb1
-        sb = sb1
-    for i in range(kk - 1, ka - 1):
-        ha1 = ta[i + 1] - ta[i]
-        sa1 = (ya[i + 1] - ya[i]) * _inv(ha1)
-        inva = 1.0 / (2.0 * (ha + ha1) - ha * ca)
-        ca = ha1 * inva
-        da = (6.0 * (sa1 - sa) - ha * da) * inva
-        wa[i] = ca
-        ma[i] = da
-        ha = ha1
-        sa = sa1
-    for i in range(kk - 1, kb - 1):
-        hb1 = tb[i + 1] - tb[i]
-        sb1 = (yb[i + 1] - yb[i]) * _inv(hb1)
-        invb = 1.0 / (2.0 * (hb + hb1) - hb * cb)
-        cb = hb1 * invb
-        db = (6.0 * (sb1 - sb) - hb * db) * invb
-        wb[i] = cb
-        mb[i] = db
-        hb = hb1
-        sb = sb1
-    for i in range(ka - 3, 0, -1):
-        ma[i] = ma[i] - wa[i] * ma[i + 1]
-    for i in range(kb - 3, 0, -1):
-        mb[i] = mb[i] - wb[i] * mb[i + 1]
-
-
-@njit(cache=True, nogil=True)
 def spline_eval(t, y, m2, k, out, scale, accumulate):
     """Evaluate the spline (t, y, m2) at samples 0..len(out)-1: out = scale*S (+ out if accumulate).
 
@@ -431,7 +455,7 @@ def spline_eval(t, y, m2, k, out, scale, accumulate):
             continue
         tj = t[j]
         h = t[j + 1] - tj
-        ih = _inv(h)
+        ih = _recip(h)
         yj = y[j]
         mj = m2[j]
         mk = m2[j + 1]
@@ -451,31 +475,375 @@ def spline_eval(t, y, m2, k, out, scale, accumulate):
             break
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _recip(h):
+    """1 / h, from the table when h is a small whole number (knot spacings usually are)."""
+    k = int(h)
+    if k == h and k < _NINV:
+        return _INV[k]
+    return 1.0 / h
+
+
+@njit(cache=True, nogil=True, fastmath=FM)
+def _nak_last(t, y, k):
+    """Last row (k-2) of the not-a-knot system in M_1..M_{k-2}, with M_{k-1} eliminated by
+    M_{k-1} = M_{k-2} + (h_{k-2} / h_{k-3}) (M_{k-2} - M_{k-3}): returns (sub, diag, rhs)."""
+    ha = t[k - 2] - t[k - 3]
+    hb = t[k - 1] - t[k - 2]
+    sa = (y[k - 2] - y[k - 3]) * _recip(ha)
+    sb = (y[k - 1] - y[k - 2]) * _recip(hb)
+    iha = _recip(ha)
+    return (ha - hb) * (ha + hb) * iha, (ha + hb) * (2.0 * ha + hb) * iha, 6.0 * (sb - sa)
+
+
+@njit(cache=True, nogil=True, fastmath=FM)
+def _nak_first(t, y):
+    """First row of the not-a-knot system, with M_0 eliminated by
+    M_0 = M_1 + (h_0 / h_1) (M_1 - M_2): returns (diag, super, rhs)."""
+    h0 = t[1] - t[0]
+    h1 = t[2] - t[1]
+    s0 = (y[1] - y[0]) * _recip(h0)
+    s1 = (y[2] - y[1]) * _recip(h1)
+    ih1 = _recip(h1)
+    return (h0 + h1) * (h0 + 2.0 * h1) * ih1, (h1 - h0) * (h1 + h0) * ih1, 6.0 * (s1 - s0)
+
+
+@njit(cache=True, nogil=True, fastmath=FM, inline="always")
+def _nak_step(t, y, j, ep, gp, hj, dj, e, g):
+    """One generic row j of the elimination from the bottom, given e_{j+1}, g_{j+1} and the
+    spacing h_j and rise dy_j of interval j. The row is scaled by h_{j-1} h_j (which leaves
+    e_j, g_j unchanged) so that it needs a single division. Returns (e_j, g_j, h_{j-1},
+    dy_{j-1})."""
+    hm = t[j] - t[j - 1]
+    dm = y[j] - y[j - 1]
+    hh = hm * hj
+    cc = hh * hj  # coupling to row j+1 (scaled)
+    inv = 1.0 / (2.0 * hh * (hm + hj) - cc * ep)  # one multiply-add on the chain
+    ep = hm * hh * inv
+    gp = (6.0 * (dj * hm - dm * hj) - cc * gp) * inv
+    e[j] = ep
+    g[j] = gp
+    return ep, gp, hm, dm
+
+
+@njit(cache=True, nogil=True, fastmath=FM, inline="always")
+def _nak_start(t, y, k, e, g):
+    """Row k-2 (not-a-knot) of the elimination: returns (e, g, h_{k-3}, dy_{k-3})."""
+    a, b, r = _nak_last(t, y, k)
+    ib = 1.0 / b
+    e[k - 2] = a * ib
+    g[k - 2] = r * ib
+    return a * ib, r * ib, t[k - 2] - t[k - 3], y[k - 2] - y[k - 3]
+
+
+@njit(cache=True, nogil=True, fastmath=FM, inline="always")
+def _nak_m1(t, y, ep, gp):
+    """M_1 from row 1 (not-a-knot) once rows 2.. are eliminated."""
+    b, c, r = _nak_first(t, y)
+    return (r - c * gp) / (b - c * ep)
+
+
+@njit(cache=True, nogil=True, fastmath=FM)
+def _nak_sweep(t, y, k, e, g):
+    """Elimination from the last row up (k >= 4): afterwards M_j = g[j] - e[j] M_{j-1} for
+    j = 2..k-2; returns M_1."""
+    ep, gp, hj, dj = _nak_start(t, y, k, e, g)
+    for j in range(k - 3, 1, -1):
+        ep, gp, hj, dj = _nak_step(t, y, j, ep, gp, hj, dj, e, g)
+    return _nak_m1(t, y, ep, gp)
+
+
+# Rows of warm-up when the elimination of one spline is split into two independent chains.
+# The elimination forgets its starting values geometrically (each row multiplies an error by
+# h_j e_{j+1} / pivot_j <= 1/2, about 0.27 for even spacing), so after this many rows the
+# lower chain agrees with the exact one to far below rounding (0.5^64 ~ 5e-20).
+_SPLIT_OVERLAP = 64
+_SPLIT_MIN = 8 * _SPLIT_OVERLAP
+
+
+@njit(cache=True, nogil=True, fastmath=FM)
+def _nak_sweep_pair(ta, ya, ka, ea, ga, tb, yb, kb, eb, gb):
+    """:func:`_nak_sweep` of two knot sets in one loop (the division chains of independent
+    recursions overlap in the CPU); returns (M_1 of a, M_1 of b). Needs ka, kb >= 4.
+
+    Long sets (>= ``_SPLIT_MIN`` knots) are each split into an upper and a lower chain, the
+    lower one started ``_SPLIT_OVERLAP`` rows early with zero coupling (see there), so four
+    chains run together. Rows the lower chain visits during its warm-up are rewritten by the
+    upper chain afterwards.
+    """
+    epa, gpa, hja, sja = _nak_start(ta, ya, ka, ea, ga)
+    epb, gpb, hjb, sjb = _nak_start(tb, yb, kb, eb, gb)
+    ja = ka - 3
+    jb = kb - 3
+    if ka >= _SPLIT_MIN and kb >= _SPLIT_MIN:
+        ov = _SPLIT_OVERLAP
+        # lower chains start at row mid + ov with e = g = 0 and run down to row 2; the upper
+        # chains run from row k-3 down to mid + 1
+        mida = (ka - 2 - ov) // 2
+        midb = (kb - 2 - ov) // 2
+        la = mida + ov
+        lb = midb + ov
+        epa2 = 0.0
+        gpa2 = 0.0
+        hja2 = ta[la + 1] - ta[la]
+        sja2 = ya[la + 1] - ya[la]
+        epb2 = 0.0
+        gpb2 = 0.0
+        hjb2 = tb[lb + 1] - tb[lb]
+        sjb2 = yb[lb + 1] - yb[lb]
+        nq = min(ja - mida, jb - midb, la - 1, lb - 1)
+        for q in range(nq):
+            epa, gpa, hja, sja = _nak_step(ta, ya, ja - q, epa, gpa, hja, sja, ea, ga)
+            epa2, gpa2, hja2, sja2 = _nak_step(ta, ya, la - q, epa2, gpa2, hja2, sja2, ea, ga)
+            epb, gpb, hjb, sjb = _nak_step(tb, yb, jb - q, epb, gpb, hjb, sjb, eb, gb)
+            epb2, gpb2, hjb2, sjb2 = _nak_step(tb, yb, lb - q, epb2, gpb2, hjb2, sjb2, eb, gb)
+        # finish the upper chains, then the lower ones (their rows are disjoint from here)
+        for j in range(ja - nq, mida, -1):
+            epa, gpa, hja, sja = _nak_step(ta, ya, j, epa, gpa, hja, sja, ea, ga)
+        for j in range(jb - nq, midb, -1):
+            epb, gpb, hjb, sjb = _nak_step(tb, yb, j, epb, gpb, hjb, sjb, eb, gb)
+        for j in range(la - nq, 1, -1):
+            epa2, gpa2, hja2, sja2 = _nak_step(ta, ya, j, epa2, gpa2, hja2, sja2, ea, ga)
+        for j in range(lb - nq, 1, -1):
+            epb2, gpb2, hjb2, sjb2 = _nak_step(tb, yb, j, epb2, gpb2, hjb2, sjb2, eb, gb)
+        return _nak_m1(ta, ya, epa2, gpa2), _nak_m1(tb, yb, epb2, gpb2)
+    nq = min(ja, jb) - 1
+    for q in range(nq):
+        epa, gpa, hja, sja = _nak_step(ta, ya, ja - q, epa, gpa, hja, sja, ea, ga)
+        epb, gpb, hjb, sjb = _nak_step(tb, yb, jb - q, epb, gpb, hjb, sjb, eb, gb)
+    for j in range(ja - nq, 1, -1):
+        epa, gpa, hja, sja = _nak_step(ta, ya, j, epa, gpa, hja, sja, ea, ga)
+    for j in range(jb - nq, 1, -1):
+        epb, gpb, hjb, sjb = _nak_step(tb, yb, j, epb, gpb, hjb, sjb, eb, gb)
+    return _nak_m1(ta, ya, epa, gpa), _nak_m1(tb, yb, epb, gpb)
+
+
+@njit(cache=True, nogil=True, fastmath=FM)
+def _small_eval(t, y, k, out, n, scale):
+    """Line (k = 2) or the parabola through 3 knots (what not-a-knot gives for k = 3)."""
+    for i in range(n):
+        u = i - t[0]
+        s0 = (y[1] - y[0]) / (t[1] - t[0])
+        if k < 3:
+            out[i] = scale * (y[0] + s0 * u)
+        else:
+            s1 = (y[2] - y[1]) / (t[2] - t[1])
+            c = (s1 - s0) / (t[2] - t[0])
+            out[i] = scale * (y[0] + u * (s0 + c * (i - t[1])))
+
+
+@njit(cache=True, nogil=True, fastmath=FM)
+def _nak_back_pair(ta, ka, ea, ga, m1a, tb, kb, eb, gb, m1b):
+    """:func:`_nak_back` of two splines in one loop (two independent multiply-add chains);
+    the second derivatives overwrite ``ea`` and ``eb``."""
+    ea[1] = m1a
+    eb[1] = m1b
+    mpa = m1a
+    mpb = m1b
+    kc = min(ka, kb)
+    for j in range(2, kc - 1):
+        mpa = ga[j] - ea[j] * mpa
+        ea[j] = mpa
+        mpb = gb[j] - eb[j] * mpb
+        eb[j] = mpb
+    for j in range(kc - 1, ka - 1):
+        mpa = ga[j] - ea[j] * mpa
+        ea[j] = mpa
+    for j in range(kc - 1, kb - 1):
+        mpb = gb[j] - eb[j] * mpb
+        eb[j] = mpb
+    _nak_ends(ta, ka, ea)
+    _nak_ends(tb, kb, eb)
+
+
+@njit(cache=True, nogil=True, fastmath=FM)
+def _nak_ends(t, k, m2):
+    """The end second derivatives eliminated by not-a-knot, from their neighbours."""
+    h0 = t[1] - t[0]
+    h1 = t[2] - t[1]
+    m2[0] = m2[1] + h0 * _recip(h1) * (m2[1] - m2[2])
+    ha = t[k - 2] - t[k - 3]
+    hb = t[k - 1] - t[k - 2]
+    m2[k - 1] = m2[k - 2] + hb * _recip(ha) * (m2[k - 2] - m2[k - 3])
+
+
+@njit(cache=True, nogil=True, fastmath=FM)
+def _nak_back(t, k, e, g, m1, m2):
+    """Back substitution M_j = g[j] - e[j] M_{j-1} (j = 2..k-2, M_1 = m1, the running value
+    kept in a register) and the two eliminated end values into ``m2``."""
+    m2[1] = m1
+    mp = m1
+    for j in range(2, k - 1):
+        mp = g[j] - e[j] * mp
+        m2[j] = mp
+    h0 = t[1] - t[0]
+    h1 = t[2] - t[1]
+    m2[0] = m1 + h0 * _recip(h1) * (m1 - m2[2])
+    ha = t[k - 2] - t[k - 3]
+    hb = t[k - 1] - t[k - 2]
+    m2[k - 1] = mp + hb * _recip(ha) * (mp - m2[k - 3])
+
+
+@njit(cache=True, nogil=True, fastmath=FM)
+def _spline_out(t, y, m2, k, out, n, scale):
+    """out[i] = scale * S(i), i = 0..n-1, for the spline (t, y, m2) with knots on whole
+    samples; ``out`` needs 4 samples of padding beyond n.
+
+    Interval j serves t_j <= i < t_{j+1} (the first also i < t_0, the last i >= t_{k-1}, by
+    continuing the end cubics), in Horner form S = y_j + u (b_j + u (c_j + u d_j)),
+    u = i - t_j. Dense knots (fast modes, intervals of a few samples): the first four samples
+    of an interval are written unconditionally, whatever lies beyond the interval being
+    rewritten by the next one, so short intervals cost no unpredictable branch. Sparse knots:
+    one loop with unsigned indices, which LLVM vectorises (signed indices carry numba's
+    negative-index wraparound).
+    """
+    dense = 8 * k > n
+    for j in range(k - 1):
+        tj = t[j]
+        i0 = 0 if j == 0 else int(tj)
+        if i0 >= n:
+            break
+        if i0 < 0:
+            i0 = 0
+        i1 = n if j == k - 2 else int(t[j + 1])
+        if i1 > n:
+            i1 = n
+        if i1 <= i0:
+            continue
+        h = t[j + 1] - tj
+        ih = 1.0 / h
+        yj = y[j]
+        mj = m2[j]
+        mk = m2[j + 1]
+        sy = scale * yj
+        sb = scale * ((y[j + 1] - yj) * ih - h * (2.0 * mj + mk) * (1.0 / 6.0))
+        sc = scale * 0.5 * mj
+        sd = scale * (mk - mj) * ih * (1.0 / 6.0)
+        u0 = i0 - tj
+        base = np.uint64(i0)
+        if dense:
+            if u0 == 0.0:  # the interval starts on its knot: u = 0, 1, 2, 3
+                out[base] = sy
+                out[base + np.uint64(1)] = sy + sb + sc + sd
+                out[base + np.uint64(2)] = sy + 2.0 * sb + 4.0 * sc + 8.0 * sd
+                out[base + np.uint64(3)] = sy + 3.0 * sb + 9.0 * sc + 27.0 * sd
+            else:
+                for q in range(4):
+                    u = u0 + q
+                    out[base + np.uint64(q)] = sy + u * (sb + u * (sc + u * sd))
+            for q in range(4, i1 - i0):
+                u = u0 + q
+                out[base + np.uint64(q)] = sy + u * (sb + u * (sc + u * sd))
+        else:
+            for q in range(i1 - i0):
+                u = u0 + q
+                out[base + np.uint64(q)] = sy + u * (sb + u * (sc + u * sd))
+
+
+@njit(cache=True, nogil=True)
+def nak_spline_eval(t, y, k, e, g, out, n, scale):
+    """out[i] = scale * S(i), i = 0..n-1, for the not-a-knot cubic spline S through
+    (t[:k], y[:k]): knots strictly increasing and on whole samples (as extrema and their
+    mirror images are); ``out`` needs n + 4 entries, ``e`` and ``g`` are scratch of k entries.
+
+    Not-a-knot (third derivative continuous at the second and the second-last knot) is the
+    end condition of scipy's ``CubicSpline`` and of PyEMD's envelopes. The two end curvatures
+    are eliminated, which leaves a strictly diagonally dominant tridiagonal system in
+    M_1..M_{k-2}, solved from the last row up (Thomas algorithm). Outside [t_0, t_{k-1}] the
+    end cubics continue; k = 2 gives a line and k = 3 the parabola through the points.
+    """
+    if k < 4:
+        _small_eval(t, y, k, out, n, scale)
+        return
+    m1 = _nak_sweep(t, y, k, e, g)
+    _nak_back(t, k, e, g, m1, e)
+    _spline_out(t, y, e, k, out, n, scale)
+
+
+@njit(cache=True, nogil=True)
+def nak_envelopes(ta, ya, ka, ea, ga, tb, yb, kb, eb, gb, oa, ob, n, scale):
+    """:func:`nak_spline_eval` for two knot sets (upper and lower envelope) into ``oa`` and
+    ``ob``; the two eliminations and back substitutions run interleaved."""
+    if ka < 4 or kb < 4:
+        nak_spline_eval(ta, ya, ka, ea, ga, oa, n, scale)
+        nak_spline_eval(tb, yb, kb, eb, gb, ob, n, scale)
+        return
+    m1a, m1b = _nak_sweep_pair(ta, ya, ka, ea, ga, tb, yb, kb, eb, gb)
+    _nak_back_pair(ta, ka, ea, ga, m1a, tb, kb, eb, gb, m1b)
+    _spline_out(ta, ya, ea, ka, oa, n, scale)
+    _spline_out(tb, yb, eb, kb, ob, n, scale)
+
+
+@njit(cache=True, nogil=True, fastmath=FM)
+def _sift_pass(h, up, lo, flags):
+    """One sift in place: h -= up + lo (the half envelopes), with the first pass of
+    :func:`extrema_scan` on the new h done in the same loop (the two previous new values are
+    carried, a first-order recurrence LLVM still vectorises). Returns (sum mean^2, sum h_old^2,
+    zero crossings, sign violations, special) with the meaning of :func:`_extrema_flags`."""
+    n = h.shape[0]
+    num = 0.0
+    den = 0.0
+    nzc = 0
+    nbad = 0
+    special = False
+    m0 = up[0] + lo[0]
+    m1 = up[1] + lo[1]
+    x0 = h[0] - m0
+    x1 = h[1] - m1
+    den += h[0] * h[0] + h[1] * h[1]
+    num += m0 * m0 + m1 * m1
+    h[0] = x0
+    xp = x0
+    xi = x1
+    for i in range(1, n - 1):
+        hv = h[i + 1]
+        mv = up[i + 1] + lo[i + 1]
+        xn = hv - mv
+        den += hv * hv
+        num += mv * mv
+        h[i] = xi
+        mx = (xi > xp) & (xi > xn)
+        mn = (xi < xp) & (xi < xn)
+        flags[i] = np.uint8(mx) | (np.uint8(mn) << np.uint8(1))
+        nbad += (mx & (xi <= 0.0)) | (mn & (xi >= 0.0))
+        nzc += (xp < 0.0) != (xi < 0.0)
+        special |= (xn == xi) | (xi == 0.0)
+        xp = xi
+        xi = xn
+    h[n - 1] = xi
+    nzc += (xp < 0.0) != (xi < 0.0)
+    special |= (x0 == 0.0) | (xi == 0.0) | (x0 == x1)
+    return num, den, nzc, nbad, special
+
+
 @njit(cache=True, nogil=True)
 def _workspace(n, nbsym):
-    """Scratch arrays for one sifting: extrema indices, knots (t/y for max and min), spline
-    second derivatives and Thomas scratch, and the two envelopes on the sample grid."""
+    """Scratch arrays for one sifting: extrema indices, extrema flags, knots (t/y for max and
+    min), spline elimination factors and the two envelopes."""
     kk = n // 2 + 4 * nbsym + 8
     imax = np.empty(kk, np.int64)
     imin = np.empty(kk, np.int64)
+    flags = np.zeros(flags_len(n), np.uint8)
     ibuf = np.empty(4 * nbsym + 8, np.int64)
     kt = np.empty((4, kk))  # tmax, ymax, tmin, ymin
-    ks = np.empty((4, kk))  # m2max, m2min, Thomas scratch (max), Thomas scratch (min)
-    env = np.empty((2, n))  # upper, lower
-    return imax, imin, ibuf, kt, ks, env
+    ks = np.empty((4, kk))  # elimination factors e, g of the max and of the min spline
+    env = np.empty((2, n + 4))  # upper / 2, lower / 2 (4 samples of padding)
+    return imax, imin, flags, ibuf, kt, ks, env
 
 
 @njit(cache=True, nogil=True)
 def envelopes(h, nmax, nmin, nbsym, imax, imin, ibuf, kt, ks, env):
-    """Upper and lower cubic-spline envelopes of ``h`` into env[0], env[1] (extrema precomputed)."""
+    """Half the upper and half the lower envelope of ``h`` into env[0, :n], env[1, :n]
+    (extrema precomputed): not-a-knot cubic splines through the maxima and through the
+    minima, with ``nbsym`` extrema mirrored at each end."""
     kmax, kmin = mirror_knots(h, imax, nmax, imin, nmin, nbsym, ibuf, kt[0], kt[1], kt[2], kt[3])
-    natural_spline_pair(kt[0], kt[1], kmax, ks[0], ks[2], kt[2], kt[3], kmin, ks[1], ks[3])
-    spline_eval(kt[0], kt[1], ks[0], kmax, env[0], 1.0, False)
-    spline_eval(kt[2], kt[3], ks[1], kmin, env[1], 1.0, False)
+    n = h.shape[0]
+    nak_envelopes(kt[0], kt[1], kmax, ks[0], ks[1], kt[2], kt[3], kmin, ks[2], ks[3], env[0],
+                  env[1], n, 0.5)  # fmt: skip
 
 
 @njit(cache=True, nogil=True)
-def sift_imf(h, stop, params, max_sifts, imax, imin, ibuf, kt, ks, env):
+def sift_imf(h, stop, params, max_sifts, imax, imin, flags, ibuf, kt, ks, env):
     """Sift ``h`` in place into one IMF (Huang et al. 1998, thesis 3.6.1 steps 1-3).
 
     Returns ``(n_sifts, status)``: status 1 = converged by the stopping rule, 0 = stopped at
@@ -483,61 +851,61 @@ def sift_imf(h, stop, params, max_sifts, imax, imin, ibuf, kt, ks, env):
     """
     n = h.shape[0]
     nbsym = int(params[P_NBSYM])
-    nmax, nmin, nzc = find_extrema(h, imax, imin)
+    nmax, nmin, nzc, nbad = extrema_scan(h, imax, imin, flags)
     if nmax + nmin < 3 or nmax == 0 or nmin == 0:
         return 0, -1
     s_count = 0
     prev_ext = -1
     prev_zc = -1
+    prev_shape_ok = nbad == 0
     n_sifts = 0
-    upper = env[0]
-    lower = env[1]
+    up = env[0, :n]
+    lo = env[1, :n]
     rilling = stop == STOP_RILLING
+    status = 0
     while True:
-        kmax, kmin = mirror_knots(
-            h, imax, nmax, imin, nmin, nbsym, ibuf, kt[0], kt[1], kt[2], kt[3]
-        )
-        natural_spline_pair(kt[0], kt[1], kmax, ks[0], ks[2], kt[2], kt[3], kmin, ks[1], ks[3])
-        spline_eval(kt[0], kt[1], ks[0], kmax, upper, 1.0, False)
+        envelopes(h, nmax, nmin, nbsym, imax, imin, ibuf, kt, ks, env)
         if rilling:
-            spline_eval(kt[2], kt[3], ks[1], kmin, lower, 1.0, False)
-            # evaluate the candidate h itself: sigma = |mean| / amplitude (Rilling et al. 2003)
+            # evaluate the candidate itself: sigma = |mean| / amplitude (Rilling et al. 2003)
             th1 = params[P_THETA1]
             th2 = params[P_THETA2]
             n_above = 0
             any_above2 = False
             for i in range(n):
-                amp = 0.5 * abs(upper[i] - lower[i])
-                mu = 0.5 * abs(upper[i] + lower[i])
+                amp = abs(up[i] - lo[i])
+                mu = abs(up[i] + lo[i])
                 if mu > th1 * amp:
                     n_above += 1
                     if mu > th2 * amp:
                         any_above2 = True
             ok = (n_above <= params[P_ALPHA] * n) and (not any_above2)
             if ok and abs(nmax + nmin - nzc) <= 1:
-                return n_sifts, 1
+                status = 1
+                break
         if n_sifts >= max_sifts:
-            return n_sifts, 0
-        if not rilling:
-            spline_eval(kt[2], kt[3], ks[1], kmin, lower, 1.0, False)
-        num = 0.0
-        den = 0.0
-        for i in range(n):
-            mi = 0.5 * (upper[i] + lower[i])
-            hv = h[i]
-            den += hv * hv
-            num += mi * mi
-            h[i] = hv - mi
-        nmax, nmin, nzc = find_extrema(h, imax, imin)
+            status = 0
+            break
+        num, den, nzc, nbad, special = _sift_pass(h, up, lo, flags)
+        if special:
+            nmax, nmin, nzc = _find_extrema_general(h, imax, imin)
+            nbad = _count_bad(h, imax, nmax, imin, nmin)
+        else:
+            nmax, nmin = _extrema_compact(flags, n, imax, imin)
         n_sifts += 1
         if nmax + nmin < 3 or nmax == 0 or nmin == 0:
             # sifting flattened the candidate: it is as good as it gets
-            return n_sifts, 1
+            status = 1
+            break
         ext = nmax + nmin
         imf_ok = abs(ext - nzc) <= 1
         if stop == STOP_CAUCHY:
-            if imf_ok and num <= params[P_SD] * den:
-                return n_sifts, 1
+            # the candidate before this sift already had the strict IMF shape (maxima > 0,
+            # minima < 0), this sift leaves extrema and zero crossings within one of each
+            # other and changed the candidate by at most SD (PyEMD's rule)
+            if imf_ok and prev_shape_ok and num <= params[P_SD] * den:
+                status = 1
+                break
+            prev_shape_ok = nbad == 0
         elif stop == STOP_SNUMBER:
             if imf_ok and ext == prev_ext and nzc == prev_zc:
                 s_count += 1
@@ -548,10 +916,26 @@ def sift_imf(h, stop, params, max_sifts, imax, imin, ibuf, kt, ks, env):
             prev_ext = ext
             prev_zc = nzc
             if s_count >= params[P_S]:
-                return n_sifts, 1
+                status = 1
+                break
         elif stop == STOP_FIXED:
             if n_sifts >= params[P_FIXED]:
-                return n_sifts, 1
+                status = 1
+                break
+    return n_sifts, status
+
+
+@njit(cache=True, nogil=True, fastmath=FM)
+def _subtract_range(r, h):
+    """r -= h; returns max(r) - min(r) (one vectorised pass)."""
+    lo = np.inf
+    hi = -np.inf
+    for i in range(r.shape[0]):
+        v = r[i] - h[i]
+        r[i] = v
+        lo = min(lo, v)
+        hi = max(hi, v)
+    return hi - lo
 
 
 @njit(cache=True, nogil=True)
@@ -565,9 +949,17 @@ def emd_into(x, max_imfs, stop, params, max_sifts, out, sifts):
     fewer than three extrema, its range falls below params[P_RANGE_TOL] * range(x), or
     ``max_imfs`` IMFs have been taken.
     """
+    imax, imin, flags, ibuf, kt, ks, env = _workspace(x.shape[0], int(params[P_NBSYM]))
+    return emd_into_ws(x, max_imfs, stop, params, max_sifts, out, sifts, imax, imin, flags, ibuf,
+                       kt, ks, env)  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
+def emd_into_ws(x, max_imfs, stop, params, max_sifts, out, sifts, imax, imin, flags, ibuf, kt,
+                ks, env):  # fmt: skip
+    """:func:`emd_into` with the scratch arrays of :func:`_workspace` passed in (reused across
+    calls by :func:`agent.hht.emd.emd`, which saves their page faults)."""
     n = x.shape[0]
-    nbsym = int(params[P_NBSYM])
-    imax, imin, ibuf, kt, ks, env = _workspace(n, nbsym)
     r = out[max_imfs]
     lo = x[0]
     hi = x[0]
@@ -583,20 +975,12 @@ def emd_into(x, max_imfs, stop, params, max_sifts, out, sifts):
         h = out[k]
         for i in range(n):
             h[i] = r[i]
-        ns, status = sift_imf(h, stop, params, max_sifts, imax, imin, ibuf, kt, ks, env)
+        ns, status = sift_imf(h, stop, params, max_sifts, imax, imin, flags, ibuf, kt, ks, env)
         if status < 0:
             break
         sifts[k] = ns if status > 0 else -ns
-        lo = 0.0
-        hi = 0.0
-        for i in range(n):
-            r[i] -= h[i]
-            if i == 0 or r[i] < lo:
-                lo = r[i]
-            if i == 0 or r[i] > hi:
-                hi = r[i]
         k += 1
-        if hi - lo <= params[P_RANGE_TOL] * range_x:
+        if _subtract_range(r, h) <= params[P_RANGE_TOL] * range_x:
             break
     if k < max_imfs:
         for i in range(n):
@@ -610,10 +994,10 @@ def local_mean_into(x, stop, params, max_sifts, out, work):
     when x has no IMF (then M(x) = x). ``work`` is scratch of len(x)."""
     n = x.shape[0]
     nbsym = int(params[P_NBSYM])
-    imax, imin, ibuf, kt, ks, env = _workspace(n, nbsym)
+    imax, imin, flags, ibuf, kt, ks, env = _workspace(n, nbsym)
     for i in range(n):
         work[i] = x[i]
-    ns, status = sift_imf(work, stop, params, max_sifts, imax, imin, ibuf, kt, ks, env)
+    ns, status = sift_imf(work, stop, params, max_sifts, imax, imin, flags, ibuf, kt, ks, env)
     if status < 0:
         for i in range(n):
             out[i] = x[i]
@@ -817,3 +1201,66 @@ def bin_amplitudes(weights, freq_hz, edges, uniform, tbin, n_time_bins, out):
             out[j, tbin[i]] += weights[r, i]
             count += 1
     return count
+
+
+@njit(cache=True, nogil=True)
+def _end_extremum(x, from_end):
+    """Index of the first (last) sample where the slope changes sign; 0 (n - 1) if none."""
+    n = x.shape[0]
+    if from_end:
+        for i in range(n - 2, 0, -1):
+            a = x[i] - x[i - 1]
+            b = x[i + 1] - x[i]
+            if (a > 0.0 and b < 0.0) or (a < 0.0 and b > 0.0):
+                return i
+        return n - 1
+    for i in range(1, n - 1):
+        a = x[i] - x[i - 1]
+        b = x[i + 1] - x[i]
+        if (a > 0.0 and b < 0.0) or (a < 0.0 and b > 0.0):
+            return i
+    return 0
+
+
+@njit(cache=True, nogil=True)
+def mirror_extend(rows, pad, out):
+    """out[r] = rows[r] extended by ``pad`` samples at each end, mirrored about its first and
+    last extremum (whole-sample symmetric folding into the row), shape (m, n + 2 pad)."""
+    m, n = rows.shape
+    period = 2 * (n - 1)
+    for r in range(m):
+        x = rows[r]
+        o = out[r]
+        for i in range(n):
+            o[pad + i] = x[i]
+        e0 = _end_extremum(x, False)
+        e1 = _end_extremum(x, True)
+        for j in range(1, pad + 1):
+            k = 2 * e0 + j
+            if k > n - 1:
+                k = k % period
+                if k > n - 1:
+                    k = period - k
+            o[pad - j] = x[k]
+            k = 2 * e1 - (n - 1 + j)
+            if k < 0 or k > n - 1:
+                k = k % period
+                if k > n - 1:
+                    k = period - k
+            o[pad + n - 1 + j] = x[k]
+
+
+@njit(cache=True, nogil=True, fastmath=FM)
+def phase_increment_parts(x, y, re, im):
+    """re + j im = z[i+1] conj(z[i-1]) for z = x + j y along each row (ends: z[1] conj(z[0])
+    and z[n-1] conj(z[n-2])), whose angle is the phase advance over two samples (one at the
+    ends). x, y, re, im: (m, n)."""
+    m, n = x.shape
+    for r in range(m):
+        for i in range(1, n - 1):
+            re[r, i] = x[r, i + 1] * x[r, i - 1] + y[r, i + 1] * y[r, i - 1]
+            im[r, i] = y[r, i + 1] * x[r, i - 1] - x[r, i + 1] * y[r, i - 1]
+        re[r, 0] = x[r, 1] * x[r, 0] + y[r, 1] * y[r, 0]
+        im[r, 0] = y[r, 1] * x[r, 0] - x[r, 1] * y[r, 0]
+        re[r, n - 1] = x[r, n - 1] * x[r, n - 2] + y[r, n - 1] * y[r, n - 2]
+        im[r, n - 1] = y[r, n - 1] * x[r, n - 2] - x[r, n - 1] * y[r, n - 2]

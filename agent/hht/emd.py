@@ -7,6 +7,7 @@ The sifting kernels are in :mod:`agent.hht.core`.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,8 +33,12 @@ class Sifting:
 
     stop : {"cauchy", "snumber", "rilling", "fixed"}
         ``cauchy``: Huang et al. (1998) Cauchy-type criterion, stop when
-        sum((h_prev - h)^2) / sum(h_prev^2) <= ``sd_threshold`` (the ratio-of-sums form used by
-        MATLAB's ``emd``; the pointwise form of the paper is ill-conditioned at zeros).
+        sum((h_prev - h)^2) / sum(h_prev^2) <= ``sd_threshold`` (the ratio-of-sums form; the
+        pointwise form of the paper is ill-conditioned at zeros), the new candidate has
+        extrema and zero crossings within one of each other and the previous candidate
+        already had the strict IMF shape (every maximum > 0, every minimum < 0). This is
+        PyEMD's default rule; without the shape condition the slow IMFs stop after one or
+        two sifts while still mixing modes.
         ``snumber``: Huang et al. (2003), stop when the numbers of extrema and zero crossings
         have stayed the same for ``s_number`` consecutive sifts.
         ``rilling``: Rilling, Flandrin & Goncalves (2003), with sigma(t) = |m(t)| / a(t) (mean
@@ -44,7 +49,8 @@ class Sifting:
     max_sifts : int
         Hard bound on sifts per IMF (such IMFs are reported in ``EMDInfo.converged``).
     nbsym : int
-        Extrema mirrored at each end for the envelopes (Rilling's ``boundary_conditions``).
+        Extrema mirrored at each end for the envelopes (Rilling's ``boundary_conditions``);
+        the envelopes are not-a-knot cubic splines through the (mirrored) extrema.
     range_tol : float
         The decomposition also stops when the residue's range is below ``range_tol`` times the
         range of the input (numerically nothing left).
@@ -131,6 +137,25 @@ def as_signal(x: np.ndarray, name: str = "x", min_len: int = 4) -> np.ndarray:
     return a
 
 
+_LOCAL = threading.local()
+_WS_KEEP = 3  # workspaces kept per thread (e.g. a streaming engine's two window lengths)
+
+
+def _workspace(n: int, nbsym: int) -> tuple:
+    """Sifting scratch arrays for n samples, kept per thread and reused (about 100 n bytes)."""
+    cache = getattr(_LOCAL, "ws", None)
+    if cache is None:
+        cache = _LOCAL.ws = {}
+    key = (int(n), int(nbsym))
+    ws = cache.pop(key, None)
+    if ws is None:
+        ws = core._workspace(int(n), int(nbsym))
+        while len(cache) >= _WS_KEEP:
+            cache.pop(next(iter(cache)))
+    cache[key] = ws  # most recently used last
+    return ws
+
+
 def default_max_imfs(n: int) -> int:
     """Upper bound on the number of IMFs of an n-sample signal: floor(log2 n) (dyadic filter bank,
     Flandrin et al. 2004; the sifting stops earlier when the residue runs out of extrema)."""
@@ -162,7 +187,7 @@ def emd(
     -------
     (n_imfs + 1, n) ndarray
         IMFs c_1..c_N (fastest first) and the residue r_N as the last row, same unit as x:
-        x = sum_j c_j + r_N. The IMFs are obtained by sifting with natural cubic-spline
+        x = sum_j c_j + r_N. The IMFs are obtained by sifting with not-a-knot cubic-spline
         envelopes through the extrema, mirrored at both ends; the decomposition stops when the
         residue has fewer than three extrema (monotonic or a single hump) or after ``max_imfs``.
     """
@@ -173,8 +198,9 @@ def emd(
         raise HHTInputError(f"max_imfs must be >= 1, got {max_imfs}")
     out = np.empty((k_max + 1, xa.shape[0]))
     sifts = np.zeros(k_max, np.int64)
-    k = core.emd_into(xa, k_max, s.code, s.params(), s.max_sifts, out, sifts)
-    res = out[: k + 1].copy() if k < k_max else out
+    ws = _workspace(xa.shape[0], s.nbsym)
+    k = core.emd_into_ws(xa, k_max, s.code, s.params(), s.max_sifts, out, sifts, *ws)
+    res = out[: k + 1]  # a view: the unused rows are not copied
     if return_info:
         info = EMDInfo(sifts=np.abs(sifts[:k]), converged=sifts[:k] > 0)
         return res, info

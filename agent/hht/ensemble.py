@@ -14,16 +14,23 @@ worker process, so its trials depend on the pool).
 CEEMDAN noise modes
 -------------------
 The modes E_k(w_i) of the noise realisations do not depend on the signal; they are computed once
-per (seed, trials, n, sifting) and kept in a small cache, so a sliding-window analysis pays for
-them once. Memory: trials * n_modes * n * 8 bytes (100 trials of a 20480-sample window with
-14 modes: about 230 MB).
+per (seed, trials, n, max_imfs, sifting) and kept in a small in-memory cache, so a sliding-window
+analysis pays for them once. Memory: trials * n_modes * n * 8 bytes (100 trials of a
+20480-sample window with 14 modes: about 230 MB). Optionally they are also stored on disk
+(``noise_cache_dir`` argument or the ``SILOQUAKE_NOISE_CACHE_DIR`` environment variable; one
+``.npz`` file per key, the same 230 MB), so that the first call of a new process only loads
+them; a file that cannot be read is recomputed and rewritten.
 """
 
 from __future__ import annotations
 
+import hashlib
+import os
+import tempfile
 import threading
 from collections import OrderedDict
 from contextlib import contextmanager
+from pathlib import Path
 
 import numba
 import numpy as np
@@ -149,14 +156,56 @@ _NOISE_CACHE_LOCK = threading.Lock()
 _NOISE_CACHE_SIZE = 2
 
 
+# Bumped whenever the sifting kernels change what the noise modes are (stale disk caches).
+_NOISE_CACHE_VERSION = 2
+
+
+def _noise_cache_file(cache_dir: Path, key: tuple) -> Path:
+    seed, trials, n, max_imfs, sifting = key
+    tag = repr((_NOISE_CACHE_VERSION, sifting.code, tuple(sifting.params()), sifting.max_sifts))
+    h = hashlib.sha256(tag.encode()).hexdigest()[:12]
+    return cache_dir / f"ceemdan_noise_n{n}_t{trials}_s{seed}_m{max_imfs}_{h}.npz"
+
+
+def _load_noise(path: Path, trials: int, n: int, max_imfs: int):
+    try:
+        with np.load(path) as z:
+            modes = z["modes"]
+            nmodes = z["nmodes"]
+    except (OSError, ValueError, KeyError):
+        return None
+    if modes.shape != (trials, max_imfs, n) or nmodes.shape != (trials,):
+        return None
+    return np.ascontiguousarray(modes, dtype=np.float64), nmodes.astype(np.int64)
+
+
+def _save_noise(path: Path, modes: np.ndarray, nmodes: np.ndarray) -> None:
+    """Write atomically (temporary file + rename) so readers never see a partial file."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, modes=modes, nmodes=nmodes)
+        os.replace(tmp, path)
+    except OSError:
+        pass  # a cache that cannot be written only costs the recomputation next time
+
+
 def noise_modes(
-    seed: int, trials: int, n: int, max_imfs: int, sifting: Sifting, workers: int | None = None
+    seed: int,
+    trials: int,
+    n: int,
+    max_imfs: int,
+    sifting: Sifting,
+    workers: int | None = None,
+    noise_cache_dir: str | os.PathLike | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """EMD modes of the trial noises, each mode scaled to unit standard deviation.
 
     Returns (modes, n_modes): modes has shape (trials, max_imfs, n), row [i, k] = E_{k+1}(w_i) /
     std(E_{k+1}(w_i)) as in Colominas' reference code; n_modes[i] is how many modes w_i has.
-    Cached for the last two (seed, trials, n, max_imfs, sifting).
+    Cached in memory for the last two (seed, trials, n, max_imfs, sifting), and on disk in
+    ``noise_cache_dir`` (default: ``$SILOQUAKE_NOISE_CACHE_DIR``; no disk cache if unset).
     """
     key = (int(seed), int(trials), int(n), int(max_imfs), sifting)
     with _NOISE_CACHE_LOCK:
@@ -164,6 +213,25 @@ def noise_modes(
         if hit is not None:
             _NOISE_CACHE.move_to_end(key)
             return hit
+    cache_dir = noise_cache_dir or os.environ.get("SILOQUAKE_NOISE_CACHE_DIR") or None
+    path = _noise_cache_file(Path(cache_dir), key) if cache_dir else None
+    loaded = _load_noise(path, trials, n, max_imfs) if path is not None and path.exists() else None
+    if loaded is not None:
+        modes, nmodes = loaded
+    else:
+        modes, nmodes = _compute_noise_modes(seed, trials, n, max_imfs, sifting, workers)
+        if path is not None:
+            _save_noise(path, modes, nmodes)
+    modes.setflags(write=False)
+    nmodes.setflags(write=False)
+    with _NOISE_CACHE_LOCK:
+        _NOISE_CACHE[key] = (modes, nmodes)
+        while len(_NOISE_CACHE) > _NOISE_CACHE_SIZE:
+            _NOISE_CACHE.popitem(last=False)
+    return modes, nmodes
+
+
+def _compute_noise_modes(seed, trials, n, max_imfs, sifting, workers):
     modes = np.zeros((trials, max_imfs, n))
     nmodes = np.zeros(trials, np.int64)
     params = sifting.params()
@@ -181,12 +249,6 @@ def noise_modes(
                 sd[sd == 0] = 1.0
                 modes[start + j, :k] = out[j, :k] / sd[:, None]
                 nmodes[start + j] = k
-    modes.setflags(write=False)
-    nmodes.setflags(write=False)
-    with _NOISE_CACHE_LOCK:
-        _NOISE_CACHE[key] = (modes, nmodes)
-        while len(_NOISE_CACHE) > _NOISE_CACHE_SIZE:
-            _NOISE_CACHE.popitem(last=False)
     return modes, nmodes
 
 
@@ -207,6 +269,7 @@ def ceemdan(
     seed: int = 0,
     workers: int | None = None,
     sifting: Sifting | None = None,
+    noise_cache_dir: str | os.PathLike | None = None,
     **sifting_kwargs,
 ) -> np.ndarray:
     """Improved CEEMDAN (Colominas, Schlotthauer & Torres 2014; thesis Eq 3-170 to 3-176).
@@ -219,7 +282,8 @@ def ceemdan(
     over the ``trials`` realisations; a realisation without mode k+1 contributes M(r_k)).
 
     Parameters are as for :func:`eemd`; ``epsilon`` is the noise level epsilon_0 (Colominas et
-    al. use 0.2). The noise modes are computed once and cached (module notes).
+    al. use 0.2). The noise modes are computed once and cached in memory, and on disk in
+    ``noise_cache_dir`` if given (or ``$SILOQUAKE_NOISE_CACHE_DIR``; module notes).
 
     Returns
     -------
@@ -239,7 +303,7 @@ def ceemdan(
     if sd_x == 0.0:
         return np.vstack([np.zeros((1, n)), xa[None, :]])
     xs = xa / sd_x
-    modes, nmodes = noise_modes(seed, trials, n, k_max, s, workers)
+    modes, nmodes = noise_modes(seed, trials, n, k_max, s, workers, noise_cache_dir)
     params = s.params()
     out = np.empty((trials, n))
     sifts = np.zeros(trials, np.int64)

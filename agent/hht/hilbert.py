@@ -68,36 +68,12 @@ def normalize_imf(c: np.ndarray, max_iter: int = 3) -> tuple[np.ndarray, np.ndar
     return F, E
 
 
-def _last_extremum(row: np.ndarray, from_end: bool) -> int:
-    d = np.diff(row)
-    s = np.sign(d)
-    ch = np.nonzero(s[1:] * s[:-1] < 0)[0] + 1
-    if ch.size == 0:
-        return row.shape[0] - 1 if from_end else 0
-    return int(ch[-1] if from_end else ch[0])
-
-
 def _extend(rows: np.ndarray, pad: int) -> np.ndarray:
     """Rows extended by ``pad`` samples at each end, mirrored about the end extrema."""
     m, n = rows.shape
     out = np.empty((m, n + 2 * pad))
-    out[:, pad : pad + n] = rows
-    j = np.arange(1, pad + 1)
-    for r in range(m):
-        e0 = _last_extremum(rows[r], from_end=False)
-        e1 = _last_extremum(rows[r], from_end=True)
-        left = 2 * e0 - (-j)  # mirror position of sample -j about e0
-        right = 2 * e1 - (n - 1 + j)
-        out[r, pad - j] = rows[r, _fold(left, n)]
-        out[r, pad + n - 1 + j] = rows[r, _fold(right, n)]
+    core.mirror_extend(np.ascontiguousarray(rows), int(pad), out)
     return out
-
-
-def _fold(idx: np.ndarray, n: int) -> np.ndarray:
-    """Reflect indices into [0, n-1] (whole-sample symmetric folding)."""
-    period = 2 * (n - 1)
-    k = np.mod(idx, period)
-    return np.where(k > n - 1, period - k, k)
 
 
 def _hilbert_rows(rows: np.ndarray, pad: int) -> np.ndarray:
@@ -126,10 +102,11 @@ def analytic_signal(rows: np.ndarray, pad: int | None = None) -> np.ndarray:
     return a + 1j * _hilbert_rows(a, min(p, 4 * n))
 
 
-def _decimation(row: np.ndarray, min_samples_per_period: int = 16) -> int:
-    """Power-of-two subsampling factor keeping >= min_samples_per_period per mean period."""
+def _decimation(row: np.ndarray, min_samples_per_period: int = 16, zc: int | None = None) -> int:
+    """Power-of-two subsampling factor keeping >= min_samples_per_period per mean period
+    (``zc``: the row's zero-crossing count if already known)."""
     n = row.shape[0]
-    nz = int(np.count_nonzero(np.signbit(row[1:]) != np.signbit(row[:-1])))
+    nz = int(np.count_nonzero(np.signbit(row[1:]) != np.signbit(row[:-1]))) if zc is None else zc
     if nz < 2:
         return 1
     period = 2.0 * n / nz
@@ -140,41 +117,65 @@ def _decimation(row: np.ndarray, min_samples_per_period: int = 16) -> int:
 
 
 def _inst_freq(x: np.ndarray, y: np.ndarray, fs: float) -> np.ndarray:
-    """Frequency (Hz) from the phase increment of x + j y over two samples (ends: one)."""
-    f = np.empty(x.shape)
-    re = x[2:] * x[:-2] + y[2:] * y[:-2]
-    im = y[2:] * x[:-2] - x[2:] * y[:-2]
-    f[1:-1] = np.arctan2(im, re) * (fs / (4 * np.pi))
-    for i0, i1, j in ((0, 1, 0), (-2, -1, -1)):
-        f[j] = np.arctan2(y[i1] * x[i0] - x[i1] * y[i0], x[i1] * x[i0] + y[i1] * y[i0]) * (
-            fs / (2 * np.pi)
-        )
-    return f
+    """Frequency (Hz) from the phase increment of x + j y over two samples (ends: one), for
+    rows (m, n) or a single row (n,)."""
+    one = x.ndim == 1
+    x2 = np.ascontiguousarray(np.atleast_2d(x), dtype=np.float64)
+    y2 = np.ascontiguousarray(np.atleast_2d(y), dtype=np.float64)
+    re = np.empty_like(x2)
+    im = np.empty_like(x2)
+    core.phase_increment_parts(x2, y2, re, im)
+    f = np.arctan2(im, re, out=im)
+    f *= fs / (4 * np.pi)
+    f[:, 0] *= 2.0  # one-sample increments at the ends
+    f[:, -1] *= 2.0
+    return f[0] if one else f
 
 
 def _inst_freq_rows(x: np.ndarray, y: np.ndarray, fs: float) -> np.ndarray:
-    return np.vstack([_inst_freq(x[r], y[r], fs) for r in range(x.shape[0])])
+    return _inst_freq(x, y, fs)
+
+
+def _zero_crossings(rows: np.ndarray) -> np.ndarray:
+    return np.count_nonzero(np.signbit(rows[:, 1:]) != np.signbit(rows[:, :-1]), axis=1)
 
 
 def _freq_rows(carriers: np.ndarray, fs: float, decimate: bool) -> np.ndarray:
-    """Instantaneous frequency of each row; slow rows are subsampled by a power of two before
-    the FFT transform (>= 16 samples per mean period remain) and the frequency is linearly
-    interpolated back to every sample."""
+    """Instantaneous frequency of each row (NHT carriers, |c| <= 1).
+
+    The FFT transform runs on each row extended by ``_PAD`` samples at each end (mirrored
+    about its end extrema; at most a quarter of the row). The wrap-around of the FFT then lies
+    ``_PAD`` samples beyond the row, and a jump there perturbs the transform by at most
+    1 / (pi * distance), < 0.07 % of the carrier's unit amplitude at the row's end samples and
+    less inside, whatever the period of the row.
+
+    With ``decimate`` slow rows are subsampled by a power of two first (>= 16 samples per mean
+    period remain) and the frequency is linearly interpolated back to every sample.
+    """
     m, n = carriers.shape
     out = np.empty((m, n))
-    qs = [(_decimation(carriers[r]) if decimate else 1) for r in range(m)]
-    for q in sorted(set(qs)):
-        rows = [r for r in range(m) if qs[r] == q]
-        sub = np.ascontiguousarray(carriers[rows, ::q])
+    zc = _zero_crossings(carriers)
+    groups: dict[int, list[int]] = {}
+    for r in range(m):
+        q = _decimation(carriers[r], zc=int(zc[r])) if decimate else 1
+        groups.setdefault(q, []).append(r)
+    for q, rows in sorted(groups.items()):
+        sub = carriers[rows, ::q] if (q > 1 or len(rows) < m) else carriers
+        sub = np.ascontiguousarray(sub)
         ns = sub.shape[1]
-        y = _hilbert_rows(sub, max(8, ns // 4))
+        y = _hilbert_rows(sub, min(_PAD, max(8, ns // 4)))
+        f = _inst_freq(sub, y, fs / q)
+        if q == 1 and len(rows) == m:
+            return f
         for k, r in enumerate(rows):
-            f = _inst_freq(sub[k], y[k], fs / q)
             if q == 1:
-                out[r] = f
+                out[r] = f[k]
             else:
-                out[r] = np.interp(np.arange(n), np.arange(ns) * q, f)
+                out[r] = np.interp(np.arange(n), np.arange(ns) * q, f[k])
     return out
+
+
+_PAD = 512
 
 
 def instantaneous(
@@ -290,6 +291,7 @@ def hilbert_spectrum(
     time_bin_s: float | None = None,
     method: str = "nht",
     weight: str = "amplitude",
+    decimate: bool = False,
 ) -> HilbertSpectrum:
     """Hilbert spectrum of a set of IMFs (thesis Eq 3-182).
 
@@ -307,6 +309,8 @@ def hilbert_spectrum(
         Instantaneous amplitude/frequency method (see :func:`instantaneous`).
     weight : {"amplitude", "energy"}
         Accumulate a(t) or a(t)^2.
+    decimate : bool
+        Transform slow carriers on a subsampled grid (see :func:`instantaneous`).
 
     Returns
     -------
@@ -318,7 +322,7 @@ def hilbert_spectrum(
         raise HHTInputError(f"weight must be 'amplitude' or 'energy', got {weight!r}")
     edges = check_edges(freq_edges_hz, fs)
     n = a.shape[1]
-    amp, freq = instantaneous(a, fs, method)
+    amp, freq = instantaneous(a, fs, method, decimate=decimate)
     w = amp if weight == "amplitude" else amp * amp
     if time_bin_s is None:
         per = 1
