@@ -105,56 +105,69 @@ class BinPipeline:
         self.start_ns = start_ns
         self.continuity = ContinuityTracker()
         self.quality = QualityMonitor()
-        self.infos = {c.channel_id: c for c in channels}
-        cmap = config.channels
-        eom_ids = set(cmap.eom.values()) or {
-            c.channel_id for c in channels if c.quantity == "accel" and c.beside_load_cell
-        }
+        self.hht = hht
+        self.infos: dict[str, wire.ChannelInfo] = {}
         self.accels: dict[str, _Accel] = {}
-        for c in channels:
-            if c.quantity != "accel" or c.channel_id in cmap.ignore:
-                continue
-            weight = cmap.structure.get(c.channel_id, 1.0) if cmap.structure else 1.0
-            factor = max(1, round(c.sample_rate_hz / HHT_RATE_HZ))
-            n_hht = sum(1 for a in self.accels.values() if a.hht)
-            use_hht = hht and n_hht < config.hht.max_channels
-            self.accels[c.channel_id] = _Accel(
-                info=c,
-                levels=LevelTracker(c.sample_rate_hz, config.hht.quake_band_hz, LEVEL_WINDOW_S),
-                hht=HHTStream(
-                    window_s=config.hht.window_s,
-                    hop_s=config.hht.hop_s,
-                    quake_band_hz=(0.1, config.hht.quake_band_hz),
-                )
-                if use_hht
-                else None,
-                decimator=Decimator(factor, c.sample_rate_hz) if use_hht else None,
-                weight=weight,
-                eom=c.channel_id in eom_ids,
-            )
-        self.eom_ids = sorted(a for a in self.accels if self.accels[a].eom)
-        weights = {cid: a.weight for cid, a in self.accels.items()}
+        self.eom_ids: list[str] = []
+        self.monitor: SupportMonitor | None = None
+        # A channel without a configured weight votes with weight 1 (Rule's default).
         self.alerts = AlertManager(
             [
-                replace(r, weights=weights)
+                replace(r, weights=dict(config.channels.structure))
                 if r.name.startswith("quake_level") and not r.weights
                 else r
                 for r in config.rules
             ]
         )
-        self.monitor = self._make_monitor(channels)
+        self.add_channels(channels)
         self._lc: dict[int, dict[str, wire.Block]] = defaultdict(dict)
         self._eom: dict[int, dict[str, wire.Block]] = defaultdict(dict)
         self._tick: dict[int, dict[str, Level]] = defaultdict(dict)
         self._tray: list[wire.Block] = []
         self._last_tick = -1
-        self._lc_started = False
+        self._lc_t0_s: float | None = None  # time of the first load-cell read
         self._live: set[str] = set()
         self._seen_keys: set[str] = set()
         self._natural_hz = math.nan
         self.latest: dict[str, float] = {}  # latest value of every published series
 
     # ---------------------------------------------------------------- setup
+    def add_channels(self, channels: list[wire.ChannelInfo]) -> list[str]:
+        """Take on channels (at start, or of a driver that joins later); returns the new ids.
+
+        The support monitor starts as soon as all four load cells and the accelerometers beside
+        them are known.
+        """
+        cmap = self.config.channels
+        new = [c for c in channels if c.channel_id not in self.infos]
+        self.infos.update({c.channel_id: c for c in new})
+        eom_ids = set(cmap.eom.values()) or {
+            c.channel_id
+            for c in self.infos.values()
+            if c.quantity == "accel" and c.beside_load_cell
+        }
+        for c in new:
+            if c.quantity != "accel" or c.channel_id in cmap.ignore:
+                continue
+            n_hht = sum(1 for a in self.accels.values() if a.hht)
+            use_hht = self.hht and n_hht < self.config.hht.max_channels
+            self.accels[c.channel_id] = _Accel(
+                info=c,
+                levels=LevelTracker(c.sample_rate_hz, self.config.hht.quake_band_hz,
+                                    LEVEL_WINDOW_S),
+                hht=HHTStream(window_s=self.config.hht.window_s, hop_s=self.config.hht.hop_s,
+                              quake_band_hz=(0.1, self.config.hht.quake_band_hz))
+                if use_hht else None,
+                decimator=Decimator(max(1, round(c.sample_rate_hz / HHT_RATE_HZ)),
+                                    c.sample_rate_hz) if use_hht else None,
+                weight=cmap.structure.get(c.channel_id, 1.0),
+                eom=c.channel_id in eom_ids,
+            )  # fmt: skip
+        self.eom_ids = sorted(a for a in self.accels if self.accels[a].eom)
+        if self.monitor is None:
+            self.monitor = self._make_monitor(list(self.infos.values()))
+        return [c.channel_id for c in new]
+
     def _make_monitor(self, channels: list[wire.ChannelInfo]) -> SupportMonitor | None:
         by_id = {c.channel_id: c for c in channels}
         if not all(lc in by_id for lc in LOAD_CELLS) or not self.eom_ids:
@@ -198,7 +211,7 @@ class BinPipeline:
         elif cid in LOAD_CELLS:
             self._lc[block.first_sample_index][cid] = block
             step.extend(self._force())
-        elif block.quantity == "tray_mass":
+        elif block.quantity == "tray_mass" and self.monitor is not None:
             self._tray.append(block)
         if step.quality or block.key not in self._seen_keys:
             self._seen_keys.add(block.key)
@@ -241,7 +254,7 @@ class BinPipeline:
                 for res in a.hht.update(t_first_ns, a.decimator.rate_out_hz, y):
                     step.spectra.append((block.channel_id, res))
             step.alerts += self._resonance(step.spectra)
-        if a.eom:
+        if a.eom and self.monitor is not None:  # without load cells there is nothing to pair
             self._eom[block.first_sample_index][block.channel_id] = block
             step.extend(self._force())
         self._tick[block.seq][block.channel_id] = level
@@ -300,10 +313,15 @@ class BinPipeline:
             t0 = self._t(blocks[0].t0_ns)
             tray = self._take_tray(t0 + blocks[0].n / blocks[0].sample_rate_hz)
             out = self.monitor.update(lc_sum, t0, np.empty(0), 0.0, *tray)
-            self._lc_started = True
+            if self._lc_t0_s is None:
+                self._lc_t0_s = t0
             step.extend(self._monitor_step(out))
-        if not self._lc_started:
-            return step  # the monitor's clock starts with the first load-cell read
+        if self._lc_t0_s is None:
+            # The monitor's clock starts with the first load-cell read; until then keep only the
+            # newest 20 s of motion, so a silent load-cell driver cannot grow memory.
+            for idx in sorted(self._eom)[:-200]:
+                del self._eom[idx]
+            return step
         for idx in sorted(self._eom):
             group = self._eom[idx]
             if len(group) < len(self.eom_ids):
@@ -313,6 +331,8 @@ class BinPipeline:
                 continue
             del self._eom[idx]
             blocks = [group[c] for c in self.eom_ids]
+            if self._t(blocks[0].t0_ns) < self._lc_t0_s:
+                continue  # motion from before the load cells started (a driver joined late)
             acc = np.mean([b.samples.astype(np.float64) for b in blocks], axis=0)
             out = self.monitor.update(np.empty(0), 0.0, acc, self._t(blocks[0].t0_ns))
             step.extend(self._monitor_step(out))

@@ -112,6 +112,9 @@ class AgentRuntime:
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._seqs: dict[str, int] = {}
         self._first_data_t: float | None = None
+        self._unknown: dict[str, wire.Block] = {}  # key -> a block of a channel not yet known
+        self._meta_asked = 0.0
+        self._meta_tries = 0
         self._closed = False
         self._journal = None
         if journal_path is not None:
@@ -182,6 +185,7 @@ class AgentRuntime:
                 for rec in batch:
                     self._handle(rec.key, rec.payload, on_step)
                 self._handle_acks(on_step)
+                self._join_late_channels()
                 self.summary.processing_s += time.process_time() - t
                 if duration_s is not None and self._data_time_s() >= duration_s:
                     break
@@ -219,8 +223,30 @@ class AgentRuntime:
             step = self.pipeline.ingest_malformed(key, str(exc))
         else:
             self.summary.blocks += 1
+            if block.channel_id not in self.pipeline.infos:
+                self._unknown.setdefault(block.key, block)
             step = self.pipeline.ingest(block)
         self._emit(step, on_step)
+
+    def _join_late_channels(self) -> None:
+        """Channels of a driver that started after the agent: ask for their metadata (at most
+        every 2 s); after three unanswered tries, take what the blocks themselves say."""
+        if not self._unknown or time.monotonic() - self._meta_asked < 2.0:
+            return
+        self._meta_asked = time.monotonic()
+        self._meta_tries += 1
+        _, channels, _ = fetch_metadata(self.session, self.bin_id, timeout_s=0.5)
+        known = {c.key for c in channels}
+        if self._meta_tries >= 3:
+            channels += [_info_from_block(b) for k, b in self._unknown.items() if k not in known]
+        added = self.pipeline.add_channels(channels)
+        if added:
+            self.summary.quality.append(f"channels joined late: {', '.join(sorted(added))}")
+        self._unknown = {
+            k: b for k, b in self._unknown.items() if b.channel_id not in self.pipeline.infos
+        }
+        if not self._unknown:
+            self._meta_tries = 0
 
     def _handle_acks(self, on_step) -> None:
         while self._acks:
@@ -395,6 +421,11 @@ def _first_t0_ns(received: list) -> int:
     return min(t0s) if t0s else time.time_ns()
 
 
+def _info_from_block(b: wire.Block) -> wire.ChannelInfo:
+    return wire.ChannelInfo(b.bin_id, b.source, b.device_id, b.channel_id, b.quantity,
+                            b.sample_rate_hz)  # fmt: skip
+
+
 def _infos_from_blocks(received: list) -> list[wire.ChannelInfo]:
     """Minimal channel metadata from the blocks themselves, when no driver answers queries."""
     infos: dict[str, wire.ChannelInfo] = {}
@@ -403,10 +434,5 @@ def _infos_from_blocks(received: list) -> list[wire.ChannelInfo]:
             b = wire.decode_block(rec.payload)
         except wire.WireError:
             continue
-        infos.setdefault(
-            b.key,
-            wire.ChannelInfo(
-                b.bin_id, b.source, b.device_id, b.channel_id, b.quantity, b.sample_rate_hz
-            ),
-        )
+        infos.setdefault(b.key, _info_from_block(b))
     return list(infos.values())

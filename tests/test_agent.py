@@ -352,3 +352,43 @@ def test_recorder_keeps_agent_records_with_their_schema(tmp_path):
             if ch.topic == "silo/tlo1/agent/alert/event"
         ]
     assert "quake_level" in alerts
+
+
+def test_a_driver_that_starts_after_the_agent_joins_the_run():
+    drivers = SimulatedDrivers("model-400", seed=1, start_ns=START_NS)
+    run = drivers.run_info()
+    ni = [c for c in run.channels if c.source == "ni"]
+    hbm = [c for c in run.channels if c.source == "hbm"]
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with (
+        open_session(ZenohOptions(listen=[endpoint])) as pub_s,
+        open_session(ZenohOptions(mode="client", connect=[endpoint]), wait_s=10) as agent_s,
+    ):
+        runtime = AgentRuntime(agent_s, "tlo1", AgentConfig(), hht=False)
+        worker = threading.Thread(target=runtime.run, kwargs=dict(idle_timeout_s=120.0))
+        worker.start()
+        pub_ni = BlockPublisher(pub_s, wire.RunInfo("tlo1", start_ns=START_NS, channels=ni))
+        probe = pub_s.declare_publisher(ni[0].key)
+        deadline = time.monotonic() + 30
+        while not probe.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.02)
+        probe.undeclare()
+        pub_hbm = None
+        for batch in drivers.blocks(16.0):
+            for block in batch:
+                if block.source == "ni":
+                    pub_ni.put(block)
+                elif block.t0_ns - START_NS >= 4 * 10**9:  # the HBM amplifier starts at 4 s
+                    if pub_hbm is None:
+                        pub_hbm = BlockPublisher(pub_s, wire.RunInfo("tlo1", channels=hbm))
+                    pub_hbm.put(block)
+            time.sleep(0.02)  # about 5x real time, so the agent sees the driver arrive
+        while "ore_mass" not in runtime.summary.latest and time.monotonic() < deadline + 60:
+            time.sleep(0.1)
+        runtime.stop()
+        worker.join(timeout=60)
+        pub_ni.close()
+        pub_hbm.close()
+    assert any("joined late" in q and "LC1" in q for q in runtime.summary.quality)
+    assert runtime.pipeline.monitor is not None
+    assert 0.0 < runtime.summary.latest["ore_mass"] < 2500.0
