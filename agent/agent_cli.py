@@ -165,7 +165,7 @@ def run_agent(args: argparse.Namespace) -> int:
     try:
         config = load_config(args.config)
         options = options_from_args(args)
-        options.check()
+        options.config()  # checks the options and reads --zenoh-config, with a clear error
     except (ConfigError, TransportError) as exc:
         print(f"siloquake agent: {exc}", file=sys.stderr)
         return 2
@@ -238,7 +238,7 @@ def format_summary(s: AgentSummary) -> str:
             lines.append(f"final {name}: {s.latest[name]:.4g} {unit}")
     if s.quality:
         lines.append(f"data-quality changes: {len(s.quality)}")
-        lines += ["  " + q for q in s.quality[:10]]
+        lines += ["  " + q for q in list(s.quality)[:10]]
     return "\n".join(lines)
 
 
@@ -259,7 +259,7 @@ def run_demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     mcap_path = out / f"{scenario.name}_seed{args.seed}.mcap"
-    journal_path = out / f"{scenario.name}_seed{args.seed}_alerts.mcap"
+    journal_path = Path(args.journal or out / f"{scenario.name}_seed{args.seed}_alerts.mcap")
     duration = scenario.duration_s if args.duration is None else args.duration
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     sub_opts = ZenohOptions(mode="client", connect=[endpoint])
@@ -280,6 +280,7 @@ def run_demo(args: argparse.Namespace) -> int:
             config,
             make_viewer=_viewer_factory(args, drivers.bin_id),
             journal_path=journal_path,
+            hht=not args.no_hht,
         )
         recorder = ZenohRecorder(
             rec_session,

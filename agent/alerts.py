@@ -105,15 +105,17 @@ class Rule:
         return value > level if self.config.above else value < level
 
     def update(self, t_s: float, values: Mapping[str, float]) -> str | None:
-        """Feed the latest value per channel (non-finite values are ignored: no data, no vote).
+        """Feed the latest value per channel. A non-finite value means "no data": the channel
+        stops voting until a finite value comes back (a dead sensor cannot hold an alert up).
 
         Returns ``"raise"``, ``"clear"`` or ``"update"`` when the alert changes, else ``None``.
         """
         c = self.config
         for ch, v in values.items():
-            if not math.isfinite(v):
-                continue
             st = self._channels.setdefault(ch, _ChannelState())
+            if not math.isfinite(v):
+                st.beyond = False
+                continue
             if not st.beyond and self._beyond(v, c.raise_level):
                 st.beyond = True
             elif st.beyond and not self._beyond(v, c.clear_level):
@@ -214,7 +216,7 @@ class AlertManager:
                 alert.channels = channels
                 alert.values.update(r.peak)
                 events.append(self._event(t_s, "updated", alert, "more channels joined"))
-        self._record(events)
+        self._record(events, t_s)
         return events
 
     def _raise(self, t_s: float, r: Rule) -> AlertEvent:
@@ -260,13 +262,11 @@ class AlertManager:
             events.append(self._event(t_s, "acknowledged", alert, who))
             if not alert.on_list:
                 del self.alerts[i]
-        self._record(events)
+        self._record(events, t_s)
         return events
 
     def _count_alarm(self, t_s: float) -> None:
         self._alarm_times.append(t_s)
-        while self._alarm_times and self._alarm_times[0] < t_s - self.flood_window_s:
-            self._alarm_times.popleft()
 
     def _flood_check(self, t_s: float) -> list[AlertEvent]:
         while self._alarm_times and self._alarm_times[0] < t_s - self.flood_window_s:
@@ -295,9 +295,8 @@ class AlertManager:
             return [self._event(t_s, "cleared", alert, "alarm rate back to normal")]
         return []
 
-    def _record(self, events: list[AlertEvent]) -> None:
-        if events:
-            events += self._flood_check(events[-1].t_s)
+    def _record(self, events: list[AlertEvent], t_s: float) -> None:
+        events += self._flood_check(t_s)  # every update, so a flood also clears on time
         self.journal.extend(events)
 
     def _event(self, t_s: float, kind: str, alert: Alert, message: str) -> AlertEvent:

@@ -205,8 +205,10 @@ def parse_config(raw: dict[str, Any]) -> AgentConfig:
     h = cfg.hht
     if not (h.window_s > 0 and 0 < h.hop_s <= h.window_s):
         raise ConfigError("hht.hop_s must be positive and at most hht.window_s")
-    if not h.quake_band_hz > 0:
-        raise ConfigError(f"hht.quake_band_hz must be positive, got {h.quake_band_hz}")
+    if not h.quake_band_hz > 0.1:
+        raise ConfigError(f"hht.quake_band_hz must be above 0.1 Hz, got {h.quake_band_hz}")
+    if not h.max_channels >= 0:
+        raise ConfigError(f"hht.max_channels must not be negative, got {h.max_channels}")
     return cfg
 
 
@@ -237,6 +239,8 @@ def _typed(value: Any, kind: type, where: str) -> Any:
         if not isinstance(value, bool):
             raise ConfigError(f"{where} must be true or false, got {value!r}")
         return value
+    if kind is int and not (isinstance(value, int) and not isinstance(value, bool)):
+        raise ConfigError(f"{where} must be a whole number, got {value!r}")
     if kind in (int, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where} must be a number, got {value!r}")

@@ -42,6 +42,8 @@ LOAD_CELLS = ("LC1", "LC2", "LC3", "LC4")
 HHT_RATE_HZ = 128.0  # decimated rate of the HHT copy (quake band and global modes < 50 Hz)
 LEVEL_WINDOW_S = 0.2  # short, so a quake alarm can follow its onset within a second
 RULE_TICK_S = 0.1  # cadence of the rules fed from the support monitor
+STRAGGLER_BLOCKS = 20  # how long a group waits for a late channel (2 s of 0.1 s reads)
+LC_SILENCE_S = 2.0  # motion more than this ahead of the last load-cell read is not buffered
 
 
 @dataclass
@@ -81,10 +83,8 @@ class _Accel:
     levels: LevelTracker
     hht: HHTStream | None
     decimator: Decimator | None
-    weight: float
     eom: bool
     last_seq: int = -1
-    level_t_s: float = 0.0
 
 
 class BinPipeline:
@@ -126,6 +126,9 @@ class BinPipeline:
         self._tray: list[wire.Block] = []
         self._last_tick = -1
         self._lc_t0_s: float | None = None  # time of the first load-cell read
+        self._lc_next_s: float | None = None  # expected start of the next load-cell read
+        self._eom_next_s: float | None = None  # expected start of the next motion block
+        self.monitor_restarts = 0
         self._live: set[str] = set()
         self._seen_keys: set[str] = set()
         self._natural_hz = math.nan
@@ -160,7 +163,6 @@ class BinPipeline:
                 if use_hht else None,
                 decimator=Decimator(max(1, round(c.sample_rate_hz / HHT_RATE_HZ)),
                                     c.sample_rate_hz) if use_hht else None,
-                weight=cmap.structure.get(c.channel_id, 1.0),
                 eom=c.channel_id in eom_ids,
             )  # fmt: skip
         self.eom_ids = sorted(a for a in self.accels if self.accels[a].eom)
@@ -209,8 +211,9 @@ class BinPipeline:
         if cid in self.accels:
             step.extend(self._accel(block, t0_s))
         elif cid in LOAD_CELLS:
-            self._lc[block.first_sample_index][cid] = block
-            step.extend(self._force())
+            if self.monitor is not None:
+                self._lc[block.first_sample_index][cid] = block
+                step.extend(self._force())
         elif block.quantity == "tray_mass" and self.monitor is not None:
             self._tray.append(block)
         if step.quality or block.key not in self._seen_keys:
@@ -268,15 +271,18 @@ class BinPipeline:
         newest = max(self._tick) if self._tick else -1
         for seq in sorted(self._tick):
             got = self._tick[seq]
-            if not live <= set(got) and seq > newest - 20:  # wait up to 2 s for stragglers
+            if not live <= set(got) and seq > newest - STRAGGLER_BLOCKS:
                 break
-            levels = {cid: lv for cid, lv in got.items() if cid in live and lv.valid}
             del self._tick[seq]
-            if not levels:
-                continue
             t_s = max(lv.t_s for lv in got.values())
-            rms = {cid: lv.quake_rms_m_s2 for cid, lv in levels.items()}
-            din = {cid: lv.ppv_m_s / lv.din_limit_m_s for cid, lv in levels.items()}
+            # Channels without a valid level this block (not live, settling, missing) vote NaN:
+            # no vote, and any vote they held is withdrawn.
+            nan = math.nan
+            ok = {cid: got[cid] for cid in self.accels if cid in got and cid in live
+                  and got[cid].valid}  # fmt: skip
+            rms = {cid: ok[cid].quake_rms_m_s2 if cid in ok else nan for cid in self.accels}
+            din = {cid: ok[cid].ppv_m_s / ok[cid].din_limit_m_s if cid in ok else nan
+                   for cid in self.accels}  # fmt: skip
             for rule in ("quake_level", "quake_level_warning"):
                 events += self.alerts.update(t_s, rule, rms)
             events += self.alerts.update(t_s, "din4150", din)
@@ -289,29 +295,39 @@ class BinPipeline:
         lateral = self._natural_hz * math.sqrt(self.config.bin.lateral_stiffness_ratio)
         for cid, res in spectra:
             f = res.dominant_freq_hz
-            if not (math.isfinite(f) and res.band_amplitude > self.config.bin.resonance_min_m_s2):
-                continue
-            gap = min(abs(f - fn) / fn for fn in (self._natural_hz, lateral))
+            gap = math.nan  # too little quake-band amplitude to judge: no vote
+            if math.isfinite(f) and res.band_amplitude > self.config.bin.resonance_min_m_s2:
+                gap = min(abs(f - fn) / fn for fn in (self._natural_hz, lateral))
             events += self.alerts.update(self._t(res.t_end_ns), "resonance", {cid: gap})
         return events
 
     # ---------------------------------------------------------------- load cells + EOM
     def _force(self) -> Step:
+        """Feed complete load-cell reads and equation-of-motion accelerations to the monitor.
+
+        A read is summed over LC1..LC4 only when all four arrived with the same length (a sum
+        over three would be a wrong weight); the motion is the mean of the EOM accelerometers
+        that delivered the block. A break in either stream (lost or dropped reads) restarts the
+        monitor, whose filters and buffers assume contiguous data: never a shifted clock.
+        """
         step = Step()
         if self.monitor is None:
             return step
         for idx in sorted(self._lc):
             group = self._lc[idx]
-            if len(group) < len(LOAD_CELLS):
-                if len(self._lc) < 20:
-                    break  # wait for the other cells of this read
-                del self._lc[idx]  # a cell lost this block: skip it (flagged as a gap)
-                continue
+            if len(group) < len(LOAD_CELLS) and len(self._lc) < STRAGGLER_BLOCKS:
+                break  # wait for the other cells of this read
             del self._lc[idx]
-            blocks = [group[lc] for lc in LOAD_CELLS]
-            lc_sum = np.sum([b.samples.astype(np.float64) for b in blocks], axis=0)
+            blocks = [group[lc] for lc in LOAD_CELLS if lc in group]
+            if len(blocks) < len(LOAD_CELLS) or len({b.n for b in blocks}) != 1:
+                continue  # a cell lost this read (reported as a gap): skip it
             t0 = self._t(blocks[0].t0_ns)
-            tray = self._take_tray(t0 + blocks[0].n / blocks[0].sample_rate_hz)
+            if self._lc_next_s is not None and abs(t0 - self._lc_next_s) > 1e-3:
+                self._restart_monitor()
+            end = t0 + blocks[0].n / blocks[0].sample_rate_hz
+            self._lc_next_s = end
+            lc_sum = np.sum([b.samples.astype(np.float64) for b in blocks], axis=0)
+            tray = self._take_tray(end)
             out = self.monitor.update(lc_sum, t0, np.empty(0), 0.0, *tray)
             if self._lc_t0_s is None:
                 self._lc_t0_s = t0
@@ -324,19 +340,31 @@ class BinPipeline:
             return step
         for idx in sorted(self._eom):
             group = self._eom[idx]
-            if len(group) < len(self.eom_ids):
-                if len(self._eom) < 20:
-                    break
-                del self._eom[idx]
-                continue
+            if len(group) < len(self.eom_ids) and len(self._eom) < STRAGGLER_BLOCKS:
+                break
             del self._eom[idx]
-            blocks = [group[c] for c in self.eom_ids]
-            if self._t(blocks[0].t0_ns) < self._lc_t0_s:
-                continue  # motion from before the load cells started (a driver joined late)
+            blocks = [group[c] for c in self.eom_ids if c in group]
+            t0 = self._t(blocks[0].t0_ns)
+            if t0 < self._lc_t0_s or len({b.n for b in blocks}) != 1:
+                continue  # motion from before the load cells started, or a malformed read
+            if t0 > (self._lc_next_s or 0.0) + LC_SILENCE_S:
+                continue  # the load cells went silent: motion alone would only pile up
+            if self._eom_next_s is not None and abs(t0 - self._eom_next_s) > 1e-3:
+                self._restart_monitor()  # starts again with the next load-cell read
+                break
+            self._eom_next_s = t0 + blocks[0].n / blocks[0].sample_rate_hz
             acc = np.mean([b.samples.astype(np.float64) for b in blocks], axis=0)
-            out = self.monitor.update(np.empty(0), 0.0, acc, self._t(blocks[0].t0_ns))
+            out = self.monitor.update(np.empty(0), 0.0, acc, t0)
             step.extend(self._monitor_step(out))
         return step
+
+    def _restart_monitor(self) -> None:
+        """Start the support monitor afresh after a break in its input streams."""
+        self.monitor = self._make_monitor(list(self.infos.values()))
+        self._lc_t0_s = None
+        self._lc_next_s = None
+        self._eom_next_s = None
+        self.monitor_restarts += 1
 
     def _take_tray(self, until_s: float) -> tuple[np.ndarray | None, float | None]:
         ready = [b for b in self._tray if self._t(b.t0_ns) < until_s]
@@ -368,7 +396,10 @@ class BinPipeline:
             ):
                 step.series.append(Series(name, quantity, t0, rate, values))
                 self.latest[name] = float(values[-1])
-            self._natural_hz = float(out.natural_freq_nominal_hz[-1])
+            # The live (identified) natural frequency when the bin moves enough to identify it.
+            fn_id = float(out.natural_freq_hz[-1])
+            fn_ok = bool(out.excited[-1]) and math.isfinite(fn_id) and fn_id > 0
+            self._natural_hz = fn_id if fn_ok else float(out.natural_freq_nominal_hz[-1])
             step.alerts += self._monitor_rules(out)
         mb = out.mass_block
         if mb is not None and mb.time_s.size:

@@ -54,7 +54,10 @@ class QualityMonitor:
         ch = self.channels.setdefault(block.key, _Channel())
         end_s = t0_s + block.n / block.sample_rate_hz
         ch.last_end_s = max(ch.last_end_s, end_s)
-        self.latest_s = max(self.latest_s, end_s)
+        # The run's "now" is the median channel's latest data, so one block with a wild
+        # timestamp cannot make every other channel look silent.
+        ends = sorted(c.last_end_s for c in self.channels.values())
+        self.latest_s = max(self.latest_s, ends[len(ends) // 2])
         if block.quality & wire.SENSOR_FAULT or not np.isfinite(block.samples).all():
             state, detail = "fault", "sensor fault flag or non-finite samples"
         elif (flat := self._flat(block, ch, t0_s, end_s)) is not None:

@@ -38,6 +38,9 @@ RECORD_ENCODINGS = {
 }
 
 
+JOURNAL_KEPT = 10_000  # alert transitions kept in memory and answered by the history query
+
+
 class Viewer(Protocol):
     def submit(self, step: Step) -> None: ...
 
@@ -50,8 +53,9 @@ class AgentSummary:
 
     blocks: int = 0
     bad_payloads: int = 0
-    journal: list[AlertEvent] = field(default_factory=list)
-    quality: list[str] = field(default_factory=list)
+    # Bounded, so a months-long run cannot grow memory; the MCAP journal keeps everything.
+    journal: deque[AlertEvent] = field(default_factory=lambda: deque(maxlen=JOURNAL_KEPT))
+    quality: deque[str] = field(default_factory=lambda: deque(maxlen=1000))
     peak_quake_rms_m_s2: dict[str, float] = field(default_factory=dict)
     peak_ppv_m_s: dict[str, float] = field(default_factory=dict)
     latest: dict[str, float] = field(default_factory=dict)
@@ -107,7 +111,7 @@ class AgentRuntime:
         self.pipeline: BinPipeline | None = None
         self._stop = threading.Event()
         self._acks: deque[tuple[int, str]] = deque()
-        self._history: list[bytes] = []
+        self._history: deque[bytes] = deque(maxlen=JOURNAL_KEPT)
         self._history_lock = threading.Lock()
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._seqs: dict[str, int] = {}

@@ -91,9 +91,11 @@ class ContinuityTracker:
             ch.blocks -= 1
             ch.samples -= block.n
             return f"{key}: duplicate block seq {block.seq}"
-        elif block.seq == 0:
+        elif block.seq == 0 or block.t0_ns >= ch.end_ns:
+            # Back to 0, or a lower seq that is newer than anything seen: the driver restarted
+            # (possibly losing its first blocks), not a late block.
             ch.restarts += 1
-            note = f"{key}: stream restarted (seq back to 0)"
+            note = f"{key}: stream restarted (seq back to {block.seq})"
         else:
             # A late block is not a lost one: take it off the gap it had opened.
             ch.out_of_order += 1

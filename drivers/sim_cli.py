@@ -109,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
         speed = parse_speed(args.speed)
         scenario = get_scenario(args.scenario)
         options = options_from_args(args)
-        options.check()
+        options.config()  # checks the options and reads --zenoh-config, with a clear error
         wire.check_name("bin_id", args.bin_id)
         if args.duration is not None and not args.duration > 0:
             raise ValueError(f"--duration must be positive, got {args.duration}")

@@ -51,7 +51,7 @@ class ZenohOptions:
                 )
         for endpoint in self.connect:
             _endpoint_host(endpoint)
-        if self.mode == "client" and not self.connect:
+        if self.mode == "client" and not self.connect and not self.config_file:
             raise TransportError("client mode needs at least one --connect endpoint")
 
     def config(self) -> zenoh.Config:

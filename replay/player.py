@@ -28,6 +28,11 @@ from replay.keys import KeyFilter
 from replay.mcap_reader import RecordedMessage, Recording
 
 
+def _is_agent_key(key: str) -> bool:
+    parts = key.split("/")
+    return len(parts) > 2 and parts[2] == "agent"
+
+
 @dataclass
 class PlayStats:
     messages: int = 0
@@ -143,7 +148,11 @@ class Player:
             raise ValueError(f"--end ({end_s}) must be after --start ({start_s})")
         self.session = session
         self.recordings = recordings
-        self.accept = KeyFilter(keys)
+        key_filter = KeyFilter(keys)
+        # A recording of silo/** also holds the agent's own output (results, alerts, acks). Played
+        # back beside a running agent these would mix with its results and could acknowledge
+        # its alerts, so they are replayed only when asked for by an explicit --keys.
+        self.accept = key_filter if keys else (lambda k: key_filter(k) and not _is_agent_key(k))
         self.speed = speed
         self.loop = loop
         self.progress = progress

@@ -151,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
         if args.from_sim:
             return _run_offline(args)
         options = options_from_args(args)
-        options.check()
+        options.config()  # checks the options and reads --zenoh-config, with a clear error
     except (ValueError, TransportError, KeyExprError) as exc:
         print(f"siloquake record: {exc}", file=sys.stderr)
         return 2

@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         speed = parse_speed(args.speed)
         KeyFilter(args.keys)
         options = options_from_args(args)
-        options.check()
+        options.config()  # checks the options and reads --zenoh-config, with a clear error
         if args.wait_subscriber < 0:
             raise ValueError(f"--wait-subscriber must not be negative, got {args.wait_subscriber}")
     except (ValueError, TransportError, KeyExprError) as exc:

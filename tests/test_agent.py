@@ -144,7 +144,7 @@ def test_live_agent_over_zenoh_publishes_results_acks_and_history(tmp_path):
     assert alarm and 10.0 <= alarm[0].t_s <= 11.0
     kinds = [(e.rule, e.kind) for e in s.journal]
     assert ("quake_level", "acknowledged") in kinds
-    assert [h.kind for h in history] == [e.kind for e in s.journal[: len(history)]]
+    assert [h.kind for h in history] == [e.kind for e in list(s.journal)[: len(history)]]
     assert len(history) >= n_journal - 5  # a few transitions may land between query and count
     assert history[0].onset_ns >= START_NS
     for key in (
@@ -392,3 +392,37 @@ def test_a_driver_that_starts_after_the_agent_joins_the_run():
     assert any("joined late" in q and "LC1" in q for q in runtime.summary.quality)
     assert runtime.pipeline.monitor is not None
     assert 0.0 < runtime.summary.latest["ore_mass"] < 2500.0
+
+
+def test_support_monitor_restarts_on_a_load_cell_gap_instead_of_shifting_its_clock():
+    drivers = SimulatedDrivers("model-400", seed=1, start_ns=START_NS)
+    pipe = BinPipeline(AgentConfig(), drivers.channel_infos(), start_ns=START_NS, hht=False)
+    mass_times = []
+    for batch in drivers.blocks(14.0):
+        for block in batch:
+            if block.channel_id == "LC2" and 80 <= block.seq < 90:
+                continue  # one load cell loses a second of reads
+            for s in pipe.ingest(block).series:
+                if s.name == "total_mass":
+                    mass_times.append((s.t0_s, s.values.size / s.rate_hz))
+    assert pipe.monitor_restarts == 1
+    # Output times stay on the acquisition clock: nothing lands inside the hole or before it again.
+    starts = np.array([t for t, _ in mass_times])
+    assert np.all(np.diff(starts) > 0)
+    assert not np.any((starts > 8.05) & (starts < 8.95))
+    assert starts[-1] > 13.0
+
+
+def test_bad_zenoh_config_file_is_a_clear_error_not_a_traceback(tmp_path, capsys):
+    from agent.cli import main
+
+    bad = tmp_path / "zenoh.json5"
+    bad.write_text("{ listen: { endpoints: 12 } }")
+    for command in (
+        ["agent"],
+        ["sim", "--duration", "1"],
+        ["record", str(tmp_path / "x.mcap")],
+        ["replay", "recordings/quiet_seed4.mcap"],
+    ):
+        assert main([*command, "--zenoh-config", str(bad)]) == 2, command
+        assert "cannot read Zenoh config" in capsys.readouterr().err

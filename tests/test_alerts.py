@@ -147,3 +147,21 @@ def test_same_input_gives_the_same_journal():
 def test_bad_rule_configs_are_refused(kw):
     with pytest.raises(ValueError, match="rule 'x'"):
         RuleConfig("x", **kw)
+
+
+def test_a_channel_that_stops_reporting_loses_its_vote():
+    mgr = AlertManager([RuleConfig("level", 1.0, 0.5, clear_duration_s=0.0)])
+    assert [e.kind for e in mgr.update(0.0, "level", {"a": 2.0})] == ["raised"]
+    # The sensor dies while beyond the level: its NaN must not keep the alert up.
+    assert [e.kind for e in mgr.update(1.0, "level", {"a": math.nan})] == ["cleared"]
+
+
+def test_flood_clears_without_further_alarms():
+    rule = RuleConfig("a", 1.0, 0.5, Severity.ALARM, clear_duration_s=0.0)
+    mgr = AlertManager([rule, RuleConfig("b", 1.0, 0.5)], flood_count=2, flood_window_s=10.0)
+    for i in range(3):
+        mgr.update(float(i), "a", {"c": 2.0})
+        mgr.update(i + 0.5, "a", {"c": 0.0})
+    assert any(a.rule == FLOOD_RULE for a in mgr.active_alerts())
+    events = mgr.update(30.0, "b", {"c": 0.0})  # any later update, no new alarm
+    assert [(e.rule, e.kind) for e in events] == [(FLOOD_RULE, "cleared")]
