@@ -228,14 +228,12 @@ def format_summary(s: AgentSummary) -> str:
         lines.append("peak quake-band RMS (m/s^2): " + ", ".join(f"{k} {v:.3f}" for k, v in top))
         top = sorted(s.peak_ppv_m_s.items(), key=lambda kv: -kv[1])[:4]
         lines.append("peak velocity (mm/s): " + ", ".join(f"{k} {v * 1e3:.1f}" for k, v in top))
-    for name, unit in (
-        ("ore_mass", "kg"),
-        ("flow", "kg/s"),
-        ("natural_freq", "Hz"),
-        ("stiffness", "N/m"),
-    ):
+    for name, unit in (("ore_mass", "kg"), ("flow", "kg/s"), ("natural_freq", "Hz"),
+                       ("stiffness", "N/m")):  # fmt: skip
         if name in s.latest:
-            lines.append(f"final {name}: {s.latest[name]:.4g} {unit}")
+            sigma = s.latest.get(f"{name}_sigma")
+            spread = f" +- {sigma:.2g}" if sigma is not None else ""
+            lines.append(f"final {name}: {s.latest[name] + 0.0:.4g}{spread} {unit}")
     if s.quality:
         lines.append(f"data-quality changes: {len(s.quality)}")
         lines += ["  " + q for q in list(s.quality)[:10]]

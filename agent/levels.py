@@ -16,13 +16,13 @@ kernel with carried state (``agent.sosfilt``), no per-sample Python.
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from scipy import signal
 
-from agent.sosfilt import sosfilt
+from agent.sosfilt import _sosfilt
 
 # DIN 4150-3:1999 Table 1, line 1 (commercial/industrial buildings), foundation, short-term:
 # (frequency Hz, guideline peak velocity m/s), linear in between, constant outside.
@@ -87,66 +87,97 @@ class LevelTracker:
         self._zlp = np.zeros((self._lp.shape[0], 2))
         self._zbp = np.zeros((self._bp.shape[0], 2))
         self._zhp = np.zeros((self._hp.shape[0], 2))
-        self._vel_sum = 0.0
-        self._acc_prev = 0.0
+        self._state = np.zeros(2)  # running velocity integral, previous band acceleration
+        self._qring = np.zeros(self.window_n)
+        self._vring = np.zeros(self.window_n)
+        self._pos = 0  # next write position in the rings
         self._seen = 0
-        self._quake: deque[np.ndarray] = deque()
-        self._vel: deque[np.ndarray] = deque()
-        self._held = 0
 
     def update(self, t_end_s: float, samples: np.ndarray, contiguous: bool = True) -> Level:
         """Feed one block ending at ``t_end_s`` (s). ``contiguous=False`` resets first."""
-        x = np.asarray(samples, dtype=np.float64)
+        x = np.ascontiguousarray(samples, dtype=np.float64)
         if not contiguous:
             self.reset()
         if not np.all(np.isfinite(x)):
             self.reset()
             return Level(t_end_s, np.nan, np.nan, np.nan, np.nan, np.nan, False)
-        quake = sosfilt(self._lp, x, self._zlp)
-        band = sosfilt(self._bp, x, self._zbp)
-        # Trapezoidal integration to velocity, then a high-pass against integration drift.
-        inc = 0.5 * (band + np.concatenate(([self._acc_prev], band[:-1]))) / self.fs
-        vel_raw = self._vel_sum + np.cumsum(inc)
-        self._vel_sum, self._acc_prev = float(vel_raw[-1]), float(band[-1])
-        vel = sosfilt(self._hp, vel_raw, self._zhp)
         self._seen += x.size
-        self._push(quake, vel)
-        q = np.concatenate(self._quake)
-        v = np.concatenate(self._vel)
-        i = int(np.argmax(np.abs(v)))
-        freq = _half_cycle_freq(v, i, self.fs)
-        valid = self._seen >= self.settle_n + self.window_n
+        rms, q_peak, ppv, span = _level_kernel(
+            x, self._lp, self._zlp, self._bp, self._zbp, self._hp, self._zhp, self._state,
+            self._qring, self._vring, self._pos, min(self._seen, self.window_n), 1.0 / self.fs,
+        )  # fmt: skip
+        self._pos = (self._pos + x.size) % self.window_n
+        freq = self.fs / span if span > 0 else 1.0  # no crossing: the most conservative DIN line
         return Level(
             t_s=t_end_s,
-            quake_rms_m_s2=float(np.sqrt(np.mean(q * q))),
-            quake_peak_m_s2=float(np.max(np.abs(q))),
-            ppv_m_s=float(abs(v[i])),
+            quake_rms_m_s2=rms,
+            quake_peak_m_s2=q_peak,
+            ppv_m_s=ppv,
             ppv_freq_hz=freq,
             din_limit_m_s=float(din4150_3_limit_m_s(freq)),
-            valid=valid,
+            valid=self._seen >= self.settle_n + self.window_n,
         )
 
-    def _push(self, quake: np.ndarray, vel: np.ndarray) -> None:
-        self._quake.append(quake)
-        self._vel.append(vel)
-        self._held += quake.size
-        while self._held - self._quake[0].size >= self.window_n:
-            self._held -= self._quake.popleft().size
-            self._vel.popleft()
 
+@njit(cache=True, nogil=True)
+def _level_kernel(x, lp, zlp, bp, zbp, hp, zhp, state, qring, vring, pos, filled, dt):
+    """Filters, velocity integration, ring update and window statistics of one block.
 
-def _half_cycle_freq(v: np.ndarray, i: int, fs: float) -> float:
-    """Frequency (Hz) of the half cycle around sample ``i`` from its zero crossings.
-
-    With crossings on both sides the half cycle spans them; when the window cuts one side off,
-    the crossing-to-peak distance is a quarter period.
+    Returns (quake RMS, quake peak, peak |velocity|, samples per cycle of the peak's half cycle:
+    twice the zero-crossing span, or four times the crossing-to-peak distance when the window
+    cuts one side off; 0 when there is no crossing).
     """
-    s = np.signbit(v)
-    left = np.flatnonzero(s[:i] != s[i])
-    right = np.flatnonzero(s[i:] != s[i])
-    if left.size and right.size:
-        return float(fs / (2.0 * max((i + right[0]) - left[-1], 1)))
-    if left.size or right.size:
-        quarter = (i - left[-1]) if left.size else right[0]
-        return float(fs / (4.0 * max(quarter, 1)))
-    return 1.0  # no crossing in the window: the most conservative DIN line
+    quake = _sosfilt(lp, x, zlp)
+    band = _sosfilt(bp, x, zbp)
+    vel_raw = np.empty_like(band)
+    acc = state[0]
+    prev = state[1]
+    for k in range(band.shape[0]):  # trapezoidal rule, then a high-pass against drift
+        acc += 0.5 * (band[k] + prev) * dt
+        prev = band[k]
+        vel_raw[k] = acc
+    state[0] = acc
+    state[1] = prev
+    vel = _sosfilt(hp, vel_raw, zhp)
+    m = qring.shape[0]
+    p = pos
+    for k in range(x.shape[0]):
+        qring[p] = quake[k]
+        vring[p] = vel[k]
+        p = (p + 1) % m
+    # p is now the oldest sample of a full ring; only the newest `filled` samples are data.
+    oldest = (p - filled) % m
+    ss = 0.0
+    q_peak = 0.0
+    v_peak = -1.0
+    i_peak = 0
+    for j in range(filled):
+        r = (oldest + j) % m
+        ss += qring[r] * qring[r]
+        a = abs(qring[r])
+        if a > q_peak:
+            q_peak = a
+        b = abs(vring[r])
+        if b > v_peak:
+            v_peak = b
+            i_peak = j
+    sign = vring[(oldest + i_peak) % m] < 0.0
+    left = -1
+    for j in range(i_peak - 1, -1, -1):
+        if (vring[(oldest + j) % m] < 0.0) != sign:
+            left = j
+            break
+    right = -1
+    for j in range(i_peak + 1, filled):
+        if (vring[(oldest + j) % m] < 0.0) != sign:
+            right = j
+            break
+    if left >= 0 and right >= 0:
+        span = 2.0 * max(right - left, 1)
+    elif left >= 0:
+        span = 4.0 * max(i_peak - left, 1)
+    elif right >= 0:
+        span = 4.0 * max(right - i_peak, 1)
+    else:
+        span = 0.0
+    return np.sqrt(ss / filled), q_peak, v_peak, span

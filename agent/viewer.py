@@ -103,8 +103,8 @@ class ViewerConfig:
 
     queue_steps: int = 2000
     events_max: int = 10000
-    accel_bin_s: float = 0.01
-    fast_bin_s: float = 0.01
+    accel_bin_s: float = 0.02
+    fast_bin_s: float = 0.02
     medium_bin_s: float = 0.05
     slow_bin_s: float = 0.1
     batch_interval_s: float = 0.05

@@ -134,7 +134,7 @@ def test_accelerogram_envelope_keeps_every_bin_extreme_at_its_sample_time(run):
     blocks = [b for s in run["steps"] for b in s.accel if b.channel_id == cid]
     x = np.concatenate([b.samples.astype(np.float64) for b in blocks])
     fs = blocks[0].sample_rate_hz
-    m = round(0.01 * fs)
+    m = round(ViewerConfig().accel_bin_s * fs)
     n = x.size // m
     rows = x[: n * m].reshape(n, m)
     t, v = _scalars(run["chunks"], f"/accel/{cid}")
