@@ -129,7 +129,7 @@ class AgentRuntime:
                 flush_every_s=None,
                 recording={"content": "siloquake agent alert journal"},
             )
-        self._sub = PayloadSubscription(session, f"silo/{self.bin_id}/**")
+        self._sub = PayloadSubscription(session, f"silo/{self.bin_id}/**", remote_only=True)
         self._ack_sub = session.declare_subscriber(wire.ack_key(self.bin_id), self._on_ack_put)
         self._ack_q = session.declare_queryable(wire.ack_key(self.bin_id), self._on_ack_query)
         self._hist_q = session.declare_queryable(

@@ -214,8 +214,18 @@ class PayloadSubscription:
     at full speed; when the FIFO is full Zenoh applies back-pressure rather than dropping.
     """
 
-    def __init__(self, session: zenoh.Session, selector: str, capacity: int = 65536) -> None:
-        self._sub = session.declare_subscriber(selector, zenoh.handlers.FifoChannel(capacity))
+    def __init__(
+        self,
+        session: zenoh.Session,
+        selector: str,
+        capacity: int = 65536,
+        remote_only: bool = False,
+    ) -> None:
+        # remote_only: skip what this session publishes itself (the agent's own results).
+        origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
+        self._sub = session.declare_subscriber(
+            selector, zenoh.handlers.FifoChannel(capacity), allowed_origin=origin
+        )
         self.closed = False  # set once the session went away under us
 
     def _try_recv(self) -> zenoh.Sample | None:
