@@ -101,6 +101,29 @@ def paced(items: Iterable[tuple[float, T]], speed: float | None) -> Iterator[T]:
         yield item
 
 
+def wait_for_subscriber(
+    session: zenoh.Session, key: str, timeout_s: float, min_peers: int = 0
+) -> bool:
+    """Wait until a subscriber matches ``key`` (and ``min_peers`` sessions are connected).
+
+    Publishing before anyone listens sends the run's first blocks to no one. Returns False
+    (after saying so) when ``timeout_s`` passes first.
+    """
+    probe = session.declare_publisher(key)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            peers = len(list(session.info.transports())) if min_peers else 0
+            if probe.matching_status.matching and peers >= min_peers:
+                time.sleep(0.2 if min_peers else 0.0)  # let every session's declarations land
+                return True
+            time.sleep(0.02)
+        print(f"no subscriber after {timeout_s:g} s; going on anyway", flush=True)
+        return False
+    finally:
+        probe.undeclare()
+
+
 def parse_speed(text: str) -> float | None:
     """``"max"`` -> None (as fast as subscribers allow), else a positive factor."""
     if str(text).lower() == "max":

@@ -8,7 +8,7 @@ import sys
 import time
 
 from drivers import wire
-from drivers.publisher import BlockPublisher, paced, parse_speed
+from drivers.publisher import BlockPublisher, paced, parse_speed, wait_for_subscriber
 from drivers.scenarios import DEFAULT_SCENARIO, SCENARIOS, get_scenario
 from drivers.sim_drivers import SimulatedDrivers
 from drivers.transport import (
@@ -173,7 +173,9 @@ def publish_on(
     """
     with BlockPublisher(session, drivers.run_info()) as pub:
         if wait_subscriber_s > 0:
-            _wait_for_subscriber(session, drivers, wait_subscriber_s, min_peers)
+            wait_for_subscriber(
+                session, drivers.channel_infos()[0].key, wait_subscriber_s, min_peers
+            )
         t_wall = last_status = time.monotonic()
         try:
             for batch in paced(_timed(drivers.blocks(duration_s), drivers.start_ns), speed):
@@ -200,22 +202,3 @@ def _timed(batches, start_ns: int):
     for batch in batches:
         if batch:
             yield (max(b.end_ns for b in batch) - start_ns) / 1e9, batch
-
-
-def _wait_for_subscriber(
-    session, drivers: SimulatedDrivers, timeout_s: float, min_peers: int = 0
-) -> bool:
-    key = drivers.channel_infos()[0].key
-    probe = session.declare_publisher(key)
-    try:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            peers = len(list(session.info.transports())) if min_peers else 0
-            if probe.matching_status.matching and peers >= min_peers:
-                time.sleep(0.2 if min_peers else 0.0)  # let every session's declarations land
-                return True
-            time.sleep(0.02)
-        print(f"no subscriber after {timeout_s:g} s; publishing anyway", flush=True)
-        return False
-    finally:
-        probe.undeclare()

@@ -7,9 +7,8 @@ import contextlib
 import os
 import signal
 import sys
-import time
 
-from drivers.publisher import parse_speed
+from drivers.publisher import parse_speed, wait_for_subscriber
 from drivers.transport import TransportError, add_zenoh_arguments, open_session, options_from_args
 from replay.keys import KeyExprError, KeyFilter
 from replay.mcap_reader import Recording, RecordingReadError
@@ -125,8 +124,8 @@ def run(args: argparse.Namespace) -> int:
             flush=True,
         )
         player.prepare()
-        if args.wait_subscriber > 0:
-            _wait_for_subscriber(session, recordings, player, args.wait_subscriber)
+        if args.wait_subscriber > 0 and (key := _first_key(recordings, player)) is not None:
+            wait_for_subscriber(session, key, args.wait_subscriber)
         previous = signal.signal(signal.SIGTERM, lambda *_: player.stop())
         try:
             stats = player.run()
@@ -147,24 +146,9 @@ def run(args: argparse.Namespace) -> int:
     return 0 if stats.messages else 1
 
 
-def _wait_for_subscriber(session, recordings, player: Player, timeout_s: float) -> bool:
-    key = None
+def _first_key(recordings, player: Player) -> str | None:
+    """Key of the first message the player will publish."""
     for rec in recordings:
         for m in rec.messages(keys=player.accept, start_ns=player.start_ns, end_ns=player.end_ns):
-            key = m.key
-            break
-        if key:
-            break
-    if key is None:
-        return False
-    probe = session.declare_publisher(key)
-    try:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if probe.matching_status.matching:
-                return True
-            time.sleep(0.02)
-        print(f"no subscriber after {timeout_s:g} s; playing anyway", flush=True)
-        return False
-    finally:
-        probe.undeclare()
+            return m.key
+    return None
