@@ -14,6 +14,7 @@ import sys
 # Order is the order shown in --help.
 SUBCOMMANDS: list[tuple[str, str]] = [
     ("sim", "drivers.sim_cli"),
+    ("router", "drivers.router_cli"),
     ("record", "replay.record_cli"),
     ("replay", "replay.replay_cli"),
     ("info", "replay.info_cli"),
@@ -47,6 +48,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 _HELP = {
     "sim": "run the discharge simulator and publish the simulated NI and HBM drivers",
+    "router": "run a Zenoh router that drivers, agents and recorders join as clients",
     "record": "record Zenoh streams (or a simulated run) into MCAP files",
     "replay": "republish a recording on its original key expressions and timing",
     "info": "duration, channels, rates, message counts, gaps and metadata of a recording",

@@ -21,6 +21,7 @@ import zenoh
 
 DEFAULT_PORT = 7447
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
+MODES = ("peer", "client", "router")
 _ENDPOINT = re.compile(r"^(?P<proto>[a-z]+)/(?P<host>\[[^\]]+\]|[^:/]+):(?P<port>\d+)")
 
 
@@ -39,8 +40,8 @@ class ZenohOptions:
     config_file: str | None = None
 
     def check(self) -> None:
-        if self.mode not in ("peer", "client"):
-            raise TransportError(f"--mode must be 'peer' or 'client', not {self.mode!r}")
+        if self.mode not in MODES:
+            raise TransportError(f"--mode must be one of {', '.join(MODES)}, not {self.mode!r}")
         for endpoint in self.listen:
             host = _endpoint_host(endpoint)
             if not self.allow_network and not _is_loopback(host):
@@ -97,17 +98,16 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, role: str) -> None:
 
     ``role`` is ``"publisher"`` (listens on the default endpoint unless told otherwise) or
     ``"subscriber"`` (connects to it), so ``siloquake sim`` and ``siloquake record`` meet with no
-    options at all.
+    options at all; ``"router"`` listens like a publisher and runs in router mode.
     """
     g = parser.add_argument_group("Zenoh network")
-    default = "listen on" if role == "publisher" else "connect to"
     # Subscribers are clients of the publisher they connect to: a peer does not route between
     # the sessions connected to it, a client's traffic is routed, so an operator's
     # acknowledgement reaches the agent through the drivers' session.
     g.add_argument(
         "--mode",
-        choices=("peer", "client"),
-        default="peer" if role == "publisher" else "client",
+        choices=MODES,
+        default={"publisher": "peer", "router": "router"}.get(role, "client"),
         help="Zenoh session mode",
     )
     g.add_argument(
@@ -137,7 +137,7 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, role: str) -> None:
         help="Zenoh JSON5 config file (TLS, authentication, routers); CLI endpoints "
         "override its listen/connect lists",
     )
-    parser.set_defaults(_zenoh_role=role, _zenoh_default=default)
+    parser.set_defaults(_zenoh_role=role)
 
 
 def options_from_args(args: argparse.Namespace) -> ZenohOptions:
@@ -145,7 +145,7 @@ def options_from_args(args: argparse.Namespace) -> ZenohOptions:
     listen = list(args.listen or [])
     connect = list(args.connect or [])
     if not listen and not connect and not args.zenoh_config:
-        (listen if role == "publisher" else connect).append(DEFAULT_ENDPOINT)
+        (connect if role == "subscriber" else listen).append(DEFAULT_ENDPOINT)
     return ZenohOptions(
         mode=args.mode,
         listen=listen,
