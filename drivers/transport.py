@@ -13,6 +13,8 @@ import contextlib
 import ipaddress
 import json
 import re
+import socket
+import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -68,11 +70,35 @@ class ZenohOptions:
             cfg = zenoh.Config()
             cfg.insert_json5("scouting/multicast/enabled", "false")
         cfg.insert_json5("mode", json.dumps(self.mode))
+        if self.config_file and not self.listen and not self.allow_network:
+            for endpoint in _config_endpoints(cfg, "listen", self.mode):
+                if not _is_loopback(_endpoint_host(endpoint)):
+                    raise TransportError(
+                        f"refusing to listen on {endpoint!r} from {self.config_file}: it is not "
+                        "a loopback address. Pass --allow-network to open this process to a "
+                        "network (see docs/security.md)."
+                    )
         if self.listen or not self.config_file:
             cfg.insert_json5("listen/endpoints", json.dumps(self.listen))
         if self.connect or not self.config_file:
             cfg.insert_json5("connect/endpoints", json.dumps(self.connect))
         return cfg
+
+
+def _config_endpoints(cfg: zenoh.Config, which: str, mode: str | None = None) -> list[str]:
+    """The ``listen``/``connect`` endpoints of a config for ``mode`` (default: its own mode).
+
+    Zenoh allows a list or a list per mode; with no list at all its defaults apply, which for
+    ``listen`` are ``tcp/[::]:7447`` (router) and ``tcp/[::]:0`` (peer): every interface.
+    A client never listens.
+    """
+    mode = mode or json.loads(cfg.get_json("mode"))
+    if which == "listen" and mode == "client":
+        return []
+    value = json.loads(cfg.get_json(f"{which}/endpoints"))
+    if isinstance(value, dict):
+        value = value.get(mode)
+    return list(value or [])
 
 
 def _endpoint_host(endpoint: str) -> str:
@@ -171,9 +197,13 @@ def open_session(options: ZenohOptions, wait_s: float = 0.0) -> Iterator[zenoh.S
             break
         except zenoh.ZError as exc:
             if time.monotonic() >= deadline:
-                raise TransportError(f"cannot join Zenoh at {options.connect}: {exc}") from None
+                raise TransportError(join_failure(options, exc)) from None
             if not told:
-                print(f"waiting for {', '.join(options.connect)} ...", flush=True)
+                where = ", ".join(_config_endpoints(options.config(), "connect"))
+                print(f"waiting for {where} ...", flush=True)
+                refused = _refusal(options)
+                if refused:
+                    print(f"  {refused}; retrying", file=sys.stderr, flush=True)
                 told = True
             time.sleep(0.5)
             config = options.config()  # a config is consumed by a failed open
@@ -183,10 +213,69 @@ def open_session(options: ZenohOptions, wait_s: float = 0.0) -> Iterator[zenoh.S
         session.close()
 
 
+def _reachable(endpoint: str, timeout_s: float = 1.0) -> bool | None:
+    """Whether a TCP connection to a ``tcp/`` or ``tls/`` endpoint opens (None: not TCP)."""
+    m = _ENDPOINT.match(endpoint)
+    if not m or m.group("proto") not in ("tcp", "tls"):
+        return None
+    try:
+        address = (m.group("host").strip("[]"), int(m.group("port")))
+        with socket.create_connection(address, timeout_s):
+            return True
+    except OSError:
+        return False
+
+
+def _secured(cfg: zenoh.Config) -> bool:
+    endpoints = _config_endpoints(cfg, "connect")
+    user = json.loads(cfg.get_json("transport/auth/usrpwd/user"))
+    return bool(user) or any(e.startswith(("tls/", "quic/")) for e in endpoints)
+
+
+def _refusal(options: ZenohOptions) -> str | None:
+    """Why a failed open was refused by a reachable router, or None if nothing was reachable.
+
+    Zenoh reports a rejected certificate or password only as "Unable to connect"; a TCP probe
+    of the endpoint tells a refusal (something listens) from an unreachable endpoint.
+    """
+    cfg = options.config()
+    reachable = [e for e in _config_endpoints(cfg, "connect") if _reachable(e)]
+    if not reachable:
+        return None
+    if _secured(cfg):
+        return (
+            f"the Zenoh router at {', '.join(reachable)} accepted the connection but refused "
+            "the session: check that this process's certificate is signed by the CA the router "
+            "trusts (transport/link/tls connect_certificate, connect_private_key, enable_mtls: "
+            "true), that root_ca_certificate is the CA of the router's certificate and that "
+            "certificate names the host connected to, and the user name and password "
+            "(transport/auth/usrpwd); the router's log names the cause (docs/security.md)"
+        )
+    return (
+        f"something listens at {', '.join(reachable)} but refused the Zenoh session: a TLS "
+        "or password-protected router needs its --zenoh-config (docs/security.md), or it is "
+        "not a Zenoh endpoint"
+    )
+
+
+def join_failure(options: ZenohOptions, exc: Exception) -> str:
+    """A clear message for a session that could not open: refused, unreachable, or bad listen."""
+    cfg = options.config()
+    connect = _config_endpoints(cfg, "connect")
+    if not connect:
+        return f"cannot open a Zenoh session listening on {options.listen or 'its config'}: {exc}"
+    refused = _refusal(options)
+    if refused:
+        return f"cannot join Zenoh: {refused} (zenoh: {exc})"
+    return (
+        f"cannot join Zenoh at {', '.join(connect)}: nothing accepts connections there; is "
+        f"the router (or publishing process) running, and is the endpoint (protocol, host, "
+        f"port) right? (zenoh: {exc})"
+    )
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that is free right now (for tests and the one-command demo)."""
-    import socket
-
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]

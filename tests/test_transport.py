@@ -132,14 +132,17 @@ def test_subscription_delivers_every_payload_in_order():
     assert got == list(range(n))
 
 
-def test_security_doc_example_is_a_valid_zenoh_config():
-    import re
+def test_secure_example_configs_are_valid_zenoh_configs():
     from pathlib import Path
 
     import zenoh
 
-    text = (Path(__file__).resolve().parents[1] / "docs" / "security.md").read_text()
-    block = re.search(r"```json5\n(.*?)```", text, re.S).group(1)
-    cfg = zenoh.Config.from_json5(block)  # zenoh rejects unknown keys, so typos fail here
-    assert json.loads(cfg.get_json("transport/link/tls/enable_mtls")) is True
-    assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+    folder = Path(__file__).resolve().parents[1] / "docs" / "zenoh-secure"
+    files = sorted(folder.glob("*.json5"))
+    assert {f.stem for f in files} >= {"router", "driver", "agent", "operator", "viewer"}
+    for f in files:
+        cfg = zenoh.Config.from_file(str(f))  # zenoh rejects unknown keys, so typos fail here
+        assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False, f.name
+        assert json.loads(cfg.get_json("transport/link/tls/enable_mtls")) is True, f.name
+    text = (folder.parent / "security.md").read_text()
+    assert all(f"zenoh-secure/{f.name}" in text for f in files), "security.md names every file"
