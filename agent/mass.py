@@ -33,8 +33,16 @@ Pipeline per block of load-cell samples (all SI):
    the same band; see docs/estimator.md.
 5. Mass conservation against the tray weighing beams (App. A): ``bin + tray`` must stay constant
    while not filling (a falling stream's impact on the tray, W t_f, equals the mass in flight);
-   a departure beyond the tolerance for ``tray_hold_s`` sets ``QUALITY_TRAY_MISMATCH``, which
-   also catches a drifting load cell.
+   a departure of the *load-cell-only* estimate beyond the tolerance for ``tray_hold_s`` sets
+   ``QUALITY_TRAY_MISMATCH``, which also catches a drifting load cell.
+6. Tray-aided headline (where a tray is present, ``fuse_tray``): Kalman filter of the
+   discharged mass ``D`` and the outflow ``W = D'`` (integrated random walk, diffusion adapted
+   by covariance matching, fading-memory reset at a flow step) from the tray readings
+   ``r(t) = D(t - t_f) + t_f W(t - t_f)`` (landed ore + impact of the stream), fixed-lag
+   Rauch-Tung-Striebel smoother (lag ``tray_smoother_lag_s``, fixed in time); the bin mass is
+   ``C - D`` with ``C = z + D`` (the conserved ``bin + tray`` content) weighed as an
+   inverse-variance running mean, so quiet periods dominate. Outputs ``fused`` True; the
+   load-cell-only values stay available as ``lc_*`` (docs/estimator.md, section 3).
 
 Flow rate is the outflow ``flow_kg_s = -dM/dt`` (positive while discharging; for a bin fed while
 it discharges it is the net outflow).
@@ -460,6 +468,331 @@ def _tray_kernel(
 
 
 # --------------------------------------------------------------------------------------------
+# Tray-aided flow: Kalman filter + fixed-lag Rauch-Tung-Striebel smoother (tray rate + nodes)
+# --------------------------------------------------------------------------------------------
+
+# forward state: init, D, W, P00, P01, P11, t_prev, q scale, previous reading, epoch
+_F_INIT, _F_D, _F_W, _F_P00, _F_P01, _F_P11, _F_T, _F_SCALE, _F_RPREV, _F_EPOCH = range(10)
+_N_FUSE = 10
+# parameters: fall time, R, relative diffusion, diffusion floor, reset drop, clip, adapt gain,
+# scale min, scale max, initial flow variance
+_FP_TF, _FP_R, _FP_QREL, _FP_QFLOOR, _FP_DROP, _FP_CLIP, _FP_GAIN, _FP_SMIN, _FP_SMAX, _FP_PW0 = (
+    range(10)
+)
+
+
+@njit(cache=True)
+def _fuse_forward(
+    tn: np.ndarray,
+    meas: np.ndarray,
+    prm: np.ndarray,
+    fs: np.ndarray,
+    out_x: np.ndarray,
+    out_p: np.ndarray,
+    out_xp: np.ndarray,
+    out_pp: np.ndarray,
+    out_epoch: np.ndarray,
+) -> None:
+    """Kalman filter of the discharged mass ``D`` (kg) and the outflow ``W = D'`` (kg/s) from
+    the tray beams, on the time-ordered nodes ``tn`` (s): tray samples (``meas`` finite) placed
+    at their landing-source time ``t - t_f``, and output nodes (``meas`` NaN, prediction only).
+
+    Model: ``D' = W``, ``W' = `` white noise of intensity ``q = s (q_rel W^2 + q_floor)``
+    (kg^2/s^3; integrated random walk, Bar-Shalom et al. 2001, 6.2.2), ``s`` adapted by
+    covariance matching of the normalised innovations (Mehra 1972) within [s_min, s_max].
+    Measurement (tray reading at ``t``, ``t_f`` = fall time): ``r = D(t - t_f) + t_f W(t - t_f)``
+    (landed ore plus the impact of the stream, momentum flux ``W g t_f`` / g), noise ``R``.
+    A drop of the reading by more than ``reset_drop`` (tray emptied) restarts the filter and
+    the epoch. Outputs per node: filtered and predicted state (n, 2) and covariance (n, 3) as
+    (P00, P01, P11); ``out_epoch`` -1 before the first tray sample."""
+    tf = prm[_FP_TF]
+    rr = prm[_FP_R]
+    for i in range(tn.shape[0]):
+        r = meas[i]
+        is_m = np.isfinite(r)
+        if is_m and fs[_F_INIT] > 0.0 and r < fs[_F_RPREV] - prm[_FP_DROP]:
+            fs[_F_INIT] = 0.0
+            fs[_F_EPOCH] += 1.0
+        if fs[_F_INIT] == 0.0:
+            if is_m:
+                fs[_F_INIT] = 1.0
+                fs[_F_D] = r
+                fs[_F_W] = 0.0
+                fs[_F_P00] = rr
+                fs[_F_P01] = 0.0
+                fs[_F_P11] = prm[_FP_PW0]
+                fs[_F_T] = tn[i]
+                fs[_F_RPREV] = r
+                fs[_F_SCALE] = 1.0
+                out_epoch[i] = fs[_F_EPOCH]
+            else:
+                out_epoch[i] = -1.0
+            out_x[i, 0] = fs[_F_D]
+            out_x[i, 1] = fs[_F_W]
+            out_p[i, 0] = fs[_F_P00]
+            out_p[i, 1] = fs[_F_P01]
+            out_p[i, 2] = fs[_F_P11]
+            out_xp[i, 0] = fs[_F_D]
+            out_xp[i, 1] = fs[_F_W]
+            out_pp[i, 0] = fs[_F_P00]
+            out_pp[i, 1] = fs[_F_P01]
+            out_pp[i, 2] = fs[_F_P11]
+            continue
+        dt = max(tn[i] - fs[_F_T], 0.0)
+        fs[_F_T] = tn[i]
+        w = fs[_F_W]
+        q = fs[_F_SCALE] * (prm[_FP_QREL] * w * w + prm[_FP_QFLOOR])
+        d = fs[_F_D] + dt * w
+        a00 = fs[_F_P00] + 2.0 * dt * fs[_F_P01] + dt * dt * fs[_F_P11]
+        a01 = fs[_F_P01] + dt * fs[_F_P11]
+        a11 = fs[_F_P11]
+        p00 = a00 + q * dt**3 / 3.0
+        p01 = a01 + q * dt * dt / 2.0
+        p11 = a11 + q * dt
+        e2 = 0.0
+        if is_m:
+            nu = r - (d + tf * w)
+            s = p00 + 2.0 * tf * p01 + tf * tf * p11 + rr
+            e2 = nu * nu / s
+            thr = prm[_FP_CLIP] ** 2
+            if e2 > thr and dt > 0.0:
+                # manoeuvre (gate opening, bin running empty, surge): the flow changed more
+                # than the random walk allows; raise this step's process noise so that the
+                # innovation is plausible at the threshold (fading-memory reset)
+                hq = dt**3 / 3.0 + tf * dt * dt + tf * tf * dt
+                q_need = (nu * nu / thr - (a00 + 2.0 * tf * a01 + tf * tf * a11 + rr)) / hq
+                if q_need > q:
+                    q = q_need
+                    p00 = a00 + q * dt**3 / 3.0
+                    p01 = a01 + q * dt * dt / 2.0
+                    p11 = a11 + q * dt
+        out_xp[i, 0] = d
+        out_xp[i, 1] = w
+        out_pp[i, 0] = p00
+        out_pp[i, 1] = p01
+        out_pp[i, 2] = p11
+        if is_m:
+            # H = [1, tf]
+            hp0 = p00 + tf * p01
+            hp1 = p01 + tf * p11
+            s = hp0 + tf * hp1 + rr
+            nu = r - (d + tf * w)
+            g = prm[_FP_GAIN]
+            sc = fs[_F_SCALE] * (1.0 + g * (min(e2, 25.0) - 1.0))
+            fs[_F_SCALE] = min(max(sc, prm[_FP_SMIN]), prm[_FP_SMAX])
+            lim = prm[_FP_CLIP] * np.sqrt(s)
+            if nu > lim:
+                nu = lim
+            elif nu < -lim:
+                nu = -lim
+            k0 = hp0 / s
+            k1 = hp1 / s
+            d += k0 * nu
+            w += k1 * nu
+            p00 -= k0 * hp0
+            p01 -= k0 * hp1
+            p11 -= k1 * hp1
+            fs[_F_RPREV] = r
+        fs[_F_D] = d
+        fs[_F_W] = w
+        fs[_F_P00] = p00
+        fs[_F_P01] = p01
+        fs[_F_P11] = p11
+        out_x[i, 0] = d
+        out_x[i, 1] = w
+        out_p[i, 0] = p00
+        out_p[i, 1] = p01
+        out_p[i, 2] = p11
+        out_epoch[i] = fs[_F_EPOCH]
+
+
+@njit(cache=True)
+def _rts_step(
+    dt: float, x: np.ndarray, p: np.ndarray, xp1: np.ndarray, pp1: np.ndarray,
+    xs1: np.ndarray, ps1: np.ndarray, xs: np.ndarray, ps: np.ndarray,
+) -> bool:  # fmt: skip
+    """One Rauch-Tung-Striebel backward step for F = [[1, dt], [0, 1]] (covariances packed as
+    (P00, P01, P11)); False if the predicted covariance is singular."""
+    a00, a01, a11 = p[0], p[1], p[2]
+    m00 = a00 + dt * a01  # P F^T
+    m01 = a01
+    m10 = a01 + dt * a11
+    m11 = a11
+    b00, b01, b11 = pp1[0], pp1[1], pp1[2]
+    det = b00 * b11 - b01 * b01
+    if not det > 0.0:
+        return False
+    i00, i01, i11 = b11 / det, -b01 / det, b00 / det
+    c00 = m00 * i00 + m01 * i01
+    c01 = m00 * i01 + m01 * i11
+    c10 = m10 * i00 + m11 * i01
+    c11 = m10 * i01 + m11 * i11
+    e0 = xs1[0] - xp1[0]
+    e1 = xs1[1] - xp1[1]
+    xs[0] = x[0] + c00 * e0 + c01 * e1
+    xs[1] = x[1] + c10 * e0 + c11 * e1
+    d00 = ps1[0] - b00
+    d01 = ps1[1] - b01
+    d11 = ps1[2] - b11
+    t00 = c00 * d00 + c01 * d01
+    t01 = c00 * d01 + c01 * d11
+    t10 = c10 * d00 + c11 * d01
+    t11 = c10 * d01 + c11 * d11
+    ps[0] = a00 + t00 * c00 + t01 * c01
+    ps[1] = a01 + t00 * c10 + t01 * c11
+    ps[2] = a11 + t10 * c10 + t11 * c11
+    return True
+
+
+@njit(cache=True)
+def _fuse_fixed_lag(
+    tn: np.ndarray,
+    x: np.ndarray,
+    p: np.ndarray,
+    xp: np.ndarray,
+    pp: np.ndarray,
+    epoch: np.ndarray,
+    nodes: np.ndarray,
+    lag_s: float,
+    out_xs: np.ndarray,
+    out_ps: np.ndarray,
+) -> None:
+    """Fixed-lag Rauch-Tung-Striebel smoother (Rauch, Tung & Striebel 1965, AIAA J. 3, 1445):
+    the state at node ``nodes[k]`` given every tray sample up to ``lag_s`` after it (or up to
+    the newest node if fewer have arrived): a backward pass from that end node down to the
+    requested one. Because the lag is fixed in time, the result does not depend on how the data
+    were cut into blocks. The pass does not cross a filter restart (epoch change)."""
+    n = tn.shape[0]
+    xs = np.empty(2)
+    ps = np.empty(3)
+    xs1 = np.empty(2)
+    ps1 = np.empty(3)
+    e = 0
+    for k in range(nodes.shape[0]):
+        ni = nodes[k]
+        if e < ni:
+            e = ni
+        while e + 1 < n and tn[e + 1] <= tn[ni] + lag_s:
+            e += 1
+        xs1[:] = x[e, :]
+        ps1[:] = p[e, :]
+        for i in range(e - 1, ni - 1, -1):
+            if epoch[i] < 0.0 or epoch[i + 1] != epoch[i]:
+                xs1[:] = x[i, :]
+                ps1[:] = p[i, :]
+                continue
+            if _rts_step(tn[i + 1] - tn[i], x[i], p[i], xp[i + 1], pp[i + 1], xs1, ps1, xs, ps):
+                xs1[:] = xs
+                ps1[:] = ps
+            else:
+                xs1[:] = x[i, :]
+                ps1[:] = p[i, :]
+        out_xs[k, :] = xs1
+        out_ps[k, :] = ps1
+
+
+@njit(cache=True)
+def _fuse_output_kernel(
+    z: np.ndarray,
+    xs: np.ndarray,
+    ps: np.ndarray,
+    epoch: np.ndarray,
+    hw: int,
+    off: int,
+    state: np.ndarray,
+    lam: float,
+    var_floor: float,
+    calib2: float,
+    cst: np.ndarray,
+    out_m: np.ndarray,
+    out_sm: np.ndarray,
+    out_f: np.ndarray,
+    out_sf: np.ndarray,
+    out_ok: np.ndarray,
+) -> None:
+    """Tray-aided mass and flow at the outputs ``j`` = 0 .. len(state) - 1, which are the
+    samples ``off + j`` of ``z`` (load-cell mass, kg) and of the smoothed tray states ``xs``
+    (D, W), ``ps`` (P00, P01, P11), ``epoch`` (-1: no tray yet).
+
+    ``b = z + D`` is the constant ``bin + tray`` content ``C``; its running inverse-variance
+    weighted mean (weights ``1 / var`` from the centred local variance of ``b`` over +-hw
+    samples: quiet idle periods dominate, pulse-laden discharge samples count little;
+    exponential forgetting ``lam`` per sample; restarted while filling and when the tray epoch
+    changes) gives the mass ``C - D``, its variance ``hw / sum(w)`` (pulse noise correlated over
+    ~hw samples) + ``P_DD`` + ``calib2`` + the excess of ``(mean_local(b) - C)^2`` over twice the
+    local variance (a departure from conservation in a quiet period). Mass >= 0, non-increasing
+    within a discharge and non-decreasing within a filling (thesis 6.3 step 2, per segment);
+    flow 0 in idle and >= 0 in a discharge. ``cst`` = (sum w, sum w b, epoch, previous mass,
+    previous state)."""
+    nb = z.shape[0]
+    for j in range(state.shape[0]):
+        i = off + j
+        out_ok[j] = False
+        out_m[j] = np.nan
+        out_sm[j] = np.nan
+        out_f[j] = np.nan
+        out_sf[j] = np.nan
+        if i < 0 or i >= nb:
+            cst[4] = -1.0
+            continue
+        # local variance of b around i
+        cnt = 0
+        s1 = 0.0
+        s2 = 0.0
+        for k in range(max(0, i - hw), min(nb, i + hw + 1)):
+            if epoch[k] >= 0.0 and np.isfinite(z[k]):
+                bk = z[k] + xs[k, 0]
+                cnt += 1
+                s1 += bk
+                s2 += bk * bk
+        var = np.nan
+        mu = np.nan
+        if cnt > hw:
+            mu = s1 / cnt
+            var = max(s2 / cnt - mu * mu, var_floor)
+        st = state[j]
+        ep = epoch[i]
+        if st == 1 or ep < 0.0 or ep != cst[2]:
+            cst[0] = 0.0
+            cst[1] = 0.0
+            cst[2] = ep
+        b = z[i] + xs[i, 0]
+        if st != 1 and ep >= 0.0 and np.isfinite(b) and np.isfinite(var):
+            w = 1.0 / var
+            cst[0] = lam * cst[0] + w
+            cst[1] = lam * cst[1] + w * b
+        else:
+            cst[0] *= lam
+            cst[1] *= lam
+        if st == 1 or ep < 0.0 or not cst[0] > 0.0:
+            cst[4] = -1.0
+            continue
+        m = max(cst[1] / cst[0] - xs[i, 0], 0.0)
+        if st == cst[4]:
+            if st == 2 and m > cst[3]:
+                m = cst[3]
+        cst[3] = m
+        cst[4] = st
+        out_ok[j] = True
+        out_m[j] = m
+        # consistency of C with the local mean of b: in quiet periods that mean is sharp, so a
+        # departure (a load cell or the tray drifting, not yet flagged) widens the sigma; the
+        # local mean of pulse-laden samples scatters by ~sqrt(var / 2), which is not counted
+        dev2 = 0.0
+        if np.isfinite(mu):
+            dev = mu - cst[1] / cst[0]
+            dev2 = max(dev * dev - 2.0 * var, 0.0)
+        out_sm[j] = np.sqrt(hw / cst[0] + ps[i, 0] + calib2 + dev2)
+        w_i = xs[i, 1]
+        if st == 0:
+            w_i = 0.0
+        elif st == 2 and w_i < 0.0:
+            w_i = 0.0
+        out_f[j] = w_i
+        out_sf[j] = np.sqrt(max(ps[i, 2], 0.0))
+
+
+# --------------------------------------------------------------------------------------------
 # Configuration and outputs
 # --------------------------------------------------------------------------------------------
 
@@ -491,6 +824,18 @@ class MassConfig:
     tray_tolerance_kg : allowed mass-balance departure (default 2 % of capacity), kg.
     fall_time_s : outlet-to-tray fall time (s), widens the tolerance by ``flow * fall_time``.
     tray_hold_s : a departure must persist this long to be flagged (s).
+    fuse_tray : use the tray beams, where present, for the reported mass and flow (tray-aided
+        Kalman/RTS smoother, mass conservation with the fall delay); the tray cross-check
+        always uses the load-cell-only estimate (``lc_*`` outputs), so it stays independent.
+    tray_noise_kg : 1-sigma noise of one tray reading, kg (beams + display division).
+    flow_diffusion_per_s : relative intensity of the flow's random walk, 1/s: the flow
+        derivative is white noise of intensity ``q = d W^2 + q_floor`` (kg^2/s^3); ``2 rel^2 /
+        tau`` for a flow fluctuating by ``rel`` on a time scale ``tau``. Adapted online by
+        covariance matching within x0.1 .. x100.
+    flow_diffusion_floor : ``q_floor`` (kg^2/s^3), default 2e-4 of capacity.
+    offset_memory_s : forgetting time of the ``bin + tray`` content estimate, s.
+    tray_smoother_lag_s : lag of the fixed-lag tray smoother, s (tray samples up to this long
+        after an output time are used; must stay below ``latency_s - fall_time_s - 0.5``).
     """
 
     capacity_kg: float
@@ -514,6 +859,12 @@ class MassConfig:
     fall_time_s: float = 0.35
     tray_hold_s: float = 1.0
     gravity_m_s2: float = GRAVITY_M_S2
+    fuse_tray: bool = True
+    tray_noise_kg: float = 0.25
+    flow_diffusion_per_s: float = 0.05
+    flow_diffusion_floor: float | None = None
+    offset_memory_s: float = 120.0
+    tray_smoother_lag_s: float = 2.0
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.capacity_kg) and self.capacity_kg > 0):
@@ -522,7 +873,9 @@ class MassConfig:
             raise MassConfigError(f"tare_kg must be >= 0, got {self.tare_kg}")
         for name in ("est_rate_hz", "smooth_half_width_s", "live_bandwidth_hz", "noise_time_s",
                      "clip_sigma", "hold_s", "tare_calibration_s", "gravity_m_s2",
-                     "transition_search_s", "tray_hold_s"):  # fmt: skip
+                     "transition_search_s", "tray_hold_s", "tray_noise_kg",
+                     "flow_diffusion_per_s", "offset_memory_s", "fall_time_s",
+                     "tray_smoother_lag_s"):  # fmt: skip
             val = getattr(self, name)
             if not (np.isfinite(val) and val > 0):
                 raise MassConfigError(f"{name} must be positive, got {val}")
@@ -555,6 +908,12 @@ class MassConfig:
         return 1e-3 * self.capacity_kg
 
     @property
+    def diffusion_floor(self) -> float:
+        if self.flow_diffusion_floor is not None:
+            return self.flow_diffusion_floor
+        return 2e-4 * self.capacity_kg
+
+    @property
     def tray_tolerance(self) -> float:
         if self.tray_tolerance_kg is not None:
             return self.tray_tolerance_kg
@@ -577,6 +936,8 @@ class MassBlock:
     QUALITY_* bits).
     Live (causal): ``live_*`` at ``live_time_s``; ``observed_mass_kg`` are the block means of
     ``sum / g - tare``. Tray check: balance ``bin + tray`` (kg) and mismatch flag per tray sample.
+    Where ``fused`` is True the settled mass and flow are tray-aided; ``lc_*`` are always the
+    load-cell-only settled estimates (same times), which the tray cross-check uses.
     """
 
     time_s: np.ndarray
@@ -595,6 +956,11 @@ class MassBlock:
     tray_time_s: np.ndarray = field(default_factory=lambda: np.empty(0))
     tray_balance_kg: np.ndarray = field(default_factory=lambda: np.empty(0))
     tray_flag: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=bool))
+    lc_ore_mass_kg: np.ndarray = field(default_factory=lambda: np.empty(0))
+    lc_ore_mass_sigma_kg: np.ndarray = field(default_factory=lambda: np.empty(0))
+    lc_flow_kg_s: np.ndarray = field(default_factory=lambda: np.empty(0))
+    lc_flow_sigma_kg_s: np.ndarray = field(default_factory=lambda: np.empty(0))
+    fused: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=bool))
 
     @staticmethod
     def concat(blocks: list[MassBlock]) -> MassBlock:
@@ -679,7 +1045,26 @@ class MassEstimator:
         self._tray_t0 = 0.0
         self._tray_seen = False
         self._hist_t = np.empty(0)
-        self._hist = np.empty((0, 4))  # settled mass, sigma, flow, state
+        self._hist = np.empty((0, 4))  # load-cell-only settled mass, sigma, flow, state
+        # tray-aided mass and flow (Kalman filter + fixed-lag RTS smoother on tray nodes)
+        c = config
+        self._fus_prm = np.array([
+            c.fall_time_s, c.tray_noise_kg**2, c.flow_diffusion_per_s, c.diffusion_floor,
+            c.tray_tolerance, 5.0, 0.02, 0.1, 100.0, (0.1 * c.capacity_kg) ** 2,
+        ])  # fmt: skip
+        self._fus_st = np.zeros(_N_FUSE)
+        self._fus_q: list[tuple[float, np.ndarray]] = []
+        self._fus_tn = np.empty(0)
+        self._fus_g = np.empty(0, dtype=np.int64)  # estimator index of an output node, -1 tray
+        self._fus_x = np.empty((0, 2))
+        self._fus_p = np.empty((0, 3))
+        self._fus_xp = np.empty((0, 2))
+        self._fus_pp = np.empty((0, 3))
+        self._fus_ep = np.empty(0)
+        self._fus_s_last = -np.inf
+        self._fus_g_next = 0
+        self._fus_hw = max(2, round(0.5 / self.dt))  # half window of the local variance of b
+        self._off_st = np.array([0.0, 0.0, -2.0, 0.0, -1.0])
 
     # ---------------------------------------------------------------------------------------
     @property
@@ -771,7 +1156,10 @@ class MassEstimator:
             self._seg_state = np.append(self._seg_state, int(st_l[i]))
         # --- settled outputs for centres up to g_last - half_n
         j_end = self._g_next - self.half_n - self.margin_n
+        j0 = self._j_out
         settled = self._settle(j_end)
+        self._fuse_advance()
+        fused = self._fuse_settled(j0, settled)
         # --- trim history
         keep_from = min(
             self._j_out - self.half_n - self.search_n - 2, self._g_next - self.search_n - 2
@@ -783,13 +1171,105 @@ class MassEstimator:
             self._seg_pos = self._seg_pos[-8:]
             self._seg_state = self._seg_state[-8:]
         live_t = self._time(np.arange(g_first, g_first + n))
+        times, m_s, sm_s, f_s, sf_s, state_s, q_s = settled
+        m_f, sm_f, f_f, sf_f, ok = fused
         block = MassBlock(
-            *settled,
+            times, np.where(ok, m_f, m_s), np.where(ok, sm_f, sm_s), np.where(ok, f_f, f_s),
+            np.where(ok, sf_f, sf_s), state_s, q_s,
             live_time_s=live_t, live_ore_mass_kg=m_l, live_flow_kg_s=-md_l,
             live_flow_sigma_kg_s=smd_l, live_state=st_l.astype(np.uint8), observed_mass_kg=z,
+            lc_ore_mass_kg=m_s, lc_ore_mass_sigma_kg=sm_s, lc_flow_kg_s=f_s,
+            lc_flow_sigma_kg_s=sf_s, fused=ok,
         )  # fmt: skip
         self._check_tray(block)
+        # where the cross-check flags a mismatch, one of the two instruments is wrong and the
+        # data cannot say which: the tray-aided sigma is widened by the disagreement
+        bad = block.fused & ((block.quality & QUALITY_TRAY_MISMATCH) > 0)
+        if bad.any():
+            block.ore_mass_sigma_kg[bad] = np.hypot(block.ore_mass_sigma_kg[bad],
+                                                    (m_f - m_s)[bad])  # fmt: skip
+            block.flow_sigma_kg_s[bad] = np.hypot(block.flow_sigma_kg_s[bad], (f_f - f_s)[bad])
         return block
+
+    # ---------------------------------------------------------------------------------------
+    def _fuse_advance(self) -> None:
+        """Run the tray Kalman filter over the queued tray samples and the estimator-grid output
+        nodes up to the newest tray sample's source time (``t - fall_time``)."""
+        if not self.cfg.fuse_tray:
+            self._fus_q = []
+            return
+        if not self._fus_q or self._t_first is None:  # keep the queue until the grid exists
+            return
+        t_parts = [t0 + np.arange(a.size) / self.tray_rate_hz for t0, a in self._fus_q]
+        r = np.concatenate([a for _, a in self._fus_q])
+        s_t = np.concatenate(t_parts) - self.cfg.fall_time_s
+        self._fus_q = []
+        keep = s_t > self._fus_s_last
+        r, s_t = r[keep], s_t[keep]
+        if not s_t.size:
+            return
+        self._fus_s_last = float(s_t[-1])
+        g1 = int(np.floor((self._fus_s_last - self._t_first) / self.dt + 1e-9)) + 1
+        g_new = np.arange(self._fus_g_next, max(g1, self._fus_g_next), dtype=np.int64)
+        self._fus_g_next = max(g1, self._fus_g_next)
+        tn = np.concatenate([s_t, self._time(g_new)])
+        meas = np.concatenate([r, np.full(g_new.size, np.nan)])
+        gi = np.concatenate([np.full(s_t.size, -1, dtype=np.int64), g_new])
+        o = np.argsort(tn, kind="stable")
+        tn, meas, gi = tn[o], meas[o], gi[o]
+        n = tn.size
+        x, p, xp, pp, ep = (
+            np.empty((n, 2)),
+            np.empty((n, 3)),
+            np.empty((n, 2)),
+            np.empty((n, 3)),
+            np.empty(n),
+        )
+        _fuse_forward(tn, meas, self._fus_prm, self._fus_st, x, p, xp, pp, ep)
+        self._fus_tn = np.concatenate([self._fus_tn, tn])
+        self._fus_g = np.concatenate([self._fus_g, gi])
+        self._fus_x = np.concatenate([self._fus_x, x])
+        self._fus_p = np.concatenate([self._fus_p, p])
+        self._fus_xp = np.concatenate([self._fus_xp, xp])
+        self._fus_pp = np.concatenate([self._fus_pp, pp])
+        self._fus_ep = np.concatenate([self._fus_ep, ep])
+
+    def _fuse_settled(self, j0: int, settled: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+        """Tray-aided mass ``C - D`` and flow ``W`` at the settled estimator indices j0 .. ;
+        ``ok`` False where the tray does not cover a sample (or while filling)."""
+        times, _, _, _, _, state, _ = settled
+        n = times.size
+        nan = np.full(n, np.nan)
+        out = (nan, nan.copy(), nan.copy(), nan.copy(), np.zeros(n, dtype=bool))
+        est = np.flatnonzero(self._fus_g >= 0)
+        if n == 0 or est.size == 0:
+            return out
+        hw = self._fus_hw
+        g_start = int(self._fus_g[est[0]])
+        lo = max(j0 - hw, g_start, self._g0)
+        hi = min(j0 + n + hw, int(self._fus_g[est[-1]]) + 1, self._g0 + self._z.size)
+        if hi <= lo:
+            return out
+        nodes = est[lo - g_start : hi - g_start]
+        xs = np.empty((nodes.size, 2))
+        ps = np.empty((nodes.size, 3))
+        _fuse_fixed_lag(self._fus_tn, self._fus_x, self._fus_p, self._fus_xp, self._fus_pp,
+                        self._fus_ep, nodes, self.cfg.tray_smoother_lag_s, xs, ps)  # fmt: skip
+        m_f, sm_f, f_f, sf_f = (np.empty(n) for _ in range(4))
+        ok = np.empty(n, dtype=np.bool_)
+        lam = float(np.exp(-self.dt / self.cfg.offset_memory_s))
+        _fuse_output_kernel(
+            self._z[lo - self._g0 : hi - self._g0], xs, ps, self._fus_ep[nodes], hw, j0 - lo,
+            state.astype(np.int64), lam, self.cfg.noise_floor**2, self.cfg.calibration_sigma**2,
+            self._off_st, m_f, sm_f, f_f, sf_f, ok,
+        )  # fmt: skip
+        # trim the node history: keep from the first node still needed next time
+        need = j0 + n - hw - 2
+        if need > g_start:
+            cut = int(est[min(need - g_start, est.size - 1)])
+            for name in ("_fus_tn", "_fus_g", "_fus_x", "_fus_p", "_fus_xp", "_fus_pp", "_fus_ep"):
+                setattr(self, name, getattr(self, name)[cut:])
+        return m_f, sm_f, f_f, sf_f, ok
 
     def _settle(self, j_end: int) -> tuple[np.ndarray, ...]:
         j0 = self._j_out
@@ -833,17 +1313,21 @@ class MassEstimator:
         if tray_t0_s is None:
             raise MassConfigError("tray_t0_s is required with tray samples")
         tr = np.asarray(tray_kg, dtype=np.float64)
+        if tr.ndim != 1:
+            raise MassConfigError(f"tray samples must be 1-D, got shape {tr.shape}")
         if not self._tray_buf.size:
             self._tray_t0 = float(tray_t0_s)
         self._tray_seen = True
         self._tray_buf = np.concatenate([self._tray_buf, tr])
+        if tr.size and self.cfg.fuse_tray:
+            self._fus_q.append((float(tray_t0_s), tr))
 
     def _check_tray(self, block: MassBlock) -> None:
         if block.time_s.size:
             self._hist_t = np.concatenate([self._hist_t, block.time_s])[-512:]
             self._hist = np.concatenate(
-                [self._hist, np.column_stack([block.ore_mass_kg, block.ore_mass_sigma_kg,
-                                              block.flow_kg_s, block.state])], axis=0,
+                [self._hist, np.column_stack([block.lc_ore_mass_kg, block.lc_ore_mass_sigma_kg,
+                                              block.lc_flow_kg_s, block.state])], axis=0,
             )[-512:]  # fmt: skip
         if not self._tray_seen:
             block.quality |= QUALITY_NO_TRAY

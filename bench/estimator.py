@@ -7,7 +7,8 @@ cells, all at 2400 S/s (the EOM experiments of thesis 4.5), generated before tim
 Figures:
 * estimator pipeline (:class:`agent.residual.SupportMonitor`: band filters with AC-coupling
   correction and drift-free integration, remaining mass / flow / states, support residual,
-  reconstructed excitation, thesis-mode Eq 6-7, RLS stiffness identification, f_n(t)) on the
+  reconstructed excitation, thesis-mode Eq 6-7, RLS stiffness identification, f_n(t), the
+  tray-aided Kalman/RTS mass and flow fed with the tray beams at 10 S/s) on the
   16-channel block (it selects and averages the four accelerometers beside the load cells):
   CPU seconds per second of data = fraction of one core (goal < 0.02);
 * reference measured in the same run: a plain numpy pass over the same blocks (mean, RMS and
@@ -49,7 +50,9 @@ def _blocks(scenario: str, duration_s: float):
         ch = sim.advance(t)
         acc = np.column_stack([ch.measured[c].samples for c in accel_ids])  # (n, 16)
         lc = np.column_stack([ch.measured[f"LC{i}"].samples for i in range(1, 5)])  # (n, 4)
-        blocks.append((ch.measured["LC1"].first_index / RATE_HZ, lc, acc))
+        tr = ch.measured.get("TRAY")
+        tray = None if tr is None else (tr.samples, tr.first_index / sim.tray_rate_hz)
+        blocks.append((ch.measured["LC1"].first_index / RATE_HZ, lc, acc, tray))
     return sc, blocks, beside, corners
 
 
@@ -61,14 +64,15 @@ def _run_estimator(sc, blocks, beside, corners) -> float:
     )  # fmt: skip
     mon = residual.SupportMonitor(cfg, RATE_HZ, RATE_HZ, corners)
     c0 = time.process_time()
-    for t0, lc, acc in blocks:
-        mon.update(lc.sum(axis=1), t0, acc[:, beside], t0)
+    for t0, lc, acc, tray in blocks:
+        tr, tr_t0 = (None, None) if tray is None else tray
+        mon.update(lc.sum(axis=1), t0, acc[:, beside], t0, tray_kg=tr, tray_t0_s=tr_t0)
     return time.process_time() - c0
 
 
 def _run_reference(blocks) -> float:
     c0 = time.process_time()
-    for _, lc, acc in blocks:
+    for _, lc, acc, _ in blocks:
         for x in (acc, lc):
             x.mean(axis=0)
             np.sqrt(np.mean(x * x, axis=0))

@@ -1,9 +1,12 @@
 """Remaining mass, flow rate, states and tray cross-check (agent/mass.py) against simulator truth.
 
 Accuracy targets (issue 4): remaining mass within 1 % of capacity after 1 s of settling, flow
-within 10 % RMS during discharge. "Settling" is read as: samples within 1 s of a true state
-change (gate opening, bin running empty) are not scored; the settled outputs have a fixed lag of
-3.5 s (``MassEstimator.latency_s``), their own timestamps are compared with the truth then.
+within 10 % RMS during discharge, against the simulator truth (the raw truth flow, its sub-second
+fluctuation included), on every model-bin opening and seeds 0-2. "Settling" is read as: samples
+within 1 s of a true state change (gate opening, bin running empty) are not scored; the settled
+outputs have a fixed lag of 3.5 s (``MassEstimator.latency_s``), their own timestamps are
+compared with the truth then. The headline outputs are tray-aided; the load-cell-only estimate
+(``lc_*``) that the tray cross-check uses is tested separately.
 """
 
 from __future__ import annotations
@@ -36,17 +39,29 @@ def _model_config(sc, **kw):
     )
 
 
+OPENINGS = ("model-400", "model-350", "model-300", "model-250", "model-200")
+GRID = [(name, seed) for name in OPENINGS for seed in (0, 1, 2)]
+
+
 @pytest.fixture(scope="module")
-def model_runs():
+def grid_runs():
+    """The issue-4 scoring grid: every model-bin opening, seeds 0-2 (15 runs), with tray."""
     out = {}
-    for name in ("model-400", "model-350", "model-300", "model-250", "model-200"):
-        sc, lc, tray, tr = _run(name)
-        cfg = _model_config(sc)
-        est = mass.estimate_mass(lc, FS, cfg, tray_kg=tray)
-        # the estimand of the flow: the same estimator on the load-cell sum without any dynamic
-        # force or noise (what the kernel can resolve of the true flow)
+    for name, seed in GRID:
+        sc, lc, tray, tr = _run(name, seed)
+        out[(name, seed)] = (sc, tr, mass.estimate_mass(lc, FS, _model_config(sc), tray_kg=tray))
+    return out
+
+
+@pytest.fixture(scope="module")
+def model_runs(grid_runs):
+    """Seed 0 of every opening plus the load-cell estimator fed the noise-free sum
+    ``(M_stat + ore) g`` (what a smoother of the load cells can resolve of the true flow)."""
+    out = {}
+    for name in OPENINGS:
+        sc, tr, est = grid_runs[(name, 0)]
         ref = mass.estimate_mass((sc.structure.stationary_mass_kg + tr["ore_mass"].samples) * G,
-                                 FS, cfg)  # fmt: skip
+                                 FS, _model_config(sc))  # fmt: skip
         out[name] = (sc, tr, est, ref)
     return out
 
@@ -66,61 +81,100 @@ def _windows(tr, t):
     return near, disc, t_on, t_off
 
 
-@pytest.mark.parametrize("name", ["model-400", "model-350", "model-300", "model-250", "model-200"])
-def test_remaining_mass_within_one_percent_of_capacity(model_runs, name):
-    sc, tr, est, _ = model_runs[name]
+@pytest.mark.parametrize("key", GRID, ids=[f"{n}-s{s}" for n, s in GRID])
+def test_remaining_mass_within_one_percent_of_capacity(grid_runs, key):
+    """Headline (tray-aided) mass against the simulator's ore mass, every run of the grid."""
+    sc, tr, est = grid_runs[key]
     near, _, _, _ = _windows(tr, est.time_s)
+    assert np.all(est.fused[~near])  # the tray covers every scored sample
     err = np.abs(est.ore_mass_kg - _truth_at(tr, "ore_mass", est.time_s))[~near]
     assert np.max(err) < 0.01 * sc.bin.capacity_kg, np.max(err)
     assert est.time_s[-1] > sc.duration_s - 4.0  # settled output keeps up (lag 3.5 s)
 
 
-def test_mass_known_limit_end_of_fast_discharge():
-    """The 400 mm discharge ends at ~190 kg/s with pulses of ~2 kN whose sub-Hz content
-    cannot be told from the weight: there the error may reach ~1.6 % (docs/estimator.md)."""
-    for seed in (1, 2):
-        sc, lc, tray, tr = _run("model-400", seed)
-        est = mass.estimate_mass(lc, FS, _model_config(sc))
-        near, _, _, _ = _windows(tr, est.time_s)
-        err = np.abs(est.ore_mass_kg - _truth_at(tr, "ore_mass", est.time_s))[~near]
-        assert np.max(err) < 0.02 * sc.bin.capacity_kg
+@pytest.mark.parametrize("key", GRID, ids=[f"{n}-s{s}" for n, s in GRID])
+def test_flow_within_ten_percent_rms_of_raw_truth(grid_runs, key):
+    """Headline flow against the raw simulator flow (its 12 % / 0.6 s fluctuation included)."""
+    sc, tr, est = grid_runs[key]
+    _, disc, _, _ = _windows(tr, est.time_s)
+    f_true = _truth_at(tr, "flow", est.time_s)[disc]
+    err = np.sqrt(np.mean((est.flow_kg_s[disc] - f_true) ** 2)) / np.mean(f_true)
+    assert err < 0.10, err
 
 
-@pytest.mark.parametrize("name", ["model-400", "model-350", "model-300", "model-250", "model-200"])
-def test_flow_rate_accuracy(model_runs, name):
-    sc, tr, est, ref = model_runs[name]
-    n = min(est.time_s.size, ref.time_s.size)
-    _, disc, _, _ = _windows(tr, est.time_s[:n])
-    f_true = _truth_at(tr, "flow", est.time_s[:n])[disc]
-    mean_flow = np.mean(f_true)
-    # against the flow the load cells can resolve: well inside the 10 % RMS target
-    err_res = np.sqrt(np.mean((est.flow_kg_s[:n][disc] - ref.flow_kg_s[:n][disc]) ** 2))
-    assert err_res / mean_flow < 0.08
-    # against the raw truth flow, which carries ~12 % fluctuations on a 0.6 s time scale that
-    # no smoother of the load cells can follow (the pulses share that band): the resolution
-    # floor alone is ~9-11 % (docs/estimator.md), so 10 % is missed by about one point
-    err_raw = np.sqrt(np.mean((est.flow_kg_s[:n][disc] - f_true) ** 2))
-    floor = np.sqrt(np.mean((ref.flow_kg_s[:n][disc] - f_true) ** 2))
-    assert err_raw / mean_flow < 0.14
-    assert err_raw < 1.3 * floor + 0.03 * mean_flow
+@pytest.mark.parametrize("key", GRID, ids=[f"{n}-s{s}" for n, s in GRID])
+def test_uncertainty_is_honest(grid_runs, key):
+    """error / sigma of the headline flow (against the raw truth) and mass: RMS near 1 for the
+    flow (neither over- nor under-confident by more than ~1.6x), 2-sigma coverage >= 85 %; the
+    mass sigma covers the error and is dominated by the load-cell calibration term."""
+    sc, tr, est = grid_runs[key]
+    near, disc, _, _ = _windows(tr, est.time_s)
+    zf = (est.flow_kg_s - _truth_at(tr, "flow", est.time_s)) / est.flow_sigma_kg_s
+    assert 0.6 < np.sqrt(np.mean(zf[disc] ** 2)) < 1.6
+    assert np.mean(np.abs(zf[disc]) < 2.0) > 0.85
+    zm = (est.ore_mass_kg - _truth_at(tr, "ore_mass", est.time_s)) / est.ore_mass_sigma_kg
+    assert np.mean(np.abs(zm[~near]) < 2.0) > 0.9
+    assert np.sqrt(np.mean(zm[~near] ** 2)) < 1.6
+    # and not uselessly wide
+    assert np.median(est.flow_sigma_kg_s[disc]) < 0.1 * np.mean(est.flow_kg_s[disc])
+    assert np.median(est.ore_mass_sigma_kg[~near]) < 0.003 * sc.bin.capacity_kg
 
 
-@pytest.mark.parametrize("name", ["model-400", "model-300", "model-200"])
-def test_uncertainty_is_honest(model_runs, name):
-    """2-sigma intervals cover the resolvable flow and the true mass about 95 % of the time."""
+@pytest.mark.parametrize("name", OPENINGS)
+def test_load_cell_only_estimate(model_runs, name):
+    """The independent load-cell-only estimate (``lc_*``, used by the tray cross-check): mass
+    within 1 % of capacity on seed 0, flow against the flow the load cells can resolve inside
+    8 %; against the raw truth it stays at the resolution floor (~9-11 %, docs/estimator.md),
+    and its sigma covers the resolvable flow."""
     sc, tr, est, ref = model_runs[name]
     n = min(est.time_s.size, ref.time_s.size)
     near, disc, _, _ = _windows(tr, est.time_s[:n])
-    zf = (est.flow_kg_s[:n] - ref.flow_kg_s[:n]) / est.flow_sigma_kg_s[:n]
-    cover_f = np.mean(np.abs(zf[disc]) < 2.0)
-    zm = (est.ore_mass_kg[:n] - _truth_at(tr, "ore_mass", est.time_s[:n])) / est.ore_mass_sigma_kg[
-        :n
-    ]
-    cover_m = np.mean(np.abs(zm[~near]) < 2.0)
-    assert 0.85 < cover_f <= 1.0
-    assert 0.85 < cover_m <= 1.0
-    # and not uselessly wide: median flow sigma below 10 % of the mean flow
-    assert np.median(est.flow_sigma_kg_s[:n][disc]) < 0.1 * np.mean(est.flow_kg_s[:n][disc])
+    err_m = np.abs(est.lc_ore_mass_kg - _truth_at(tr, "ore_mass", est.time_s))[:n][~near]
+    assert np.max(err_m) < 0.01 * sc.bin.capacity_kg
+    f_lc = est.lc_flow_kg_s[:n][disc]
+    f_true = _truth_at(tr, "flow", est.time_s[:n])[disc]
+    mean_flow = np.mean(f_true)
+    assert np.sqrt(np.mean((f_lc - ref.lc_flow_kg_s[:n][disc]) ** 2)) / mean_flow < 0.08
+    err_raw = np.sqrt(np.mean((f_lc - f_true) ** 2))
+    floor = np.sqrt(np.mean((ref.lc_flow_kg_s[:n][disc] - f_true) ** 2))
+    assert err_raw / mean_flow < 0.14
+    assert err_raw < 1.3 * floor + 0.03 * mean_flow
+    zf = (f_lc - ref.lc_flow_kg_s[:n][disc]) / est.lc_flow_sigma_kg_s[:n][disc]
+    assert np.mean(np.abs(zf) < 2.0) > 0.85
+    # the tray-aided headline is far better than the load-cell-only one against the raw truth
+    assert np.sqrt(np.mean((est.flow_kg_s[:n][disc] - f_true) ** 2)) < 0.6 * err_raw
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_load_cell_only_known_limit_end_of_fast_discharge(grid_runs, seed):
+    """Without the tray, the 400 mm discharge ends at ~190 kg/s with pulses of ~2 kN whose
+    sub-Hz content cannot be told from the weight: the load-cell-only error may reach ~1.6 %
+    of capacity there (docs/estimator.md); the tray-aided one stays inside 1 %."""
+    sc, tr, est = grid_runs[("model-400", seed)]
+    near, _, _, _ = _windows(tr, est.time_s)
+    truth = _truth_at(tr, "ore_mass", est.time_s)
+    assert np.max(np.abs(est.lc_ore_mass_kg - truth)[~near]) < 0.02 * sc.bin.capacity_kg
+    assert np.max(np.abs(est.ore_mass_kg - truth)[~near]) < 0.005 * sc.bin.capacity_kg
+
+
+def test_tray_gap_widens_sigma_and_stays_honest():
+    """5 s of lost tray samples mid-discharge: the smoother bridges the gap by prediction, its
+    flow sigma grows there and still covers the error; outside the gap nothing changes."""
+    sc, lc, tray, tr = _run("model-300", 0, duration=40.0)
+    gap_tray = tray.copy()
+    gap_tray[150:200] = np.nan  # 15-20 s at 10 S/s
+    cfg = _model_config(sc)
+    est = mass.estimate_mass(lc, FS, cfg, tray_kg=gap_tray)
+    t = est.time_s
+    inside = (t > 15.5) & (t < 19.0)
+    outside = (t > 5.0) & (t < 12.0)
+    f_true = _truth_at(tr, "flow", t)
+    zf = (est.flow_kg_s - f_true) / est.flow_sigma_kg_s
+    assert np.median(est.flow_sigma_kg_s[inside]) > 3 * np.median(est.flow_sigma_kg_s[outside])
+    assert np.mean(np.abs(zf[inside]) < 2.0) > 0.85
+    assert np.all(est.fused[inside])
+    zm = (est.ore_mass_kg - _truth_at(tr, "ore_mass", t)) / est.ore_mass_sigma_kg
+    assert np.max(np.abs(zm[inside])) < 3.0
 
 
 @pytest.mark.parametrize("name", ["model-400", "model-250"])
@@ -183,12 +237,27 @@ def test_tray_cross_check_flags_drifting_load_cell(model_runs):
     _, lc2, tray2, _ = _run("", scenario=fast)
     est2 = mass.estimate_mass(lc2, FS, _model_config(sc), tray_kg=tray2)
     assert est2.tray_time_s[est2.tray_flag][0] < t_first
+    # the check compares the load-cell-only estimate with the tray although the headline is
+    # tray-aided; where it flags, the headline sigma covers the disagreement of the two
+    bad = (est.quality & mass.QUALITY_TRAY_MISMATCH) > 0
+    assert np.all(est.ore_mass_sigma_kg[bad] >= np.abs(est.ore_mass_kg - est.lc_ore_mass_kg)[bad])
+    # before the flag (drift inside the tolerance) the headline sigma still covers its error:
+    # in quiet periods the departure of bin + tray from conservation widens it
+    near, _, _, _ = _windows(tr, est.time_s)
+    z = (est.ore_mass_kg - _truth_at(tr, "ore_mass", est.time_s)) / est.ore_mass_sigma_kg
+    assert np.max(np.abs(z[~near])) < 3.0
+    # with fusion switched off the flag comes at the same time (the check is independent)
+    est3 = mass.estimate_mass(lc, FS, replace(_model_config(sc), fuse_tray=False), tray_kg=tray)
+    assert not est3.fused.any()
+    assert est3.tray_time_s[est3.tray_flag][0] == t_first
 
 
 def test_no_tray_is_a_quality_state_and_quiet_bin_is_idle():
     sc, lc, tray, tr = _run("quiet", duration=20.0)
     est = mass.estimate_mass(lc, FS, _model_config(sc))
     assert np.all(est.quality & mass.QUALITY_NO_TRAY)
+    assert not est.fused.any()  # no tray: the headline is the load-cell-only estimate
+    np.testing.assert_array_equal(est.ore_mass_kg, est.lc_ore_mass_kg)
     assert np.all(est.state == mass.STATE_IDLE)
     assert np.max(np.abs(est.ore_mass_kg - 2000.0)) < 5.0
     est = mass.estimate_mass(lc, FS, _model_config(sc), tray_kg=tray)
@@ -225,8 +294,12 @@ def test_block_size_does_not_change_the_result(model_runs):
     a = mass.estimate_mass(lc, FS, cfg, tray_kg=tray, block_s=0.1)
     b = mass.estimate_mass(lc, FS, cfg, tray_kg=tray, block_s=0.737)
     n = min(a.time_s.size, b.time_s.size)
-    np.testing.assert_allclose(a.ore_mass_kg[:n], b.ore_mass_kg[:n], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a.lc_ore_mass_kg[:n], b.lc_ore_mass_kg[:n], rtol=0, atol=1e-9)
     np.testing.assert_array_equal(a.state[:n], b.state[:n])
+    # tray-aided outputs: the fixed-lag smoother's lag is fixed in time, not in blocks
+    assert a.fused[:n].all() and b.fused[:n].all()
+    np.testing.assert_allclose(a.ore_mass_kg[:n], b.ore_mass_kg[:n], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(a.flow_kg_s[:n], b.flow_kg_s[:n], rtol=0, atol=1e-6)
 
 
 def test_bad_input_rejected():
@@ -239,3 +312,7 @@ def test_bad_input_rejected():
         est.update(np.zeros((10, 4)), 0.0)
     with pytest.raises(mass.MassConfigError):
         est.update(np.zeros(10), 0.0, tray_kg=np.zeros(3))  # tray without its start time
+    with pytest.raises(mass.MassConfigError):
+        est.update(np.zeros(10), 0.0, tray_kg=np.zeros((3, 2)), tray_t0_s=0.0)
+    with pytest.raises(mass.MassConfigError):
+        mass.MassConfig(capacity_kg=2500.0, tray_noise_kg=0.0)
