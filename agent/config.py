@@ -15,6 +15,10 @@ from typing import Any
 
 from agent.alerts import RuleConfig, Severity
 
+MAX_HHT_WINDOW_S = 600.0
+MAX_HHT_CHANNELS = 256
+MAX_QUAKE_BAND_HZ = 50.0
+
 
 class ConfigError(ValueError):
     """A configuration value that is missing, mistyped or out of range; names the field."""
@@ -145,6 +149,17 @@ DEFAULT_RULES: tuple[RuleConfig, ...] = (
         0.0,
         "channels in a bad data-quality state (flat, NaN, saturated, silent)",
     ),
+    _rule(
+        "mass_degraded",
+        0.5,
+        0.5,
+        Severity.WARNING,
+        0.0,
+        2.0,
+        True,
+        0.0,
+        "mass from a sum reconstructed without a bad load cell (1) or unavailable (2)",
+    ),
     # fmt: on
 )
 
@@ -207,8 +222,18 @@ def parse_config(raw: dict[str, Any]) -> AgentConfig:
         raise ConfigError("hht.hop_s must be positive and at most hht.window_s")
     if not h.quake_band_hz > 0.1:
         raise ConfigError(f"hht.quake_band_hz must be above 0.1 Hz, got {h.quake_band_hz}")
-    if not h.max_channels >= 0:
-        raise ConfigError(f"hht.max_channels must not be negative, got {h.max_channels}")
+    if not 0 <= h.max_channels <= MAX_HHT_CHANNELS:
+        raise ConfigError(
+            f"hht.max_channels must be in [0, {MAX_HHT_CHANNELS}], got {h.max_channels}"
+        )
+    # Bounds on sizes: the HHT buffers window_s of a 128 S/s copy per channel.
+    if h.window_s > MAX_HHT_WINDOW_S:
+        raise ConfigError(f"hht.window_s must be at most {MAX_HHT_WINDOW_S:g} s, got {h.window_s}")
+    if h.quake_band_hz > MAX_QUAKE_BAND_HZ:
+        raise ConfigError(
+            f"hht.quake_band_hz must be at most {MAX_QUAKE_BAND_HZ:g} Hz (the HHT copy is "
+            f"sampled at 128 S/s), got {h.quake_band_hz}"
+        )
     return cfg
 
 

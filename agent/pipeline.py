@@ -33,9 +33,9 @@ from agent.config import AgentConfig
 from agent.decimate import Decimator
 from agent.hht_stream import HHTStream, WindowResult
 from agent.levels import Level, LevelTracker
-from agent.quality import BAD_STATES, QualityChange, QualityMonitor
+from agent.quality import BAD_STATES, LoadShareMonitor, QualityChange, QualityMonitor
 from agent.residual import MonitorBlock, MonitorConfig, SupportMonitor
-from drivers import wire
+from drivers import continuity, wire
 from drivers.continuity import ContinuityTracker
 
 LOAD_CELLS = ("LC1", "LC2", "LC3", "LC4")
@@ -44,6 +44,10 @@ LEVEL_WINDOW_S = 0.2  # short, so a quake alarm can follow its onset within a se
 RULE_TICK_S = 0.1  # cadence of the rules fed from the support monitor
 STRAGGLER_BLOCKS = 20  # how long a group waits for a late channel (2 s of 0.1 s reads)
 LC_SILENCE_S = 2.0  # motion more than this ahead of the last load-cell read is not buffered
+CLOCK_TOLERANCE_S = 1e-3  # a block starting this far from where its channel left off is a break
+
+# Mass status (series ``mass_status`` and rule ``mass_degraded``).
+MASS_OK, MASS_RECONSTRUCTED, MASS_UNAVAILABLE = 0, 1, 2
 
 
 @dataclass
@@ -85,6 +89,7 @@ class _Accel:
     decimator: Decimator | None
     eom: bool
     last_seq: int = -1
+    next_ns: int | None = None  # where the channel's last used block ended (ns)
 
 
 class BinPipeline:
@@ -133,6 +138,16 @@ class BinPipeline:
         self._seen_keys: set[str] = set()
         self._natural_hz = math.nan
         self.latest: dict[str, float] = {}  # latest value of every published series
+        # A dead cell is judged only while the others carry at least half the empty bin.
+        self.shares = LoadShareMonitor(
+            LOAD_CELLS, min_force_n=0.5 * config.bin.stationary_mass_kg * 9.80665
+        )
+        self.mass_status = MASS_OK
+        self.mass_status_detail = ""
+        self._mass_rel_sigma = 0.0
+        self._high_water_ns: dict[str, int] = {}  # per key: end of the newest block used
+        self._health_t_s = -math.inf
+        self.dropped_blocks = 0  # duplicated, out-of-order or back-in-time blocks not used
 
     # ---------------------------------------------------------------- setup
     def add_channels(self, channels: list[wire.ChannelInfo]) -> list[str]:
@@ -144,6 +159,8 @@ class BinPipeline:
         cmap = self.config.channels
         new = [c for c in channels if c.channel_id not in self.infos]
         self.infos.update({c.channel_id: c for c in new})
+        for c in new:
+            self.quality.configure(c)
         eom_ids = set(cmap.eom.values()) or {
             c.channel_id
             for c in self.infos.values()
@@ -203,10 +220,31 @@ class BinPipeline:
             return step
         t0_s = self._t(block.t0_ns)
         note = self.continuity.observe(block)
+        kind = getattr(note, "kind", None)
+        high = self._high_water_ns.get(block.key)
+        if (
+            kind not in (continuity.DUPLICATE, continuity.OUT_OF_ORDER)
+            and high is not None
+            and block.t0_ns < high - CLOCK_TOLERANCE_S * 1e9
+        ):
+            # Back in time (clock stepped back): those instants were used already.
+            note = continuity.Note(
+                continuity.TIMING,
+                f"{block.key}: timestamps went back {(high - block.t0_ns) / 1e9:.3f} s "
+                f"(seq {block.seq}); blocks before {self._t(high):.3f} s are not used",
+            )
         step.quality += self.quality.observe(block, t0_s, note)
         step.quality += self.quality.tick()
-        if note is not None and ("duplicate" in note or "out of order" in note):
-            return step  # never feed a filter twice or backwards
+        if kind in (continuity.DUPLICATE, continuity.OUT_OF_ORDER) or (
+            self.quality.state(block.key) == "clock"
+        ):
+            # Never feed a filter twice, backwards, or with a clock at odds with the others.
+            self.dropped_blocks += 1
+            return self._finish(step, block, t0_s)
+        self._high_water_ns[block.key] = max(high or 0, block.end_ns)
+        if step.quality or block.key not in self._seen_keys:
+            self._seen_keys.add(block.key)
+            self._update_live()  # before this block is used: a bad block never enters a window
         cid = block.channel_id
         if cid in self.accels:
             step.extend(self._accel(block, t0_s))
@@ -216,11 +254,16 @@ class BinPipeline:
                 step.extend(self._force())
         elif block.quantity == "tray_mass" and self.monitor is not None:
             self._tray.append(block)
-        if step.quality or block.key not in self._seen_keys:
-            self._seen_keys.add(block.key)
-            self._update_live()
+        return self._finish(step, block, t0_s)
+
+    def _finish(self, step: Step, block: wire.Block, t0_s: float) -> Step:
         if step.quality:
-            step.alerts += self._health(t0_s)
+            self._update_live()
+        now = self.quality.latest_s
+        if step.quality or now >= self._health_t_s + RULE_TICK_S:
+            # On every change, and regularly (run clock) so that the advisory also clears.
+            self._health_t_s = now
+            step.alerts += self._health(t0_s if step.quality else now)
         return step
 
     def _update_live(self) -> None:
@@ -241,8 +284,19 @@ class BinPipeline:
     def _accel(self, block: wire.Block, t0_s: float) -> Step:
         step = Step(accel=[block])
         a = self.accels[block.channel_id]
-        contiguous = a.last_seq < 0 or block.seq == a.last_seq + 1
+        if block.channel_id not in self._live:
+            # A block in a bad data-quality state never enters a level, HHT or motion window;
+            # the filters start afresh when the channel is back (a gap for them).
+            a.last_seq, a.next_ns = -2, None
+            return step
+        # Contiguous in numbering and in time: a clock jump restarts the filters like a gap.
+        contiguous = a.last_seq == -1 or (
+            a.last_seq >= 0
+            and block.seq == a.last_seq + 1
+            and abs(block.t0_ns - (a.next_ns or block.t0_ns)) <= CLOCK_TOLERANCE_S * 1e9
+        )
         a.last_seq = block.seq
+        a.next_ns = block.end_ns
         x = block.samples.astype(np.float64)
         end_s = t0_s + block.n / block.sample_rate_hz
         level = a.levels.update(end_s, x, contiguous)
@@ -274,7 +328,7 @@ class BinPipeline:
             if not live <= set(got) and seq > newest - STRAGGLER_BLOCKS:
                 break
             del self._tick[seq]
-            t_s = max(lv.t_s for lv in got.values())
+            t_s = max(lv.t_s for cid, lv in got.items() if cid in live or not live & set(got))
             # Channels without a valid level this block (not live, settling, missing) vote NaN:
             # no vote, and any vote they held is withdrawn.
             nan = math.nan
@@ -294,6 +348,9 @@ class BinPipeline:
             return events
         lateral = self._natural_hz * math.sqrt(self.config.bin.lateral_stiffness_ratio)
         for cid, res in spectra:
+            if cid not in self._live:
+                events += self.alerts.update(self._t(res.t_end_ns), "resonance", {cid: math.nan})
+                continue
             f = res.dominant_freq_hz
             gap = math.nan  # too little quake-band amplitude to judge: no vote
             if math.isfinite(f) and res.band_amplitude > self.config.bin.resonance_min_m_s2:
@@ -315,18 +372,19 @@ class BinPipeline:
             return step
         for idx in sorted(self._lc):
             group = self._lc[idx]
-            if len(group) < len(LOAD_CELLS) and len(self._lc) < STRAGGLER_BLOCKS:
-                break  # wait for the other cells of this read
+            # Wait for the other cells of this read, except those known to be unusable.
+            expected = {lc for lc in LOAD_CELLS if self.quality.state(self._lc_key(lc))
+                        not in BAD_STATES}  # fmt: skip
+            if not expected <= set(group) and len(self._lc) < STRAGGLER_BLOCKS:
+                break
             del self._lc[idx]
-            blocks = [group[lc] for lc in LOAD_CELLS if lc in group]
-            if len(blocks) < len(LOAD_CELLS) or len({b.n for b in blocks}) != 1:
-                continue  # a cell lost this read (reported as a gap): skip it
-            t0 = self._t(blocks[0].t0_ns)
+            lc_sum, t0, n = self._lc_read(group, step)
+            if lc_sum is None:
+                continue
             if self._lc_next_s is not None and abs(t0 - self._lc_next_s) > 1e-3:
                 self._restart_monitor()
-            end = t0 + blocks[0].n / blocks[0].sample_rate_hz
+            end = t0 + n / self.infos["LC1"].sample_rate_hz
             self._lc_next_s = end
-            lc_sum = np.sum([b.samples.astype(np.float64) for b in blocks], axis=0)
             tray = self._take_tray(end)
             out = self.monitor.update(lc_sum, t0, np.empty(0), 0.0, *tray)
             if self._lc_t0_s is None:
@@ -340,10 +398,14 @@ class BinPipeline:
             return step
         for idx in sorted(self._eom):
             group = self._eom[idx]
-            if len(group) < len(self.eom_ids) and len(self._eom) < STRAGGLER_BLOCKS:
+            live_eom = {c for c in self.eom_ids if c in self._live}
+            if not live_eom <= set(group) and len(self._eom) < STRAGGLER_BLOCKS:
                 break
             del self._eom[idx]
+            # Accelerometers in a bad data-quality state never got here: left out of the mean.
             blocks = [group[c] for c in self.eom_ids if c in group]
+            if not blocks:
+                continue
             t0 = self._t(blocks[0].t0_ns)
             if t0 < self._lc_t0_s or len({b.n for b in blocks}) != 1:
                 continue  # motion from before the load cells started, or a malformed read
@@ -357,6 +419,90 @@ class BinPipeline:
             out = self.monitor.update(np.empty(0), 0.0, acc, t0)
             step.extend(self._monitor_step(out))
         return step
+
+    def _lc_key(self, lc: str) -> str:
+        info = self.infos.get(lc)
+        return info.key if info is not None else lc
+
+    def _lc_read(
+        self, group: dict[str, wire.Block], step: Step
+    ) -> tuple[np.ndarray | None, float, int]:
+        """Sum of one load-cell read, without any cell in a bad data-quality state.
+
+        All four healthy: their sum (and the cells' shares are learnt or checked,
+        :class:`agent.quality.LoadShareMonitor`). One cell bad (NaN, flat, saturated, spikes,
+        dead, drifting, silent, clock) once the shares are learnt: the sum is reconstructed
+        from the other three (``mass_status`` 1, ``ore_mass_sigma`` widened by the learnt
+        reconstruction error). Otherwise no sum at all: the mass is held (not published) and
+        ``mass_status`` is 2, unavailable. Returns (sum N or None, t0 s, samples).
+        """
+        blocks = {lc: group[lc] for lc in LOAD_CELLS if lc in group}
+        lost = [lc for lc in LOAD_CELLS if lc not in blocks]
+        if any(self.quality.state(self._lc_key(lc)) not in BAD_STATES for lc in lost):
+            # A healthy cell lost this read (reported as a gap): skip the read; the monitor
+            # restarts at the next one rather than take a sum with a hole in it.
+            first = next(iter(blocks.values()))
+            return None, self._t(first.t0_ns), first.n
+        # The cells of one read share one amplifier clock: a cell stamped elsewhere (its clock
+        # stepped) is left out of this read rather than shift the monitor's time.
+        t0_ns = int(np.median([b.t0_ns for b in blocks.values()]))
+        off = {lc for lc, b in blocks.items() if abs(b.t0_ns - t0_ns) > CLOCK_TOLERANCE_S * 1e9}
+        if len(off) < len(blocks):
+            blocks = {lc: b for lc, b in blocks.items() if lc not in off}
+        ns = {b.n for b in blocks.values()}
+        first = next(iter(blocks.values()))
+        t0 = self._t(first.t0_ns)
+        n = first.n
+        if len(ns) != 1:
+            self._set_mass_status(MASS_UNAVAILABLE, t0, step, "load-cell reads of unequal length")
+            return None, t0, n
+        # Cells bad by their own signal; "dead" and "drift" come from the share check itself,
+        # which keeps judging them (so that a cell that recovers is taken back).
+        share_states = ("dead", "drift")
+        healthy = [
+            lc
+            for lc, b in blocks.items()
+            if self.quality.state(b.key) not in BAD_STATES
+            or self.quality.state(b.key) in share_states
+        ]
+        if len(healthy) == len(LOAD_CELLS):
+            x = [blocks[lc].samples.astype(np.float64) for lc in LOAD_CELLS]
+            means = np.array([v.mean() for v in x])
+            stds = np.array([v.std() for v in x])
+            verdict = self.shares.update(means, n / first.sample_rate_hz, t0, stds)
+            for lc in LOAD_CELLS:
+                key = blocks[lc].key
+                self.quality.set_external(key, *(verdict.bad.get(lc) or (None,)))
+            if verdict.bad:
+                healthy = [lc for lc in healthy if lc not in verdict.bad]
+        if len(healthy) == len(LOAD_CELLS):
+            self._set_mass_status(MASS_OK, t0, step, "")
+            return np.sum([blocks[lc].samples.astype(np.float64) for lc in LOAD_CELLS], 0), t0, n
+        if len(healthy) == len(LOAD_CELLS) - 1 and self.shares.learnt:
+            self._mass_rel_sigma = self.shares.rel_sigma(healthy)
+            bad = sorted(set(LOAD_CELLS) - set(healthy))
+            self._set_mass_status(
+                MASS_RECONSTRUCTED, t0, step, f"sum reconstructed without {', '.join(bad)}"
+            )
+            samples = {lc: blocks[lc].samples for lc in healthy}
+            return self.shares.reconstruct(samples, healthy), t0, n
+        self._set_mass_status(
+            MASS_UNAVAILABLE,
+            t0,
+            step,
+            f"{len(LOAD_CELLS) - len(healthy)} load cell(s) unusable"
+            + ("" if self.shares.learnt else ", shares not learnt yet"),
+        )
+        return None, t0, n
+
+    def _set_mass_status(self, status: int, t_s: float, step: Step, why: str) -> None:
+        if status != self.mass_status:
+            self.mass_status = status
+            self.mass_status_detail = why
+            step.series.append(Series("mass_status", "ratio", t_s, 10.0, np.array([status], float)))
+            self.latest["mass_status"] = float(status)
+        if "mass_degraded" in self.alerts.rules:
+            step.alerts += self.alerts.update(t_s, "mass_degraded", {"mass": float(status)})
 
     def _restart_monitor(self) -> None:
         """Start the support monitor afresh after a break in its input streams."""
@@ -404,12 +550,18 @@ class BinPipeline:
         mb = out.mass_block
         if mb is not None and mb.time_s.size:
             rate = self.monitor.mass.fe
+            sigma = mb.ore_mass_sigma_kg
+            if self.mass_status == MASS_RECONSTRUCTED:
+                # Reconstructed sum: its relative error applies to the whole vibrating mass.
+                total = mb.ore_mass_kg + self.config.bin.stationary_mass_kg
+                sigma = np.hypot(sigma, self._mass_rel_sigma * total)
             for name, quantity, values in (
                 ("ore_mass", "mass", mb.ore_mass_kg),
-                ("ore_mass_sigma", "mass", mb.ore_mass_sigma_kg),
+                ("ore_mass_sigma", "mass", sigma),
                 ("flow", "flow", mb.flow_kg_s),
                 ("flow_sigma", "flow", mb.flow_sigma_kg_s),
                 ("state", "ratio", mb.state.astype(np.float64)),
+                ("mass_quality", "ratio", mb.quality.astype(np.float64)),  # agent.mass bits
             ):
                 step.series.append(Series(name, quantity, float(mb.time_s[0]), rate, values))
                 self.latest[name] = float(values[-1])

@@ -37,58 +37,64 @@ def read_input_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray
     """
     path = Path(path)
     try:
-        fh = path.open(newline="")
+        fh = path.open(newline="", encoding="utf-8-sig")
     except OSError as exc:
         raise CsvInputError(f"{path}: cannot open ({exc.strerror})") from exc
-    with fh:
-        reader = csv.reader(fh)
-        header = next(reader, None)
-        if header is None:
-            raise CsvInputError(
-                f"{path}: file is empty (expected header {','.join(INPUT_COLUMNS)})"
-            )
-        names = [h.strip() for h in header]
-        missing = [c for c in INPUT_COLUMNS if c not in names]
-        if missing:
-            raise CsvInputError(
-                f"{path} line 1: missing column(s) {', '.join(missing)}; "
-                f"found {', '.join(names) or 'nothing'}"
-            )
-        idx = [names.index(c) for c in INPUT_COLUMNS]
-        cols: list[list[float]] = [[], [], []]
-        prev_t = -math.inf
-        line = 1
-        for row in reader:
-            line += 1
-            if not row or all(not cell.strip() for cell in row):
-                continue  # blank line
-            if len(row) < len(names):
+    try:
+        with fh:
+            return _read_rows(path, csv.reader(fh))
+    except UnicodeDecodeError as exc:
+        raise CsvInputError(
+            f"{path}: not UTF-8 text (byte {exc.start}: {exc.reason}); save the CSV as UTF-8"
+        ) from None
+    except csv.Error as exc:
+        raise CsvInputError(f"{path}: not a readable CSV: {exc}") from None
+
+
+def _read_rows(path: Path, reader) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    header = next(reader, None)
+    if header is None:
+        raise CsvInputError(f"{path}: file is empty (expected header {','.join(INPUT_COLUMNS)})")
+    names = [h.strip() for h in header]
+    missing = [c for c in INPUT_COLUMNS if c not in names]
+    if missing:
+        raise CsvInputError(
+            f"{path} line 1: missing column(s) {', '.join(missing)}; "
+            f"found {', '.join(names) or 'nothing'}"
+        )
+    idx = [names.index(c) for c in INPUT_COLUMNS]
+    cols: list[list[float]] = [[], [], []]
+    prev_t = -math.inf
+    line = 1
+    for row in reader:
+        line += 1
+        if not row or all(not cell.strip() for cell in row):
+            continue  # blank line
+        if len(row) < len(names):
+            raise CsvInputError(f"{path} line {line}: {len(row)} field(s), header has {len(names)}")
+        vals = []
+        for j, col in zip(idx, INPUT_COLUMNS, strict=True):
+            cell = row[j].strip()
+            try:
+                val = float(cell)
+            except ValueError:
                 raise CsvInputError(
-                    f"{path} line {line}: {len(row)} field(s), header has {len(names)}"
-                )
-            vals = []
-            for j, col in zip(idx, INPUT_COLUMNS, strict=True):
-                cell = row[j].strip()
-                try:
-                    val = float(cell)
-                except ValueError:
-                    raise CsvInputError(
-                        f"{path} line {line}: {col} = {cell!r} is not a number"
-                    ) from None
-                if not math.isfinite(val):
-                    raise CsvInputError(f"{path} line {line}: {col} = {cell!r} is not finite")
-                vals.append(val)
-            t, ore, _ = vals
-            if t <= prev_t:
-                raise CsvInputError(
-                    f"{path} line {line}: time_s = {t} does not increase "
-                    f"(previous row {prev_t}); times must be strictly increasing"
-                )
-            if ore < 0.0:
-                raise CsvInputError(f"{path} line {line}: ore_mass_kg = {ore} is negative")
-            prev_t = t
-            for c, v in zip(cols, vals, strict=True):
-                c.append(v)
+                    f"{path} line {line}: {col} = {cell!r} is not a number"
+                ) from None
+            if not math.isfinite(val):
+                raise CsvInputError(f"{path} line {line}: {col} = {cell!r} is not finite")
+            vals.append(val)
+        t, ore, _ = vals
+        if t <= prev_t:
+            raise CsvInputError(
+                f"{path} line {line}: time_s = {t} does not increase "
+                f"(previous row {prev_t}); times must be strictly increasing"
+            )
+        if ore < 0.0:
+            raise CsvInputError(f"{path} line {line}: ore_mass_kg = {ore} is negative")
+        prev_t = t
+        for c, v in zip(cols, vals, strict=True):
+            c.append(v)
     if len(cols[0]) < 2:
         raise CsvInputError(f"{path}: need at least two data rows, found {len(cols[0])}")
     return tuple(np.asarray(c, dtype=np.float64) for c in cols)  # type: ignore[return-value]

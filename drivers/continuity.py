@@ -11,6 +11,45 @@ from dataclasses import dataclass, field
 
 from drivers.wire import Block
 
+# Kinds of continuity note. Consumers branch on ``Note.kind``, never on the words of the text
+# (a bin or channel id may contain any of them).
+LOST, TIMING, DUPLICATE, OUT_OF_ORDER, RESTARTED = (
+    "lost",
+    "timing",
+    "duplicate",
+    "out_of_order",
+    "restarted",
+)
+NOTE_KINDS = (LOST, TIMING, DUPLICATE, OUT_OF_ORDER, RESTARTED)
+
+
+class Note(str):
+    """A continuity note: its ``kind`` (one of :data:`NOTE_KINDS`) and its text.
+
+    A ``str`` subclass whose value is the human-readable text, so consoles and logs print it as
+    before, while consumers that judge the stream use ``note.kind``.
+    """
+
+    kind: str
+
+    def __new__(cls, kind: str, text: str) -> Note:
+        if kind not in NOTE_KINDS:
+            raise ValueError(f"unknown continuity note kind {kind!r}")
+        self = super().__new__(cls, text)
+        self.kind = kind
+        return self
+
+    @property
+    def text(self) -> str:
+        return str.__str__(self)
+
+    def __reduce__(self):  # pickling keeps the kind
+        return (Note, (self.kind, self.text))
+
+    def __repr__(self) -> str:
+        return f"Note({self.kind!r}, {self.text!r})"
+
+
 # A block whose t0 differs from the expected one by more than this many sample periods is a
 # timing break (driver restart or clock jump), reported even when seq looks contiguous.
 TIMING_TOLERANCE_SAMPLES = 0.5
@@ -55,14 +94,15 @@ class ChannelContinuity:
 class ContinuityTracker:
     """Feed every received block to :meth:`observe`; read the per-channel report at any time.
 
-    Returns from :meth:`observe` a short string describing a discontinuity (for a console or a
-    data-quality state), or ``None`` when the block continues its channel normally.
+    Returns from :meth:`observe` a :class:`Note` (kind and text) describing a discontinuity, or
+    ``None`` when the block continues its channel normally. Duplicate and out-of-order blocks are
+    not taken into the channel's position (``last_seq``, ``end_ns``): a consumer must drop them.
     """
 
     def __init__(self) -> None:
         self.channels: dict[str, ChannelContinuity] = {}
 
-    def observe(self, block: Block) -> str | None:
+    def observe(self, block: Block) -> Note | None:
         key = block.key
         ch = self.channels.get(key)
         if ch is None:
@@ -81,21 +121,23 @@ class ContinuityTracker:
             tol_ns = TIMING_TOLERANCE_SAMPLES * 1e9 / block.sample_rate_hz
             if abs(block.t0_ns - expected) > tol_ns:
                 ch.timing_breaks += 1
-                note = f"{key}: timing break of {(block.t0_ns - expected) / 1e6:.3f} ms"
+                note = Note(
+                    TIMING, f"{key}: timing break of {(block.t0_ns - expected) / 1e6:.3f} ms"
+                )
         elif block.seq > ch.last_seq + 1:
             gap = Gap(key, ch.last_seq, block.seq, block.t0_ns, block.seq - ch.last_seq - 1)
             ch.gaps.append(gap)
-            note = f"{key}: {gap.missing} block(s) lost before seq {block.seq}"
+            note = Note(LOST, f"{key}: {gap.missing} block(s) lost before seq {block.seq}")
         elif block.seq == ch.last_seq:
             ch.duplicates += 1
             ch.blocks -= 1
             ch.samples -= block.n
-            return f"{key}: duplicate block seq {block.seq}"
+            return Note(DUPLICATE, f"{key}: duplicate block seq {block.seq}")
         elif block.seq == 0 or block.t0_ns >= ch.end_ns:
             # Back to 0, or a lower seq that is newer than anything seen: the driver restarted
             # (possibly losing its first blocks), not a late block.
             ch.restarts += 1
-            note = f"{key}: stream restarted (seq back to {block.seq})"
+            note = Note(RESTARTED, f"{key}: stream restarted (seq back to {block.seq})")
         else:
             # A late block is not a lost one: take it off the gap it had opened.
             ch.out_of_order += 1
@@ -105,7 +147,9 @@ class ContinuityTracker:
                     if gap.missing == 0:
                         ch.gaps.remove(gap)
                     break
-            return f"{key}: block seq {block.seq} out of order (after {ch.last_seq})"
+            return Note(
+                OUT_OF_ORDER, f"{key}: block seq {block.seq} out of order (after {ch.last_seq})"
+            )
         ch.last_seq = block.seq
         ch.end_ns = block.end_ns
         return note

@@ -45,7 +45,7 @@ _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, com
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 # A chunk never inflates more than this (guards against a corrupt size asking for huge memory).
 _MAX_INFLATION = 1024
-_MAX_CHUNK_UNCOMPRESSED = 1 << 31
+_MAX_CHUNK_UNCOMPRESSED = 1 << 28  # 256 MiB: far above any chunk our writer makes
 # Reused per thread (creating one per chunk costs as much as inflating; not thread-safe).
 _LOCAL = threading.local()
 
@@ -478,9 +478,20 @@ class Recording:
         raw = self._buf[chunk.data_start : chunk.data_end]
         try:
             if chunk.compression == "zstd":
+                # A zstd frame that states its own content size is inflated to that size
+                # whatever max_output_size says: check it first (a 50-byte frame can claim GBs).
+                claimed = zstandard.frame_content_size(bytes(raw[:18]))
+                if claimed >= 0 and claimed != chunk.uncompressed_size:
+                    raise _Bad(
+                        f"zstd frame says {claimed} bytes, chunk header says "
+                        f"{chunk.uncompressed_size}"
+                    )
                 data = _zstd().decompress(raw, max_output_size=chunk.uncompressed_size)
             elif chunk.compression == "lz4":
-                data = lz4.frame.decompress(bytes(raw))
+                # Bounded by the chunk header's size (itself bounded by the compressed size).
+                data = lz4.frame.LZ4FrameDecompressor().decompress(
+                    bytes(raw), max_length=chunk.uncompressed_size
+                )
             else:
                 data = bytes(raw)
             if len(data) != chunk.uncompressed_size:
