@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import sys
 import time
 
@@ -72,6 +73,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="acquisition-clock time of the first sample, ns since the Unix epoch (default: now)",
     )
     p.add_argument(
+        "--resume-at",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="act as a driver restarted S simulated seconds into the run: simulate from 0 "
+        "(same seed, same physics) but publish only from S on, with sequence numbers and "
+        "sample indices starting again at 0 and timestamps on the run clock of --start-ns "
+        "(for fault tests: give the first run's --start-ns)",
+    )
+    p.add_argument(
         "--truth",
         action="store_true",
         help="also publish the simulator's ground truth under silo/<bin>/truth/...",
@@ -113,6 +124,8 @@ def run(args: argparse.Namespace) -> int:
         wire.check_name("bin_id", args.bin_id)
         if args.duration is not None and not args.duration > 0:
             raise ValueError(f"--duration must be positive, got {args.duration}")
+        if not args.resume_at >= 0:
+            raise ValueError(f"--resume-at must not be negative, got {args.resume_at}")
     except (ValueError, TransportError) as exc:
         print(f"siloquake sim: {exc}", file=sys.stderr)
         return 2
@@ -132,7 +145,13 @@ def run(args: argparse.Namespace) -> int:
         f"{options.listen + options.connect}",
         flush=True,
     )
-    return publish(drivers, duration, speed, options, args.wait_subscriber, args.watch)
+    if args.resume_at > 0 and not duration > args.resume_at:
+        print(f"siloquake sim: --resume-at {args.resume_at:g} s is past the end of the run "
+              f"({duration:g} s)", file=sys.stderr)  # fmt: skip
+        return 2
+    return publish(
+        drivers, duration, speed, options, args.wait_subscriber, args.watch, args.resume_at
+    )
 
 
 def publish(
@@ -142,8 +161,9 @@ def publish(
     options: ZenohOptions,
     wait_subscriber_s: float = 0.0,
     watch: bool = False,
+    resume_at_s: float = 0.0,
 ) -> int:
-    """Open a session, publish the whole run; returns a process exit code."""
+    """Open a session, publish the whole run (from ``resume_at_s``); returns an exit code."""
     with contextlib.ExitStack() as stack:
         session = stack.enter_context(open_session(options))
         watcher = None
@@ -153,7 +173,15 @@ def publish(
             endpoints = options.listen or options.connect
             peer = stack.enter_context(open_session(ZenohOptions(connect=endpoints)))
             watcher = Watcher(peer, f"silo/{drivers.bin_id}/**")
-        publish_on(session, drivers, duration_s, speed, wait_subscriber_s, watcher=watcher)
+        publish_on(
+            session,
+            drivers,
+            duration_s,
+            speed,
+            wait_subscriber_s,
+            watcher=watcher,
+            resume_at_s=resume_at_s,
+        )
     return 0
 
 
@@ -165,11 +193,13 @@ def publish_on(
     wait_subscriber_s: float = 0.0,
     min_peers: int = 0,
     watcher=None,
+    resume_at_s: float = 0.0,
 ) -> None:
     """Publish the whole run on an open session (metadata served while it runs).
 
     ``min_peers``: also wait (within ``wait_subscriber_s``) until that many sessions are connected,
     so every one of several subscribers gets the run from its first block.
+    ``resume_at_s``: publish like a driver restarted at that simulated time (:func:`resumed`).
     """
     with BlockPublisher(session, drivers.run_info()) as pub:
         if wait_subscriber_s > 0:
@@ -178,7 +208,10 @@ def publish_on(
             )
         t_wall = last_status = time.monotonic()
         try:
-            for batch in paced(_timed(drivers.blocks(duration_s), drivers.start_ns), speed):
+            batches = drivers.blocks(duration_s)
+            if resume_at_s > 0:
+                batches = resumed(batches, drivers.start_ns + round(resume_at_s * 1e9))
+            for batch in paced(_timed(batches, drivers.start_ns), speed):
                 for block in batch:
                     pub.put(block)
                 if watcher is not None and time.monotonic() - last_status > 2.0:
@@ -202,3 +235,26 @@ def _timed(batches, start_ns: int):
     for batch in batches:
         if batch:
             yield (max(b.end_ns for b in batch) - start_ns) / 1e9, batch
+
+
+def resumed(batches, first_ns: int):
+    """The blocks from acquisition time ``first_ns`` on, as a restarted driver would send them.
+
+    A driver process that restarts knows nothing of its previous life: each channel's sequence
+    number and sample index start again at 0, while the acquisition clock has moved on. The
+    blocks before ``first_ns`` are simulated (so the physics carries on) but not sent.
+    """
+    offsets: dict[str, tuple[int, int]] = {}
+    for batch in batches:
+        out = []
+        for b in batch:
+            if b.t0_ns < first_ns:
+                continue
+            seq0, index0 = offsets.setdefault(b.key, (b.seq, b.first_sample_index))
+            out.append(
+                dataclasses.replace(
+                    b, seq=b.seq - seq0, first_sample_index=b.first_sample_index - index0
+                )
+            )
+        if out:
+            yield out

@@ -101,6 +101,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="print a status line every S seconds (0: never)",
     )
     p.add_argument("--quiet", action="store_true", help="only print the final summary")
+    p.add_argument(
+        "--serve-history",
+        action="store_true",
+        help="also answer silo/<bin>/agent/alert/history queries from the alert records "
+        "recorded, so a restarted agent (or an operator) gets the history while the agent "
+        "is down",
+    )
     g = p.add_argument_group("offline recording of a simulated run (no Zenoh)")
     g.add_argument(
         "--from-sim",
@@ -172,7 +179,13 @@ def run(args: argparse.Namespace) -> int:
         return 2
     with open_session(options) as session:
         recorder = ZenohRecorder(
-            session, sink, selector=args.keys, metadata_timeout_s=args.metadata_timeout, console=say
+            session,
+            sink,
+            selector=args.keys,
+            metadata_timeout_s=args.metadata_timeout,
+            console=say,
+            serve_history=args.serve_history,
+            on_error=lambda line: print(f"siloquake record: {line}", file=sys.stderr, flush=True),
         )
         previous = _install_signals(recorder)
         ready = (
@@ -192,6 +205,16 @@ def run(args: argparse.Namespace) -> int:
             _restore_signals(previous)
         elapsed = time.monotonic() - t0
     _final(sink, stats, elapsed, recorder.stop_reason)
+    if stats.write_error:
+        print(
+            f"siloquake record: RECORDING FAILED: {stats.write_error}. {stats.not_written} "
+            f"payload(s) received after it were not written. {', '.join(stats.paths)} keeps "
+            f"the {stats.durable_messages} messages of its complete chunks: "
+            f"`siloquake info` reads it, `siloquake repair` rewrites it with an index.",
+            file=sys.stderr,
+            flush=True,
+        )
+        return 3
     return 0 if stats.messages else 1
 
 

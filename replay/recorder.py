@@ -20,8 +20,11 @@ import queue
 import socket
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+
+import zenoh
 
 from drivers import wire
 from drivers.continuity import ContinuityTracker
@@ -36,6 +39,14 @@ from replay.mcap_writer import (
     RecordingError,
     RecordingWriter,
 )
+
+HISTORY_KEPT = 10_000  # alert records retained per bin by --serve-history
+ALERT_ENCODING = zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(wire.ALERT_RECORD_TYPE)
+
+
+class RecordingWriteError(RecordingError):
+    """The output stopped taking data (disk full, file size limit, I/O error)."""
+
 
 # Fixed acquisition-clock origin of the reproducible sample recordings: 2024-01-01T00:00:00Z.
 SAMPLE_START_NS = 1_704_067_200_000_000_000
@@ -72,6 +83,9 @@ class SinkStats:
     raw_messages: int = 0
     paths: list[str] = field(default_factory=list)
     file_bytes: int = 0
+    write_error: str = ""  # set when the output failed; nothing more is written after it
+    durable_messages: int = 0  # messages in complete chunks of the failed file
+    not_written: int = 0  # payloads received after the output failed
 
 
 class RecordingSink:
@@ -181,20 +195,50 @@ class RecordingSink:
         if key in self.runs:
             return
         self.runs[key] = run
-        self.writer.add_run(run)
+        if not self.failed:
+            self._guarded(self.writer.add_run, run)
         for info in run.channels:
             self.add_channel_info(info)
 
     def add_channel_info(self, info: wire.ChannelInfo) -> None:
         self.infos[info.key] = info
-        self.writer.add_channel_info(info)
+        if not self.failed:
+            self._guarded(self.writer.add_channel_info, info)
+
+    # ------------------------------------------------------------------ write failures
+    @property
+    def failed(self) -> bool:
+        return bool(self.stats.write_error)
+
+    def _guarded(self, fn, *args):
+        """Run a writer call; an OS error (disk full, EFBIG, EIO) fails the sink for good."""
+        try:
+            return fn(*args)
+        except OSError as exc:
+            w = self.writer
+            self.stats.write_error = f"cannot write {w.path if w else self.out_path}: {exc}"
+            self.stats.durable_messages = w.durable_messages if w else 0
+            raise RecordingWriteError(self.stats.write_error) from None
 
     def has_channel_info(self, key: str) -> bool:
         return key in self.infos
 
     # ------------------------------------------------------------------ data
     def receive(self, key: str, payload: bytes, log_time_ns: int) -> str | None:
-        """Write one payload; returns a continuity note (lost / out-of-order block) or None."""
+        """Write one payload; returns a continuity note (lost / out-of-order block) or None.
+
+        Raises :class:`RecordingWriteError` when the output fails (then and on every later
+        call nothing is written: the payloads are only counted in ``stats.not_written``).
+        """
+        if self.failed:
+            self.stats.not_written += 1
+            raise RecordingWriteError(self.stats.write_error)
+        try:
+            return self._receive(key, payload, log_time_ns)
+        except OSError as exc:
+            self._guarded(_raise, exc)
+
+    def _receive(self, key: str, payload: bytes, log_time_ns: int) -> str | None:
         if self.split_every_ns is not None:
             if self._part_start_ns is None:
                 self._part_start_ns = log_time_ns
@@ -233,9 +277,36 @@ class RecordingSink:
         return note
 
     def close(self, reason: str) -> SinkStats:
-        if self.writer is not None and not self.writer.closed:
-            self._close_part(reason)
+        if self.failed:
+            self._abandon()
+        elif self.writer is not None and not self.writer.closed:
+            try:
+                self._close_part(reason)
+            except OSError as exc:
+                try:
+                    self._guarded(_raise, exc)
+                except RecordingWriteError:
+                    self._abandon()
         return self.stats
+
+    def _abandon(self) -> None:
+        """After a write failure: let go of the file as it is (its complete chunks are
+        readable; ``siloquake repair`` restores index and footer), never write into it again."""
+        w = self.writer
+        if w is None or w.closed:
+            return
+        w.closed = True
+        stream = getattr(w, "_stream", None)
+        if stream is not None:
+            try:
+                stream.close()
+            except OSError:
+                pass  # the buffered tail could not be written either: it is lost
+            if w.path:
+                try:
+                    self.stats.file_bytes += os.path.getsize(w.path)
+                except OSError:
+                    pass
 
 
 class _MetadataFetcher:
@@ -286,11 +357,17 @@ class ZenohRecorder:
         max_tries: int = 5,
         console: Callable[[str], None] | None = None,
         max_notes: int = 50,
+        serve_history: bool = False,
+        on_error: Callable[[str], None] | None = None,
     ) -> None:
         self.session = session
+        self.serve_history = serve_history
+        self._alerts: dict[str, deque[bytes]] = {}  # bin -> alert records seen (serve_history)
+        self._alerts_lock = threading.Lock()
         self.sink = sink
         self.selector = selector
         self.console = console or (lambda line: None)
+        self.on_error = on_error or self.console  # a write failure: said loudly, once
         self.metadata_timeout_s = metadata_timeout_s
         self.retry_s = retry_s
         self.max_tries = max_tries
@@ -317,6 +394,11 @@ class ZenohRecorder:
         data (counted from the first block); then close the file(s) and return the totals.
         ``on_ready`` is called once the subscription is declared."""
         sub = PayloadSubscription(self.session, self.selector)
+        history_q = None
+        if self.serve_history:
+            history_q = self.session.declare_queryable(
+                "silo/*/agent/alert/history", self._on_history
+            )
         fetcher = _MetadataFetcher(self.session, self.metadata_timeout_s)
         fetcher.request("*")
         self._last_request["*"] = time.monotonic()
@@ -351,6 +433,8 @@ class ZenohRecorder:
                 self._receive(rec.key, rec.payload, rec.receive_ns)
         finally:
             sub.close()
+            if history_q is not None:
+                history_q.undeclare()
             if fetcher.busy.is_set() or not fetcher.results.empty():
                 fetcher.stop(self.metadata_timeout_s + 0.5)
             else:
@@ -366,8 +450,39 @@ class ZenohRecorder:
             f"{len(chans)} channels, {sum(c.missing_blocks for c in chans)} lost"
         )
 
+    def _on_history(self, query) -> None:
+        """Answer an alert-history query from the alert records recorded (a Zenoh thread:
+        only a copy under a lock here). Stands in for the agent while it is down."""
+        with self._alerts_lock:
+            answers = [(b, list(recs)) for b, recs in self._alerts.items()]
+        for bin_id, records in answers:
+            key = wire.alert_history_key(bin_id)
+            if query.key_expr.intersects(key):
+                for rec in records:
+                    query.reply(key, rec, encoding=ALERT_ENCODING)
+
+    def _retain_alert(self, key: str, payload: bytes) -> None:
+        parts = key.split("/")
+        if len(parts) != 5 or parts[2:] != ["agent", "alert", "event"]:
+            return
+        try:
+            wire.decode_alert(payload)
+        except wire.WireError:
+            return
+        with self._alerts_lock:
+            self._alerts.setdefault(parts[1], deque(maxlen=HISTORY_KEPT)).append(payload)
+
     def _receive(self, key: str, payload: bytes, receive_ns: int) -> None:
-        note = self.sink.receive(key, payload, receive_ns)
+        if self.serve_history:
+            self._retain_alert(key, payload)
+        if self.sink.failed:
+            self.sink.stats.not_written += 1
+            return
+        try:
+            note = self.sink.receive(key, payload, receive_ns)
+        except RecordingWriteError as exc:
+            self._write_failed(exc)
+            return
         if note is not None:
             self.notes += 1
             if self.notes <= self.max_notes:
@@ -377,16 +492,27 @@ class ZenohRecorder:
         if key not in self._missing and not self.sink.has_channel_info(key):
             self._missing[key] = 0
 
+    def _write_failed(self, exc: RecordingWriteError) -> None:
+        self.on_error(
+            f"RECORDING FAILED: {exc}; stopped after {self.sink.stats.messages} messages "
+            f"({self.sink.stats.durable_messages} in complete chunks, readable)"
+        )
+        self.stop(f"write failed: {exc}")
+
     def _metadata(self, fetcher: _MetadataFetcher, now: float, request: bool = True) -> None:
         while True:
             try:
                 runs, channels, problems = fetcher.results.get_nowait()
             except queue.Empty:
                 break
-            for run in runs:
-                self.sink.add_run(run)
-            for info in channels:
-                self.sink.add_channel_info(info)
+            try:
+                for run in runs:
+                    self.sink.add_run(run)
+                for info in channels:
+                    self.sink.add_channel_info(info)
+            except RecordingWriteError as exc:
+                if not self.stop_event.is_set():
+                    self._write_failed(exc)
             for p in problems:
                 if p not in self.metadata_problems:
                     self.metadata_problems.append(p)
@@ -485,3 +611,7 @@ def record_from_sim(
     finally:
         stats = sink.close(reason)
     return OfflineResult(stats, sink.series.summary_lines())
+
+
+def _raise(exc: BaseException):
+    raise exc
