@@ -127,6 +127,9 @@ class HHTStream:
     margin_s : float
         Local-sifting margin M, s (multiple of ``column_s``, default 0.25 s).
     trials, seed : ensemble size and seed for "eemd"/"ceemdan".
+    ensemble_workers : int
+        Threads for the trials of "eemd"/"ceemdan" (default 1: :class:`HHTStreamBank` already
+        runs channels in parallel); the result does not depend on it.
     min_cycles : float
         IMFs with fewer oscillations than this in the window are trend-like and faded out of the
         spectra (weight 0 below half of it), like the residue (default 2: 0.2 Hz for 10 s).
@@ -146,6 +149,7 @@ class HHTStream:
         margin_s: float = 0.25,
         trials: int = 20,
         seed: int = 0,
+        ensemble_workers: int = 1,
         min_cycles: float = 2.0,
         sifting: Sifting | None = None,
         **sifting_kwargs,
@@ -173,6 +177,9 @@ class HHTStream:
         self.method = method
         self.n_fine = int(n_fine) if method == "emd" else 0
         self.trials = int(trials)
+        if int(ensemble_workers) < 1:
+            raise StreamConfigError(f"ensemble_workers must be >= 1, got {ensemble_workers}")
+        self.ensemble_workers = int(ensemble_workers)
         self.seed = int(seed)
         if min_cycles < 0:
             raise StreamConfigError(f"min_cycles must be >= 0, got {min_cycles}")
@@ -353,9 +360,21 @@ class HHTStream:
             n_imfs = nfine + coarse.shape[0]
         else:
             if self.method == "eemd":
-                parts = _eemd(win, trials=self.trials, seed=self.seed, sifting=self.sifting)
+                parts = _eemd(
+                    win,
+                    trials=self.trials,
+                    seed=self.seed,
+                    sifting=self.sifting,
+                    workers=self.ensemble_workers,
+                )
             elif self.method == "ceemdan":
-                parts = _ceemdan(win, trials=self.trials, seed=self.seed, sifting=self.sifting)
+                parts = _ceemdan(
+                    win,
+                    trials=self.trials,
+                    seed=self.seed,
+                    sifting=self.sifting,
+                    workers=self.ensemble_workers,
+                )
             else:
                 parts = _emd(win, max_imfs=k_all, sifting=self.sifting)
             imfs = parts[:-1]

@@ -177,8 +177,10 @@ def test_eemd_ceemdan_complete_reproducible_and_worker_independent(mixed: np.nda
     for fn, kw in ((eemd, {"noise_std": 0.2}), (ceemdan, {"epsilon": 0.2})):
         a = fn(x, trials=12, seed=7, workers=1, **kw)
         b = fn(x, trials=12, seed=7, workers=2, **kw)
+        d = fn(x, trials=12, seed=7, workers=5, **kw)  # more threads than cores
         c = fn(x, trials=12, seed=8, workers=2, **kw)
         assert np.array_equal(a, b), fn.__name__  # bit-identical whatever the worker count
+        assert np.array_equal(a, d), fn.__name__
         assert a.shape != c.shape or not np.array_equal(a, c)
         err = np.linalg.norm(a.sum(axis=0) - x) / np.linalg.norm(x)
         assert err < 1e-10, fn.__name__
@@ -255,13 +257,19 @@ def _quake_window(seed: int, n: int = 20480, fs: float = 2048.0):
 def test_emd_reproduces_pyemd_decomposition() -> None:
     # same sifting rule (PyEMD's default), same mirrored-extrema ends, same not-a-knot
     # envelopes: the IMFs agree with PyEMD's to rounding, row by row
+    # and the same number of sifts (PyEMD builds one pair of envelopes per sift)
     for x in (_quake_window(0, n=8192)[0], _quake_window(5, n=6000)[0][::-1].copy()):
-        ours = emd(x)
-        ref = _pyemd_emd(x)
+        ours, info = emd(x, return_info=True)
+        pe = PyEMD.EMD()
+        calls = []
+        spline = pe.extract_max_min_spline
+        pe.extract_max_min_spline = lambda t, s, c=calls, f=spline: c.append(1) or f(t, s)
+        ref = pe(x)
         assert ours.shape == ref.shape
         for k in range(ours.shape[0]):
             err = np.linalg.norm(ours[k] - ref[k]) / np.linalg.norm(ref[k])
             assert err < 1e-8, (k, err)
+        assert int(info.sifts.sum()) == len(calls)
 
 
 def test_separation_of_the_benchmark_signal_at_least_pyemd() -> None:
@@ -295,6 +303,46 @@ def test_envelope_spline_matches_scipy_not_a_knot() -> None:
         else:
             ref = y[0] + (y[1] - y[0]) / (t[1] - t[0]) * (xs - t[0])
         assert np.max(np.abs(2 * out[:n] - ref)) < 1e-9 * max(1.0, np.max(np.abs(ref))), k
+
+
+def test_natural_envelope_spline_matches_scipy_natural() -> None:
+    rng = np.random.default_rng(12)
+    for k in (2, 3, 4, 9, 700):
+        t = np.cumsum(rng.integers(1, 7, k)).astype(float) - 4.0
+        y = rng.standard_normal(k)
+        n = int(t[-1]) + 3
+        m2, work, out = np.empty(k), np.empty(k), np.empty(n + 8)
+        core.natural_spline(t, y, k, m2, work)
+        core._spline_out(t, y, m2, k, out, n, 0.5)
+        ref = CubicSpline(t, y, bc_type="natural")(np.arange(n))
+        assert np.max(np.abs(2 * out[:n] - ref)) < 1e-9 * max(1.0, np.max(np.abs(ref))), k
+
+
+def test_emd_with_natural_splines_reproduces_pyemd_with_natural_splines(monkeypatch) -> None:
+    # the natural end condition of the issue text, against PyEMD with scipy's natural
+    # CubicSpline patched into its envelopes (its 3-point spline is natural already)
+    import importlib
+
+    pe_mod = importlib.import_module("PyEMD.EMD")
+    monkeypatch.setattr(
+        pe_mod, "cubic", lambda xk, yk, xs: CubicSpline(xk, yk, bc_type="natural")(xs)
+    )
+    for x in (_quake_window(1, n=8192)[0], _quake_window(6, n=5000)[0][::-1].copy()):
+        ours, info = emd(x, spline="natural", return_info=True)
+        ref = PyEMD.EMD()(x)
+        assert ours.shape == ref.shape
+        for k in range(ours.shape[0]):
+            err = np.linalg.norm(ours[k] - ref[k]) / np.linalg.norm(ref[k])
+            assert err < 1e-8, (k, err)
+        assert np.linalg.norm(ours.sum(axis=0) - x) / np.linalg.norm(x) < 1e-10
+        assert info.converged.all()
+        for c in ours[:-1]:
+            n_ext, n_zc = _extrema_zc(c)
+            assert abs(n_ext - n_zc) <= 1
+    # and it differs from the not-a-knot default (the option really switches the spline)
+    assert not np.allclose(emd(x, spline="natural")[0], emd(x)[0])
+    with pytest.raises(HHTInputError, match="spline"):
+        emd(x, spline="clamped")
 
 
 def test_extrema_scan_against_reference_with_plateaus_and_zeros() -> None:

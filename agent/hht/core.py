@@ -28,8 +28,9 @@ Kernels and what they implement
   extrema and zero crossings differ by at most one; every rule is bounded by ``max_sifts``.
   One sift is one vectorised pass (subtract the mean envelope and flag the new extrema).
 * :func:`emd_into` - the whole decomposition x = sum of IMFs + residue (thesis Eq 3-161).
-* :func:`emd_batch` / :func:`local_mean_batch` - ``prange`` loops over ensemble trials; every
-  trial writes its own output slot, so results do not depend on the number of threads.
+* :func:`local_mean_ws`, :func:`unit_std_rows`, :func:`add_scaled` - the per-trial work of the
+  ensembles; :mod:`agent.hht.ensemble` hands trials to threads, each trial writing its own
+  output slot, so results do not depend on the number of threads.
 
 Every kernel is ``nogil``, so threads (one per channel) run in parallel.
 
@@ -40,7 +41,7 @@ kernel is compiled for a single signature.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 # fastmath subset for the vectorisable loops: reassociation (vectorised sums) and fused
 # multiply-add, no assumptions about NaN or infinity
@@ -60,7 +61,11 @@ P_ALPHA = 4  # Rilling alpha (fraction of the duration allowed above theta1)
 P_FIXED = 5  # fixed number of sifts
 P_NBSYM = 6  # number of mirrored extrema at each end
 P_RANGE_TOL = 7  # stop EMD when the residue range falls below this fraction of the input range
-N_PARAMS = 8
+P_SPLINE = 8  # envelope end condition: SPLINE_NOT_A_KNOT or SPLINE_NATURAL
+N_PARAMS = 9
+
+SPLINE_NOT_A_KNOT = 0
+SPLINE_NATURAL = 1
 
 # Reciprocals of small integer knot spacings: knots sit on samples (or mirrored samples), so
 # spacings are integers and a table lookup replaces most divisions in the spline kernels.
@@ -832,12 +837,19 @@ def _workspace(n, nbsym):
 
 
 @njit(cache=True, nogil=True)
-def envelopes(h, nmax, nmin, nbsym, imax, imin, ibuf, kt, ks, env):
+def envelopes(h, nmax, nmin, nbsym, imax, imin, ibuf, kt, ks, env, natural=False):
     """Half the upper and half the lower envelope of ``h`` into env[0, :n], env[1, :n]
-    (extrema precomputed): not-a-knot cubic splines through the maxima and through the
-    minima, with ``nbsym`` extrema mirrored at each end."""
+    (extrema precomputed): cubic splines through the maxima and through the minima, with
+    ``nbsym`` extrema mirrored at each end; not-a-knot end conditions, or natural ones (zero
+    curvature at the outermost knots) when ``natural``."""
     kmax, kmin = mirror_knots(h, imax, nmax, imin, nmin, nbsym, ibuf, kt[0], kt[1], kt[2], kt[3])
     n = h.shape[0]
+    if natural:
+        natural_spline(kt[0], kt[1], kmax, ks[0], ks[1])
+        natural_spline(kt[2], kt[3], kmin, ks[2], ks[3])
+        _spline_out(kt[0], kt[1], ks[0], kmax, env[0], n, 0.5)
+        _spline_out(kt[2], kt[3], ks[2], kmin, env[1], n, 0.5)
+        return
     nak_envelopes(kt[0], kt[1], kmax, ks[0], ks[1], kt[2], kt[3], kmin, ks[2], ks[3], env[0],
                   env[1], n, 0.5)  # fmt: skip
 
@@ -862,9 +874,10 @@ def sift_imf(h, stop, params, max_sifts, imax, imin, flags, ibuf, kt, ks, env):
     up = env[0, :n]
     lo = env[1, :n]
     rilling = stop == STOP_RILLING
+    natural = params[P_SPLINE] == SPLINE_NATURAL
     status = 0
     while True:
-        envelopes(h, nmax, nmin, nbsym, imax, imin, ibuf, kt, ks, env)
+        envelopes(h, nmax, nmin, nbsym, imax, imin, ibuf, kt, ks, env, natural)
         if rilling:
             # evaluate the candidate itself: sigma = |mean| / amplitude (Rilling et al. 2003)
             th1 = params[P_THETA1]
@@ -989,58 +1002,101 @@ def emd_into_ws(x, max_imfs, stop, params, max_sifts, out, sifts, imax, imin, fl
 
 
 @njit(cache=True, nogil=True)
-def local_mean_into(x, stop, params, max_sifts, out, work):
-    """Local mean M(x) = x - IMF1(x) into ``out`` (Colominas et al. 2014); returns sifts, or -1
-    when x has no IMF (then M(x) = x). ``work`` is scratch of len(x)."""
-    n = x.shape[0]
-    nbsym = int(params[P_NBSYM])
-    imax, imin, flags, ibuf, kt, ks, env = _workspace(n, nbsym)
-    for i in range(n):
-        work[i] = x[i]
+def local_mean_ws(r, mode, with_mode, beta, stop, params, max_sifts, out, work, imax, imin, flags,
+                  ibuf, kt, ks, env):  # fmt: skip
+    """Local mean M(y) = y - IMF1(y) of y = r + beta * mode into ``out`` (Colominas et al.
+    2014, Eq 3-172 and 3-175); y = r when not ``with_mode``. ``work`` is scratch of
+    len(r) and the rest the scratch of :func:`_workspace`. Returns the sifts, or -1 when y
+    has no IMF (then M(y) = y). The result depends on the inputs only, never on what the
+    scratch held before."""
+    n = r.shape[0]
+    if with_mode:
+        for i in range(n):
+            work[i] = r[i] + beta * mode[i]
+    else:
+        for i in range(n):
+            work[i] = r[i]
     ns, status = sift_imf(work, stop, params, max_sifts, imax, imin, flags, ibuf, kt, ks, env)
     if status < 0:
+        ns = -1
         for i in range(n):
-            out[i] = x[i]
-        return -1
-    for i in range(n):
-        out[i] = x[i] - work[i]
+            work[i] = 0.0
+    if with_mode:
+        for i in range(n):
+            out[i] = (r[i] + beta * mode[i]) - work[i]
+    else:
+        for i in range(n):
+            out[i] = r[i] - work[i]
     return ns
 
 
-@njit(cache=True, nogil=True, parallel=True)
-def emd_batch(xs, max_imfs, stop, params, max_sifts, out, nimfs, sifts):
-    """EMD of every row of ``xs`` (T, n) in parallel; out (T, max_imfs + 1, n), nimfs (T,),
-    sifts (T, max_imfs). Each trial writes only its own slots."""
-    for t in prange(xs.shape[0]):
-        nimfs[t] = emd_into(xs[t], max_imfs, stop, params, max_sifts, out[t], sifts[t])
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def eemd_trials(x, noise, scale, max_imfs, stop, params, max_sifts, out, nimfs, sifts):
-    """EMD of x + scale * noise[t] for each trial t in parallel (Wu & Huang 2009, Eq 3-162)."""
-    n = x.shape[0]
-    for t in prange(noise.shape[0]):
-        xt = np.empty(n)
+@njit(cache=True, nogil=True)
+def unit_std_rows(src, k, dst):
+    """dst[j] = src[j] / std(src[j]) for j < k (rows with zero std are copied unchanged):
+    the CEEMDAN noise modes E_j(w) scaled to unit standard deviation (Colominas' code)."""
+    n = src.shape[1]
+    for j in range(k):
+        mean = 0.0
         for i in range(n):
-            xt[i] = x[i] + scale * noise[t, i]
-        nimfs[t] = emd_into(xt, max_imfs, stop, params, max_sifts, out[t], sifts[t])
+            mean += src[j, i]
+        mean /= n
+        ss = 0.0
+        for i in range(n):
+            d = src[j, i] - mean
+            ss += d * d
+        sd = np.sqrt(ss / n)
+        inv = 1.0 / sd if sd > 0.0 else 1.0
+        for i in range(n):
+            dst[j, i] = src[j, i] * inv
 
 
-@njit(cache=True, nogil=True, parallel=True)
-def local_mean_batch(r, modes, nmodes, k, beta, stop, params, max_sifts, out, sifts):
-    """out[t] = M(r + beta * modes[t, k]) for every trial t in parallel (improved CEEMDAN,
-    Colominas et al. 2014, Eq 3-172 and 3-175); trials whose noise has no mode k use M(r)."""
-    n = r.shape[0]
-    for t in prange(modes.shape[0]):
-        y = np.empty(n)
-        work = np.empty(n)
-        if k < nmodes[t]:
-            for i in range(n):
-                y[i] = r[i] + beta * modes[t, k, i]
-        else:
-            for i in range(n):
-                y[i] = r[i]
-        sifts[t] = local_mean_into(y, stop, params, max_sifts, out[t], work)
+@njit(cache=True, nogil=True)
+def add_scaled(x, noise, scale, out):
+    """out = x + scale * noise (the EEMD trial signal, Eq 3-162)."""
+    for i in range(x.shape[0]):
+        out[i] = x[i] + scale * noise[i]
+
+
+@njit(cache=True, nogil=True)
+def emd_block(xs, max_imfs, stop, params, max_sifts, out, nimfs, sifts, imax, imin, flags, ibuf,
+              kt, ks, env):  # fmt: skip
+    """EMD of each row of ``xs`` (T, n) into out (T, max_imfs + 1, n), nimfs (T,), sifts
+    (T, max_imfs): a block of ensemble trials in one nogil call (one thread, one scratch)."""
+    for t in range(xs.shape[0]):
+        nimfs[t] = emd_into_ws(xs[t], max_imfs, stop, params, max_sifts, out[t], sifts[t], imax,
+                               imin, flags, ibuf, kt, ks, env)  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
+def noise_modes_block(noise, max_imfs, stop, params, max_sifts, modes, nmodes, scratch, sifts,
+                      imax, imin, flags, ibuf, kt, ks, env):  # fmt: skip
+    """Unit-std EMD modes of each noise row (T, n) into modes (T, max_imfs, n) and their
+    count into nmodes (T,); ``scratch`` (max_imfs + 1, n), ``sifts`` (max_imfs,)."""
+    for t in range(noise.shape[0]):
+        k = emd_into_ws(noise[t], max_imfs, stop, params, max_sifts, scratch, sifts, imax, imin,
+                        flags, ibuf, kt, ks, env)  # fmt: skip
+        unit_std_rows(scratch, k, modes[t])
+        nmodes[t] = k
+
+
+@njit(cache=True, nogil=True)
+def eemd_block(x, noise, scale, max_imfs, stop, params, max_sifts, out, nimfs, sifts, xt, imax,
+               imin, flags, ibuf, kt, ks, env):  # fmt: skip
+    """EMD of x + scale * noise[t] for each row t of ``noise`` (Eq 3-162); ``xt`` scratch (n,)."""
+    for t in range(noise.shape[0]):
+        add_scaled(x, noise[t], scale, xt)
+        nimfs[t] = emd_into_ws(xt, max_imfs, stop, params, max_sifts, out[t], sifts[t], imax,
+                               imin, flags, ibuf, kt, ks, env)  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
+def local_mean_block(r, modes, nmodes, k, beta, stop, params, max_sifts, out, work, imax, imin,
+                     flags, ibuf, kt, ks, env):  # fmt: skip
+    """out[t] = M(r + beta * modes[t, k]) for each trial t of the block (M(r) when trial t's
+    noise has no mode k): one CEEMDAN stage (Eq 3-172, 3-175) for a block of trials."""
+    for t in range(modes.shape[0]):
+        local_mean_ws(r, modes[t, k], k < nmodes[t], beta, stop, params, max_sifts, out[t], work,
+                      imax, imin, flags, ibuf, kt, ks, env)  # fmt: skip
 
 
 @njit(cache=True, nogil=True)

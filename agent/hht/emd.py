@@ -26,6 +26,8 @@ _STOPS = {
     "fixed": core.STOP_FIXED,
 }
 
+_SPLINES = {"not-a-knot": core.SPLINE_NOT_A_KNOT, "natural": core.SPLINE_NATURAL}
+
 
 @dataclass(frozen=True)
 class Sifting:
@@ -49,8 +51,13 @@ class Sifting:
     max_sifts : int
         Hard bound on sifts per IMF (such IMFs are reported in ``EMDInfo.converged``).
     nbsym : int
-        Extrema mirrored at each end for the envelopes (Rilling's ``boundary_conditions``);
-        the envelopes are not-a-knot cubic splines through the (mirrored) extrema.
+        Extrema mirrored at each end for the envelopes (Rilling's ``boundary_conditions``).
+    spline : {"not-a-knot", "natural"}
+        End condition of the cubic-spline envelopes through the (mirrored) extrema.
+        ``not-a-knot`` (default; scipy ``CubicSpline``'s and PyEMD's): third derivative
+        continuous at the second and second-last knot. ``natural``: zero curvature at the
+        outermost knots (Huang et al. 1998). On the quake benchmark window not-a-knot
+        separates the slow 1.3 Hz component better (docs/hht.md, "Quality").
     range_tol : float
         The decomposition also stops when the residue's range is below ``range_tol`` times the
         range of the input (numerically nothing left).
@@ -64,6 +71,7 @@ class Sifting:
     max_sifts: int = 100
     nbsym: int = 2
     range_tol: float = 1e-10
+    spline: str = "not-a-knot"
 
     def __post_init__(self) -> None:
         if self.stop not in _STOPS:
@@ -77,6 +85,8 @@ class Sifting:
             raise HHTInputError(
                 f"thetas must satisfy 0 < theta1 <= theta2, 0 <= alpha < 1: {self.thetas}"
             )
+        if self.spline not in _SPLINES:
+            raise HHTInputError(f"spline must be one of {sorted(_SPLINES)}, got {self.spline!r}")
         if not self.range_tol >= 0:
             raise HHTInputError(f"range_tol must be >= 0, got {self.range_tol}")
 
@@ -93,6 +103,7 @@ class Sifting:
         p[core.P_FIXED] = self.fixed_sifts
         p[core.P_NBSYM] = self.nbsym
         p[core.P_RANGE_TOL] = self.range_tol
+        p[core.P_SPLINE] = _SPLINES[self.spline]
         return p
 
 
@@ -187,8 +198,9 @@ def emd(
     -------
     (n_imfs + 1, n) ndarray
         IMFs c_1..c_N (fastest first) and the residue r_N as the last row, same unit as x:
-        x = sum_j c_j + r_N. The IMFs are obtained by sifting with not-a-knot cubic-spline
-        envelopes through the extrema, mirrored at both ends; the decomposition stops when the
+        x = sum_j c_j + r_N. The IMFs are obtained by sifting with cubic-spline envelopes
+        (not-a-knot, or natural with ``spline="natural"``) through the extrema, mirrored at
+        both ends; the decomposition stops when the
         residue has fewer than three extrema (monotonic or a single hump) or after ``max_imfs``.
     """
     s = make_sifting(sifting, sifting_kwargs)

@@ -6,10 +6,12 @@ Reproducibility
 ---------------
 Trial i always gets the noise of ``numpy.random.default_rng(SeedSequence(seed, spawn_key=(i,)))``,
 the i-th child of ``SeedSequence(seed).spawn``: its noise depends only on (seed, i), never on the
-number of workers or on the order in which trials finish. Trials run in a numba ``prange`` loop,
-each writing its own output slot, and ensemble means are summed in trial order afterwards, so the
-result is bit-identical for any ``workers`` (PyEMD's parallel EEMD instead draws noise in each
-worker process, so its trials depend on the pool).
+number of workers or on the order in which trials finish. Blocks of trials are handed to
+``workers`` threads (the next undone block goes to the first free thread; a block is one nogil
+numba call), each thread with its own scratch arrays allocated once, each trial writing its
+own output slot; ensemble means are summed in trial order afterwards, so the result is
+bit-identical for any ``workers`` (PyEMD's parallel EEMD instead draws noise in each worker
+process, so its trials depend on the pool).
 
 CEEMDAN noise modes
 -------------------
@@ -29,34 +31,73 @@ import os
 import tempfile
 import threading
 from collections import OrderedDict
-from contextlib import contextmanager
 from pathlib import Path
 
 import numba
 import numpy as np
 
 from agent.hht import core
-from agent.hht.emd import HHTInputError, Sifting, as_signal, default_max_imfs, make_sifting
+from agent.hht.emd import (
+    HHTInputError,
+    Sifting,
+    _workspace,
+    as_signal,
+    default_max_imfs,
+    make_sifting,
+)
 
 # Trials per parallel batch: bounds memory to batch * (max_imfs + 1) * n floats for EEMD.
-_BATCH = 16
+_BATCH = 32
 
 
-@contextmanager
-def _threads(workers: int | None):
-    """Run numba parallel loops with ``workers`` threads (None: numba's default)."""
+def _n_workers(workers: int | None) -> int:
+    """Threads for a trial loop: ``workers``, or numba's thread count when None."""
     if workers is None:
-        yield
-        return
+        return max(1, int(numba.get_num_threads()))
     w = int(workers)
     if w < 1:
         raise HHTInputError(f"workers must be >= 1, got {workers}")
-    old = numba.get_num_threads()
-    numba.set_num_threads(min(w, numba.config.NUMBA_NUM_THREADS))
-    try:
-        yield
-    finally:
-        numba.set_num_threads(old)
+    return w
+
+
+def _run_blocks(n_tasks: int, workers: int, make_state, run_block) -> None:
+    """Run ``run_block(start, stop, state)`` over blocks covering range(n_tasks) on ``workers``
+    threads.
+
+    Each thread builds its own ``state`` (scratch arrays) once and takes the next undone block
+    until none is left (dynamic assignment: a core slowed by other load simply does fewer
+    blocks). A block is one nogil numba call, so a thread touches the GIL only between blocks
+    (about 8 blocks per thread; per-trial calls made the threads queue for the GIL when the
+    machine was loaded). Every trial writes only its own output slot and depends only on its
+    inputs, so results do not depend on ``workers`` or on which thread ran which block.
+    """
+    if workers <= 1 or n_tasks <= 1:
+        run_block(0, n_tasks, make_state())
+        return
+    size = max(1, n_tasks // (8 * workers))
+    lock = threading.Lock()
+    todo = iter(range(0, n_tasks, size))
+    errors: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            state = make_state()
+            while not errors:
+                with lock:
+                    start = next(todo, None)
+                if start is None:
+                    return
+                run_block(start, min(start + size, n_tasks), state)
+        except BaseException as exc:  # re-raised in the calling thread
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run, daemon=True) for _ in range(min(workers, n_tasks))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        raise errors[0]
 
 
 def trial_noise(seed: int, trials: int, n: int, start: int = 0) -> np.ndarray:
@@ -130,20 +171,28 @@ def eemd(
     acc = np.zeros((k_max, n))
     n_used = 0
     params = s.params()
-    with _threads(workers):
-        for start in range(0, trials, _BATCH):
-            m = min(_BATCH, trials - start)
-            noise = trial_noise(seed, m, n, start)
-            out = np.zeros((m, k_max + 1, n))
-            nimfs = np.zeros(m, np.int64)
-            sifts = np.zeros((m, k_max), np.int64)
-            core.eemd_trials(
-                xa, noise, scale, k_max, s.code, params, s.max_sifts, out, nimfs, sifts
-            )
-            for j in range(m):  # fixed (trial) order: bit-identical for any thread count
-                k = int(nimfs[j])
-                acc[:k] += out[j, :k]
-                n_used = max(n_used, k)
+    w = _n_workers(workers)
+
+    def state():
+        return np.empty(n), _workspace(n, s.nbsym)
+
+    for start in range(0, trials, _BATCH):
+        m = min(_BATCH, trials - start)
+        noise = trial_noise(seed, m, n, start)
+        out = np.empty((m, k_max + 1, n))
+        nimfs = np.zeros(m, np.int64)
+        sifts = np.zeros((m, k_max), np.int64)
+
+        def block(a, b, st, noise=noise, out=out, nimfs=nimfs, sifts=sifts):
+            xt, ws = st
+            core.eemd_block(xa, noise[a:b], scale, k_max, s.code, params, s.max_sifts, out[a:b],
+                            nimfs[a:b], sifts[a:b], xt, *ws)  # fmt: skip
+
+        _run_blocks(m, w, state, block)
+        for j in range(m):  # fixed (trial) order: bit-identical for any thread count
+            k = int(nimfs[j])
+            acc[:k] += out[j, :k]
+            n_used = max(n_used, k)
     imfs = acc[: max(n_used, 1)] / trials
     res = xa - imfs.sum(axis=0)
     return np.vstack([imfs, res[None, :]])
@@ -157,7 +206,7 @@ _NOISE_CACHE_SIZE = 2
 
 
 # Bumped whenever the sifting kernels change what the noise modes are (stale disk caches).
-_NOISE_CACHE_VERSION = 2
+_NOISE_CACHE_VERSION = 3
 
 
 def _noise_cache_file(cache_dir: Path, key: tuple) -> Path:
@@ -235,20 +284,21 @@ def _compute_noise_modes(seed, trials, n, max_imfs, sifting, workers):
     modes = np.zeros((trials, max_imfs, n))
     nmodes = np.zeros(trials, np.int64)
     params = sifting.params()
-    with _threads(workers):
-        for start in range(0, trials, _BATCH):
-            m = min(_BATCH, trials - start)
-            w = trial_noise(seed, m, n, start)
-            out = np.zeros((m, max_imfs + 1, n))
-            nim = np.zeros(m, np.int64)
-            sifts = np.zeros((m, max_imfs), np.int64)
-            core.emd_batch(w, max_imfs, sifting.code, params, sifting.max_sifts, out, nim, sifts)
-            for j in range(m):
-                k = int(nim[j])
-                sd = out[j, :k].std(axis=1)
-                sd[sd == 0] = 1.0
-                modes[start + j, :k] = out[j, :k] / sd[:, None]
-                nmodes[start + j] = k
+    noise = trial_noise(seed, trials, n)  # drawn up front: the threads only run numba code
+
+    def state():
+        return (
+            np.empty((max_imfs + 1, n)),
+            np.zeros(max_imfs, np.int64),
+            _workspace(n, sifting.nbsym),
+        )
+
+    def block(a, b, st):
+        scratch, sifts, ws = st
+        core.noise_modes_block(noise[a:b], max_imfs, sifting.code, params, sifting.max_sifts,
+                               modes[a:b], nmodes[a:b], scratch, sifts, *ws)  # fmt: skip
+
+    _run_blocks(trials, _n_workers(workers), state, block)
     return modes, nmodes
 
 
@@ -306,23 +356,30 @@ def ceemdan(
     modes, nmodes = noise_modes(seed, trials, n, k_max, s, workers, noise_cache_dir)
     params = s.params()
     out = np.empty((trials, n))
-    sifts = np.zeros(trials, np.int64)
+    w = _n_workers(workers)
     parts = []
     r = xs
-    with _threads(workers):
-        for k in range(k_max):
-            if not _has_imf(r):
-                break
-            beta = epsilon if k == 0 else epsilon * float(np.std(r))
-            core.local_mean_batch(
-                r, modes, nmodes, k, beta, s.code, params, s.max_sifts, out, sifts
-            )
-            r_next = np.zeros(n)
-            for j in range(trials):  # trial order: bit-identical for any thread count
-                r_next += out[j]
-            r_next /= trials
-            parts.append(r - r_next)
-            r = r_next
+
+    def state():
+        return np.empty(n), _workspace(n, s.nbsym)
+
+    for k in range(k_max):
+        if not _has_imf(r):
+            break
+        beta = epsilon if k == 0 else epsilon * float(np.std(r))
+
+        def block(a, b, st, k=k, beta=beta, r=r):
+            work, ws = st
+            core.local_mean_block(r, modes[a:b], nmodes[a:b], k, beta, s.code, params,
+                                  s.max_sifts, out[a:b], work, *ws)  # fmt: skip
+
+        _run_blocks(trials, w, state, block)
+        r_next = np.zeros(n)
+        for j in range(trials):  # trial order: bit-identical for any thread count
+            r_next += out[j]
+        r_next /= trials
+        parts.append(r - r_next)
+        r = r_next
     if not parts:
         parts.append(np.zeros(n))
     res = np.vstack(parts + [r[None, :]]) if parts else r[None, :]
