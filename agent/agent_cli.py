@@ -28,6 +28,22 @@ RERUN_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
 def _viewer_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("Rerun visualisation (pick one; default: none)")
     g.add_argument("--rrd", metavar="PATH", help="write a headless Rerun recording (.rrd)")
+    g.add_argument(
+        "--rrd-rotate-s",
+        type=float,
+        default=None,
+        metavar="S",
+        help="with --rrd: start a new numbered file (PATH stem.0000.rrd, .0001, ...) every S "
+        "seconds of acquisition time (default: one file)",
+    )
+    g.add_argument(
+        "--rrd-max-mb",
+        type=float,
+        default=None,
+        metavar="MB",
+        help="with --rrd: start a new numbered file when the current one reaches MB "
+        "megabytes (1e6 bytes; default: no size limit)",
+    )
     g.add_argument("--spawn", action="store_true", help="spawn a local Rerun viewer")
     g.add_argument(
         "--connect-viewer",
@@ -71,7 +87,11 @@ def register_agent(subparsers: argparse._SubParsersAction) -> None:
         "and alert rules, and publish results under silo/<bin>/agent/...; alerts are "
         "acknowledged by a put or query on silo/<bin>/agent/alert/ack.",
     )
-    p.add_argument("--bin-id", default="tlo1", help="bin to monitor")
+    p.add_argument(
+        "--bin-id",
+        default=None,
+        help="bin to monitor (default: [bin] id of --config, else tlo1)",
+    )
     p.add_argument(
         "--config",
         metavar="FILE",
@@ -91,6 +111,13 @@ def register_agent(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         metavar="S",
         help="stop after S wall-clock seconds without data",
+    )
+    p.add_argument(
+        "--fresh",
+        action="store_true",
+        help="do not take over the alerts of a previous run of this agent (by default a "
+        "restarted agent reads them back from --journal, else asks silo/<bin>/agent/alert/"
+        "history, e.g. a `siloquake record --serve-history`)",
     )
     _viewer_options(p)
     add_zenoh_arguments(p, role="subscriber")
@@ -140,6 +167,8 @@ def _viewer_factory(args, bin_id: str):
             web=args.web,
             grpc_port=args.viewer_port,
             web_port=args.web_port,
+            rrd_rotate_s=getattr(args, "rrd_rotate_s", None),
+            rrd_max_mb=getattr(args, "rrd_max_mb", None),
         )
         if args.web or args.spawn:
             # Say at once if the viewer cannot start (no display, port in use), and where to look.
@@ -150,6 +179,19 @@ def _viewer_factory(args, bin_id: str):
         return view
 
     return make
+
+
+def _check_rrd_rotation(args: argparse.Namespace) -> None:
+    """--rrd-rotate-s / --rrd-max-mb: positive, and only with --rrd (ConfigError otherwise)."""
+    for opt, unit in (("rrd_rotate_s", "s"), ("rrd_max_mb", "MB")):
+        v = getattr(args, opt, None)
+        if v is None:
+            continue
+        flag = "--" + opt.replace("_", "-")
+        if not args.rrd:
+            raise ConfigError(f"{flag} needs --rrd PATH")
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"{flag} must be a positive number of {unit}, got {v}")
 
 
 def _split_connect(args: argparse.Namespace) -> None:
@@ -164,6 +206,8 @@ def run_agent(args: argparse.Namespace) -> int:
     _split_connect(args)
     try:
         config = load_config(args.config)
+        args.bin_id = args.bin_id or config.bin.id
+        _check_rrd_rotation(args)
         options = options_from_args(args)
         options.config()  # checks the options and reads --zenoh-config, with a clear error
     except (ConfigError, TransportError) as exc:
@@ -177,14 +221,17 @@ def run_agent(args: argparse.Namespace) -> int:
             make_viewer=_viewer_factory(args, args.bin_id),
             journal_path=args.journal,
             hht=not args.no_hht,
+            resume=not args.fresh,
         )
+        for note in runtime.summary.quality:
+            print(f"agent: {note}", flush=True)  # what was taken over from a previous run
         _stop_on_signals(runtime)
         print(
             f"agent on bin {args.bin_id}: waiting for silo/{args.bin_id}/** "
             f"({options.connect or options.listen})",
             flush=True,
         )
-        summary = runtime.run(args.duration, args.idle_timeout, on_step=_print_alerts)
+        summary = runtime.run(args.duration, args.idle_timeout, on_step=_print_step)
     print(format_summary(summary))
     return 0
 
@@ -193,6 +240,23 @@ def _stop_on_signals(runtime: AgentRuntime) -> None:
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: runtime.stop())
+
+
+def _print_step(step) -> None:
+    """Alerts and data-quality changes as they happen (one line per state and step)."""
+    _print_alerts(step)
+    by_state: dict[str, list] = {}
+    for q in step.quality:
+        by_state.setdefault(q.state, []).append(q)
+    for state, changes in by_state.items():
+        first = changes[0]
+        more = f" and {len(changes) - 1} more channel(s)" if len(changes) > 1 else ""
+        detail = f": {first.detail}" if first.detail else ""
+        print(
+            f"  {first.t_s:8.2f} s  quality  {state:<12} {first.key}{more} "
+            f"(was {first.previous}){detail}",
+            flush=True,
+        )
 
 
 def _print_alerts(step) -> None:
@@ -249,6 +313,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
     try:
         config = load_config(args.config)
+        _check_rrd_rotation(args)
         scenario = get_scenario(args.scenario)
         speed = parse_speed(args.speed)
     except (ConfigError, ValueError) as exc:
@@ -279,6 +344,7 @@ def run_demo(args: argparse.Namespace) -> int:
             make_viewer=_viewer_factory(args, drivers.bin_id),
             journal_path=journal_path,
             hht=not args.no_hht,
+            resume=False,  # a demo is a new run: an earlier demo's journal is overwritten
         )
         recorder = ZenohRecorder(
             rec_session,

@@ -10,6 +10,8 @@ import argparse
 import importlib
 import sys
 
+from drivers.transport import TransportError
+
 # (subcommand, "module[:function]"); the function (default ``register``) adds the subparser.
 # Order is the order shown in --help.
 SUBCOMMANDS: list[tuple[str, str]] = [
@@ -23,6 +25,7 @@ SUBCOMMANDS: list[tuple[str, str]] = [
     ("analyze", "agent.analyze_cli"),
     ("agent", "agent.agent_cli:register_agent"),
     ("demo", "agent.agent_cli:register_demo"),
+    ("status", "agent.status_cli"),
 ]
 
 
@@ -56,6 +59,7 @@ _HELP = {
     "respond": "solve the equation of silo quaking for given mass and force histories (CSV)",
     "agent": "monitor a bin: mass, flow, spectra, equation-of-motion residual, quake alerts",
     "demo": "simulated drivers + agent + recorder in one command, with a summary",
+    "status": "fleet view: every bin's state, mass, flow and active alerts",
     "analyze": "thesis chapter 5 pipeline on recordings: marginal spectra, Eq 5-1 fits",
 }
 
@@ -71,6 +75,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if not argv else 2
     try:
         return int(args.func(args) or 0)
+    except TransportError as exc:  # e.g. a refused login: one clear line, no traceback
+        print(f"siloquake {args.command}: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         return 130
 

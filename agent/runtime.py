@@ -9,6 +9,10 @@ optional viewer that must not block (``submit``).
 
 from __future__ import annotations
 
+import dataclasses
+import math
+import os
+import queue
 import threading
 import time
 from collections import deque
@@ -34,8 +38,10 @@ RECORD_ENCODINGS = {
         wire.QUALITY_RECORD_TYPE,
         wire.SPECTRUM_RECORD_TYPE,
         wire.ACK_TYPE,
+        wire.BIN_STATUS_TYPE,
     )
 }
+STATUS_EVERY_S = 0.5  # wall seconds between refreshes of the status answered to queries
 
 
 JOURNAL_KEPT = 10_000  # alert transitions kept in memory and answered by the history query
@@ -98,6 +104,8 @@ class AgentRuntime:
         hht: bool = True,
         publish: bool = True,
         metadata_timeout_s: float = 10.0,
+        resume: bool = True,
+        history_timeout_s: float = 2.0,
     ) -> None:
         self.session = session
         self.bin_id = wire.check_name("bin_id", bin_id)
@@ -119,22 +127,35 @@ class AgentRuntime:
         self._unknown: dict[str, wire.Block] = {}  # key -> a block of a channel not yet known
         self._meta_asked = 0.0
         self._meta_tries = 0
+        self._meta = _MetadataWorker(session, bin_id, timeout_s=0.5)
         self._closed = False
         self._journal = None
+        self.guard: ResumeGuard | None = None
+        # A restarted agent takes over the alerts of its previous life: from its own journal,
+        # else from whatever retains the history on Zenoh (siloquake record --serve-history).
+        previous: list[bytes] = []
+        if resume:
+            previous, how = self._previous_history(journal_path, history_timeout_s)
+            if previous:
+                self.summary.quality.append(f"resumed: {how}")
+        self.restored = restore_alerts([wire.decode_alert(p) for p in previous])
+        self._history.extend(previous)
         if journal_path is not None:
-            from replay.mcap_writer import RecordingWriter
-
-            self._journal = RecordingWriter(
-                str(journal_path),
-                flush_every_s=None,
-                recording={"content": "siloquake agent alert journal"},
-            )
+            self._journal = _open_journal(Path(journal_path), previous)
         self._sub = PayloadSubscription(session, f"silo/{self.bin_id}/**", remote_only=True)
         self._ack_sub = session.declare_subscriber(wire.ack_key(self.bin_id), self._on_ack_put)
         self._ack_q = session.declare_queryable(wire.ack_key(self.bin_id), self._on_ack_query)
         self._hist_q = session.declare_queryable(
             wire.alert_history_key(self.bin_id), self._on_history
         )
+        # Fleet view (siloquake status): a snapshot made on the loop, answered from a copy.
+        self._started_ns = time.time_ns()
+        self._status_blocks = -1
+        self._last_data_wall_ns = 0
+        self._status_made = -math.inf
+        self._mass_t_s = math.nan
+        self._status = self.status_record()
+        self._status_q = session.declare_queryable(wire.status_key(self.bin_id), self._on_status)
 
     # ------------------------------------------------------------ Zenoh callbacks (cheap only)
     def _queue_ack(self, payload: bytes) -> str:
@@ -157,6 +178,82 @@ class AgentRuntime:
             records = list(self._history)
         for rec in records:
             query.reply(query.key_expr, rec, encoding=RECORD_ENCODINGS[wire.ALERT_RECORD_TYPE])
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        query.reply(
+            wire.status_key(self.bin_id),
+            self._status,
+            encoding=RECORD_ENCODINGS[wire.BIN_STATUS_TYPE],
+        )
+
+    # ------------------------------------------------------------ fleet status
+    def status_record(self) -> bytes:
+        """The bin's ``BinStatus`` now (loop thread): state, mass and flow with their 1-sigma,
+        listed alerts, channel counts. Mass and flow are NaN until estimated."""
+        pipe = self.pipeline
+        latest = pipe.latest if pipe is not None else {}
+        nan = math.nan
+        if self.summary.blocks != self._status_blocks:
+            self._status_blocks = self.summary.blocks
+            self._last_data_wall_ns = time.time_ns() if self.summary.blocks else 0
+        state = "waiting"
+        alerts = []
+        channels = bad = 0
+        t_ns = 0
+        if pipe is not None:
+            from agent.mass import STATE_NAMES
+            from agent.quality import BAD_STATES
+
+            code = latest.get("state")
+            state = "unknown" if code is None else STATE_NAMES.get(int(code), "unknown")
+            start_ns = pipe.start_ns or 0
+            t_ns = start_ns + round(self._data_time_s() * 1e9)
+            channels = len(pipe.infos)
+            bad = sum(pipe.quality.state(i.key) in BAD_STATES for i in pipe.infos.values())
+            for a in pipe.alerts.active_alerts():
+                names = sorted(a.values)
+                alerts.append(
+                    wire.AlertRecordMsg(
+                        schema_version=wire.SCHEMA_VERSION,
+                        bin_id=self.bin_id,
+                        t_ns=start_ns + round((a.cleared_s or a.onset_s) * 1e9),
+                        kind="active" if a.active else "latched",
+                        rule=a.rule,
+                        severity=a.severity.name.lower(),
+                        alert_id=a.alert_id,
+                        onset_ns=start_ns + round(a.onset_s * 1e9),
+                        value_names=names,
+                        values=[float(a.values[n]) for n in names],
+                        channels=list(a.channels),
+                    )
+                )
+        msg = wire.BinStatusMsg(
+            bin_id=self.bin_id,
+            t_ns=t_ns,
+            wall_ns=time.time_ns(),
+            state=state,
+            ore_mass_kg=latest.get("ore_mass", nan),
+            ore_mass_sigma_kg=latest.get("ore_mass_sigma", nan),
+            flow_kg_s=latest.get("flow", nan),
+            flow_sigma_kg_s=latest.get("flow_sigma", nan),
+            channels=channels,
+            channels_bad=bad,
+            blocks=self.summary.blocks,
+            last_data_wall_ns=self._last_data_wall_ns,
+            agent_started_ns=self._started_ns,
+            software_version=wire.software_version(),
+            natural_freq_hz=latest.get("natural_freq", nan),
+            mass_t_ns=(pipe.start_ns or 0) + round(self._mass_t_s * 1e9)
+            if pipe is not None and math.isfinite(self._mass_t_s)
+            else 0,
+        )
+        msg.active_alerts.extend(alerts)
+        return wire.encode_record(msg)
+
+    def _refresh_status(self) -> None:
+        if time.monotonic() - self._status_made >= STATUS_EVERY_S:
+            self._status_made = time.monotonic()
+            self._status = self.status_record()  # one reference swap: safe for the callback
 
     # ------------------------------------------------------------ main loop
     def stop(self) -> None:
@@ -190,6 +287,7 @@ class AgentRuntime:
                     self._handle(rec.key, rec.payload, on_step)
                 self._handle_acks(on_step)
                 self._join_late_channels()
+                self._refresh_status()
                 self.summary.processing_s += time.process_time() - t
                 if duration_s is not None and self._data_time_s() >= duration_s:
                     break
@@ -199,6 +297,17 @@ class AgentRuntime:
 
     def _data_time_s(self) -> float:
         return self.pipeline.quality.latest_s if self.pipeline is not None else 0.0
+
+    def _previous_history(self, journal_path, timeout_s: float) -> tuple[list[bytes], str]:
+        if journal_path is not None and Path(journal_path).exists():
+            payloads, how = read_journal(journal_path)
+            if payloads:
+                return payloads, how
+        try:
+            payloads = fetch_alert_history_payloads(self.session, self.bin_id, timeout_s)
+        except zenoh.ZError:
+            payloads = []
+        return payloads, f"{len(payloads)} alert records from the retained history on Zenoh"
 
     def _start_pipeline(self, pending: list) -> None:
         data = [r for r in pending if _is_input(r.key)]
@@ -214,6 +323,26 @@ class AgentRuntime:
         start_ns = runs[0].start_ns if runs else _first_t0_ns(data)
         self.summary.start_ns = start_ns
         self.pipeline = BinPipeline(self.config, channels, start_ns=start_ns, hht=self.hht)
+        first_s = (_first_t0_ns(data) - start_ns) / 1e9
+        newest_ns = max((wire.decode_alert(p).t_ns for p in self._history), default=0)
+        if self.restored and start_ns > newest_ns:
+            # The history is of an earlier run (this one started after its last record): its
+            # alerts do not continue here; the history is still served and journaled.
+            self.summary.quality.append("previous alerts are of an earlier run: not taken over")
+            self.restored = {}
+        if self.restored or first_s > 1.0:
+            # Started mid-run (a restart): hold start-up transients back, adopt the alerts
+            # that were listed before. New alerts get ids after the previous life's.
+            if self.restored:
+                alerts = self.pipeline.alerts
+                alerts._next_id = max(alerts._next_id, max(self.restored) + 1)
+            self.guard = ResumeGuard(self.restored, start_ns, first_s)
+            listed = ", ".join(f"{a.alert_id} {a.rule}" for a in self.restored.values())
+            self.summary.quality.append(
+                f"{first_s:8.2f} s  started mid-run: alerts held back for a {WARMUP_S:g} s "
+                f"warm-up ({MONITOR_WARMUP_S:g} s for {', '.join(sorted(MONITOR_RULES))}); "
+                f"listed before: {listed or 'none'}"
+            )
         if self.make_viewer is not None:
             self.viewer = self.make_viewer(channels, start_ns)
 
@@ -234,12 +363,18 @@ class AgentRuntime:
 
     def _join_late_channels(self) -> None:
         """Channels of a driver that started after the agent: ask for their metadata (at most
-        every 2 s); after three unanswered tries, take what the blocks themselves say."""
-        if not self._unknown or time.monotonic() - self._meta_asked < 2.0:
+        every 2 s, on a worker thread so a slow query never stalls monitoring); after three
+        unanswered tries, take what the blocks themselves say."""
+        result = self._meta.result()
+        if result is None:
+            if self._unknown and not self._meta.busy and time.monotonic() - self._meta_asked > 2.0:
+                self._meta_asked = time.monotonic()
+                self._meta.request()  # answered on the worker thread, taken on a later pass
             return
-        self._meta_asked = time.monotonic()
+        if not self._unknown:
+            return
         self._meta_tries += 1
-        _, channels, _ = fetch_metadata(self.session, self.bin_id, timeout_s=0.5)
+        channels = result
         known = {c.key for c in channels}
         if self._meta_tries >= 3:
             channels += [_info_from_block(b) for k, b in self._unknown.items() if k not in known]
@@ -256,13 +391,28 @@ class AgentRuntime:
         while self._acks:
             alert_id, who = self._acks.popleft()
             t_s = self._data_time_s()
-            events = self.pipeline.alerts.acknowledge(t_s, alert_id or None, who=who)
+            if self.guard is not None:
+                events = self.guard.acknowledge(t_s, alert_id or None, who, self.pipeline.alerts)
+            else:
+                events = self.pipeline.alerts.acknowledge(t_s, alert_id or None, who=who)
             self._emit(Step(alerts=events), on_step)
 
     def _emit(self, step: Step, on_step) -> None:
         pipe = self.pipeline
         start_ns = pipe.start_ns or 0
         s = self.summary
+        for ser in step.series:
+            if ser.name == "ore_mass" and len(ser.values):  # time of the status' mass
+                self._mass_t_s = ser.t0_s + (len(ser.values) - 1) / ser.rate_hz
+        if self.guard is not None:
+            warming = self.guard.warming
+            step.alerts = self.guard.filter(self._data_time_s(), step.alerts, pipe.alerts)
+            if warming and not self.guard.warming:
+                g = self.guard
+                s.quality.append(
+                    f"{self._data_time_s():8.2f} s  warm-up over: {g.suppressed} start-up "
+                    f"transient(s) suppressed, {g.adopted} alert(s) taken over from before"
+                )
         for cid, lv in step.levels.items():
             if lv.valid:
                 s.peak_quake_rms_m_s2[cid] = max(
@@ -342,15 +492,25 @@ class AgentRuntime:
         pub = self._pubs.get(key)
         if pub is None:
             encoding = BLOCK_ENCODING if type_name is None else RECORD_ENCODINGS[type_name]
-            pub = self._pubs[key] = self.session.declare_publisher(key, encoding=encoding)
+            # Reliable and blocking like the drivers' publishers: under congestion (a slow
+            # recorder behind a router) results and alerts wait instead of being dropped
+            # (Zenoh's default for put is to drop; bench/soak.py found lost result blocks).
+            pub = self._pubs[key] = self.session.declare_publisher(
+                key,
+                encoding=encoding,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
         pub.put(payload)
 
     def close(self) -> None:
         if self._closed:
             return
         self._closed = True
-        for ent in (self._sub, self._ack_sub, self._ack_q, self._hist_q, *self._pubs.values()):
+        ents = (self._sub, self._ack_sub, self._ack_q, self._hist_q, self._status_q)
+        for ent in (*ents, *self._pubs.values()):
             (ent.close if hasattr(ent, "close") else ent.undeclare)()
+        self._meta.stop()
         if self._journal is not None:
             self._journal.close()
         if self.viewer is not None:
@@ -400,12 +560,34 @@ def fetch_alert_history(session: zenoh.Session, bin_id: str, timeout_s: float = 
 
     All replies share one key, so consolidation must be off or Zenoh keeps only the last one.
     """
+    return [wire.decode_alert(p) for p in fetch_alert_history_payloads(session, bin_id, timeout_s)]
+
+
+def fetch_alert_history_payloads(
+    session: zenoh.Session, bin_id: str, timeout_s: float = 5.0
+) -> list[bytes]:
+    """The encoded ``AlertRecord`` replies of a history query, oldest first, each once.
+
+    Several sources may answer (the agent and a recorder retaining the history): a record
+    given by more than one is kept once; malformed replies are skipped.
+    """
     replies = session.get(
         wire.alert_history_key(bin_id),
         timeout=timeout_s,
         consolidation=zenoh.ConsolidationMode.NONE,
     )
-    return [wire.decode_alert(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+    payloads = []
+    for r in replies:
+        if r.ok is None:
+            continue
+        payload = r.ok.payload.to_bytes()
+        try:
+            wire.decode_alert(payload)
+        except wire.WireError:
+            continue
+        payloads.append(payload)
+    # Each source answers in journal order; the same record from a second source is dropped.
+    return dedupe_records(payloads)
 
 
 def _is_input(key: str) -> bool:
@@ -440,3 +622,300 @@ def _infos_from_blocks(received: list) -> list[wire.ChannelInfo]:
             continue
         infos.setdefault(b.key, _info_from_block(b))
     return list(infos.values())
+
+
+# ---------------------------------------------------------------- agent restart: retained history
+WARMUP_S = 10.0  # acquisition time after a mid-run (re)start during which raises are held back
+# Rules fed by the support monitor: its identification, started afresh mid-discharge (and in a
+# quake), raised transient stiffness_loss / support_residual alerts lasting up to 12 s (measured).
+MONITOR_RULES = frozenset({"stiffness_loss", "support_residual"})
+MONITOR_WARMUP_S = 20.0
+
+
+@dataclass
+class RestoredAlert:
+    """An alert of a previous agent life, rebuilt from its journal (times in ns, run clock)."""
+
+    alert_id: int
+    rule: str
+    severity: Severity
+    onset_ns: int
+    active: bool
+    acknowledged: bool
+    channels: tuple[str, ...] = ()
+    values: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def on_list(self) -> bool:
+        return self.active or (self.severity == Severity.ALARM and not self.acknowledged)
+
+
+def restore_alerts(records: list) -> dict[int, RestoredAlert]:
+    """The alerts still listed at the end of a journal (decoded ``AlertRecord`` messages).
+
+    Active alerts, and cleared alarms not yet acknowledged (they latch); keyed by alert id.
+    """
+    alerts: dict[int, RestoredAlert] = {}
+    for r in records:
+        aid = int(r.alert_id)
+        a = alerts.get(aid)
+        if a is None:
+            try:
+                severity = Severity.parse(r.severity)
+            except ValueError:
+                continue
+            a = alerts[aid] = RestoredAlert(aid, r.rule, severity, int(r.onset_ns), True, False)
+        if r.kind in ("raised", "updated"):
+            a.channels = tuple(r.channels) or a.channels
+            a.values.update(dict(zip(r.value_names, r.values, strict=True)))
+        elif r.kind == "cleared":
+            a.active = False
+        elif r.kind == "acknowledged":
+            a.acknowledged = True
+    return {aid: a for aid, a in alerts.items() if a.on_list}
+
+
+def read_journal(path: str | Path) -> tuple[list[bytes], str]:
+    """Alert records of an existing journal MCAP (also of one whose agent was killed).
+
+    Returns the payloads in file order and a one-line account of what was read.
+    """
+    from replay.mcap_reader import Recording
+
+    p = Path(path)
+    if not p.exists() or p.stat().st_size == 0:
+        return [], f"no journal at {p}"
+    payloads = []
+    with Recording(str(p)) as rec:
+        for m in rec.messages(include_raw=False):
+            if m.key.endswith("/agent/alert/event"):
+                try:
+                    wire.decode_alert(m.payload)
+                except wire.WireError:
+                    continue
+                payloads.append(bytes(m.payload))
+        status = rec.recovery.summary_line()
+    return payloads, f"{len(payloads)} alert records from {p} ({status})"
+
+
+def dedupe_records(payloads: list[bytes]) -> list[bytes]:
+    """Drop repeated records (several retained sources may answer the same history query)."""
+    seen: set[bytes] = set()
+    out = []
+    for p in payloads:
+        if p not in seen:
+            seen.add(p)
+            out.append(p)
+    return out
+
+
+class ResumeGuard:
+    """Keeps a restarted (or mid-run started) agent from raising a false alarm burst.
+
+    Two things go wrong when the agent starts in the middle of a run: its filters, levels and
+    identification settle from nothing (transient raises, channels not yet heard from counted as
+    silent), and the conditions of alerts its previous life had already raised are seen again as
+    new. For ``warmup_s`` of acquisition time after the first block (``monitor_warmup_s`` for
+    the rules of the support monitor, whose identification settles longer) every raise is held:
+
+    * an alert that clears again within the warm-up was a start-up transient: dropped;
+    * one still active at the end of the warm-up whose rule had an alert listed before the
+      restart is that alert continuing: adopted (its events carry the old id and onset; no new
+      raise; acknowledged already if it was);
+    * any other one is raised at the end of the warm-up, marked as such.
+
+    A restored alert whose rule is not active at the end of the warm-up is cleared then.
+    Acknowledgements of restored ids are honoured. Pure logic: events in, events out.
+    """
+
+    def __init__(
+        self,
+        restored: dict[int, RestoredAlert],
+        start_ns: int,
+        first_s: float,
+        warmup_s: float = WARMUP_S,
+        monitor_warmup_s: float = MONITOR_WARMUP_S,
+    ) -> None:
+        self.restored = dict(restored)
+        self.start_ns = start_ns
+        self.until_s = first_s + warmup_s
+        self.monitor_extra_s = max(0.0, monitor_warmup_s - warmup_s)
+        self._settled: set[int] = set()  # restored ids whose warm-up has been decided
+        self.warming = True
+        self.map: dict[int, int] = {}  # new id -> restored id
+        self._held: dict[int, list[AlertEvent]] = {}
+        self.suppressed = 0  # start-up transients dropped
+        self.adopted = 0
+
+    def _onset_s(self, a: RestoredAlert) -> float:
+        return (a.onset_ns - self.start_ns) / 1e9 if a.onset_ns else math.nan
+
+    def _translate(self, e: AlertEvent) -> AlertEvent:
+        old = self.map.get(e.alert_id)
+        if old is None:
+            return e
+        a = self.restored.get(old)
+        onset = self._onset_s(a) if a is not None else e.onset_s
+        return dataclasses.replace(e, alert_id=old, onset_s=onset)
+
+    def deadline_s(self, rule: str) -> float:
+        """End of the warm-up of ``rule`` (rules of the support monitor settle longer)."""
+        return self.until_s + (self.monitor_extra_s if rule in MONITOR_RULES else 0.0)
+
+    def filter(self, t_s: float, events: list[AlertEvent], manager) -> list[AlertEvent]:
+        """Pass ``events`` (of ``manager``, an ``AlertManager``) through; ``t_s``: data time."""
+        out: list[AlertEvent] = []
+        for e in events:
+            held = e.alert_id in self._held
+            if held or (e.kind == "raised" and e.t_s < self.deadline_s(e.rule)):
+                self._held.setdefault(e.alert_id, []).append(e)
+                continue
+            out.append(self._translate(e))
+            if e.kind == "cleared" and e.alert_id in self.map:
+                a = self.restored.get(self.map[e.alert_id])
+                if a is not None:
+                    a.active = False
+        if self.warming:
+            out += self._decide(t_s, manager)
+        return out
+
+    def _decide(self, t_s: float, manager) -> list[AlertEvent]:
+        """Settle every held raise and restored alert whose rule's warm-up is over."""
+        out: list[AlertEvent] = []
+        for new_id in [i for i, h in self._held.items() if t_s >= self.deadline_s(h[0].rule)]:
+            held = self._held.pop(new_id)
+            alert = manager.alerts.get(new_id)
+            if alert is None or not alert.active:
+                self.suppressed += 1
+                continue
+            old = next(
+                (a for a in self.restored.values() if a.rule == alert.rule and a.on_list
+                 and a.alert_id not in self.map.values()),
+                None,
+            )  # fmt: skip
+            if old is not None:
+                self.map[new_id] = old.alert_id
+                old.active = True
+                self.adopted += 1
+                if old.acknowledged:
+                    manager.acknowledge(t_s, new_id, who="restored")  # already acknowledged
+                continue
+            raised = held[0]
+            out.append(
+                dataclasses.replace(
+                    raised,
+                    t_s=t_s,
+                    message=(raised.message + " " if raised.message else "")
+                    + "(raised at the end of the warm-up after a start mid-run)",
+                )
+            )
+        adopted = set(self.map.values())
+        for a in self.restored.values():
+            if (
+                a.alert_id not in self._settled
+                and t_s >= self.deadline_s(a.rule)
+                and not any(h[0].rule == a.rule for h in self._held.values())
+            ):
+                self._settled.add(a.alert_id)
+                if a.active and a.alert_id not in adopted:
+                    a.active = False
+                    out.append(self._restored_event(t_s, a, "cleared", "not active after restart"))
+        last = max([self.until_s, *(self.deadline_s(r) for r in MONITOR_RULES)])
+        self.warming = bool(self._held) or t_s < last
+        return out
+
+    def _restored_event(self, t_s: float, a: RestoredAlert, kind: str, msg: str) -> AlertEvent:
+        return AlertEvent(
+            t_s=t_s,
+            kind=kind,
+            rule=a.rule,
+            severity=a.severity,
+            alert_id=a.alert_id,
+            onset_s=self._onset_s(a),
+            values=dict(a.values),
+            channels=a.channels,
+            message=msg,
+        )
+
+    def acknowledge(self, t_s: float, alert_id: int | None, who: str, manager) -> list:
+        """Route an acknowledgement (None: all) to the new manager and the restored alerts."""
+        inverse = {old: new for new, old in self.map.items()}
+        if alert_id is not None and alert_id in inverse:
+            return [self._translate(e) for e in manager.acknowledge(t_s, inverse[alert_id], who)]
+        events: list[AlertEvent] = []
+        for a in list(self.restored.values()):
+            if a.alert_id in inverse or a.acknowledged or alert_id not in (None, a.alert_id):
+                continue
+            a.acknowledged = True
+            events.append(self._restored_event(t_s, a, "acknowledged", who))
+        if alert_id is None or not events:
+            events += [self._translate(e) for e in manager.acknowledge(t_s, alert_id, who)]
+        return events
+
+
+def _open_journal(path: Path, previous: list[bytes]):
+    """Open the journal MCAP, carrying over ``previous`` records (a restart's earlier life).
+
+    MCAP files cannot be appended to, so the previous records are written into a new file
+    beside it which then replaces the old one (atomically; a crash leaves one or the other).
+    """
+    from replay.mcap_writer import RecordingWriter
+
+    target = path if not previous else path.with_name(path.name + ".new")
+    writer = RecordingWriter(
+        str(target), flush_every_s=None, recording={"content": "siloquake agent alert journal"}
+    )
+    if previous:
+        for p in previous:
+            rec = wire.decode_alert(p)
+            writer.write_record(
+                wire.alert_key(rec.bin_id),
+                p,
+                int(rec.t_ns),
+                wire.ALERT_RECORD_TYPE,
+                durable=False,
+            )
+        writer.flush()
+        os.replace(target, path)
+        writer.path = str(path)
+    return writer
+
+
+class _MetadataWorker:
+    """Runs channel-metadata queries on a worker thread (like the recorder's fetcher)."""
+
+    def __init__(self, session: zenoh.Session, bin_id: str, timeout_s: float) -> None:
+        self.session, self.bin_id, self.timeout_s = session, bin_id, timeout_s
+        self._requests: queue.Queue[bool] = queue.Queue()
+        self._results: queue.Queue[list[wire.ChannelInfo]] = queue.Queue()
+        self.busy = False
+        self._thread: threading.Thread | None = None
+
+    def request(self) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(
+                target=self._run, name="siloquake-agent-meta", daemon=True
+            )
+            self._thread.start()
+        self.busy = True
+        self._requests.put(True)
+
+    def _run(self) -> None:
+        while self._requests.get():
+            try:
+                _, channels, _ = fetch_metadata(self.session, self.bin_id, self.timeout_s)
+            except Exception:  # noqa: BLE001 - a failed query must not stop monitoring
+                channels = []
+            self._results.put(channels)
+            self.busy = False
+
+    def result(self) -> list[wire.ChannelInfo] | None:
+        try:
+            return self._results.get_nowait()
+        except queue.Empty:
+            return None
+
+    def stop(self) -> None:
+        if self._thread is not None:
+            self._requests.put(False)
+            self._thread.join(self.timeout_s + 1.0)

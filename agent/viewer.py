@@ -476,6 +476,15 @@ class RerunView:
     config : :class:`ViewerConfig`.
     geometry : optional bin geometry for the 3D outline (see :func:`bin_outline`).
     start_worker : False keeps the worker paused until :meth:`resume` (for tests of the queue).
+    rrd_rotate_s, rrd_max_mb : rotation of the ``rrd`` file (None: one file). With either set,
+        the view writes numbered files ``<stem>.0000.rrd``, ``<stem>.0001.rrd``, ... beside
+        ``rrd`` and starts the next one at the first send after the run clock has passed the
+        next multiple of ``rrd_rotate_s`` (s of acquisition time; the cut is made at the
+        first step past it) or the current file has reached ``rrd_max_mb`` on disk (MB = 1e6
+        bytes; checked after each send, and the SDK writes in batches of up to ~1 MiB, so a
+        file overshoots by up to about a batch). Each file is complete on its own (footer,
+        recording properties, static content and default blueprint, the same recording id so
+        that files opened together merge); :attr:`rrd_files` lists them.
     """
 
     def __init__(
@@ -493,12 +502,33 @@ class RerunView:
         config: ViewerConfig | None = None,
         geometry: Any | None = None,
         start_worker: bool = True,
+        rrd_rotate_s: float | None = None,
+        rrd_max_mb: float | None = None,
     ) -> None:
         sinks = [rrd is not None, bool(spawn), connect is not None, bool(web)]
         if sum(sinks) != 1:
             raise ViewerError(
                 "give exactly one sink: rrd=PATH, spawn=True, connect=URL or web=True"
             )
+        for name, v, unit in (
+            ("rrd_rotate_s", rrd_rotate_s, "s"),
+            ("rrd_max_mb", rrd_max_mb, "MB"),
+        ):
+            if v is None:
+                continue
+            if rrd is None:
+                raise ViewerError(f"{name} needs an rrd=PATH sink")
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ViewerError(f"{name} must be a positive number ({unit}), got {v!r}")
+        self._rotate_s = None if rrd_rotate_s is None else float(rrd_rotate_s)
+        self._max_bytes = None if rrd_max_mb is None else float(rrd_max_mb) * 1e6
+        self._rrd = None if rrd is None else os.fspath(rrd)
+        self._rrd_index = 0
+        self._next_rotate_t_s = math.inf if self._rotate_s is None else self._rotate_s
+        self._sent_t_s = -math.inf  # newest point handed to the sink (run clock, s)
+        self._data_t_s = -math.inf  # newest sample time taken from a step (run clock, s)
+        self.rrd_files: list[str] = []
+        self.rotations_failed = 0
         if connect is not None and not str(connect).startswith(
             ("rerun://", "rerun+http://", "rerun+https://")
         ):
@@ -569,10 +599,12 @@ class RerunView:
         self.startup_error: ViewerError | None = None
         self._sink: tuple = ()
         if rrd is not None:
+            path = self.rrd_path(0)
             try:  # a file sink opens at once and fails here if the path is not writable
-                self.rec.save(os.fspath(rrd), default_blueprint=self.blueprint)
+                self.rec.save(path, default_blueprint=self.blueprint)
             except RuntimeError as exc:
-                raise ViewerError(f"cannot write the Rerun recording {rrd}: {exc}") from exc
+                raise ViewerError(f"cannot write the Rerun recording {path}: {exc}") from exc
+            self.rrd_files.append(path)
         elif connect is not None:
             self._sink = ("connect", str(connect))
             self.url = str(connect)
@@ -668,6 +700,20 @@ class RerunView:
     def queued(self) -> int:
         return len(self._queue)
 
+    @property
+    def rotating(self) -> bool:
+        return self._rotate_s is not None or self._max_bytes is not None
+
+    def rrd_path(self, index: int) -> str:
+        """Path of the ``index``-th file: ``rrd`` itself without rotation, else
+        ``<stem>.<index:04d><suffix>`` beside it."""
+        if self._rrd is None:
+            raise ViewerError("this view has no rrd sink")
+        if not self.rotating:
+            return self._rrd
+        root, ext = os.path.splitext(self._rrd)
+        return f"{root}.{int(index):04d}{ext or '.rrd'}"
+
     def stats(self) -> dict[str, float]:
         """Counters: submitted, dropped, events_dropped, logged_steps, queued, busy_s, fit_s."""
         with self._cond:
@@ -680,6 +726,8 @@ class RerunView:
                 "busy_s": self.busy_s,
                 "fit_s": self.fit_s,
                 "fits": self.fits,
+                "rrd_files": len(self.rrd_files),
+                "rotations_failed": self.rotations_failed,
             }
 
     def close(self, timeout_s: float = 10.0) -> bool:
@@ -842,9 +890,50 @@ class RerunView:
         elif self._sink:
             _, web, grpc_port, web_port = self._sink
             self._start_server(web=web, grpc_port=grpc_port, web_port=web_port)
+        self._log_properties_and_static(0.0)
+
+    def _log_properties_and_static(self, t_s: float) -> None:
         self.rec.send_recording_name(f"{self.bin_id} run")
         self.rec.send_recording_start_time_nanos(self.start_ns)
-        self._log_static(self._geometry)
+        self._log_static(self._geometry, t_s)
+
+    def _rotation_due(self, check_size: bool) -> bool:
+        if self._data_t_s > self._next_rotate_t_s:
+            return True
+        if check_size and self._max_bytes is not None:
+            try:
+                return os.path.getsize(self.rrd_files[-1]) >= self._max_bytes
+            except OSError:
+                return False
+        return False
+
+    def _maybe_rotate(self) -> None:
+        """Worker thread, right after a send: start the next numbered .rrd when it is due.
+
+        ``save`` to a new path hands everything pending to the old file, finalises it (footer)
+        and opens the new one, which gets the recording's properties, the static content and
+        the blueprint again, so it reads on its own. A failure (disk full, directory gone)
+        keeps writing to the current file and is counted (:attr:`rotations_failed`).
+        """
+        if not self.rotating or time.monotonic() > self._deadline:
+            return
+        if not self._rotation_due(check_size=True):
+            return
+        if self._rotate_s is not None:
+            self._next_rotate_t_s = (
+                math.floor(self._data_t_s / self._rotate_s) + 1
+            ) * self._rotate_s
+        path = self.rrd_path(self._rrd_index + 1)
+        try:
+            self.rec.flush(timeout_sec=10.0)
+            self.rec.save(path, default_blueprint=self.blueprint)
+        except Exception as exc:
+            self.rotations_failed += 1
+            self._error(f"rotation to {path}: {exc}")
+            return
+        self._rrd_index += 1
+        self.rrd_files.append(path)
+        self._log_properties_and_static(max(self._sent_t_s, 0.0))
 
     def _start_server(self, *, web: bool, grpc_port: int, web_port: int) -> None:
         """Start ``rerun`` bound to loopback: a web viewer + gRPC server, or a native viewer."""
@@ -883,6 +972,19 @@ class RerunView:
                 self._stop_server()
                 raise ViewerError(f"rerun did not listen on 127.0.0.1:{ports} within 15 s")
             time.sleep(0.05)
+        if not web:
+            # The native viewer opens its gRPC port before its window; without a display it
+            # exits right after (winit error): give it a moment to say so.
+            grace = time.monotonic() + 1.5
+            while time.monotonic() < grace and proc.poll() is None and not self._stopping:
+                time.sleep(0.05)
+            if proc.poll() is not None:
+                err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+                self._stop_server()
+                raise ViewerError(
+                    f"rerun exited with code {proc.returncode} right after listening on "
+                    f"127.0.0.1:{ports} (no display for spawn=True?): {err.strip()[-400:]}"
+                )
         # drain stderr so a chatty viewer never blocks on a full pipe
         threading.Thread(target=_drain, args=(proc.stderr,), daemon=True).start()
         self.rec.connect_grpc(
@@ -907,7 +1009,7 @@ class RerunView:
             p.stderr.close()
 
     # ------------------------------------------------------------------------ static content
-    def _log_static(self, geometry: Any | None) -> None:
+    def _log_static(self, geometry: Any | None, t_s: float = 0.0) -> None:
         rec = self.rec
         rec.log("bin", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         outline = bin_outline(self.channels, geometry)
@@ -942,7 +1044,7 @@ class RerunView:
             rec.log(
                 "bin/sensors", rr.Points3D(pos, radii=self._radius, show_labels=False), static=True
             )
-            rec.set_time(TIMELINE, duration=0.0)
+            rec.set_time(TIMELINE, duration=t_s)
             rec.log(
                 "bin/sensors",
                 rr.Points3D.from_fields(
@@ -1096,7 +1198,7 @@ class RerunView:
             self._levels[cid] = lv.quake_rms_m_s2
             self._level_t_s = max(self._level_t_s, lv.t_s)
             self._levels_dirty = True
-        for step in batch:
+        for i, step in enumerate(batch):
             for block in step.accel:
                 self._accel(block)
             self._series(step.series)
@@ -1112,10 +1214,15 @@ class RerunView:
                 self._spectrum(cid, res)
             for ev in [*step.alerts, *step.quality]:
                 self._event(ev)
+            if self.rotating and self._rotation_due(check_size=i % 50 == 49):  # cut the file
+                self._send_columns()
+                self._send_texts()
+                self._maybe_rotate()
         self._send_levels()
         now = time.monotonic()
         force = self._force_send
-        if force or self._stopping or now - self._last_send >= self._send_interval_s:
+        rotate = self._data_t_s > self._next_rotate_t_s  # cut the file at the boundary
+        if force or rotate or self._stopping or now - self._last_send >= self._send_interval_s:
             self._last_send = now
             if force:
                 for key, sp in self._spectro.items():
@@ -1124,6 +1231,7 @@ class RerunView:
                 self._send_levels(force=True)
             self._send_columns()
             self._send_texts()
+            self._maybe_rotate()
             if force:
                 with self._cond:
                     self._force_send = False
@@ -1140,6 +1248,7 @@ class RerunView:
             env = self._env[e] = _Envelope(block.sample_rate_hz, self.config.accel_bin_s)
         t, v = env.update(self._run_s(block.t0_ns), block.samples)
         self._cols[e].add(t, v)
+        self._data_t_s = max(self._data_t_s, self._run_s(block.end_ns))
 
     def _series(self, series: list[Series]) -> None:
         if not series:
@@ -1167,6 +1276,7 @@ class RerunView:
             env = self._env[entity] = _Envelope(rate_hz, bin_s)
         t, v = env.update(t0_s, values)
         self._cols[entity].add(t, v)
+        self._data_t_s = max(self._data_t_s, t0_s + np.size(values) / rate_hz)
 
     def _event(self, ev: AlertEvent | QualityChange) -> None:
         if isinstance(ev, AlertEvent):
@@ -1310,6 +1420,8 @@ class RerunView:
             v = np.concatenate(col.v)
             col.t.clear()
             col.v.clear()
+            if t.size:
+                self._sent_t_s = max(self._sent_t_s, float(np.nanmax(t)))
             self.rec.send_columns(
                 entity,
                 indexes=[rr.TimeColumn(TIMELINE, duration=t)],

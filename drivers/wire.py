@@ -61,6 +61,11 @@ QUANTITY_UNITS: dict[str, str] = {
 }
 
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
+# Bounds on what a payload may claim, so that times computed from it stay int64 nanoseconds
+# (a rate of 1e-300 Hz would make a block last longer than the age of the universe).
+MIN_SAMPLE_RATE_HZ = 1e-3
+MAX_SAMPLE_RATE_HZ = 1e7
+MAX_T_NS = 2**63 - 1
 
 
 class WireError(ValueError):
@@ -186,6 +191,27 @@ _MESSAGES: dict[str, list[tuple[str, int, str, bool]]] = {
         ("who", 3, "string", False),
         ("t_ns", 4, "int64", False),
     ],
+    # A bin's state as its agent sees it, answered by the agent's queryable (fleet view).
+    "BinStatus": [
+        ("schema_version", 1, "uint32", False),
+        ("bin_id", 2, "string", False),
+        ("t_ns", 3, "int64", False),  # acquisition time of the newest data processed (0: none)
+        ("wall_ns", 4, "int64", False),  # agent's wall clock when the status was made
+        ("state", 5, "string", False),  # waiting | idle | filling | discharging | unknown
+        ("ore_mass_kg", 6, "double", False),  # NaN: not estimated (yet)
+        ("ore_mass_sigma_kg", 7, "double", False),
+        ("flow_kg_s", 8, "double", False),  # outflow, kg/s (negative while filling)
+        ("flow_sigma_kg_s", 9, "double", False),
+        ("active_alerts", 10, "AlertRecord", True),  # kind "active" or "latched" (unacked)
+        ("channels", 11, "uint32", False),  # input channels the agent processes
+        ("channels_bad", 12, "uint32", False),  # of them, in a bad data-quality state
+        ("blocks", 13, "uint64", False),  # input blocks processed since the agent started
+        ("last_data_wall_ns", 14, "int64", False),  # wall clock of the newest input block
+        ("agent_started_ns", 15, "int64", False),  # wall clock of the agent's start
+        ("software_version", 16, "string", False),
+        ("natural_freq_hz", 17, "double", False),  # identified vertical natural frequency
+        ("mass_t_ns", 18, "int64", False),  # acquisition time of ore_mass_kg / flow_kg_s
+    ],
 }
 
 
@@ -222,6 +248,7 @@ AlertRecordMsg = _message_class("AlertRecord")
 QualityRecordMsg = _message_class("QualityRecord")
 SpectrumRecordMsg = _message_class("SpectrumRecord")
 AckMsg = _message_class("Ack")
+BinStatusMsg = _message_class("BinStatus")
 
 SAMPLE_BLOCK_TYPE = f"{PACKAGE}.SampleBlock"
 CHANNEL_INFO_TYPE = f"{PACKAGE}.ChannelInfo"
@@ -230,6 +257,7 @@ ALERT_RECORD_TYPE = f"{PACKAGE}.AlertRecord"
 QUALITY_RECORD_TYPE = f"{PACKAGE}.QualityRecord"
 SPECTRUM_RECORD_TYPE = f"{PACKAGE}.SpectrumRecord"
 ACK_TYPE = f"{PACKAGE}.Ack"
+BIN_STATUS_TYPE = f"{PACKAGE}.BinStatus"
 
 
 def file_descriptor_set() -> bytes:
@@ -359,8 +387,11 @@ def _validate_fields(
         raise WireError(
             f"quantity {quantity!r} must be in {QUANTITY_UNITS[quantity]!r}, not {unit!r}"
         )
-    if not (math.isfinite(rate) and rate > 0):
-        raise WireError(f"sample_rate_hz must be a positive finite number, got {rate!r}")
+    if not (math.isfinite(rate) and MIN_SAMPLE_RATE_HZ <= rate <= MAX_SAMPLE_RATE_HZ):
+        raise WireError(
+            f"sample_rate_hz must be a finite number in [{MIN_SAMPLE_RATE_HZ:g}, "
+            f"{MAX_SAMPLE_RATE_HZ:g}] Hz, got {rate!r}"
+        )
 
 
 def encode_block(block: Block) -> bytes:
@@ -447,6 +478,8 @@ def decode_block(payload: bytes | bytearray | memoryview, *, with_samples: bool 
         samples = np.empty(n32 or n64, dtype=dtype)
     if msg.t0_ns < 0:
         raise WireError(f"t0_ns must not be negative, got {msg.t0_ns}")
+    if msg.t0_ns + round(samples.shape[0] * 1e9 / msg.sample_rate_hz) > MAX_T_NS:
+        raise WireError(f"block starting at t0_ns={msg.t0_ns} ends beyond the int64 clock")
     return Block(
         bin_id=msg.bin_id,
         source=msg.source,
@@ -670,6 +703,12 @@ def health_key(bin_id: str, channel_key: str) -> str:
     return f"{KEY_ROOT}/{check_name('bin_id', bin_id)}/agent/health/{name}"
 
 
+def status_key(bin_id: str = "*") -> str:
+    """Queryable: the bin's ``BinStatus`` from its agent; ``status_key("*")`` asks every bin."""
+    bid = bin_id if bin_id == "*" else check_name("bin_id", bin_id)
+    return f"{KEY_ROOT}/{bid}/agent/status"
+
+
 def spectrum_key(bin_id: str, channel_id: str) -> str:
     """Window summary of the sliding Hilbert-Huang spectrum of one channel (``SpectrumRecord``)."""
     channel = check_name("channel", channel_id)
@@ -731,11 +770,21 @@ def decode_ack(payload: bytes | bytearray | memoryview):
     return _parse(AckMsg, payload, "Ack")
 
 
+def decode_bin_status(payload: bytes | bytearray | memoryview):
+    msg = _parse(BinStatusMsg, payload, "BinStatus")
+    check_name("bin_id", msg.bin_id)
+    for a in msg.active_alerts:
+        if len(a.value_names) != len(a.values):
+            raise WireError("BinStatus alert value_names and values differ in length")
+    return msg
+
+
 RECORD_DECODERS = {
     ALERT_RECORD_TYPE: decode_alert,
     QUALITY_RECORD_TYPE: decode_quality,
     SPECTRUM_RECORD_TYPE: decode_spectrum,
     ACK_TYPE: decode_ack,
+    BIN_STATUS_TYPE: decode_bin_status,
 }
 
 

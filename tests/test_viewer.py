@@ -469,3 +469,83 @@ def test_bin_outline_passes_through_the_sensors_and_matches_the_geometry(run):
     frame = np.concatenate(true["frame"])
     assert frame[:, 2].min() == pytest.approx(g.floor_z_m)
     assert np.abs(frame[:, :2]).max() == pytest.approx(g.column_half_spacing_m)
+
+
+# ------------------------------------------------------------------------------ rotation
+
+
+def _write(run, path, **kw) -> RerunView:
+    view = RerunView(run["infos"], "tlo1", start_ns=0, rrd=path, **kw)
+    for i, step in enumerate(run["steps"]):
+        view.submit(step)
+        if i % 500 == 499:
+            assert view.wait_idle(60.0)
+    assert view.close(timeout_s=30.0)
+    return view
+
+
+def _accel_times(chunks, channel: str) -> np.ndarray:
+    return _scalars(chunks, f"/accel/{channel}")[0]
+
+
+def test_rrd_rotation_by_run_time_gives_complete_files_that_lose_nothing(run, tmp_path):
+    rotate_s = 5.0
+    view = _write(run, tmp_path / "rot.rrd", rrd_rotate_s=rotate_s)
+    files = view.rrd_files
+    assert [os.path.basename(f) for f in files] == [
+        f"rot.{i:04d}.rrd" for i in range(math.ceil(DURATION_S / rotate_s))
+    ]
+    assert not (tmp_path / "rot.rrd").exists() and view.rotations_failed == 0
+    res = subprocess.run(
+        [_rerun_cli(), "rrd", "verify", *files], capture_output=True, text=True, timeout=120
+    )
+    assert res.returncode == 0, res.stderr  # every file has its footer: closed cleanly
+    accel = run["infos"][0].channel_id
+    ids, parts = set(), []
+    for k, f in enumerate(files):
+        reader = rr.chunk.RrdReader(f)
+        (store,) = reader.recordings()
+        ids.add(store.recording_id)
+        assert len(reader.blueprints()) == 1  # each file opens on its own with the layout
+        chunks = list(reader.stream())
+        static = {c.entity_path for c in chunks if c.is_static}
+        assert {"/bin/structure/hopper", f"/accel/{accel}"} <= static, sorted(static)
+        t = _accel_times(chunks, accel)
+        parts.append(t)
+        # the file covers its period of the run clock (the envelope bins of 0.02 s and the
+        # send that cuts the file reach a little across the boundary)
+        assert t.min() >= k * rotate_s - 0.5 and t.max() <= (k + 1) * rotate_s + 0.5, (k, t)
+    assert len(ids) == 1  # one recording id: opened together, the files merge in the viewer
+    # together they hold exactly the points of the single-file recording
+    joined = np.sort(np.concatenate(parts))
+    np.testing.assert_array_equal(joined, np.sort(_accel_times(run["chunks"], accel)))
+    texts = sum(len(_rows(list(rr.chunk.RrdReader(f).stream()), "/alerts", "TextLog:text")[1])
+                for f in files)  # fmt: skip
+    assert texts == len(_rows(run["chunks"], "/alerts", "TextLog:text")[1]) > 0
+
+
+def test_rrd_rotation_by_size_and_bad_rotation_options(run, tmp_path):
+    max_mb = 0.4
+    view = _write(run, tmp_path / "size.rrd", rrd_max_mb=max_mb,
+                  config=ViewerConfig(send_interval_s=0.01))  # fmt: skip
+    sizes = [os.path.getsize(f) for f in view.rrd_files]
+    assert len(sizes) >= 3, sizes
+    # A file is cut at the first step after its size on disk reached the limit; the SDK writes
+    # in batches (up to ~1 MiB, every 0.2 s), so it overshoots by up to about one batch.
+    assert all(max_mb * 1e6 <= s < max_mb * 1e6 + 1.5e6 for s in sizes[:-1]), sizes
+    accel = run["infos"][0].channel_id
+    parts = []
+    for f in view.rrd_files:
+        reader = rr.chunk.RrdReader(f)
+        assert len(reader.recordings()) == 1
+        parts.append(_accel_times(list(reader.stream()), accel))
+    joined = np.sort(np.concatenate(parts))
+    np.testing.assert_array_equal(joined, np.sort(_accel_times(run["chunks"], accel)))
+    with pytest.raises(ViewerError, match="rrd_rotate_s must be a positive"):
+        RerunView(run["infos"], "tlo1", start_ns=0, rrd=tmp_path / "x.rrd", rrd_rotate_s=0.0)
+    with pytest.raises(ViewerError, match="rrd_max_mb needs an rrd"):
+        RerunView(run["infos"], "tlo1", start_ns=0, web=True, rrd_max_mb=1.0)
+    from agent.cli import main
+
+    assert main(["agent", "--rrd-rotate-s", "60"]) == 2  # refused before any network use
+    assert main(["agent", "--rrd", str(tmp_path / "y.rrd"), "--rrd-max-mb", "-1"]) == 2
