@@ -574,16 +574,18 @@ class BinPipeline:
         tick = np.floor(out.time_s / RULE_TICK_S).astype(np.int64)
         new = np.flatnonzero(np.diff(np.concatenate(([self._last_tick], tick))) > 0)
         self._last_tick = int(tick[-1])
+        # A sum rebuilt from three cells with static shares is fine for the weight but not for
+        # the dynamic reaction (a rocking couple no longer cancels): while the load cells are
+        # degraded the support rules get no vote (NaN withdraws it) rather than false alarms.
+        degraded = self.mass_status != MASS_OK
         for j in new:
             if not out.excited[j]:
                 continue  # too little motion to identify anything: no vote
             t = float(out.time_s[j])
-            events += self.alerts.update(
-                t, "stiffness_loss", {"support": float(out.stiffness_n_m[j] / k_nominal)}
-            )
-            events += self.alerts.update(
-                t, "support_residual", {"support": float(out.residual_norm[j])}
-            )
+            ratio = math.nan if degraded else float(out.stiffness_n_m[j] / k_nominal)
+            residual = math.nan if degraded else float(out.residual_norm[j])
+            events += self.alerts.update(t, "stiffness_loss", {"support": ratio})
+            events += self.alerts.update(t, "support_residual", {"support": residual})
         return events
 
     def _health(self, t_s: float) -> list[AlertEvent]:

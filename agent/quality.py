@@ -60,6 +60,7 @@ SPIKE_FLOOR_NOISE = 20.0  # ...and by at least this many times the sensor's rate
 ACCEL_DRIFT_TAU_S = 10.0  # time constant of the accelerometer's running mean
 ACCEL_DRIFT_M_S2 = 0.05  # |running mean| above this is a drift (AC-coupled sensors read 0 mean)
 ACCEL_DRIFT_RMS_FRACTION = 0.5  # ...and above this fraction of the running RMS
+REF_TAU_S = 0.5  # time constant of the recent four-cell total (dead load-cell test)
 RANGE_TOLERANCE = 1e-6  # relative: a sample within this of a range limit is pinned there
 
 
@@ -373,6 +374,7 @@ class LoadShareMonitor:
         self._since: dict[str, float] = {}
         self._rel_err: list[np.ndarray] = []  # per learning read: leave-one-out relative errors
         self.flagged: dict[str, tuple[str, str]] = {}
+        self._ref_total: float | None = None  # recent four-cell total, N (dead-cell test)
 
     @property
     def learnt(self) -> bool:
@@ -401,7 +403,7 @@ class LoadShareMonitor:
         """
         means_n = np.asarray(means_n, dtype=np.float64)
         if self.learnt:
-            self._dead_check(means_n, stds_n)
+            self._dead_check(means_n, stds_n, duration_s)
         self._win += means_n * duration_s
         self._win_s += duration_s
         if self._win_s < self.window_s - 1e-9:
@@ -447,24 +449,41 @@ class LoadShareMonitor:
                     )
         else:
             self._since.pop(name, None)
-            if abs(dev[worst]) < 0.5 * self.tolerance:
-                self.flagged.clear()
-                self._since.clear()
+        # Each flagged cell is taken back on its own once it agrees with its share again
+        # (not only when every cell does: shares that move a little as the bin empties must
+        # not keep a recovered cell out for the rest of the run).
+        for cell in list(self.flagged):
+            i = self.cells.index(cell)
+            if abs(dev[i]) < 0.5 * self.tolerance:
+                del self.flagged[cell]
+                self._since.pop(cell, None)
         return ShareVerdict(dict(self.flagged))
 
-    def _dead_check(self, means_n: np.ndarray, stds_n: np.ndarray | None) -> None:
+    def _dead_check(self, means_n: np.ndarray, stds_n: np.ndarray | None, dt_s: float) -> None:
         """Per read, at once: a cell reading under ``dead_fraction`` of what its share of the
         other cells' load says it carries (while that is at least ``min_force_n`` x its share),
-        and varying by less than that within the read, is dead; a read later is too late, its
-        zero would already be in the mass. (A live cell unloaded for a moment by a rocking
-        quake dips towards zero too, but it moves: its spread within the read is large.)"""
+        varying by less than that within the read, **and** whose loss the sum shows (the four
+        cells together read at least half that cell's share less than the recent total) is
+        dead; a read later is too late, its zero would already be in the mass.
+
+        The last condition tells a dead cell from a support lifting off in a violent quake:
+        a cell that lifts off reads near zero and still too, but the bin's weight moves to the
+        other supports, so the sum keeps its level (seen in a 5-hour soak: without this test a
+        lift-off at 617 s was taken for a dead cell).
+        """
         s = self.shares
-        others = means_n.sum() - means_n
+        total = float(means_n.sum())
+        ref = self._ref_total
+        others = total - means_n
         expected = np.abs(s / np.maximum(1.0 - s, 1e-9) * others)
         lim = self.dead_fraction * expected
         dead = (expected > self.min_force_n * s) & (np.abs(means_n) < lim)
         if stds_n is not None:
             dead &= np.asarray(stds_n) < lim
+        if ref is not None:
+            dead &= total < ref - 0.5 * np.abs(s) * abs(ref)
+        else:
+            dead[:] = False
         if np.count_nonzero(dead) == 1:
             i = int(np.flatnonzero(dead)[0])
             name = self.cells[i]
@@ -474,6 +493,11 @@ class LoadShareMonitor:
                     f"reads {means_n[i]:.4g} N, its learnt share {s[i]:.3f} of the load says "
                     f"{expected[i]:.4g} N",
                 )
+        elif not self.flagged:
+            # The recent total of four healthy cells (time constant REF_TAU_S): the level a
+            # dead cell's loss is measured against.
+            a = 1.0 - math.exp(-dt_s / REF_TAU_S)
+            self._ref_total = total if ref is None else ref + a * (total - ref)
 
     def rel_sigma(self, healthy: list[str]) -> float:
         """Relative 1-sigma uncertainty of :meth:`reconstruct` with these healthy cells."""

@@ -270,3 +270,27 @@ def test_a_dead_cell_that_comes_back_is_taken_back():
     assert list(status) == [MASS_RECONSTRUCTED, MASS_OK]
     err, _ = r.mass_error(FAULT_S)
     assert err < 15.0
+
+
+def test_a_support_lifting_off_is_not_a_dead_cell():
+    """In a violent rocking a support can lift off for a moment: its cell reads near zero and
+    still, like a dead cell, but the bin's weight moves onto the other supports and the sum
+    keeps its level. That must stay a healthy four-cell sum (the soak once took it for dead)."""
+    recent: dict[str, float] = {}
+
+    def inject(b, t):
+        if not b.channel_id.startswith("LC"):
+            return
+        m = (t >= FAULT_S) & (t < FAULT_S + 0.2)  # two reads: about half a rocking period
+        if not m.any():
+            recent[b.channel_id] = float(b.samples.mean())
+            return
+        if b.channel_id == "LC2":
+            b.samples[m] = 5.0 * np.random.default_rng(b.seq).standard_normal(int(m.sum()))
+        else:
+            b.samples[m] += recent["LC2"] / 3.0
+
+    r = run(inject, duration_s=11.0, mass_only=True)
+    assert [c.state for c in r.changes if c.key.endswith("/LC2")] == [], r.changes
+    assert "mass_status" not in r.series and r.pipe.mass_status == MASS_OK  # never left OK
+    assert not any(e.rule == "mass_degraded" for e in r.raised)
