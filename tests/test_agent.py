@@ -196,9 +196,11 @@ def test_replaying_the_recording_gives_the_live_run_alert_journal(tmp_path):
         recorder = ZenohRecorder(
             rec_s, RecordingSink(str(rec_path)), selector="silo/tlo1/**", console=lambda _m: None
         )
+        # Generous idle timeouts: on a cold numba cache the agent's first compile holds the GIL
+        # for seconds, and every thread of this process (drivers and recorder too) waits.
         threads = [
-            threading.Thread(target=live.run, kwargs=dict(idle_timeout_s=3.0)),
-            threading.Thread(target=recorder.run, kwargs=dict(idle_timeout_s=3.0)),
+            threading.Thread(target=live.run, kwargs=dict(idle_timeout_s=10.0)),
+            threading.Thread(target=recorder.run, kwargs=dict(idle_timeout_s=10.0)),
         ]
         for t in threads:
             t.start()

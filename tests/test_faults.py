@@ -213,15 +213,20 @@ def mass_error_kg(watch: Watch, t_from: float, t_to: float) -> tuple[float, int]
     return float(err.max()), int(sel.sum())
 
 
+def start_agent_and_recorder(procs, endpoint: str, rec_path, *record_args) -> None:
+    """An agent (no HHT, for speed) and a recorder of silo/**, both clients, both ready."""
+    procs.start("agent", "agent", *client(endpoint), "--no-hht")
+    procs.start("record", "record", rec_path, *client(endpoint), "--status-every", 0, *record_args)
+    procs.wait_text("agent", "waiting for silo/")
+    procs.wait_text("record", "recording silo/**")
+
+
 # ---------------------------------------------------------------------------------------------
 @pytest.mark.timeout(240)
 def test_driver_killed_and_restarted_mid_discharge(procs, network, tmp_path):
     endpoint, watch = network
     rec_path = tmp_path / "rec.mcap"
-    procs.start("agent", "agent", *client(endpoint), "--no-hht")
-    procs.start("record", "record", rec_path, *client(endpoint), "--status-every", 0)
-    procs.wait_text("agent", "waiting for silo/")
-    procs.wait_text("record", "recording silo/**")
+    start_agent_and_recorder(procs, endpoint, rec_path)
     run = ["--scenario", "model-400", "--seed", 2, "--truth", "--speed", 5]
     procs.start("sim1", *sim_args(endpoint, *run))
     wait_until(lambda: watch.latest_input_s() >= 12.0, 120, "the first driver to reach 12 s")
@@ -386,10 +391,7 @@ def test_agent_killed_and_restarted_takes_over_its_alerts(procs, network, tmp_pa
 def test_router_restart_everyone_reconnects_and_losses_are_counted(procs, network, tmp_path):
     endpoint, watch = network
     rec_path = tmp_path / "rec.mcap"
-    procs.start("agent", "agent", *client(endpoint), "--no-hht")
-    procs.start("record", "record", rec_path, *client(endpoint), "--status-every", 0)
-    procs.wait_text("agent", "waiting for silo/")
-    procs.wait_text("record", "recording silo/**")
+    start_agent_and_recorder(procs, endpoint, rec_path)
     procs.start("sim", *sim_args(endpoint, "--scenario", "model-400", "--seed", 3, "--speed", 2,
                                  "--duration", 30))  # fmt: skip
     wait_until(lambda: watch.latest_input_s() >= 6.0, 120, "the run to reach 6 s")
