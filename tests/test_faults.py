@@ -523,7 +523,7 @@ def test_resume_guard_adopts_a_continuing_alarm_and_drops_warmup_transients():
     from agent.alerts import Severity
     from agent.config import AgentConfig
     from agent.pipeline import BinPipeline
-    from agent.runtime import RestoredAlert, ResumeGuard
+    from agent.resume import RestoredAlert, ResumeGuard
     from drivers.sim_drivers import SimulatedDrivers
 
     onset_ns = START_NS + 10_910_000_000
@@ -562,7 +562,7 @@ def test_resume_guard_adopts_a_continuing_alarm_and_drops_warmup_transients():
 
 def test_resume_guard_acknowledges_restored_alarms_and_keeps_ids_apart():
     from agent.alerts import AlertManager, RuleConfig, Severity
-    from agent.runtime import RestoredAlert, ResumeGuard, restore_alerts
+    from agent.resume import RestoredAlert, ResumeGuard, restore_alerts
 
     def rec(kind, aid, rule="quake_level", sev="alarm", t=1):
         return wire.decode_alert(
