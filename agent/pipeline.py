@@ -235,16 +235,16 @@ class BinPipeline:
             )
         step.quality += self.quality.observe(block, t0_s, note)
         step.quality += self.quality.tick()
+        if step.quality or block.key not in self._seen_keys:
+            self._seen_keys.add(block.key)
+            self._update_live()  # before this block is used: a bad block never enters a window
         if kind in (continuity.DUPLICATE, continuity.OUT_OF_ORDER) or (
             self.quality.state(block.key) == "clock"
         ):
             # Never feed a filter twice, backwards, or with a clock at odds with the others.
             self.dropped_blocks += 1
-            return self._finish(step, block, t0_s)
+            return self._finish(step, t0_s)
         self._high_water_ns[block.key] = max(high or 0, block.end_ns)
-        if step.quality or block.key not in self._seen_keys:
-            self._seen_keys.add(block.key)
-            self._update_live()  # before this block is used: a bad block never enters a window
         cid = block.channel_id
         if cid in self.accels:
             step.extend(self._accel(block, t0_s))
@@ -254,11 +254,9 @@ class BinPipeline:
                 step.extend(self._force())
         elif block.quantity == "tray_mass" and self.monitor is not None:
             self._tray.append(block)
-        return self._finish(step, block, t0_s)
+        return self._finish(step, t0_s)
 
-    def _finish(self, step: Step, block: wire.Block, t0_s: float) -> Step:
-        if step.quality:
-            self._update_live()
+    def _finish(self, step: Step, t0_s: float) -> Step:
         now = self.quality.latest_s
         if step.quality or now >= self._health_t_s + RULE_TICK_S:
             # On every change, and regularly (run clock) so that the advisory also clears.
