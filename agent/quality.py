@@ -57,7 +57,7 @@ SPIKE_MIN_SAMPLES = 16  # blocks shorter than this are not judged for spikes
 SPIKE_SIGMAS = 12.0  # a spike departs from both neighbours by this many robust sigmas of diff
 SPIKE_SPREAD = 3.0  # ...and by this many robust standard deviations of the block itself
 SPIKE_FLOOR_NOISE = 20.0  # ...and by at least this many times the sensor's rated noise RMS
-ACCEL_DRIFT_TAU_S = 10.0  # time constant of the accelerometer's running mean
+ACCEL_DRIFT_TAU_S = 5.0  # time constant of the accelerometer's running mean
 ACCEL_DRIFT_M_S2 = 0.05  # |running mean| above this is a drift (AC-coupled sensors read 0 mean)
 ACCEL_DRIFT_RMS_FRACTION = 0.5  # ...and above this fraction of the running RMS
 REF_TAU_S = 0.5  # time constant of the recent four-cell total (dead load-cell test)
@@ -198,8 +198,6 @@ class QualityMonitor:
             state, detail = "ok", ""
         if state in BAD_STATES and state != "drift":
             ch.mean = ch.mean_square = ch.mean_s = 0.0  # judge drift afresh once it is back
-        elif state != "drift" and ch.judged and block.quantity == "accel":
-            self._drift(block, ch)  # keep the running mean going
         # A clock problem is reported at the run's time, not at the block's own (wrong) time.
         t_s = self.latest_s if state == "clock" else end_s
         return self._set(t_s, block.key, ch, state, detail)
