@@ -962,12 +962,7 @@ class RerunView:
         deadline = time.monotonic() + 15.0
         while not all(_port_open(p) for p in ports):
             if proc.poll() is not None:
-                err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
-                self._stop_server()
-                raise ViewerError(
-                    f"rerun exited with code {proc.returncode} before listening on 127.0.0.1:"
-                    f"{ports} (no display for spawn=True?): {err.strip()[-400:]}"
-                )
+                self._server_exited(proc, f"before listening on 127.0.0.1:{ports}")
             if time.monotonic() > deadline or self._stopping:
                 self._stop_server()
                 raise ViewerError(f"rerun did not listen on 127.0.0.1:{ports} within 15 s")
@@ -979,12 +974,7 @@ class RerunView:
             while time.monotonic() < grace and proc.poll() is None and not self._stopping:
                 time.sleep(0.05)
             if proc.poll() is not None:
-                err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
-                self._stop_server()
-                raise ViewerError(
-                    f"rerun exited with code {proc.returncode} right after listening on "
-                    f"127.0.0.1:{ports} (no display for spawn=True?): {err.strip()[-400:]}"
-                )
+                self._server_exited(proc, f"right after listening on 127.0.0.1:{ports}")
         # drain stderr so a chatty viewer never blocks on a full pipe
         threading.Thread(target=_drain, args=(proc.stderr,), daemon=True).start()
         self.rec.connect_grpc(
@@ -992,6 +982,15 @@ class RerunView:
         )
         if web:
             print(f"Rerun web viewer: {self.url}", flush=True)
+
+    def _server_exited(self, proc: subprocess.Popen, when: str) -> None:
+        """Raise ViewerError for a rerun server that exited ``when``, with its last words."""
+        err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+        self._stop_server()
+        raise ViewerError(
+            f"rerun exited with code {proc.returncode} {when} "
+            f"(no display for spawn=True?): {err.strip()[-400:]}"
+        )
 
     def _stop_server(self) -> None:
         with self._server_lock:
