@@ -234,6 +234,16 @@ def _solve3(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
 
 
 @njit(cache=True)
+def _quad_form(g: np.ndarray, b: np.ndarray, n: int) -> float:
+    """g^T B g over the leading ``n`` entries (variance of a linear combination)."""
+    out = 0.0
+    for i in range(n):
+        for j in range(n):
+            out += g[i] * b[i, j] * g[j]
+    return out
+
+
+@njit(cache=True)
 def _smooth_kernel(
     z: np.ndarray,
     g0: int,
@@ -319,21 +329,13 @@ def _smooth_kernel(
         # kernel weight norms: e^T A^-1 B A^-1 e for e = e0 (mass) and e1 (slope)
         e0 = np.zeros(3)
         e0[0] = 1.0
-        g_m = _solve3(ata, e0, npar)
-        km2 = 0.0
-        for a in range(npar):
-            for b in range(npar):
-                km2 += g_m[a] * bw[a, b] * g_m[b]
+        km2 = _quad_form(_solve3(ata, e0, npar), bw, npar)
         kv2 = np.inf
         nv = max(npar, 2)  # idle: slope sigma of a linear fit, the flow itself is reported 0
         if cnt >= 3:
             e1 = np.zeros(3)
             e1[1] = 1.0
-            g_v = _solve3(ata, e1, nv)
-            kv2 = 0.0
-            for a in range(nv):
-                for b in range(nv):
-                    kv2 += g_v[a] * bw[a, b] * g_v[b]
+            kv2 = _quad_form(_solve3(ata, e1, nv), bw, nv)
         m = coef[0]
         md = coef[1] if npar > 1 else 0.0
         state = seg_state[seg]
