@@ -110,7 +110,7 @@ def register_agent(subparsers: argparse._SubParsersAction) -> None:
         type=float,
         default=None,
         metavar="S",
-        help="stop after S wall-clock seconds without data",
+        help="stop S wall-clock seconds after the data stops (counted once data has come)",
     )
     p.add_argument(
         "--fresh",
@@ -352,17 +352,19 @@ def run_demo(args: argparse.Namespace) -> int:
             selector=f"silo/{drivers.bin_id}/**",
             console=lambda _m: None,
         )
-        threads = [
-            threading.Thread(
-                target=runtime.run, kwargs=dict(idle_timeout_s=3.0, on_step=_print_alerts)
-            ),
-            threading.Thread(target=recorder.run, kwargs=dict(idle_timeout_s=3.0)),
-        ]
-        for t in threads:
+        agent_thread = threading.Thread(
+            target=runtime.run, kwargs=dict(idle_timeout_s=3.0, on_step=_print_alerts)
+        )
+        # The recorder stops when the agent has seen 3 s of silence, not on its own idle clock:
+        # on a cold numba cache the agent's first compile holds the GIL for seconds, which a
+        # recorder thread in this process would take for silence.
+        rec_thread = threading.Thread(target=recorder.run)
+        for t in (agent_thread, rec_thread):
             t.start()
         publish_on(drivers_session, drivers, duration, speed, wait_subscriber_s=20, min_peers=2)
-        for t in threads:
-            t.join()
+        agent_thread.join()
+        recorder.stop("demo finished")
+        rec_thread.join()
     print(format_summary(runtime.summary))
     print("files written:")
     for path in (mcap_path, journal_path, args.rrd):

@@ -270,8 +270,13 @@ class AgentRuntime:
     def run(
         self, duration_s: float | None = None, idle_timeout_s: float | None = None, on_step=None
     ) -> AgentSummary:
-        """Process until :meth:`stop`, ``duration_s`` of data, or ``idle_timeout_s`` of silence."""
-        last_data = time.monotonic()
+        """Process until :meth:`stop`, ``duration_s`` of data, or ``idle_timeout_s`` of silence.
+
+        The silence is counted from the last data received, once data has come (as the
+        recorder does): drivers that take a while to start (a cold numba cache compiling the
+        simulator, a driver started later) do not end the agent before it saw anything.
+        """
+        last_data: float | None = None
         pending: list = []
         try:
             while not self._stop.is_set() and not self._sub.closed:
@@ -281,7 +286,11 @@ class AgentRuntime:
                     batch = [rec] if rec is not None else []
                 if batch:
                     last_data = time.monotonic()
-                elif idle_timeout_s is not None and time.monotonic() - last_data > idle_timeout_s:
+                elif (
+                    idle_timeout_s is not None
+                    and last_data is not None
+                    and time.monotonic() - last_data > idle_timeout_s
+                ):
                     break
                 if self.pipeline is None:
                     pending += batch
