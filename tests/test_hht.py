@@ -287,14 +287,38 @@ def test_separation_of_the_benchmark_signal_at_least_pyemd() -> None:
     assert np.mean(e_ours) < 0.3
 
 
+def test_vector_helpers_match_their_scalar_definitions() -> None:
+    from numba import njit
+
+    from agent.hht.simd import horner8, put8_offset
+
+    @njit
+    def both(dst, at, src, src_at, off, out, out_at, u0, c):
+        put8_offset(dst, at, src, src_at, off)
+        horner8(out, out_at, u0, c[0], c[1], c[2], c[3])
+
+    rng = np.random.default_rng(5)
+    src = rng.integers(-1000, 1000, 40)
+    dst = np.full(30, -7, np.int64)
+    out = np.full(30, np.nan)
+    c = rng.standard_normal(4)
+    both(dst, 5, src, 11, 123, out, 9, -2.5, c)
+    expect = np.full(30, -7, np.int64)
+    expect[5:13] = src[11:19] + 123
+    assert np.array_equal(dst, expect)  # the 8 lanes and nothing around them
+    u = -2.5 + np.arange(8)
+    assert np.allclose(out[9:17], c[0] + u * (c[1] + u * (c[2] + u * c[3])), rtol=1e-14)
+    assert np.isnan(out[:9]).all() and np.isnan(out[17:]).all()
+
+
 def test_envelope_spline_matches_scipy_not_a_knot() -> None:
     rng = np.random.default_rng(11)
     for k in (2, 3, 4, 5, 9, 40, 700, 2500):  # 700+ knots run the split elimination
         t = np.cumsum(rng.integers(1, 7, k)).astype(float) - 4.0
         y = rng.standard_normal(k)
         n = int(t[-1]) + 3
-        e, g, out = np.empty(k), np.empty(k), np.empty(n + 4)
-        core.nak_spline_eval(t, y, k, e, g, out, n, 0.5)
+        e, g, w, out = np.empty(k), np.empty(k), np.empty(k), np.empty(n + 8)
+        core.nak_spline_eval(t, y, k, e, g, w, out, n, 0.5)
         xs = np.arange(n)
         if k >= 4:
             ref = CubicSpline(t, y)(xs)
@@ -313,7 +337,7 @@ def test_natural_envelope_spline_matches_scipy_natural() -> None:
         n = int(t[-1]) + 3
         m2, work, out = np.empty(k), np.empty(k), np.empty(n + 8)
         core.natural_spline(t, y, k, m2, work)
-        core._spline_out(t, y, m2, k, out, n, 0.5)
+        core._spline_out(t, y, m2, k, out, n, 0.5, work, np.empty(k))
         ref = CubicSpline(t, y, bc_type="natural")(np.arange(n))
         assert np.max(np.abs(2 * out[:n] - ref)) < 1e-9 * max(1.0, np.max(np.abs(ref))), k
 

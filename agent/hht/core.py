@@ -43,6 +43,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from agent.hht.simd import horner8, put8_offset
+
 # fastmath subset for the vectorisable loops: reassociation (vectorised sums) and fused
 # multiply-add, no assumptions about NaN or infinity
 FM = {"nsz", "contract", "reassoc"}
@@ -116,7 +118,7 @@ def _find_extrema_general(x, imax, imin):
     return nmax, nmin, nzc
 
 
-@njit(cache=True, nogil=True, fastmath=FM)
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy")
 def _extrema_flags(x, flags):
     """First pass of :func:`extrema_scan` (vectorised): flags[i] = 1 for a strict maximum,
     2 for a strict minimum, 0 otherwise; returns (zero crossings, maxima <= 0 plus minima >= 0,
@@ -142,12 +144,12 @@ def _extrema_flags(x, flags):
 
 # For each byte mask m (bit b set: sample b of an 8-sample word is flagged), the positions of
 # its set bits (padded) and their number: the compaction needs no data-dependent branch.
-_POS = np.zeros((256, 8), np.int64)
+_POS = np.zeros(256 * 8, np.int64)  # row m at [8 m, 8 m + 8)
 _CNT = np.zeros(256, np.int64)
 for _m in range(256):
     _bits = [_b for _b in range(8) if (_m >> _b) & 1]
     _CNT[_m] = len(_bits)
-    _POS[_m, : len(_bits)] = _bits
+    _POS[8 * _m : 8 * _m + len(_bits)] = _bits
 del _m, _bits
 
 
@@ -174,14 +176,9 @@ def _extrema_compact(flags, n, imax, imin):
             base = 8 * q
             a = np.int64(((w & lo) * gather) >> s56)
             b = np.int64((((w >> one) & lo) * gather) >> s56)
-            # unsigned indices: no wraparound check, so each loop becomes one vector store
-            ua = np.uint64(nmax)
-            ub = np.uint64(nmin)
-            for j in range(8):
-                imax[ua + np.uint64(j)] = base + _POS[a, j]
+            put8_offset(imax, nmax, _POS, 8 * a, base)
             nmax += _CNT[a]
-            for j in range(8):
-                imin[ub + np.uint64(j)] = base + _POS[b, j]
+            put8_offset(imin, nmin, _POS, 8 * b, base)
             nmin += _CNT[b]
     return nmax, nmin
 
@@ -375,10 +372,12 @@ def _assemble(x, left, nl, lsym, idx, ni, right, nr, rsym, kt, ky):
     while j0 < ni and k > 0 and float(idx[j0]) <= kt[k - 1]:
         j0 += 1
     # the interior extrema are strictly increasing: a plain (vectorisable) copy
-    base = np.uint64(k - j0)
-    for j in range(j0, ni):
-        kt[base + np.uint64(j)] = float(idx[j])
-        ky[base + np.uint64(j)] = x[idx[j]]
+    base = np.uint64(k)
+    src = idx[j0:ni]
+    for q in range(ni - j0):
+        i = src[q]
+        kt[base + np.uint64(q)] = float(i)
+        ky[base + np.uint64(q)] = x[np.uint64(i)]
     k += ni - j0
     for j in range(nr):
         t = 2.0 * rsym - right[j]
@@ -489,7 +488,7 @@ def _recip(h):
     return 1.0 / h
 
 
-@njit(cache=True, nogil=True, fastmath=FM)
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy")
 def _nak_last(t, y, k):
     """Last row (k-2) of the not-a-knot system in M_1..M_{k-2}, with M_{k-1} eliminated by
     M_{k-1} = M_{k-2} + (h_{k-2} / h_{k-3}) (M_{k-2} - M_{k-3}): returns (sub, diag, rhs)."""
@@ -501,7 +500,7 @@ def _nak_last(t, y, k):
     return (ha - hb) * (ha + hb) * iha, (ha + hb) * (2.0 * ha + hb) * iha, 6.0 * (sb - sa)
 
 
-@njit(cache=True, nogil=True, fastmath=FM)
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy")
 def _nak_first(t, y):
     """First row of the not-a-knot system, with M_0 eliminated by
     M_0 = M_1 + (h_0 / h_1) (M_1 - M_2): returns (diag, super, rhs)."""
@@ -513,117 +512,130 @@ def _nak_first(t, y):
     return (h0 + h1) * (h0 + 2.0 * h1) * ih1, (h1 - h0) * (h1 + h0) * ih1, 6.0 * (s1 - s0)
 
 
-@njit(cache=True, nogil=True, fastmath=FM, inline="always")
-def _nak_step(t, y, j, ep, gp, hj, dj, e, g):
-    """One generic row j of the elimination from the bottom, given e_{j+1}, g_{j+1} and the
-    spacing h_j and rise dy_j of interval j. The row is scaled by h_{j-1} h_j (which leaves
-    e_j, g_j unchanged) so that it needs a single division. Returns (e_j, g_j, h_{j-1},
-    dy_{j-1})."""
-    hm = t[j] - t[j - 1]
-    dm = y[j] - y[j - 1]
-    hh = hm * hj
-    cc = hh * hj  # coupling to row j+1 (scaled)
-    inv = 1.0 / (2.0 * hh * (hm + hj) - cc * ep)  # one multiply-add on the chain
-    ep = hm * hh * inv
-    gp = (6.0 * (dj * hm - dm * hj) - cc * gp) * inv
-    e[j] = ep
-    g[j] = gp
-    return ep, gp, hm, dm
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy")
+def _nak_rows(t, y, k, w, e, g):
+    """Generic rows j = 2..k-3 of the not-a-knot system in M_1..M_{k-2}, each divided by its
+    diagonal 2 (h_{j-1} + h_j), in one vectorised pass: w[j] is the coupling to M_{j+1},
+    e[j] the coupling to M_{j-1}, g[j] the right-hand side 6 (slope_j - slope_{j-1}) / diag.
+    """
+    for i in range(k - 4):
+        j = i + 2  # provably >= 0: no negative-index wraparound, so the loop vectorises
+        hm = t[j] - t[j - 1]
+        hj = t[j + 1] - t[j]
+        hh = hm * hj
+        inv = 1.0 / (hh * (hm + hj))
+        w[j] = 0.5 * hj * hh * inv
+        e[j] = 0.5 * hm * hh * inv
+        g[j] = 3.0 * ((y[j + 1] - y[j]) * hm - (y[j] - y[j - 1]) * hj) * inv
 
 
-@njit(cache=True, nogil=True, fastmath=FM, inline="always")
-def _nak_start(t, y, k, e, g):
-    """Row k-2 (not-a-knot) of the elimination: returns (e, g, h_{k-3}, dy_{k-3})."""
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy", inline="always")
+def _nak_top(t, y, k, w, e, g):
+    """Row k-2 (not-a-knot, M_{k-1} eliminated), normalised: stores and returns its
+    (q, p, r) = (1, e_{k-2}, g_{k-2})."""
     a, b, r = _nak_last(t, y, k)
     ib = 1.0 / b
+    w[k - 2] = 1.0
     e[k - 2] = a * ib
     g[k - 2] = r * ib
-    return a * ib, r * ib, t[k - 2] - t[k - 3], y[k - 2] - y[k - 3]
+    return 1.0, a * ib, r * ib
 
 
-@njit(cache=True, nogil=True, fastmath=FM, inline="always")
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy", inline="always")
+def _nak_link(j, q, p, r, w, e, g):
+    """Row j of the elimination from the bottom in division-free form.
+
+    The Thomas elimination e_j = E_j / d_j, g_j = (R_j - C_j g_{j+1}) / d_j with pivot
+    d_j = 1 - C_j e_{j+1} (rows divided by their diagonal) is a chain of divisions. Writing
+    d_j = q_j / q_{j+1}, p_j = e_j q_j and r_j = g_j q_j makes it linear:
+    q_j = q_{j+1} - C_j p_{j+1}, p_j = E_j q_{j+1}, r_j = R_j q_{j+1} - C_j r_{j+1}, one
+    multiply-add on the chain per row; the ratios e_j = p_j / q_j, g_j = r_j / q_j are taken
+    afterwards, all at once (:func:`_nak_ratios`). Stores (q_j, p_j, r_j) over (C_j, E_j, R_j).
+    """
+    u = np.uint64(j)  # rows are >= 2: unsigned, no negative-index wraparound
+    c = w[u]
+    qj = q - c * p
+    pj = e[u] * q
+    rj = g[u] * q - c * r
+    w[u] = qj
+    e[u] = pj
+    g[u] = rj
+    return qj, pj, rj
+
+
+# The pivots d_j lie in (3/4, 1] (C_j, e_{j+1} < 1/2), so q shrinks by at most 3/4 per row:
+# rescaling the running (q, p, r) every 256 rows keeps it far from underflow (0.75^256 ~ 1e-32).
+# Each stored row keeps its own scale; only its ratios are used.
+_RENORM = 255
+
+
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy", inline="always")
+def _renorm(q, p, r):
+    s = 1.0 / q
+    return 1.0, p * s, r * s
+
+
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy")
+def _nak_chain(j_hi, j_lo, q, p, r, w, e, g):
+    """:func:`_nak_link` for rows j_hi down to j_lo, from the state (q, p, r) of row j_hi + 1."""
+    for j in range(j_hi, j_lo - 1, -1):
+        q, p, r = _nak_link(j, q, p, r, w, e, g)
+        if (j & _RENORM) == 0:
+            q, p, r = _renorm(q, p, r)
+
+
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy")
+def _nak_ratios(k, w, e, g):
+    """e_j = p_j / q_j and g_j = r_j / q_j for j = 2..k-2 (vectorised)."""
+    for i in range(k - 3):
+        j = i + 2
+        iq = 1.0 / w[j]
+        e[j] = e[j] * iq
+        g[j] = g[j] * iq
+
+
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy", inline="always")
 def _nak_m1(t, y, ep, gp):
     """M_1 from row 1 (not-a-knot) once rows 2.. are eliminated."""
     b, c, r = _nak_first(t, y)
     return (r - c * gp) / (b - c * ep)
 
 
-@njit(cache=True, nogil=True, fastmath=FM)
-def _nak_sweep(t, y, k, e, g):
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy")
+def _nak_sweep(t, y, k, w, e, g):
     """Elimination from the last row up (k >= 4): afterwards M_j = g[j] - e[j] M_{j-1} for
-    j = 2..k-2; returns M_1."""
-    ep, gp, hj, dj = _nak_start(t, y, k, e, g)
-    for j in range(k - 3, 1, -1):
-        ep, gp, hj, dj = _nak_step(t, y, j, ep, gp, hj, dj, e, g)
-    return _nak_m1(t, y, ep, gp)
+    j = 2..k-2; returns M_1. ``w`` is scratch of k entries."""
+    _nak_rows(t, y, k, w, e, g)
+    q, p, r = _nak_top(t, y, k, w, e, g)
+    _nak_chain(k - 3, 2, q, p, r, w, e, g)
+    _nak_ratios(k, w, e, g)
+    return _nak_m1(t, y, e[2], g[2])
 
 
-# Rows of warm-up when the elimination of one spline is split into two independent chains.
-# The elimination forgets its starting values geometrically (each row multiplies an error by
-# h_j e_{j+1} / pivot_j <= 1/2, about 0.27 for even spacing), so after this many rows the
-# lower chain agrees with the exact one to far below rounding (0.5^64 ~ 5e-20).
-_SPLIT_OVERLAP = 64
-_SPLIT_MIN = 8 * _SPLIT_OVERLAP
-
-
-@njit(cache=True, nogil=True, fastmath=FM)
-def _nak_sweep_pair(ta, ya, ka, ea, ga, tb, yb, kb, eb, gb):
-    """:func:`_nak_sweep` of two knot sets in one loop (the division chains of independent
-    recursions overlap in the CPU); returns (M_1 of a, M_1 of b). Needs ka, kb >= 4.
-
-    Long sets (>= ``_SPLIT_MIN`` knots) are each split into an upper and a lower chain, the
-    lower one started ``_SPLIT_OVERLAP`` rows early with zero coupling (see there), so four
-    chains run together. Rows the lower chain visits during its warm-up are rewritten by the
-    upper chain afterwards.
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy")
+def _nak_sweep_pair(ta, ya, ka, wa, ea, ga, tb, yb, kb, wb, eb, gb):
+    """:func:`_nak_sweep` of two knot sets with their two chains in one loop (independent
+    multiply-add chains overlap in the CPU); returns (M_1 of a, M_1 of b). Needs ka, kb >= 4.
     """
-    epa, gpa, hja, sja = _nak_start(ta, ya, ka, ea, ga)
-    epb, gpb, hjb, sjb = _nak_start(tb, yb, kb, eb, gb)
-    ja = ka - 3
-    jb = kb - 3
-    if ka >= _SPLIT_MIN and kb >= _SPLIT_MIN:
-        ov = _SPLIT_OVERLAP
-        # lower chains start at row mid + ov with e = g = 0 and run down to row 2; the upper
-        # chains run from row k-3 down to mid + 1
-        mida = (ka - 2 - ov) // 2
-        midb = (kb - 2 - ov) // 2
-        la = mida + ov
-        lb = midb + ov
-        epa2 = 0.0
-        gpa2 = 0.0
-        hja2 = ta[la + 1] - ta[la]
-        sja2 = ya[la + 1] - ya[la]
-        epb2 = 0.0
-        gpb2 = 0.0
-        hjb2 = tb[lb + 1] - tb[lb]
-        sjb2 = yb[lb + 1] - yb[lb]
-        nq = min(ja - mida, jb - midb, la - 1, lb - 1)
-        for q in range(nq):
-            epa, gpa, hja, sja = _nak_step(ta, ya, ja - q, epa, gpa, hja, sja, ea, ga)
-            epa2, gpa2, hja2, sja2 = _nak_step(ta, ya, la - q, epa2, gpa2, hja2, sja2, ea, ga)
-            epb, gpb, hjb, sjb = _nak_step(tb, yb, jb - q, epb, gpb, hjb, sjb, eb, gb)
-            epb2, gpb2, hjb2, sjb2 = _nak_step(tb, yb, lb - q, epb2, gpb2, hjb2, sjb2, eb, gb)
-        # finish the upper chains, then the lower ones (their rows are disjoint from here)
-        for j in range(ja - nq, mida, -1):
-            epa, gpa, hja, sja = _nak_step(ta, ya, j, epa, gpa, hja, sja, ea, ga)
-        for j in range(jb - nq, midb, -1):
-            epb, gpb, hjb, sjb = _nak_step(tb, yb, j, epb, gpb, hjb, sjb, eb, gb)
-        for j in range(la - nq, 1, -1):
-            epa2, gpa2, hja2, sja2 = _nak_step(ta, ya, j, epa2, gpa2, hja2, sja2, ea, ga)
-        for j in range(lb - nq, 1, -1):
-            epb2, gpb2, hjb2, sjb2 = _nak_step(tb, yb, j, epb2, gpb2, hjb2, sjb2, eb, gb)
-        return _nak_m1(ta, ya, epa2, gpa2), _nak_m1(tb, yb, epb2, gpb2)
-    nq = min(ja, jb) - 1
-    for q in range(nq):
-        epa, gpa, hja, sja = _nak_step(ta, ya, ja - q, epa, gpa, hja, sja, ea, ga)
-        epb, gpb, hjb, sjb = _nak_step(tb, yb, jb - q, epb, gpb, hjb, sjb, eb, gb)
-    for j in range(ja - nq, 1, -1):
-        epa, gpa, hja, sja = _nak_step(ta, ya, j, epa, gpa, hja, sja, ea, ga)
-    for j in range(jb - nq, 1, -1):
-        epb, gpb, hjb, sjb = _nak_step(tb, yb, j, epb, gpb, hjb, sjb, eb, gb)
-    return _nak_m1(ta, ya, epa, gpa), _nak_m1(tb, yb, epb, gpb)
+    _nak_rows(ta, ya, ka, wa, ea, ga)
+    _nak_rows(tb, yb, kb, wb, eb, gb)
+    qa, pa, ra = _nak_top(ta, ya, ka, wa, ea, ga)
+    qb, pb, rb = _nak_top(tb, yb, kb, wb, eb, gb)
+    nq = min(ka, kb) - 4  # generic rows of the shorter set
+    for i in range(nq):
+        qa, pa, ra = _nak_link(ka - 3 - i, qa, pa, ra, wa, ea, ga)
+        qb, pb, rb = _nak_link(kb - 3 - i, qb, pb, rb, wb, eb, gb)
+        if (i & _RENORM) == _RENORM:
+            qa, pa, ra = _renorm(qa, pa, ra)
+            qb, pb, rb = _renorm(qb, pb, rb)
+    _nak_chain(ka - 3 - nq, 2, qa, pa, ra, wa, ea, ga)
+    _nak_chain(kb - 3 - nq, 2, qb, pb, rb, wb, eb, gb)
+    _nak_ratios(ka, wa, ea, ga)
+    _nak_ratios(kb, wb, eb, gb)
+    return _nak_m1(ta, ya, ea[2], ga[2]), _nak_m1(tb, yb, eb[2], gb[2])
 
 
-@njit(cache=True, nogil=True, fastmath=FM)
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy")
 def _small_eval(t, y, k, out, n, scale):
     """Line (k = 2) or the parabola through 3 knots (what not-a-knot gives for k = 3)."""
     for i in range(n):
@@ -637,7 +649,7 @@ def _small_eval(t, y, k, out, n, scale):
             out[i] = scale * (y[0] + u * (s0 + c * (i - t[1])))
 
 
-@njit(cache=True, nogil=True, fastmath=FM)
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy")
 def _nak_back_pair(ta, ka, ea, ga, m1a, tb, kb, eb, gb, m1b):
     """:func:`_nak_back` of two splines in one loop (two independent multiply-add chains);
     the second derivatives overwrite ``ea`` and ``eb``."""
@@ -661,7 +673,7 @@ def _nak_back_pair(ta, ka, ea, ga, m1a, tb, kb, eb, gb, m1b):
     _nak_ends(tb, kb, eb)
 
 
-@njit(cache=True, nogil=True, fastmath=FM)
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy")
 def _nak_ends(t, k, m2):
     """The end second derivatives eliminated by not-a-knot, from their neighbours."""
     h0 = t[1] - t[0]
@@ -672,7 +684,7 @@ def _nak_ends(t, k, m2):
     m2[k - 1] = m2[k - 2] + hb * _recip(ha) * (m2[k - 2] - m2[k - 3])
 
 
-@njit(cache=True, nogil=True, fastmath=FM)
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy")
 def _nak_back(t, k, e, g, m1, m2):
     """Back substitution M_j = g[j] - e[j] M_{j-1} (j = 2..k-2, M_1 = m1, the running value
     kept in a register) and the two eliminated end values into ``m2``."""
@@ -689,67 +701,98 @@ def _nak_back(t, k, e, g, m1, m2):
     m2[k - 1] = mp + hb * _recip(ha) * (mp - m2[k - 3])
 
 
-@njit(cache=True, nogil=True, fastmath=FM)
-def _spline_out(t, y, m2, k, out, n, scale):
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy", inline="always")
+def _piece_out(out, i0, i1, u0, sy, sb, sc, sd, dense):
+    """out[i] = sy + u (sb + u (sc + u sd)), u = u0 + (i - i0), for i0 <= i < i1; up to
+    i0 + 4 (dense) or i0 + 8 (sparse) samples are written whatever i1 (see :func:`_spline_out`).
+    """
+    base = np.uint64(i0)
+    if dense:
+        if u0 == 0.0:  # the interval starts on its knot: u = 0, 1, 2, 3
+            out[base] = sy
+            out[base + np.uint64(1)] = sy + sb + sc + sd
+            out[base + np.uint64(2)] = sy + 2.0 * sb + 4.0 * sc + 8.0 * sd
+            out[base + np.uint64(3)] = sy + 3.0 * sb + 9.0 * sc + 27.0 * sd
+        else:
+            for q in range(4):
+                u = u0 + q
+                out[base + np.uint64(q)] = sy + u * (sb + u * (sc + u * sd))
+        q0 = 4
+    else:
+        horner8(out, i0, u0, sy, sb, sc, sd)
+        q0 = 8
+    for q in range(q0, i1 - i0):
+        u = u0 + q
+        out[base + np.uint64(q)] = sy + u * (sb + u * (sc + u * sd))
+
+
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy", inline="always")
+def _inner_out(t, y, m2, b, d, ja, jb, out, scale, dense):
+    """:func:`_piece_out` of the intervals ja..jb-1, whose knots lie inside the signal."""
+    hs = 0.5 * scale
+    i1 = int(t[ja])
+    for q in range(jb - ja):
+        u = np.uint64(ja + q)
+        i0 = i1
+        i1 = int(t[u + np.uint64(1)])
+        _piece_out(out, i0, i1, 0.0, scale * y[u], b[u], hs * m2[u], d[u], dense)
+
+
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy")
+def _spline_out(t, y, m2, k, out, n, scale, b, d):
     """out[i] = scale * S(i), i = 0..n-1, for the spline (t, y, m2) with knots on whole
-    samples; ``out`` needs 4 samples of padding beyond n.
+    samples; ``out`` needs 8 samples of padding beyond n, ``b`` and ``d`` are scratch of k
+    entries.
 
     Interval j serves t_j <= i < t_{j+1} (the first also i < t_0, the last i >= t_{k-1}, by
     continuing the end cubics), in Horner form S = y_j + u (b_j + u (c_j + u d_j)),
-    u = i - t_j. Dense knots (fast modes, intervals of a few samples): the first four samples
-    of an interval are written unconditionally, whatever lies beyond the interval being
-    rewritten by the next one, so short intervals cost no unpredictable branch. Sparse knots:
-    one loop with unsigned indices, which LLVM vectorises (signed indices carry numba's
-    negative-index wraparound).
+    u = i - t_j, c_j = M_j / 2. The coefficients b_j, d_j (with their division) come first in
+    one vectorised pass, so the interval loop only writes. Dense knots (fast modes, intervals
+    of a few samples): the first four samples of an interval are written unconditionally,
+    whatever lies beyond the interval being rewritten by the next one, so short intervals cost
+    no unpredictable branch. Sparse knots: the first eight samples by one vector Horner (also
+    unconditionally), the rest in a loop with unsigned indices, which LLVM vectorises (signed
+    indices carry numba's negative-index wraparound). Only the few intervals at the ends,
+    whose knots are mirrored beyond the signal, need clamping to [0, n).
     """
-    dense = 8 * k > n
     for j in range(k - 1):
+        h = t[j + 1] - t[j]
+        ih = 1.0 / h
+        mj = m2[j]
+        mk = m2[j + 1]
+        b[j] = scale * ((y[j + 1] - y[j]) * ih - h * (2.0 * mj + mk) * (1.0 / 6.0))
+        d[j] = scale * (mk - mj) * ih * (1.0 / 6.0)
+    dense = 8 * k > n
+    ja = 1  # intervals ja..jb-1 have 0 <= t_j < t_{j+1} <= n - 1
+    while ja < k - 1 and t[ja] < 0.0:
+        ja += 1
+    jb = k - 2
+    while jb > ja and t[jb] > n - 1:
+        jb -= 1
+    for j in range(k - 1):
+        if j == ja:
+            if dense:  # one loop per case: LLVM does not unswitch it
+                _inner_out(t, y, m2, b, d, ja, jb, out, scale, True)
+            else:
+                _inner_out(t, y, m2, b, d, ja, jb, out, scale, False)
+        if ja <= j < jb:
+            continue
         tj = t[j]
         i0 = 0 if j == 0 else int(tj)
         if i0 >= n:
             break
-        if i0 < 0:
-            i0 = 0
-        i1 = n if j == k - 2 else int(t[j + 1])
-        if i1 > n:
-            i1 = n
-        if i1 <= i0:
-            continue
-        h = t[j + 1] - tj
-        ih = 1.0 / h
-        yj = y[j]
-        mj = m2[j]
-        mk = m2[j + 1]
-        sy = scale * yj
-        sb = scale * ((y[j + 1] - yj) * ih - h * (2.0 * mj + mk) * (1.0 / 6.0))
-        sc = scale * 0.5 * mj
-        sd = scale * (mk - mj) * ih * (1.0 / 6.0)
-        u0 = i0 - tj
-        base = np.uint64(i0)
-        if dense:
-            if u0 == 0.0:  # the interval starts on its knot: u = 0, 1, 2, 3
-                out[base] = sy
-                out[base + np.uint64(1)] = sy + sb + sc + sd
-                out[base + np.uint64(2)] = sy + 2.0 * sb + 4.0 * sc + 8.0 * sd
-                out[base + np.uint64(3)] = sy + 3.0 * sb + 9.0 * sc + 27.0 * sd
-            else:
-                for q in range(4):
-                    u = u0 + q
-                    out[base + np.uint64(q)] = sy + u * (sb + u * (sc + u * sd))
-            for q in range(4, i1 - i0):
-                u = u0 + q
-                out[base + np.uint64(q)] = sy + u * (sb + u * (sc + u * sd))
-        else:
-            for q in range(i1 - i0):
-                u = u0 + q
-                out[base + np.uint64(q)] = sy + u * (sb + u * (sc + u * sd))
+        i0 = max(i0, 0)
+        i1 = n if j == k - 2 else min(int(t[j + 1]), n)
+        if i1 > i0:
+            _piece_out(out, i0, i1, i0 - tj, scale * y[j], b[j], 0.5 * scale * m2[j], d[j], dense)
 
 
 @njit(cache=True, nogil=True)
-def nak_spline_eval(t, y, k, e, g, out, n, scale):
+def nak_spline_eval(t, y, k, e, g, w, out, n, scale):
     """out[i] = scale * S(i), i = 0..n-1, for the not-a-knot cubic spline S through
     (t[:k], y[:k]): knots strictly increasing and on whole samples (as extrema and their
-    mirror images are); ``out`` needs n + 4 entries, ``e`` and ``g`` are scratch of k entries.
+    mirror images are); ``out`` needs n + 8 entries, ``e``, ``g`` and ``w`` are scratch of k
+    entries.
 
     Not-a-knot (third derivative continuous at the second and the second-last knot) is the
     end condition of scipy's ``CubicSpline`` and of PyEMD's envelopes. The two end curvatures
@@ -760,36 +803,36 @@ def nak_spline_eval(t, y, k, e, g, out, n, scale):
     if k < 4:
         _small_eval(t, y, k, out, n, scale)
         return
-    m1 = _nak_sweep(t, y, k, e, g)
+    m1 = _nak_sweep(t, y, k, w, e, g)
     _nak_back(t, k, e, g, m1, e)
-    _spline_out(t, y, e, k, out, n, scale)
+    _spline_out(t, y, e, k, out, n, scale, g, w)
 
 
 @njit(cache=True, nogil=True)
-def nak_envelopes(ta, ya, ka, ea, ga, tb, yb, kb, eb, gb, oa, ob, n, scale):
+def nak_envelopes(ta, ya, ka, ea, ga, wa, tb, yb, kb, eb, gb, wb, oa, ob, n, scale):
     """:func:`nak_spline_eval` for two knot sets (upper and lower envelope) into ``oa`` and
     ``ob``; the two eliminations and back substitutions run interleaved."""
     if ka < 4 or kb < 4:
-        nak_spline_eval(ta, ya, ka, ea, ga, oa, n, scale)
-        nak_spline_eval(tb, yb, kb, eb, gb, ob, n, scale)
+        nak_spline_eval(ta, ya, ka, ea, ga, wa, oa, n, scale)
+        nak_spline_eval(tb, yb, kb, eb, gb, wb, ob, n, scale)
         return
-    m1a, m1b = _nak_sweep_pair(ta, ya, ka, ea, ga, tb, yb, kb, eb, gb)
+    m1a, m1b = _nak_sweep_pair(ta, ya, ka, wa, ea, ga, tb, yb, kb, wb, eb, gb)
     _nak_back_pair(ta, ka, ea, ga, m1a, tb, kb, eb, gb, m1b)
-    _spline_out(ta, ya, ea, ka, oa, n, scale)
-    _spline_out(tb, yb, eb, kb, ob, n, scale)
+    _spline_out(ta, ya, ea, ka, oa, n, scale, ga, wa)
+    _spline_out(tb, yb, eb, kb, ob, n, scale, gb, wb)
 
 
-@njit(cache=True, nogil=True, fastmath=FM)
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy")
 def _sift_pass(h, up, lo, flags):
     """One sift in place: h -= up + lo (the half envelopes), with the first pass of
     :func:`extrema_scan` on the new h done in the same loop (the two previous new values are
     carried, a first-order recurrence LLVM still vectorises). Returns (sum mean^2, sum h_old^2,
-    zero crossings, sign violations, special) with the meaning of :func:`_extrema_flags`."""
+    zero crossings, special) with the meaning of :func:`_extrema_flags`; the sign violations
+    are left to :func:`_any_bad` on the extrema, which the Cauchy rule alone needs."""
     n = h.shape[0]
     num = 0.0
     den = 0.0
     nzc = 0
-    nbad = 0
     special = False
     m0 = up[0] + lo[0]
     m1 = up[1] + lo[1]
@@ -810,15 +853,29 @@ def _sift_pass(h, up, lo, flags):
         mx = (xi > xp) & (xi > xn)
         mn = (xi < xp) & (xi < xn)
         flags[i] = np.uint8(mx) | (np.uint8(mn) << np.uint8(1))
-        nbad += (mx & (xi <= 0.0)) | (mn & (xi >= 0.0))
         nzc += (xp < 0.0) != (xi < 0.0)
-        special |= (xn == xi) | (xi == 0.0)
+        # zero when xi is an exact zero or equals its successor (or, harmlessly, when the
+        # product underflows: that only sends the candidate down the general path)
+        special |= (xn - xi) * xi == 0.0
         xp = xi
         xi = xn
     h[n - 1] = xi
     nzc += (xp < 0.0) != (xi < 0.0)
     special |= (x0 == 0.0) | (xi == 0.0) | (x0 == x1)
-    return num, den, nzc, nbad, special
+    return num, den, nzc, special
+
+
+@njit(cache=True, nogil=True)
+def _any_bad(x, imax, nmax, imin, nmin):
+    """Whether a maximum is <= 0 or a minimum >= 0 (the strict IMF shape fails); stops at the
+    first one."""
+    for j in range(nmax):
+        if x[imax[j]] <= 0.0:
+            return True
+    for j in range(nmin):
+        if x[imin[j]] >= 0.0:
+            return True
+    return False
 
 
 @njit(cache=True, nogil=True)
@@ -831,8 +888,8 @@ def _workspace(n, nbsym):
     flags = np.zeros(flags_len(n), np.uint8)
     ibuf = np.empty(4 * nbsym + 8, np.int64)
     kt = np.empty((4, kk))  # tmax, ymax, tmin, ymin
-    ks = np.empty((4, kk))  # elimination factors e, g of the max and of the min spline
-    env = np.empty((2, n + 4))  # upper / 2, lower / 2 (4 samples of padding)
+    ks = np.empty((6, kk))  # elimination factors e, g of the max and of the min spline, scratch
+    env = np.empty((2, n + 8))  # upper / 2, lower / 2 (8 samples of padding)
     return imax, imin, flags, ibuf, kt, ks, env
 
 
@@ -847,11 +904,11 @@ def envelopes(h, nmax, nmin, nbsym, imax, imin, ibuf, kt, ks, env, natural=False
     if natural:
         natural_spline(kt[0], kt[1], kmax, ks[0], ks[1])
         natural_spline(kt[2], kt[3], kmin, ks[2], ks[3])
-        _spline_out(kt[0], kt[1], ks[0], kmax, env[0], n, 0.5)
-        _spline_out(kt[2], kt[3], ks[2], kmin, env[1], n, 0.5)
+        _spline_out(kt[0], kt[1], ks[0], kmax, env[0], n, 0.5, ks[1], ks[4])
+        _spline_out(kt[2], kt[3], ks[2], kmin, env[1], n, 0.5, ks[3], ks[5])
         return
-    nak_envelopes(kt[0], kt[1], kmax, ks[0], ks[1], kt[2], kt[3], kmin, ks[2], ks[3], env[0],
-                  env[1], n, 0.5)  # fmt: skip
+    nak_envelopes(kt[0], kt[1], kmax, ks[0], ks[1], ks[4], kt[2], kt[3], kmin, ks[2], ks[3],
+                  ks[5], env[0], env[1], n, 0.5)  # fmt: skip
 
 
 @njit(cache=True, nogil=True)
@@ -898,10 +955,9 @@ def sift_imf(h, stop, params, max_sifts, imax, imin, flags, ibuf, kt, ks, env):
         if n_sifts >= max_sifts:
             status = 0
             break
-        num, den, nzc, nbad, special = _sift_pass(h, up, lo, flags)
+        num, den, nzc, special = _sift_pass(h, up, lo, flags)
         if special:
             nmax, nmin, nzc = _find_extrema_general(h, imax, imin)
-            nbad = _count_bad(h, imax, nmax, imin, nmin)
         else:
             nmax, nmin = _extrema_compact(flags, n, imax, imin)
         n_sifts += 1
@@ -918,7 +974,7 @@ def sift_imf(h, stop, params, max_sifts, imax, imin, flags, ibuf, kt, ks, env):
             if imf_ok and prev_shape_ok and num <= params[P_SD] * den:
                 status = 1
                 break
-            prev_shape_ok = nbad == 0
+            prev_shape_ok = not _any_bad(h, imax, nmax, imin, nmin)
         elif stop == STOP_SNUMBER:
             if imf_ok and ext == prev_ext and nzc == prev_zc:
                 s_count += 1
@@ -938,7 +994,7 @@ def sift_imf(h, stop, params, max_sifts, imax, imin, flags, ibuf, kt, ks, env):
     return n_sifts, status
 
 
-@njit(cache=True, nogil=True, fastmath=FM)
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy")
 def _subtract_range(r, h):
     """r -= h; returns max(r) - min(r) (one vectorised pass)."""
     lo = np.inf
@@ -1306,7 +1362,7 @@ def mirror_extend(rows, pad, out):
             o[pad + n - 1 + j] = x[k]
 
 
-@njit(cache=True, nogil=True, fastmath=FM)
+@njit(cache=True, nogil=True, fastmath=FM, error_model="numpy")
 def phase_increment_parts(x, y, re, im):
     """re + j im = z[i+1] conj(z[i-1]) for z = x + j y along each row (ends: z[1] conj(z[0])
     and z[n-1] conj(z[n-2])), whose angle is the phase advance over two samples (one at the
