@@ -290,12 +290,13 @@ def test_separation_of_the_benchmark_signal_at_least_pyemd() -> None:
 def test_vector_helpers_match_their_scalar_definitions() -> None:
     from numba import njit
 
-    from agent.hht.simd import horner8, put8_offset
+    from agent.hht.simd import horner4, horner8, put8_offset
 
     @njit
     def both(dst, at, src, src_at, off, out, out_at, u0, c):
         put8_offset(dst, at, src, src_at, off)
         horner8(out, out_at, u0, c[0], c[1], c[2], c[3])
+        horner4(out, out_at + 10, c[0], c[1], c[2], c[3])
 
     rng = np.random.default_rng(5)
     src = rng.integers(-1000, 1000, 40)
@@ -308,7 +309,9 @@ def test_vector_helpers_match_their_scalar_definitions() -> None:
     assert np.array_equal(dst, expect)  # the 8 lanes and nothing around them
     u = -2.5 + np.arange(8)
     assert np.allclose(out[9:17], c[0] + u * (c[1] + u * (c[2] + u * c[3])), rtol=1e-14)
-    assert np.isnan(out[:9]).all() and np.isnan(out[17:]).all()
+    q = np.arange(4.0)
+    assert np.allclose(out[19:23], c[0] + q * (c[1] + q * (c[2] + q * c[3])), rtol=1e-14)
+    assert np.isnan(out[:9]).all() and np.isnan(out[17:19]).all() and np.isnan(out[23:]).all()
 
 
 def test_envelope_spline_matches_scipy_not_a_knot() -> None:

@@ -43,7 +43,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from agent.hht.simd import horner8, put8_offset
+from agent.hht.simd import horner4, horner8, put8_offset
 
 # fastmath subset for the vectorisable loops: reassociation (vectorised sums) and fused
 # multiply-add, no assumptions about NaN or infinity
@@ -709,10 +709,7 @@ def _piece_out(out, i0, i1, u0, sy, sb, sc, sd, dense):
     base = np.uint64(i0)
     if dense:
         if u0 == 0.0:  # the interval starts on its knot: u = 0, 1, 2, 3
-            out[base] = sy
-            out[base + np.uint64(1)] = sy + sb + sc + sd
-            out[base + np.uint64(2)] = sy + 2.0 * sb + 4.0 * sc + 8.0 * sd
-            out[base + np.uint64(3)] = sy + 3.0 * sb + 9.0 * sc + 27.0 * sd
+            horner4(out, i0, sy, sb, sc, sd)
         else:
             for q in range(4):
                 u = u0 + q
