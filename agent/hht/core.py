@@ -15,8 +15,9 @@ Kernels and what they implement
   or last extremum, or about the end sample when the signal passes beyond that extremum there).
 * :func:`nak_spline_eval` / :func:`nak_envelopes` - the envelopes: not-a-knot cubic splines
   (scipy ``CubicSpline``'s default and PyEMD's) through knots on whole samples, evaluated on
-  the sample grid; tridiagonal elimination with one division per row, two envelopes (and, for
-  long knot sets, two halves of each) in interleaved chains.
+  the sample grid; tridiagonal elimination in division-free linear form (one multiply-add per
+  row on the chain, the divisions in vectorised passes), the two envelopes in interleaved
+  chains.
 * :func:`natural_spline` / :func:`spline_eval` - natural cubic spline through arbitrary knots
   (the amplitude envelope of the normalised Hilbert transform).
 * :func:`sift_imf` - the sifting of one IMF (Huang et al. 1998) with the stopping rules:

@@ -206,7 +206,7 @@ _NOISE_CACHE_SIZE = 2
 
 
 # Bumped whenever the sifting kernels change what the noise modes are (stale disk caches).
-_NOISE_CACHE_VERSION = 3
+_NOISE_CACHE_VERSION = 4
 
 
 def _noise_cache_file(cache_dir: Path, key: tuple) -> Path:
