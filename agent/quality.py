@@ -30,6 +30,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from drivers import continuity, wire
 
@@ -99,18 +100,32 @@ def spike_count(x: np.ndarray, noise_rms: float = 0.0) -> int:
     ``SPIKE_SIGMAS`` robust standard deviations of that departure over the block (1.4826 x its
     median absolute deviation) and ``SPIKE_FLOOR_NOISE`` x the sensor noise RMS, while the two
     neighbours agree with each other better than that departure. A step, a shock that rings on,
-    or a fast but smooth motion is not a spike.
+    or a fast but smooth motion is not a spike. Non-finite samples are never counted (they are
+    the ``fault`` state's business).
     """
     if x.size < SPIKE_MIN_SAMPLES:
         return 0
-    y = x.astype(np.float64)
-    e = y[1:-1] - 0.5 * (y[:-2] + y[2:])
-    across = np.abs(y[2:] - y[:-2])
-    sigma = 1.4826 * float(np.median(np.abs(e - np.median(e))))
-    spread = 1.4826 * float(np.median(np.abs(y - np.median(y))))
-    thr = max(SPIKE_SIGMAS * sigma, SPIKE_SPREAD * spread, SPIKE_FLOOR_NOISE * noise_rms, 1e-12)
-    hit = (np.abs(e) > thr) & (across < 0.25 * np.abs(e))
-    return int(np.count_nonzero(hit))
+    y = np.ascontiguousarray(x, dtype=np.float64)
+    return int(_spike_kernel(y, SPIKE_FLOOR_NOISE * noise_rms))
+
+
+@njit(cache=True, nogil=True)
+def _spike_kernel(y: np.ndarray, floor: float) -> int:
+    """:func:`spike_count` on a float64 block: four medians by numba's selection and one pass
+    (numpy's median costs ~70 us a call on a 0.1 s block: 4 per block were the agent's largest
+    single cost)."""
+    n = y.shape[0]
+    e = np.empty(n - 2)
+    for i in range(n - 2):
+        e[i] = y[i + 1] - 0.5 * (y[i] + y[i + 2])
+    sigma = 1.4826 * np.median(np.abs(e - np.median(e)))
+    spread = 1.4826 * np.median(np.abs(y - np.median(y)))
+    thr = max(SPIKE_SIGMAS * sigma, SPIKE_SPREAD * spread, floor, 1e-12)
+    count = 0
+    for i in range(n - 2):
+        a = abs(e[i])
+        count += (a > thr) & (abs(y[i + 2] - y[i]) < 0.25 * a)
+    return count
 
 
 @dataclass

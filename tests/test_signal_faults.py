@@ -120,6 +120,35 @@ def test_spike_detector_against_planted_outliers():
     assert spike_count(y) == 3
 
 
+def test_spike_kernel_matches_the_definition_in_numpy():
+    # the numba kernel against the definition written out with numpy's medians, on random
+    # blocks with planted outliers, quantised samples (ties in the medians) and float32 input
+    from agent.quality import SPIKE_FLOOR_NOISE, SPIKE_SIGMAS, SPIKE_SPREAD
+
+    def by_numpy(x, noise_rms):
+        y = x.astype(np.float64)
+        e = y[1:-1] - 0.5 * (y[:-2] + y[2:])
+        sigma = 1.4826 * np.median(np.abs(e - np.median(e)))
+        spread = 1.4826 * np.median(np.abs(y - np.median(y)))
+        thr = max(SPIKE_SIGMAS * sigma, SPIKE_SPREAD * spread, SPIKE_FLOOR_NOISE * noise_rms, 1e-12)
+        return int(
+            np.count_nonzero((np.abs(e) > thr) & (np.abs(y[2:] - y[:-2]) < 0.25 * np.abs(e)))
+        )
+
+    rng = np.random.default_rng(4)
+    for trial in range(400):
+        n = int(rng.integers(16, 400))
+        x = rng.standard_normal(n) * rng.choice([1e-3, 1.0, 1e3])
+        k = int(rng.integers(0, 5))
+        x[rng.integers(1, n - 1, k)] += rng.choice([-1, 1], k) * rng.uniform(5, 100, k) * x.std()
+        if trial % 3 == 0:
+            x = np.round(x, 1)
+        if trial % 5 == 0:
+            x = x.astype(np.float32)
+        noise = float(rng.choice([0.0, 0.01, 1.0]))
+        assert spike_count(x, noise) == by_numpy(x, noise), trial
+
+
 # ------------------------------------------------------------------ accelerometers
 PINNED = ("SN44329", "SN44339", "SN44345")  # three channels: together they would reach the vote
 ACCEL_FAULTS = {
