@@ -58,7 +58,7 @@ def put8_offset(typingctx, dst, at, src, src_at, offset):
         vty = ir.VectorType(_I64, _LANES)
         ps = _lanes_ptr(context, builder, sig, args, 2, 3, vty)
         pd = _lanes_ptr(context, builder, sig, args, 0, 1, vty)
-        vals = builder.load(ps, align=8, typ=vty)
+        vals = builder.load(ps, align=8)
         off = _splat(builder, _int64(context, builder, sig, args, 4), vty)
         builder.store(builder.add(vals, off), pd, align=8)
         return context.get_dummy_value()
