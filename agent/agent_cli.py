@@ -233,7 +233,7 @@ def run_agent(args: argparse.Namespace) -> int:
         )
         summary = runtime.run(args.duration, args.idle_timeout, on_step=_print_step)
     print(format_summary(summary))
-    return 0
+    return _exit_status(summary, args.rrd)
 
 
 def _stop_on_signals(runtime: AgentRuntime) -> None:
@@ -301,7 +301,19 @@ def format_summary(s: AgentSummary) -> str:
     if s.quality:
         lines.append(f"data-quality changes: {len(s.quality)}")
         lines += ["  " + q for q in list(s.quality)[:10]]
+    if s.viewer_errors:
+        lines.append(
+            f"RERUN VIEW ERRORS ({len(s.viewer_errors)}): a .rrd recording may be incomplete "
+            "(alerts, journal and results are not affected)"
+        )
+        lines += ["  " + e for e in s.viewer_errors[:5]]
     return "\n".join(lines)
+
+
+def _exit_status(s: AgentSummary, rrd: str | None) -> int:
+    """3 when the .rrd asked for could not be written completely (as the recorder's 3 for its
+    MCAP), else 0."""
+    return 3 if rrd and s.viewer_errors else 0
 
 
 def run_demo(args: argparse.Namespace) -> int:
@@ -366,8 +378,9 @@ def run_demo(args: argparse.Namespace) -> int:
         recorder.stop("demo finished")
         rec_thread.join()
     print(format_summary(runtime.summary))
+    status = _exit_status(runtime.summary, args.rrd)
     print("files written:")
     for path in (mcap_path, journal_path, args.rrd):
         if path:
-            print(f"  {path}")
-    return 0
+            print(f"  {path}" + (" (incomplete, see above)" if status and path == args.rrd else ""))
+    return status

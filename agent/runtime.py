@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import queue
+import sys
 import threading
 import time
 from collections import deque
@@ -75,6 +76,8 @@ class AgentSummary:
     latest: dict[str, float] = field(default_factory=dict)
     start_ns: int | None = None
     processing_s: float = 0.0
+    # Errors of the viewer (an .rrd that could not be written, a lost viewer), first 20.
+    viewer_errors: list[str] = field(default_factory=list)
 
     def alarms(self) -> list[AlertEvent]:
         return [e for e in self.journal if e.kind == "raised" and e.severity == Severity.ALARM]
@@ -114,8 +117,10 @@ class AgentRuntime:
         metadata_timeout_s: float = 10.0,
         resume: bool = True,
         history_timeout_s: float = 2.0,
+        console: Callable[[str], None] | None = None,
     ) -> None:
         self.session = session
+        self.console = console or _to_stderr  # operator messages that are not alerts
         self.bin_id = wire.check_name("bin_id", bin_id)
         self.config = config
         self.make_viewer = make_viewer
@@ -262,6 +267,16 @@ class AgentRuntime:
         if time.monotonic() - self._status_made >= STATUS_EVERY_S:
             self._status_made = time.monotonic()
             self._status = self.status_record()  # one reference swap: safe for the callback
+            self._take_viewer_errors()
+
+    def _take_viewer_errors(self) -> None:
+        """New errors of the viewer into the summary and onto the console, once each: the
+        view is not the data of record (the MCAP files are), so monitoring goes on."""
+        errors = list(getattr(self.viewer, "errors", ()))
+        seen = self.summary.viewer_errors
+        for text in errors[len(seen) :]:
+            seen.append(text)
+            self.console(f"agent: Rerun view error: {text} (monitoring goes on)")
 
     # ------------------------------------------------------------ main loop
     def stop(self) -> None:
@@ -532,6 +547,11 @@ class AgentRuntime:
             self._journal.close()
         if self.viewer is not None:
             self.viewer.close()
+            self._take_viewer_errors()
+
+
+def _to_stderr(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
 
 
 def replay_into_agent(

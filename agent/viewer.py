@@ -753,9 +753,10 @@ class RerunView:
                 self._queue.clear()
         try:
             self.rec.flush(timeout_sec=max(0.1, t_end - time.monotonic()))
-        except Exception as exc:  # unreachable viewer: rerun raises on flush timeout
+        except Exception as exc:  # unreachable viewer (flush timeout), .rrd not writable
             ok = False
-            self._error(f"flush: {exc}")
+            where = f" of {self.rrd_files[-1]}" if self.rrd_files else ""
+            self._error(f"flush{where}: {exc}")
         done = threading.Event()
 
         def _disconnect() -> None:

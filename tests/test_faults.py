@@ -503,6 +503,44 @@ def test_recorder_disk_full_says_so_keeps_its_file_and_agent_goes_on(procs, netw
     print(f"\ndisk full: recorder exit 3 after {durable} durable messages; agent went on")
 
 
+RRD_LIMIT = 1_000_000  # bytes: the agent's headless .rrd fills after ~10 s of acquisition
+
+
+def _limit_rrd_size() -> None:  # the agent's other files (journal, numba cache) stay below
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (RRD_LIMIT, RRD_LIMIT))
+
+
+@pytest.mark.timeout(240)
+def test_rrd_that_cannot_be_written_is_reported_and_monitoring_goes_on(procs, network, tmp_path):
+    endpoint, watch = network
+    rrd, journal = tmp_path / "view.rrd", tmp_path / "alerts.mcap"
+    procs.start("agent", "agent", *client(endpoint), "--rrd", rrd, "--journal", journal,
+                "--idle-timeout", 5, split_stderr=True, preexec_fn=_limit_rrd_size)  # fmt: skip
+    procs.wait_text("agent", "waiting for silo/")
+    procs.start("sim", *sim_args(endpoint, "--scenario", "model-400-quake", "--seed", 1,
+                                 "--speed", 5, "--duration", 30))  # fmt: skip
+    assert procs.procs["sim"].wait(120) == 0
+    rc = procs.procs["agent"].wait(120)
+    out, err = procs.text("agent"), procs.text("agent", "err")
+    assert rc == 3, (rc, out, err)  # the .rrd asked for is incomplete
+    assert "RERUN VIEW ERRORS" in out and f"flush of {rrd}" in out, out
+    assert "Rerun view error" in err and "File too large" in err, err  # ours and Rerun's
+    assert os.path.getsize(rrd) <= RRD_LIMIT
+    # Monitoring went on past the failure: the quake alarm was raised and cleared on Zenoh
+    # and in the journal, and results were published to the end of the acquisition.
+    alerts = [r for _t, r in watch.records(wire.ALERT_RECORD_TYPE) if r.rule == "quake_level"]
+    assert [a.kind for a in alerts if a.kind != "updated"] == ["raised", "cleared"], alerts
+    with Recording(str(journal)) as rec:
+        kept = [wire.decode_alert(m.payload) for m in rec.messages(include_raw=False)]
+    assert [(a.kind, a.alert_id) for a in kept if a.rule == "quake_level"] == [
+        (a.kind, a.alert_id) for a in alerts
+    ]
+    mass = [b for _t, b in watch.blocks(lambda k: "/agent/mass/" in k)]
+    assert max((b.t0_ns - START_NS) * 1e-9 + b.n / b.sample_rate_hz for b in mass) > 28.0
+    print(f"\n.rrd full at {os.path.getsize(rrd)} bytes: agent exit 3, alarm raised and cleared")
+
+
 def test_unwritable_output_is_refused_at_start(tmp_path):
     # A folder that does not exist (chmod does not stop root): refused before joining Zenoh.
     r = subprocess.run(
