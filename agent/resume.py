@@ -17,7 +17,11 @@ from pathlib import Path
 from agent.alerts import AlertEvent, Severity
 from drivers import wire
 
-WARMUP_S = 10.0  # acquisition time after a mid-run (re)start during which raises are held back
+WARMUP_S = 10.0  # acquisition time after a mid-run (re)start in which a raise may be an alert
+# of the previous life continuing (adopted under its old id instead of raised again)
+HOLD_S = 3.0  # raises held back after a mid-run start: channels not yet heard from count as
+# silent and the load shares are still being learnt (sensor_health and mass_degraded for
+# ~2.2 s, measured); the level rules cannot rise before their filters settle (~4 s) anyway
 # Rules fed by the support monitor: its identification, started afresh mid-discharge (and in a
 # quake), raised transient stiffness_loss / support_residual alerts lasting up to 12 s (measured).
 MONITOR_RULES = frozenset({"stiffness_loss", "support_residual"})
@@ -107,17 +111,20 @@ class ResumeGuard:
     Two things go wrong when the agent starts in the middle of a run: its filters, levels and
     identification settle from nothing (transient raises, channels not yet heard from counted as
     silent), and the conditions of alerts its previous life had already raised are seen again as
-    new. For ``warmup_s`` of acquisition time after the first block (``monitor_warmup_s`` for
-    the rules of the support monitor, whose identification settles longer) every raise is held:
+    new. Times are acquisition time after the first block:
 
-    * an alert that clears again within the warm-up was a start-up transient: dropped;
-    * one still active at the end of the warm-up whose rule had an alert listed before the
-      restart is that alert continuing: adopted (its events carry the old id and onset; no new
-      raise; acknowledged already if it was);
-    * any other one is raised at the end of the warm-up, marked as such.
+    * a raise within ``hold_s`` (``monitor_warmup_s`` for the rules of the support monitor,
+      whose identification settles longer) is held; if it clears again within that time it was
+      a start-up transient and is dropped;
+    * a raise (held or not) within ``warmup_s`` (``monitor_warmup_s``) whose rule had an alert
+      listed before the restart is that alert continuing: adopted (its events carry the old id
+      and onset; no new raise; acknowledged already if it was);
+    * any other raise goes out: at once after the hold, or at its end, marked as such.
 
-    A restored alert whose rule is not active at the end of the warm-up is cleared then.
-    Acknowledgements of restored ids are honoured. Pure logic: events in, events out.
+    So a genuinely new alarm is late by at most ``hold_s`` (the level alarms need ~4 s to rise
+    from a cold start anyway), not by the whole adoption window. A restored alert whose rule has
+    not come back by the end of its window is cleared then. Acknowledgements of restored ids are
+    honoured. Pure logic: events in, events out.
     """
 
     def __init__(
@@ -127,11 +134,14 @@ class ResumeGuard:
         first_s: float,
         warmup_s: float = WARMUP_S,
         monitor_warmup_s: float = MONITOR_WARMUP_S,
+        hold_s: float = HOLD_S,
     ) -> None:
         self.restored = dict(restored)
         self.start_ns = start_ns
+        self.first_s = first_s
         self.until_s = first_s + warmup_s
-        self.monitor_extra_s = max(0.0, monitor_warmup_s - warmup_s)
+        self.hold_until_s = first_s + min(hold_s, warmup_s)
+        self.monitor_until_s = first_s + max(monitor_warmup_s, warmup_s)
         self._settled: set[int] = set()  # restored ids whose warm-up has been decided
         self.warming = True
         self.map: dict[int, int] = {}  # new id -> restored id
@@ -151,17 +161,44 @@ class ResumeGuard:
         return dataclasses.replace(e, alert_id=old, onset_s=onset)
 
     def deadline_s(self, rule: str) -> float:
-        """End of the warm-up of ``rule`` (rules of the support monitor settle longer)."""
-        return self.until_s + (self.monitor_extra_s if rule in MONITOR_RULES else 0.0)
+        """End of the adoption window of ``rule`` (rules of the support monitor settle longer)."""
+        return self.monitor_until_s if rule in MONITOR_RULES else self.until_s
+
+    def hold_deadline_s(self, rule: str) -> float:
+        """End of the time in which raises of ``rule`` are held back."""
+        return self.monitor_until_s if rule in MONITOR_RULES else self.hold_until_s
+
+    def _adopt(self, t_s: float, new_id: int, rule: str, manager) -> bool:
+        """Take the raise ``new_id`` as a restored alert of ``rule`` continuing, if one is
+        listed and not taken yet."""
+        old = next(
+            (a for a in self.restored.values() if a.rule == rule and a.on_list
+             and a.alert_id not in self.map.values()),
+            None,
+        )  # fmt: skip
+        if old is None:
+            return False
+        self.map[new_id] = old.alert_id
+        old.active = True
+        self.adopted += 1
+        if old.acknowledged:
+            manager.acknowledge(t_s, new_id, who="restored")  # already acknowledged
+        return True
 
     def filter(self, t_s: float, events: list[AlertEvent], manager) -> list[AlertEvent]:
         """Pass ``events`` (of ``manager``, an ``AlertManager``) through; ``t_s``: data time."""
         out: list[AlertEvent] = []
         for e in events:
             held = e.alert_id in self._held
-            if held or (e.kind == "raised" and e.t_s < self.deadline_s(e.rule)):
+            if held or (e.kind == "raised" and e.t_s < self.hold_deadline_s(e.rule)):
                 self._held.setdefault(e.alert_id, []).append(e)
                 continue
+            if (
+                e.kind == "raised"
+                and e.t_s < self.deadline_s(e.rule)
+                and self._adopt(t_s, e.alert_id, e.rule, manager)
+            ):
+                continue  # the restored alert goes on under its old id: no new raise
             out.append(self._translate(e))
             if e.kind == "cleared" and e.alert_id in self.map:
                 a = self.restored.get(self.map[e.alert_id])
@@ -172,25 +209,16 @@ class ResumeGuard:
         return out
 
     def _decide(self, t_s: float, manager) -> list[AlertEvent]:
-        """Settle every held raise and restored alert whose rule's warm-up is over."""
+        """Settle every held raise and restored alert whose time is up."""
         out: list[AlertEvent] = []
-        for new_id in [i for i, h in self._held.items() if t_s >= self.deadline_s(h[0].rule)]:
+        ready = [i for i, h in self._held.items() if t_s >= self.hold_deadline_s(h[0].rule)]
+        for new_id in ready:
             held = self._held.pop(new_id)
             alert = manager.alerts.get(new_id)
             if alert is None or not alert.active:
                 self.suppressed += 1
                 continue
-            old = next(
-                (a for a in self.restored.values() if a.rule == alert.rule and a.on_list
-                 and a.alert_id not in self.map.values()),
-                None,
-            )  # fmt: skip
-            if old is not None:
-                self.map[new_id] = old.alert_id
-                old.active = True
-                self.adopted += 1
-                if old.acknowledged:
-                    manager.acknowledge(t_s, new_id, who="restored")  # already acknowledged
+            if self._adopt(t_s, new_id, alert.rule, manager):
                 continue
             raised = held[0]
             out.append(
@@ -198,7 +226,7 @@ class ResumeGuard:
                     raised,
                     t_s=t_s,
                     message=(raised.message + " " if raised.message else "")
-                    + "(raised at the end of the warm-up after a start mid-run)",
+                    + "(held back at the start of an agent started mid-run)",
                 )
             )
         adopted = set(self.map.values())
@@ -212,8 +240,7 @@ class ResumeGuard:
                 if a.active and a.alert_id not in adopted:
                     a.active = False
                     out.append(self._restored_event(t_s, a, "cleared", "not active after restart"))
-        last = max([self.until_s, *(self.deadline_s(r) for r in MONITOR_RULES)])
-        self.warming = bool(self._held) or t_s < last
+        self.warming = bool(self._held) or t_s < self.monitor_until_s
         return out
 
     def _restored_event(self, t_s: float, a: RestoredAlert, kind: str, msg: str) -> AlertEvent:

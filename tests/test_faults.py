@@ -598,6 +598,50 @@ def test_resume_guard_adopts_a_continuing_alarm_and_drops_warmup_transients():
     assert not [e for e in events if e.kind == "acknowledged"]  # it was acknowledged already
 
 
+def test_resume_guard_does_not_delay_a_new_alarm_after_a_restart():
+    """An agent restarted at 8.0 s, 2 s before the quake of model-400-quake locks in, with
+    nothing listed from before: the start-up transients (channels not yet heard from, load
+    shares being learnt) are held back and dropped, while the genuinely new quake alarm goes out
+    when the bare pipeline raises it, not at the end of the 10 s adoption window."""
+    from agent.alerts import Severity
+    from agent.config import AgentConfig
+    from agent.pipeline import BinPipeline
+    from agent.resume import WARMUP_S, ResumeGuard
+    from drivers.sim_drivers import SimulatedDrivers
+
+    restart_s = 8.0
+
+    def run(guarded: bool):
+        drivers = SimulatedDrivers("model-400-quake", seed=1, start_ns=START_NS)
+        pipe = BinPipeline(AgentConfig(), drivers.channel_infos(), start_ns=START_NS, hht=False)
+        guard, events = None, []
+        for batch in drivers.blocks(20.0):
+            for b in batch:
+                if b.t0_ns < START_NS + int(restart_s * 1e9):
+                    continue
+                step = pipe.ingest(b)
+                if guarded and guard is None:
+                    guard = ResumeGuard({}, START_NS, (b.t0_ns - START_NS) / 1e9)
+                evs = (
+                    step.alerts
+                    if guard is None
+                    else guard.filter(pipe.quality.latest_s, step.alerts, pipe.alerts)
+                )
+                events += [e for e in evs if e.kind == "raised"]
+        return events, guard
+
+    bare, _ = run(False)
+    transients = [e for e in bare if e.t_s < restart_s + 1.0]
+    assert {e.rule for e in transients} >= {"sensor_health"}, bare  # what the hold is for
+    alarm = [e for e in bare if e.rule == "quake_level" and e.severity == Severity.ALARM]
+    assert alarm and alarm[0].t_s < restart_s + WARMUP_S  # inside the old 10 s hold
+    events, guard = run(True)
+    assert not [e for e in events if e.t_s < restart_s + 1.0 or "mid-run" in e.message], events
+    assert guard.suppressed >= len(transients)
+    got = [e for e in events if e.rule == "quake_level" and e.severity == Severity.ALARM]
+    assert got and got[0].t_s == alarm[0].t_s, (got, alarm)  # not delayed at all
+
+
 def test_resume_guard_acknowledges_restored_alarms_and_keeps_ids_apart():
     from agent.alerts import AlertManager, RuleConfig, Severity
     from agent.resume import RestoredAlert, ResumeGuard, restore_alerts
