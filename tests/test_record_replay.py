@@ -89,6 +89,28 @@ class Collector:
         return self.items
 
 
+def replay_to_fresh_network(path: str, first_key: str, n_expected: int, metadata_bin=None):
+    """Play the recording at ``path`` at full speed to a new loopback network and collect what
+    arrives; returns (player stats, collected items, ``fetch_metadata`` of ``metadata_bin``
+    asked while the player still serves it, or None)."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with (
+        open_session(ZenohOptions(listen=[ep])) as play_s,
+        open_session(ZenohOptions(connect=[ep])) as sub_s,
+        Recording(path) as rec,
+    ):
+        got = Collector(sub_s)
+        meta = None
+        with Player(play_s, [rec], speed=None) as player:
+            player.prepare()
+            wait_matching(play_s, first_key)
+            stats = player.run()
+            got.wait_for(n_expected)
+            if metadata_bin is not None:
+                meta = fetch_metadata(sub_s, metadata_bin, timeout_s=2.0)
+        return stats, got.stop(), meta
+
+
 def test_round_trip_sim_record_replay_equals_live_subscriber(tmp_path):
     drivers, batches = sim_blocks(4.0)
     blocks = [b for batch in batches for b in batch]
@@ -141,20 +163,8 @@ def test_round_trip_sim_record_replay_equals_live_subscriber(tmp_path):
         assert cont["clean"] == "true" and "no dropped or out-of-order" in cont["summary"]
 
     # Replay at full speed to a fresh network: same bytes, and the replay marker in the metadata.
-    ep2 = f"tcp/127.0.0.1:{free_port()}"
-    with (
-        open_session(ZenohOptions(listen=[ep2])) as play_s,
-        open_session(ZenohOptions(connect=[ep2])) as sub_s,
-        Recording(out) as rec,
-    ):
-        got = Collector(sub_s)
-        with Player(play_s, [rec], speed=None) as player:
-            player.prepare()
-            wait_matching(play_s, blocks[0].key)
-            stats = player.run()
-            got.wait_for(len(blocks))
-            runs, channels, problems = fetch_metadata(sub_s, "tlo1", timeout_s=2.0)
-        replayed = got.stop()
+    stats, replayed, meta = replay_to_fresh_network(out, blocks[0].key, len(blocks), "tlo1")
+    runs, channels, problems = meta
     assert stats.messages == len(blocks)
     assert by_key((k, p) for k, p, _t in replayed) == expected
     assert problems == [] and len(runs) == 1
@@ -291,19 +301,7 @@ def test_sigkill_leaves_a_file_that_replays_every_block_before_the_last_chunk(tm
 
     # `info` says what happened; replay publishes every recovered block; repair makes it valid.
     assert main(["info", out]) == 0
-    ep2 = f"tcp/127.0.0.1:{free_port()}"
-    with (
-        open_session(ZenohOptions(listen=[ep2])) as play_s,
-        open_session(ZenohOptions(connect=[ep2])) as sub_s,
-        Recording(out) as r,
-    ):
-        coll = Collector(sub_s)
-        with Player(play_s, [r], speed=None) as player:
-            player.prepare()
-            wait_matching(play_s, msgs[0].key)
-            player.run()
-            coll.wait_for(len(msgs))
-        replayed = coll.stop()
+    _stats, replayed, _ = replay_to_fresh_network(out, msgs[0].key, len(msgs))
     assert by_key((k, p) for k, p, _t in replayed) == got
     assert main(["repair", out]) == 0
     with open(str(tmp_path / "killed.repaired.mcap"), "rb") as f:

@@ -33,8 +33,13 @@ def _int64(context, builder, sig, args, i):
     return context.cast(builder, args[i], sig.args[i], types.int64)
 
 
+def _contiguous(a, dtype) -> bool:
+    """A 1-D C-contiguous array of ``dtype`` (what the lane pointers assume)."""
+    return isinstance(a, types.Array) and a.ndim == 1 and a.layout == "C" and a.dtype == dtype
+
+
 def _lanes_ptr(context, builder, sig, args, ary, index, vty):
-    """Pointer to 8 lanes of type ``vty`` at args[ary][args[index]] (1-D contiguous array)."""
+    """Pointer to the lanes (type ``vty``) at args[ary][args[index]], a 1-D C array."""
     data = context.make_array(sig.args[ary])(context, builder, args[ary]).data
     p = builder.gep(data, [_int64(context, builder, sig, args, index)])
     return builder.bitcast(p, vty.as_pointer())
@@ -45,10 +50,8 @@ def put8_offset(typingctx, dst, at, src, src_at, offset):
     """dst[at + q] = src[src_at + q] + offset for q = 0..7 (int64 arrays): one vector load,
     add and store."""
     ok = (
-        isinstance(dst, types.Array)
-        and isinstance(src, types.Array)
-        and dst.dtype == types.int64
-        and src.dtype == types.int64
+        _contiguous(dst, types.int64)
+        and _contiguous(src, types.int64)
         and all(isinstance(a, types.Integer) for a in (at, src_at, offset))
     )
     if not ok:
@@ -89,8 +92,7 @@ def _horner_codegen(lanes: int, with_u0: bool):
 
 def _horner_args_ok(out, at, floats) -> bool:
     return (
-        isinstance(out, types.Array)
-        and out.dtype == types.float64
+        _contiguous(out, types.float64)
         and isinstance(at, types.Integer)
         and all(isinstance(a, types.Float) for a in floats)
     )
