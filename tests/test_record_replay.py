@@ -89,10 +89,12 @@ class Collector:
         return self.items
 
 
-def replay_to_fresh_network(path: str, first_key: str, n_expected: int, metadata_bin=None):
-    """Play the recording at ``path`` at full speed to a new loopback network and collect what
-    arrives; returns (player stats, collected items, ``fetch_metadata`` of ``metadata_bin``
-    asked while the player still serves it, or None)."""
+def replay_to_fresh_network(
+    path: str, first_key: str, n_expected: int, metadata_bin=None, **player_kw
+):
+    """Play the recording at ``path`` (at full speed unless ``player_kw`` say otherwise) to a
+    new loopback network and collect what arrives; returns (player stats, collected items,
+    ``fetch_metadata`` of ``metadata_bin`` asked while the player still serves it, or None)."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     with (
         open_session(ZenohOptions(listen=[ep])) as play_s,
@@ -101,7 +103,7 @@ def replay_to_fresh_network(path: str, first_key: str, n_expected: int, metadata
     ):
         got = Collector(sub_s)
         meta = None
-        with Player(play_s, [rec], speed=None) as player:
+        with Player(play_s, [rec], **{"speed": None, **player_kw}) as player:
             player.prepare()
             wait_matching(play_s, first_key)
             stats = player.run()
@@ -177,21 +179,12 @@ def test_replay_at_1x_keeps_recorded_intervals_and_honours_window_and_keys(tmp_p
     out = str(tmp_path / "offline.mcap")
     record_from_sim(out, "model-400", seed=5, duration_s=3.0, start_ns=START_NS)
     keys = ["silo/*/hbm/**"]
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    with (
-        open_session(ZenohOptions(listen=[ep])) as play_s,
-        open_session(ZenohOptions(connect=[ep])) as sub_s,
-        Recording(out) as rec,
-    ):
-        got = Collector(sub_s)
-        with Player(play_s, [rec], speed=1.0, start_s=0.5, end_s=2.5, keys=keys) as player:
-            player.prepare()
-            wait_matching(play_s, "silo/tlo1/hbm/force/LC1")
-            stats = player.run()
-        time.sleep(0.3)
-        items = got.stop()
+    with Recording(out) as rec:
         recorded = list(rec.messages(keys=keys))
     window = [m for m in recorded if START_NS + 0.5e9 <= m.log_time_ns < START_NS + 2.5e9]
+    stats, items, _ = replay_to_fresh_network(
+        out, "silo/tlo1/hbm/force/LC1", len(window), speed=1.0, start_s=0.5, end_s=2.5, keys=keys
+    )
     assert stats.messages == len(window) == len(items)
     assert all("/hbm/" in k for k, _p, _t in items)
     assert [p for _k, p, _t in items] == [m.payload for m in window]
