@@ -138,7 +138,6 @@ class ResumeGuard:
     ) -> None:
         self.restored = dict(restored)
         self.start_ns = start_ns
-        self.first_s = first_s
         self.until_s = first_s + warmup_s
         self.hold_until_s = first_s + min(hold_s, warmup_s)
         self.monitor_until_s = first_s + max(monitor_warmup_s, warmup_s)
