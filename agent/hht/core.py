@@ -70,13 +70,6 @@ N_PARAMS = 9
 SPLINE_NOT_A_KNOT = 0
 SPLINE_NATURAL = 1
 
-# Reciprocals of small integer knot spacings: knots sit on samples (or mirrored samples), so
-# spacings are integers and a table lookup replaces most divisions in the spline kernels.
-_NINV = 256
-_INV = np.empty(_NINV)
-_INV[0] = np.inf
-_INV[1:] = 1.0 / np.arange(1, _NINV)
-
 
 @njit(cache=True, nogil=True)
 def _find_extrema_general(x, imax, imin):
@@ -440,7 +433,7 @@ def natural_spline(t, y, k, m2, work):
         m2[i] = m2[i] - work[i] * m2[i + 1]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def spline_eval(t, y, m2, k, out, scale, accumulate):
     """Evaluate the spline (t, y, m2) at samples 0..len(out)-1: out = scale*S (+ out if accumulate).
 
@@ -460,7 +453,7 @@ def spline_eval(t, y, m2, k, out, scale, accumulate):
             continue
         tj = t[j]
         h = t[j + 1] - tj
-        ih = _recip(h)
+        ih = 1.0 / h
         yj = y[j]
         mj = m2[j]
         mk = m2[j + 1]
@@ -480,24 +473,15 @@ def spline_eval(t, y, m2, k, out, scale, accumulate):
             break
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _recip(h):
-    """1 / h, from the table when h is a small whole number (knot spacings usually are)."""
-    k = int(h)
-    if k == h and k < _NINV:
-        return _INV[k]
-    return 1.0 / h
-
-
 @njit(cache=True, nogil=True, fastmath=FM, error_model="numpy")
 def _nak_last(t, y, k):
     """Last row (k-2) of the not-a-knot system in M_1..M_{k-2}, with M_{k-1} eliminated by
     M_{k-1} = M_{k-2} + (h_{k-2} / h_{k-3}) (M_{k-2} - M_{k-3}): returns (sub, diag, rhs)."""
     ha = t[k - 2] - t[k - 3]
     hb = t[k - 1] - t[k - 2]
-    sa = (y[k - 2] - y[k - 3]) * _recip(ha)
-    sb = (y[k - 1] - y[k - 2]) * _recip(hb)
-    iha = _recip(ha)
+    sa = (y[k - 2] - y[k - 3]) * (1.0 / ha)
+    sb = (y[k - 1] - y[k - 2]) * (1.0 / hb)
+    iha = 1.0 / ha
     return (ha - hb) * (ha + hb) * iha, (ha + hb) * (2.0 * ha + hb) * iha, 6.0 * (sb - sa)
 
 
@@ -507,9 +491,9 @@ def _nak_first(t, y):
     M_0 = M_1 + (h_0 / h_1) (M_1 - M_2): returns (diag, super, rhs)."""
     h0 = t[1] - t[0]
     h1 = t[2] - t[1]
-    s0 = (y[1] - y[0]) * _recip(h0)
-    s1 = (y[2] - y[1]) * _recip(h1)
-    ih1 = _recip(h1)
+    s0 = (y[1] - y[0]) * (1.0 / h0)
+    s1 = (y[2] - y[1]) * (1.0 / h1)
+    ih1 = 1.0 / h1
     return (h0 + h1) * (h0 + 2.0 * h1) * ih1, (h1 - h0) * (h1 + h0) * ih1, 6.0 * (s1 - s0)
 
 
@@ -679,10 +663,10 @@ def _nak_ends(t, k, m2):
     """The end second derivatives eliminated by not-a-knot, from their neighbours."""
     h0 = t[1] - t[0]
     h1 = t[2] - t[1]
-    m2[0] = m2[1] + h0 * _recip(h1) * (m2[1] - m2[2])
+    m2[0] = m2[1] + h0 * (1.0 / h1) * (m2[1] - m2[2])
     ha = t[k - 2] - t[k - 3]
     hb = t[k - 1] - t[k - 2]
-    m2[k - 1] = m2[k - 2] + hb * _recip(ha) * (m2[k - 2] - m2[k - 3])
+    m2[k - 1] = m2[k - 2] + hb * (1.0 / ha) * (m2[k - 2] - m2[k - 3])
 
 
 @njit(cache=True, nogil=True, fastmath=FM, error_model="numpy")
@@ -696,10 +680,10 @@ def _nak_back(t, k, e, g, m1, m2):
         m2[j] = mp
     h0 = t[1] - t[0]
     h1 = t[2] - t[1]
-    m2[0] = m1 + h0 * _recip(h1) * (m1 - m2[2])
+    m2[0] = m1 + h0 * (1.0 / h1) * (m1 - m2[2])
     ha = t[k - 2] - t[k - 3]
     hb = t[k - 1] - t[k - 2]
-    m2[k - 1] = mp + hb * _recip(ha) * (mp - m2[k - 3])
+    m2[k - 1] = mp + hb * (1.0 / ha) * (mp - m2[k - 3])
 
 
 @njit(cache=True, nogil=True, fastmath=FM, error_model="numpy", inline="always")
