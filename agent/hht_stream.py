@@ -359,16 +359,9 @@ class HHTStream:
             total_cols = st.fine_cols + coarse_cols
             n_imfs = nfine + coarse.shape[0]
         else:
-            if self.method == "eemd":
-                parts = _eemd(
-                    win,
-                    trials=self.trials,
-                    seed=self.seed,
-                    sifting=self.sifting,
-                    workers=self.ensemble_workers,
-                )
-            elif self.method == "ceemdan":
-                parts = _ceemdan(
+            if self.method in ("eemd", "ceemdan"):
+                ensemble = _eemd if self.method == "eemd" else _ceemdan
+                parts = ensemble(
                     win,
                     trials=self.trials,
                     seed=self.seed,
