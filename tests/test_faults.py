@@ -449,9 +449,15 @@ def test_router_restart_everyone_reconnects_and_losses_are_counted(procs, networ
 FSIZE_LIMIT = 400_000  # bytes: the recorder's output "disk" fills after ~2 s of the stream
 
 
-def _limit_file_size() -> None:  # runs in the child between fork and exec
-    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # so the write fails with EFBIG instead
-    resource.setrlimit(resource.RLIMIT_FSIZE, (FSIZE_LIMIT, FSIZE_LIMIT))
+def _file_size_limit(limit_bytes: int):
+    """A ``preexec_fn`` (it runs in the child between fork and exec) that caps every file the
+    child writes at ``limit_bytes``, as a full disk would."""
+
+    def preexec() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # so the write fails with EFBIG instead
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+
+    return preexec
 
 
 @pytest.mark.timeout(240)
@@ -460,7 +466,7 @@ def test_recorder_disk_full_says_so_keeps_its_file_and_agent_goes_on(procs, netw
     rec_path = tmp_path / "full.mcap"
     procs.start("agent", "agent", *client(endpoint), "--no-hht")
     procs.start("record", "record", rec_path, *client(endpoint), "--status-every", 0,
-                split_stderr=True, preexec_fn=_limit_file_size)  # fmt: skip
+                split_stderr=True, preexec_fn=_file_size_limit(FSIZE_LIMIT))  # fmt: skip
     procs.wait_text("agent", "waiting for silo/")
     procs.wait_text("record", "recording silo/**")
     procs.start("sim", *sim_args(endpoint, "--scenario", "model-400", "--seed", 4, "--speed", 5,
@@ -503,12 +509,9 @@ def test_recorder_disk_full_says_so_keeps_its_file_and_agent_goes_on(procs, netw
     print(f"\ndisk full: recorder exit 3 after {durable} durable messages; agent went on")
 
 
-RRD_LIMIT = 1_000_000  # bytes: the agent's headless .rrd fills after ~10 s of acquisition
-
-
-def _limit_rrd_size() -> None:  # the agent's other files (journal, numba cache) stay below
-    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-    resource.setrlimit(resource.RLIMIT_FSIZE, (RRD_LIMIT, RRD_LIMIT))
+# bytes: the agent's headless .rrd fills after ~10 s of acquisition; its other files (journal,
+# numba cache) stay below
+RRD_LIMIT = 1_000_000
 
 
 @pytest.mark.timeout(240)
@@ -516,7 +519,8 @@ def test_rrd_that_cannot_be_written_is_reported_and_monitoring_goes_on(procs, ne
     endpoint, watch = network
     rrd, journal = tmp_path / "view.rrd", tmp_path / "alerts.mcap"
     procs.start("agent", "agent", *client(endpoint), "--rrd", rrd, "--journal", journal,
-                "--idle-timeout", 5, split_stderr=True, preexec_fn=_limit_rrd_size)  # fmt: skip
+                "--idle-timeout", 5, split_stderr=True,
+                preexec_fn=_file_size_limit(RRD_LIMIT))  # fmt: skip
     procs.wait_text("agent", "waiting for silo/")
     procs.start("sim", *sim_args(endpoint, "--scenario", "model-400-quake", "--seed", 1,
                                  "--speed", 5, "--duration", 30))  # fmt: skip
