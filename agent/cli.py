@@ -21,11 +21,11 @@ SUBCOMMANDS: list[tuple[str, str]] = [
     ("replay", "replay.replay_cli"),
     ("info", "replay.info_cli"),
     ("repair", "replay.repair_cli"),
-    ("respond", "agent.respond_cli"),
-    ("analyze", "agent.analyze_cli"),
-    ("agent", "agent.agent_cli:register_agent"),
-    ("demo", "agent.agent_cli:register_demo"),
-    ("status", "agent.status_cli"),
+    ("respond", "agent.offline.respond_cli"),
+    ("analyze", "agent.offline.analyze_cli"),
+    ("agent", "agent.service.agent_cli:register_agent"),
+    ("demo", "agent.service.agent_cli:register_demo"),
+    ("status", "agent.service.status_cli"),
 ]
 
 

@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from agent.runtime import replay_into_agent
+from agent.service.runtime import replay_into_agent
 from drivers import wire
 from replay.mcap_reader import Recording
 from replay.recorder import record_from_sim
@@ -38,7 +38,7 @@ def main() -> None:
         wire.decode_block(p)
     decode_s = time.perf_counter() - t
 
-    from agent.viewer import RerunView
+    from agent.view.viewer import RerunView
 
     def make_viewer(channels, start_ns):
         return RerunView(channels, "tlo1", start_ns=start_ns, rrd=str(tmp / "run.rrd"))

@@ -5,7 +5,7 @@ cells, all at 2400 S/s (the EOM experiments of thesis 4.5), generated before tim
 0.1 s blocks as the live agent receives them.
 
 Figures:
-* estimator pipeline (:class:`agent.residual.SupportMonitor`: band filters with AC-coupling
+* estimator pipeline (:class:`agent.monitor.residual.SupportMonitor`: band filters with AC-coupling
   correction and drift-free integration, remaining mass / flow / states, support residual,
   reconstructed excitation, thesis-mode Eq 6-7, RLS stiffness identification, f_n(t), the
   tray-aided Kalman/RTS mass and flow fed with the tray beams at 10 S/s) on the
@@ -13,8 +13,9 @@ Figures:
   CPU seconds per second of data = fraction of one core (goal < 0.02);
 * reference measured in the same run: a plain numpy pass over the same blocks (mean, RMS and
   peak of every channel), and the estimator's cost as a multiple of it;
-* integrator: Newmark average-acceleration steps per second of :func:`agent.eom.integrate_eom`
-  with M, c, k and F changing at every step, and generalized-alpha for comparison.
+* integrator: Newmark average-acceleration steps per second of
+  :func:`agent.monitor.eom.integrate_eom` with M, c, k and F changing at every step, and
+  generalized-alpha for comparison.
 
 Last line: JSON with ``estimator_core_fraction`` and ``integrator_steps_per_s``.
 
@@ -29,7 +30,7 @@ import time
 
 import numpy as np
 
-from agent import eom, residual
+from agent.monitor import eom, residual
 from drivers.scenarios import get_scenario
 from drivers.simulator import Simulator
 

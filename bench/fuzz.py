@@ -1,4 +1,4 @@
-"""Longer fuzzing run of the bad-input targets of ``tests/test_fuzz.py``.
+"""Longer fuzzing run of the bad-input targets of ``tests/system/test_fuzz.py``.
 
 Runs every hypothesis test of that file (payload decoders, crafted SampleBlocks, the agent
 config loader, ``respond``'s CSV reader, the MCAP reader on random bytes and on mutated and
@@ -36,7 +36,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _load_tests():
-    spec = importlib.util.spec_from_file_location("siloquake_fuzz", ROOT / "tests" / "test_fuzz.py")
+    path = ROOT / "tests" / "system" / "test_fuzz.py"
+    spec = importlib.util.spec_from_file_location("siloquake_fuzz", path)
     mod = importlib.util.module_from_spec(spec)
     sys.path.insert(0, str(ROOT))
     spec.loader.exec_module(mod)

@@ -1,4 +1,4 @@
-"""Benchmark of agent.hht against PyEMD on the same 20480-sample window (10 s at 2048 S/s).
+"""Benchmark of agent.monitor.hht against PyEMD on the same 20480-sample window (10 s at 2048 S/s).
 
 Prints our time and PyEMD's for EMD, EEMD and CEEMDAN with the ratio, the sift counts and a
 separation-quality check, the time of EMD + Hilbert + marginal spectrum per channel window, and
@@ -29,10 +29,10 @@ import time
 
 import numpy as np
 
-from agent.hht import ceemdan, eemd, emd
-from agent.hht.ensemble import _NOISE_CACHE
-from agent.hht_stream import HHTStreamBank
-from agent.spectra import marginal_spectrum
+from agent.monitor.hht import ceemdan, eemd, emd
+from agent.monitor.hht.ensemble import _NOISE_CACHE
+from agent.monitor.hht.stream import HHTStreamBank
+from agent.monitor.spectra import marginal_spectrum
 
 FS = 2048.0
 N = 20480

@@ -96,8 +96,8 @@ def soak_scenario(
 def run_drivers(args: argparse.Namespace) -> int:
     """Child process: publish the soak scenario paced at ``--speed``, printing progress."""
     from drivers.publisher import BlockPublisher, paced, wait_for_subscriber
-    from drivers.sim_cli import _timed
     from drivers.sim_drivers import SimulatedDrivers
+    from drivers.sim_publish import timed
     from drivers.transport import ZenohOptions, open_session
 
     duration = args.hours * 3600.0
@@ -121,7 +121,7 @@ def run_drivers(args: argparse.Namespace) -> int:
         last = 0.0
         t_s = 0.0
         for t_s, batch in paced(
-            ((t, (t, b)) for t, b in _timed(drivers.blocks(duration), drivers.start_ns)),
+            ((t, (t, b)) for t, b in timed(drivers.blocks(duration), drivers.start_ns)),
             args.speed,
         ):
             for block in batch:

@@ -1,6 +1,6 @@
 """Closed-form references for the equation-of-motion tests (derivations in docs/estimator.md).
 
-Independent of agent/eom.py: they use only numpy and scipy.special.
+Independent of agent/monitor/eom.py: they use only numpy and scipy.special.
 """
 
 from __future__ import annotations

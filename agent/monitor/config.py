@@ -1,0 +1,329 @@
+"""The agent's TOML configuration: the bin, the channel map and the alert thresholds.
+
+Every field has a default suited to the 1:10 model bin (thesis Table 6-2), so the agent runs with
+no file at all; ``docs/agent-config.toml`` is a complete, commented example. A bad file is refused
+with a :class:`ConfigError` naming the field (``alerts.quake_level.raise``), never half-applied.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from agent.monitor.alerts import RuleConfig, Severity
+
+MAX_HHT_WINDOW_S = 600.0
+MAX_HHT_CHANNELS = 256
+MAX_QUAKE_BAND_HZ = 50.0
+
+
+class ConfigError(ValueError):
+    """A configuration value that is missing, mistyped or out of range; names the field."""
+
+
+@dataclass(frozen=True)
+class BinConfig:
+    """Structure of the bin for the equation of silo quaking (thesis 6.2, Eq 6-3 to 6-7)."""
+
+    id: str = "tlo1"
+    stationary_mass_kg: float = 175.0  # Table 6-2
+    stiffness_n_per_m: float = 4.55e6  # Table 6-2, vertical, at the supports
+    damping_ratio: float = 0.02  # Table 6-2
+    capacity_kg: float = 2500.0  # ore the bin holds when full
+    tare_from_data: bool = False  # calibrate the tare from an empty-bin period instead
+    lateral_stiffness_ratio: float = 0.1  # lateral / vertical stiffness (DOMAIN: about 1/10)
+    resonance_min_m_s2: float = 0.05  # HHT band amplitude below which resonance is not judged
+
+
+@dataclass(frozen=True)
+class ChannelConfig:
+    """Which channel does what. Empty means: take it from the drivers' channel metadata."""
+
+    eom: dict[str, str] = field(default_factory=dict)  # load cell -> accelerometer beside it
+    structure: dict[str, float] = field(default_factory=dict)  # accelerometer -> vote weight
+    ignore: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class HhtConfig:
+    window_s: float = 10.0
+    hop_s: float = 1.0
+    quake_band_hz: float = 3.0
+    max_channels: int = 16
+
+
+def _rule(name, raise_level, clear_level, severity, min_s, clear_s, above, vote, description):
+    return RuleConfig(
+        name,
+        raise_level,
+        clear_level,
+        severity,
+        min_duration_s=min_s,
+        clear_duration_s=clear_s,
+        above=above,
+        vote=vote,
+        description=description,
+    )
+
+
+# Levels are in the units of the value each rule watches (see docs/agent.md).
+DEFAULT_RULES: tuple[RuleConfig, ...] = (
+    # fmt: off
+    _rule(
+        "quake_level",
+        0.6,
+        0.3,
+        Severity.ALARM,
+        0.0,
+        3.0,
+        True,
+        3.0,
+        "quake-band (< 3 Hz) acceleration RMS on the structure, m/s^2",
+    ),
+    _rule(
+        "quake_level_warning",
+        0.5,
+        0.25,
+        Severity.WARNING,
+        0.5,
+        3.0,
+        True,
+        3.0,
+        "quake-band acceleration RMS on the structure approaching the alarm level, m/s^2",
+    ),
+    _rule(
+        "resonance",
+        0.10,
+        0.15,
+        Severity.WARNING,
+        2.0,
+        3.0,
+        False,
+        0.0,
+        "dominant pulsation frequency within this fraction of a natural frequency",
+    ),
+    _rule(
+        "stiffness_loss",
+        0.85,
+        0.92,
+        Severity.ALARM,
+        2.0,
+        5.0,
+        False,
+        0.0,
+        "identified support stiffness as a fraction of the configured stiffness",
+    ),
+    _rule(
+        "support_residual",
+        0.25,
+        0.15,
+        Severity.WARNING,
+        2.0,
+        5.0,
+        True,
+        0.0,
+        "support residual RMS as a fraction of the dynamic reaction RMS",
+    ),
+    _rule(
+        "din4150",
+        1.0,
+        0.8,
+        Severity.WARNING,
+        0.0,
+        5.0,
+        True,
+        0.0,
+        "peak velocity as a fraction of the DIN 4150-3 line 1 guideline value",
+    ),
+    _rule(
+        "sensor_health",
+        0.5,
+        0.5,
+        Severity.ADVISORY,
+        0.0,
+        2.0,
+        True,
+        0.0,
+        "channels in a bad data-quality state (flat, NaN, saturated, silent)",
+    ),
+    _rule(
+        "mass_degraded",
+        0.5,
+        0.5,
+        Severity.WARNING,
+        0.0,
+        2.0,
+        True,
+        0.0,
+        "mass from a sum reconstructed without a bad load cell (1) or unavailable (2)",
+    ),
+    # fmt: on
+)
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    bin: BinConfig = field(default_factory=BinConfig)
+    channels: ChannelConfig = field(default_factory=ChannelConfig)
+    hht: HhtConfig = field(default_factory=HhtConfig)
+    rules: tuple[RuleConfig, ...] = DEFAULT_RULES
+
+    def rule(self, name: str) -> RuleConfig:
+        return next(r for r in self.rules if r.name == name)
+
+
+_RULE_KEYS = {
+    "raise": "raise_level",
+    "clear": "clear_level",
+    "severity": "severity",
+    "min_duration_s": "min_duration_s",
+    "clear_duration_s": "clear_duration_s",
+    "vote": "vote",
+    "weights": "weights",
+}
+
+
+def load_config(path: str | Path | None = None, text: str | None = None) -> AgentConfig:
+    """Read a TOML config (file or text); missing sections and fields keep their defaults."""
+    if path is None and text is None:
+        return AgentConfig()
+    try:
+        raw = tomllib.loads(text) if text is not None else tomllib.loads(Path(path).read_text())
+    except OSError as exc:
+        raise ConfigError(f"cannot read config {path}: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config is not valid TOML: {exc}") from None
+    return parse_config(raw)
+
+
+def parse_config(raw: dict[str, Any]) -> AgentConfig:
+    _only(raw, {"bin", "channels", "hht", "alerts"}, "")
+    cfg = AgentConfig(
+        bin=_dataclass(BinConfig, raw.get("bin", {}), "bin"),
+        channels=_channels(raw.get("channels", {})),
+        hht=_dataclass(HhtConfig, raw.get("hht", {}), "hht"),
+        rules=_rules(raw.get("alerts", {})),
+    )
+    b = cfg.bin
+    for name in ("stationary_mass_kg", "stiffness_n_per_m", "capacity_kg"):
+        if not getattr(b, name) > 0:
+            raise ConfigError(f"bin.{name} must be positive, got {getattr(b, name)}")
+    if not 0 < b.lateral_stiffness_ratio <= 10:
+        raise ConfigError(
+            f"bin.lateral_stiffness_ratio must be in (0, 10], got {b.lateral_stiffness_ratio}"
+        )
+    if not 0 <= b.damping_ratio < 1:
+        raise ConfigError(f"bin.damping_ratio must be in [0, 1), got {b.damping_ratio}")
+    h = cfg.hht
+    if not (h.window_s > 0 and 0 < h.hop_s <= h.window_s):
+        raise ConfigError("hht.hop_s must be positive and at most hht.window_s")
+    if not h.quake_band_hz > 0.1:
+        raise ConfigError(f"hht.quake_band_hz must be above 0.1 Hz, got {h.quake_band_hz}")
+    if not 0 <= h.max_channels <= MAX_HHT_CHANNELS:
+        raise ConfigError(
+            f"hht.max_channels must be in [0, {MAX_HHT_CHANNELS}], got {h.max_channels}"
+        )
+    # Bounds on sizes: the HHT buffers window_s of a 128 S/s copy per channel.
+    if h.window_s > MAX_HHT_WINDOW_S:
+        raise ConfigError(f"hht.window_s must be at most {MAX_HHT_WINDOW_S:g} s, got {h.window_s}")
+    if h.quake_band_hz > MAX_QUAKE_BAND_HZ:
+        raise ConfigError(
+            f"hht.quake_band_hz must be at most {MAX_QUAKE_BAND_HZ:g} Hz (the HHT copy is "
+            f"sampled at 128 S/s), got {h.quake_band_hz}"
+        )
+    return cfg
+
+
+def _only(table: Any, allowed: set[str], where: str) -> None:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where or 'config'} must be a table")
+    unknown = set(table) - allowed
+    if unknown:
+        prefix = f"{where}." if where else ""
+        raise ConfigError(
+            f"unknown config field {prefix}{sorted(unknown)[0]} "
+            f"(known: {', '.join(sorted(allowed))})"
+        )
+
+
+def _dataclass(cls, table: Any, where: str):
+    names = {f.name: f for f in fields(cls)}
+    _only(table, set(names), where)
+    values = {}
+    for key, value in table.items():
+        default = getattr(cls(), key)
+        values[key] = _typed(value, type(default), f"{where}.{key}")
+    return cls(**values)
+
+
+def _typed(value: Any, kind: type, where: str) -> Any:
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where} must be true or false, got {value!r}")
+        return value
+    if kind is int and not (isinstance(value, int) and not isinstance(value, bool)):
+        raise ConfigError(f"{where} must be a whole number, got {value!r}")
+    if kind in (int, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where} must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where} must be finite, got {value!r}")
+        return kind(value)
+    if kind is str:
+        if not isinstance(value, str) or not value:
+            raise ConfigError(f"{where} must be a non-empty string, got {value!r}")
+        return value
+    raise ConfigError(f"{where}: unsupported value {value!r}")
+
+
+def _channels(table: Any) -> ChannelConfig:
+    _only(table, {"eom", "structure", "ignore"}, "channels")
+    eom = table.get("eom", {})
+    _only(eom, {"LC1", "LC2", "LC3", "LC4"}, "channels.eom")
+    eom = {k: _typed(v, str, f"channels.eom.{k}") for k, v in eom.items()}
+    structure = table.get("structure", {})
+    if not isinstance(structure, dict):
+        raise ConfigError("channels.structure must be a table of accelerometer = weight")
+    structure = {k: _typed(v, float, f"channels.structure.{k}") for k, v in structure.items()}
+    for k, w in structure.items():
+        if w < 0:
+            raise ConfigError(f"channels.structure.{k} must not be negative, got {w}")
+    ignore = table.get("ignore", [])
+    if not isinstance(ignore, list):
+        raise ConfigError("channels.ignore must be a list of channel ids")
+    ignore = tuple(_typed(v, str, "channels.ignore[]") for v in ignore)
+    return ChannelConfig(eom=eom, structure=structure, ignore=ignore)
+
+
+def _rules(table: Any) -> tuple[RuleConfig, ...]:
+    defaults = {r.name: r for r in DEFAULT_RULES}
+    _only(table, set(defaults), "alerts")
+    out = []
+    for name, rule in defaults.items():
+        overrides = table.get(name, {})
+        where = f"alerts.{name}"
+        _only(overrides, set(_RULE_KEYS), where)
+        values = {}
+        for key, value in overrides.items():
+            target = _RULE_KEYS[key]
+            if key == "severity":
+                try:
+                    values[target] = Severity.parse(value)
+                except ValueError as exc:
+                    raise ConfigError(f"{where}.severity: {exc}") from None
+            elif key == "weights":
+                if not isinstance(value, dict):
+                    raise ConfigError(f"{where}.weights must be a table of channel = weight")
+                values[target] = {
+                    k: _typed(v, float, f"{where}.weights.{k}") for k, v in value.items()
+                }
+            else:
+                values[target] = _typed(value, float, f"{where}.{key}")
+        try:
+            out.append(replace(rule, **values))
+        except ValueError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+    return tuple(out)

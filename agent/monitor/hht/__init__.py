@@ -1,0 +1,31 @@
+"""Hilbert-Huang transform (thesis 3.6): EMD, EEMD, CEEMDAN and the Hilbert spectrum.
+
+* :func:`emd` - empirical mode decomposition, (n_imfs + 1, n) with the residue last.
+* :func:`eemd` - ensemble EMD (Wu & Huang 2009).
+* :func:`ceemdan` - improved CEEMDAN (Colominas, Schlotthauer & Torres 2014).
+* :func:`instantaneous` - instantaneous amplitude and frequency (normalised Hilbert transform).
+* :func:`hilbert_spectrum` - H(f, t) on a frequency grid; see also
+  :func:`agent.monitor.spectra.marginal_spectrum`.
+"""
+
+from agent.monitor.hht.emd import EMDInfo, HHTInputError, Sifting, emd
+from agent.monitor.hht.ensemble import ceemdan, eemd
+from agent.monitor.hht.hilbert import (
+    HilbertSpectrum,
+    hilbert_spectrum,
+    instantaneous,
+    normalize_imf,
+)
+
+__all__ = [
+    "EMDInfo",
+    "HHTInputError",
+    "HilbertSpectrum",
+    "Sifting",
+    "ceemdan",
+    "eemd",
+    "emd",
+    "hilbert_spectrum",
+    "instantaneous",
+    "normalize_imf",
+]

@@ -1,0 +1,183 @@
+"""Streaming vibration levels of one accelerometer channel: quake band and DIN 4150-3 velocity.
+
+Per block (a DAQ read, typically 0.1 s) :class:`LevelTracker` returns
+
+* the RMS and peak of the acceleration in the quake band (low-pass, default below 3 Hz: the
+  thesis finds most of the silo-quake energy below 2 Hz, 5.3) over a short sliding window, which
+  is what reacts within a second of a quake's onset;
+* the peak particle velocity (PPV) of the band 1-80 Hz over the same window, with the frequency of
+  its largest half cycle, and the DIN 4150-3 (1999) guideline value for short-term vibration of
+  industrial buildings (Table 1, line 1) at that frequency, so the rule can compare the two.
+
+Filters keep their state across blocks and are reset on a gap or a non-finite sample, like ObsPy's
+``RtTrace``: samples across a gap are never mixed. Filtering is a numba second-order-section
+kernel with carried state (``agent.monitor.sosfilt``), no per-sample Python.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+from scipy import signal
+
+from agent.monitor.sosfilt import _sosfilt
+
+# DIN 4150-3:1999 Table 1, line 1 (commercial/industrial buildings), foundation, short-term:
+# (frequency Hz, guideline peak velocity m/s), linear in between, constant outside.
+DIN4150_3_LINE1 = ((1.0, 0.020), (10.0, 0.020), (50.0, 0.040), (100.0, 0.050))
+
+
+def din4150_3_limit_m_s(freq_hz: float | np.ndarray) -> float | np.ndarray:
+    """DIN 4150-3 line 1 guideline value (m/s) at the dominant frequency ``freq_hz``."""
+    f, v = zip(*DIN4150_3_LINE1, strict=True)
+    return np.interp(freq_hz, f, v)
+
+
+@dataclass(frozen=True)
+class Level:
+    """Levels of one channel at the end of a block (time ``t_s`` on the acquisition clock)."""
+
+    t_s: float
+    quake_rms_m_s2: float
+    quake_peak_m_s2: float
+    ppv_m_s: float
+    ppv_freq_hz: float
+    din_limit_m_s: float
+    valid: bool  # False while the window holds fewer samples than it should (start, gap, NaN)
+
+
+class LevelTracker:
+    """Quake-band acceleration and peak velocity of one channel, block by block.
+
+    Parameters
+    ----------
+    sample_rate_hz : channel rate (S/s)
+    quake_band_hz : upper edge of the quake band (Hz), 4th-order Butterworth low-pass
+    window_s : sliding window for RMS and peaks (s)
+    velocity_band_hz : band of the velocity measurement (DIN 4150-3 uses 1-80 Hz)
+    """
+
+    def __init__(
+        self,
+        sample_rate_hz: float,
+        quake_band_hz: float = 3.0,
+        window_s: float = 1.0,
+        velocity_band_hz: tuple[float, float] = (1.0, 80.0),
+    ) -> None:
+        if not sample_rate_hz > 0:
+            raise ValueError(f"sample_rate_hz must be positive, got {sample_rate_hz}")
+        nyq = sample_rate_hz / 2
+        if not 0 < quake_band_hz < nyq:
+            raise ValueError(f"quake_band_hz must be in (0, {nyq}), got {quake_band_hz}")
+        lo, hi = velocity_band_hz
+        hi = min(2 * hi, 0.45 * sample_rate_hz)
+        self.fs = float(sample_rate_hz)
+        self._lp = signal.butter(4, quake_band_hz, "lowpass", fs=self.fs, output="sos")
+        # Corners at half / twice the band edges keep the DIN band itself flat to a few %.
+        self._bp = signal.butter(2, (lo / 2, hi), "bandpass", fs=self.fs, output="sos")
+        self._hp = signal.butter(2, lo / 2, "highpass", fs=self.fs, output="sos")
+        self.window_n = max(1, round(window_s * self.fs))
+        self.settle_n = round(4.0 * self.fs / lo)  # filters ring down from a reset
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget filter state and window (after a gap or bad data)."""
+        self._zlp = np.zeros((self._lp.shape[0], 2))
+        self._zbp = np.zeros((self._bp.shape[0], 2))
+        self._zhp = np.zeros((self._hp.shape[0], 2))
+        self._state = np.zeros(2)  # running velocity integral, previous band acceleration
+        self._qring = np.zeros(self.window_n)
+        self._vring = np.zeros(self.window_n)
+        self._pos = 0  # next write position in the rings
+        self._seen = 0
+
+    def update(self, t_end_s: float, samples: np.ndarray, contiguous: bool = True) -> Level:
+        """Feed one block ending at ``t_end_s`` (s). ``contiguous=False`` resets first."""
+        x = np.ascontiguousarray(samples, dtype=np.float64)
+        if not contiguous:
+            self.reset()
+        if not np.all(np.isfinite(x)):
+            self.reset()
+            return Level(t_end_s, np.nan, np.nan, np.nan, np.nan, np.nan, False)
+        self._seen += x.size
+        rms, q_peak, ppv, span = _level_kernel(
+            x, self._lp, self._zlp, self._bp, self._zbp, self._hp, self._zhp, self._state,
+            self._qring, self._vring, self._pos, min(self._seen, self.window_n), 1.0 / self.fs,
+        )  # fmt: skip
+        self._pos = (self._pos + x.size) % self.window_n
+        freq = self.fs / span if span > 0 else 1.0  # no crossing: the most conservative DIN line
+        return Level(
+            t_s=t_end_s,
+            quake_rms_m_s2=rms,
+            quake_peak_m_s2=q_peak,
+            ppv_m_s=ppv,
+            ppv_freq_hz=freq,
+            din_limit_m_s=float(din4150_3_limit_m_s(freq)),
+            valid=self._seen >= self.settle_n + self.window_n,
+        )
+
+
+@njit(cache=True, nogil=True)
+def _level_kernel(x, lp, zlp, bp, zbp, hp, zhp, state, qring, vring, pos, filled, dt):
+    """Filters, velocity integration, ring update and window statistics of one block.
+
+    Returns (quake RMS, quake peak, peak |velocity|, samples per cycle of the peak's half cycle:
+    twice the zero-crossing span, or four times the crossing-to-peak distance when the window
+    cuts one side off; 0 when there is no crossing).
+    """
+    quake = _sosfilt(lp, x, zlp)
+    band = _sosfilt(bp, x, zbp)
+    vel_raw = np.empty_like(band)
+    acc = state[0]
+    prev = state[1]
+    for k in range(band.shape[0]):  # trapezoidal rule, then a high-pass against drift
+        acc += 0.5 * (band[k] + prev) * dt
+        prev = band[k]
+        vel_raw[k] = acc
+    state[0] = acc
+    state[1] = prev
+    vel = _sosfilt(hp, vel_raw, zhp)
+    m = qring.shape[0]
+    p = pos
+    for k in range(x.shape[0]):
+        qring[p] = quake[k]
+        vring[p] = vel[k]
+        p = (p + 1) % m
+    # p is now the oldest sample of a full ring; only the newest `filled` samples are data.
+    oldest = (p - filled) % m
+    ss = 0.0
+    q_peak = 0.0
+    v_peak = -1.0
+    i_peak = 0
+    for j in range(filled):
+        r = (oldest + j) % m
+        ss += qring[r] * qring[r]
+        a = abs(qring[r])
+        if a > q_peak:
+            q_peak = a
+        b = abs(vring[r])
+        if b > v_peak:
+            v_peak = b
+            i_peak = j
+    sign = vring[(oldest + i_peak) % m] < 0.0
+    left = -1
+    for j in range(i_peak - 1, -1, -1):
+        if (vring[(oldest + j) % m] < 0.0) != sign:
+            left = j
+            break
+    right = -1
+    for j in range(i_peak + 1, filled):
+        if (vring[(oldest + j) % m] < 0.0) != sign:
+            right = j
+            break
+    if left >= 0 and right >= 0:
+        span = 2.0 * max(right - left, 1)
+    elif left >= 0:
+        span = 4.0 * max(i_peak - left, 1)
+    elif right >= 0:
+        span = 4.0 * max(right - i_peak, 1)
+    else:
+        span = 0.0
+    return np.sqrt(ss / filled), q_peak, v_peak, span

@@ -1,0 +1,591 @@
+"""One bin's processing: decoded blocks in, estimates, spectra, data quality and alerts out.
+
+No Zenoh, MCAP or Rerun here: :class:`BinPipeline` takes :class:`drivers.wire.Block` objects in
+the order they arrive and returns what each one completed (a :class:`Step`). Everything is timed
+on the acquisition clock, and anything that combines channels waits until every live channel has
+delivered the same block (same sequence number), so the same recording gives the same results
+and the same alert journal whatever the arrival order or replay speed.
+
+Data flow per block:
+
+* every block: continuity (lost/late blocks) and data quality per channel;
+* accelerometers: quake-band level and DIN 4150-3 velocity per channel (``agent.monitor.levels``),
+  the sliding-window Hilbert-Huang spectrum on a decimated copy (``agent.monitor.hht.stream``), and,
+  for the four beside the load cells, their mean into the support monitor;
+* load cells (summed over LC1..LC4 block by block) and tray: the support monitor
+  (``agent.monitor.residual.SupportMonitor``): remaining mass, flow, state, motion, support
+  residual, reconstructed excitation, thesis comparison, identified stiffness and natural frequency;
+* rules (``agent.monitor.alerts``) on the structure channels' levels (weighted vote), on the
+  identified stiffness and residual, on HHT dominant frequency against the natural frequencies, and
+  on sensor health.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from agent.monitor.alerts import AlertEvent, AlertManager
+from agent.monitor.config import AgentConfig
+from agent.monitor.decimate import Decimator
+from agent.monitor.hht.stream import HHTStream, WindowResult
+from agent.monitor.levels import Level, LevelTracker
+from agent.monitor.quality import BAD_STATES, LoadShareMonitor, QualityChange, QualityMonitor
+from agent.monitor.residual import MonitorBlock, MonitorConfig, SupportMonitor
+from drivers import continuity, wire
+from drivers.continuity import ContinuityTracker
+
+LOAD_CELLS = ("LC1", "LC2", "LC3", "LC4")
+HHT_RATE_HZ = 128.0  # decimated rate of the HHT copy (quake band and global modes < 50 Hz)
+LEVEL_WINDOW_S = 0.2  # short, so a quake alarm can follow its onset within a second
+RULE_TICK_S = 0.1  # cadence of the rules fed from the support monitor
+STRAGGLER_BLOCKS = 20  # how long a group waits for a late channel (2 s of 0.1 s reads)
+LC_SILENCE_S = 2.0  # motion more than this ahead of the last load-cell read is not buffered
+CLOCK_TOLERANCE_S = 1e-3  # a block starting this far from where its channel left off is a break
+
+# Mass status (series ``mass_status`` and rule ``mass_degraded``).
+MASS_OK, MASS_RECONSTRUCTED, MASS_UNAVAILABLE = 0, 1, 2
+
+
+@dataclass
+class Series:
+    """A regularly sampled result: ``values[i]`` at ``t0_s + i / rate_hz`` (run clock, s)."""
+
+    name: str
+    quantity: str
+    t0_s: float
+    rate_hz: float
+    values: np.ndarray
+
+
+@dataclass
+class Step:
+    """What one block completed."""
+
+    series: list[Series] = field(default_factory=list)
+    levels: dict[str, Level] = field(default_factory=dict)  # channel id -> latest level
+    spectra: list[tuple[str, WindowResult]] = field(default_factory=list)
+    alerts: list[AlertEvent] = field(default_factory=list)
+    quality: list[QualityChange] = field(default_factory=list)
+    accel: list[wire.Block] = field(default_factory=list)  # raw accelerograms, for display
+
+    def extend(self, other: Step) -> None:
+        self.series += other.series
+        self.levels.update(other.levels)
+        self.spectra += other.spectra
+        self.alerts += other.alerts
+        self.quality += other.quality
+        self.accel += other.accel
+
+
+@dataclass
+class _Accel:
+    info: wire.ChannelInfo
+    levels: LevelTracker
+    hht: HHTStream | None
+    decimator: Decimator | None
+    eom: bool
+    last_seq: int = -1
+    next_ns: int | None = None  # where the channel's last used block ended (ns)
+
+
+class BinPipeline:
+    """Processing of one bin from its channel metadata and the agent configuration.
+
+    ``start_ns`` is the run's time origin (``RunInfo.start_ns``); without it, the first block's
+    first-sample time is used.
+    """
+
+    def __init__(
+        self,
+        config: AgentConfig,
+        channels: list[wire.ChannelInfo],
+        start_ns: int | None = None,
+        hht: bool = True,
+    ) -> None:
+        self.config = config
+        self.start_ns = start_ns
+        self.continuity = ContinuityTracker()
+        self.quality = QualityMonitor()
+        self.hht = hht
+        self.infos: dict[str, wire.ChannelInfo] = {}
+        self.accels: dict[str, _Accel] = {}
+        self.eom_ids: list[str] = []
+        self.monitor: SupportMonitor | None = None
+        # A channel without a configured weight votes with weight 1 (Rule's default).
+        self.alerts = AlertManager(
+            [
+                replace(r, weights=dict(config.channels.structure))
+                if r.name.startswith("quake_level") and not r.weights
+                else r
+                for r in config.rules
+            ]
+        )
+        self.add_channels(channels)
+        self._lc: dict[int, dict[str, wire.Block]] = defaultdict(dict)
+        self._eom: dict[int, dict[str, wire.Block]] = defaultdict(dict)
+        self._tick: dict[int, dict[str, Level]] = defaultdict(dict)
+        self._tray: list[wire.Block] = []
+        self._last_tick = -1
+        self._lc_t0_s: float | None = None  # time of the first load-cell read
+        self._lc_next_s: float | None = None  # expected start of the next load-cell read
+        self._eom_next_s: float | None = None  # expected start of the next motion block
+        self.monitor_restarts = 0
+        self._live: set[str] = set()
+        self._seen_keys: set[str] = set()
+        self._natural_hz = math.nan
+        self.latest: dict[str, float] = {}  # latest value of every published series
+        # A dead cell is judged only while the others carry at least half the empty bin.
+        self.shares = LoadShareMonitor(
+            LOAD_CELLS, min_force_n=0.5 * config.bin.stationary_mass_kg * 9.80665
+        )
+        self.mass_status = MASS_OK
+        self.mass_status_detail = ""
+        self._mass_rel_sigma = 0.0
+        self._high_water_ns: dict[str, int] = {}  # per key: end of the newest block used
+        self._health_t_s = -math.inf
+        self.dropped_blocks = 0  # duplicated, out-of-order or back-in-time blocks not used
+
+    # ---------------------------------------------------------------- setup
+    def add_channels(self, channels: list[wire.ChannelInfo]) -> list[str]:
+        """Take on channels (at start, or of a driver that joins later); returns the new ids.
+
+        The support monitor starts as soon as all four load cells and the accelerometers beside
+        them are known.
+        """
+        cmap = self.config.channels
+        new = [c for c in channels if c.channel_id not in self.infos]
+        self.infos.update({c.channel_id: c for c in new})
+        for c in new:
+            self.quality.configure(c)
+        eom_ids = set(cmap.eom.values()) or {
+            c.channel_id
+            for c in self.infos.values()
+            if c.quantity == "accel" and c.beside_load_cell
+        }
+        for c in new:
+            if c.quantity != "accel" or c.channel_id in cmap.ignore:
+                continue
+            n_hht = sum(1 for a in self.accels.values() if a.hht)
+            use_hht = self.hht and n_hht < self.config.hht.max_channels
+            self.accels[c.channel_id] = _Accel(
+                info=c,
+                levels=LevelTracker(c.sample_rate_hz, self.config.hht.quake_band_hz,
+                                    LEVEL_WINDOW_S),
+                hht=HHTStream(window_s=self.config.hht.window_s, hop_s=self.config.hht.hop_s,
+                              quake_band_hz=(0.1, self.config.hht.quake_band_hz))
+                if use_hht else None,
+                decimator=Decimator(max(1, round(c.sample_rate_hz / HHT_RATE_HZ)),
+                                    c.sample_rate_hz) if use_hht else None,
+                eom=c.channel_id in eom_ids,
+            )  # fmt: skip
+        self.eom_ids = sorted(a for a in self.accels if self.accels[a].eom)
+        if self.monitor is None:
+            self.monitor = self._make_monitor(list(self.infos.values()))
+        return [c.channel_id for c in new]
+
+    def _make_monitor(self, channels: list[wire.ChannelInfo]) -> SupportMonitor | None:
+        by_id = {c.channel_id: c for c in channels}
+        if not all(lc in by_id for lc in LOAD_CELLS) or not self.eom_ids:
+            return None
+        b = self.config.bin
+        accel = by_id[self.eom_ids[0]]
+        return SupportMonitor(
+            MonitorConfig(
+                stationary_mass_kg=b.stationary_mass_kg,
+                stiffness_n_m=b.stiffness_n_per_m,
+                damping_ratio=b.damping_ratio,
+                capacity_kg=b.capacity_kg,
+                tare_kg=None if b.tare_from_data else b.stationary_mass_kg,
+            ),
+            force_rate_hz=by_id["LC1"].sample_rate_hz,
+            accel_rate_hz=accel.sample_rate_hz,
+            highpass_corners_hz=accel.highpass_corners_hz,
+            tray_rate_hz=by_id["TRAY"].sample_rate_hz if "TRAY" in by_id else 10.0,
+        )
+
+    def _t(self, t_ns: int) -> float:
+        if self.start_ns is None:
+            self.start_ns = int(t_ns)
+        return (int(t_ns) - self.start_ns) / 1e9
+
+    # ---------------------------------------------------------------- input
+    def ingest(self, block: wire.Block) -> Step:
+        """Process one decoded block; returns everything it completed."""
+        step = Step()
+        if block.source not in ("ni", "hbm"):
+            return step
+        t0_s = self._t(block.t0_ns)
+        note = self.continuity.observe(block)
+        kind = getattr(note, "kind", None)
+        high = self._high_water_ns.get(block.key)
+        if (
+            kind not in (continuity.DUPLICATE, continuity.OUT_OF_ORDER)
+            and high is not None
+            and block.t0_ns < high - CLOCK_TOLERANCE_S * 1e9
+        ):
+            # Back in time (clock stepped back): those instants were used already.
+            note = continuity.Note(
+                continuity.TIMING,
+                f"{block.key}: timestamps went back {(high - block.t0_ns) / 1e9:.3f} s "
+                f"(seq {block.seq}); blocks before {self._t(high):.3f} s are not used",
+            )
+        step.quality += self.quality.observe(block, t0_s, note)
+        step.quality += self.quality.tick()
+        if step.quality or block.key not in self._seen_keys:
+            self._seen_keys.add(block.key)
+            self._update_live()  # before this block is used: a bad block never enters a window
+        if kind in (continuity.DUPLICATE, continuity.OUT_OF_ORDER) or (
+            self.quality.state(block.key) == "clock"
+        ):
+            # Never feed a filter twice, backwards, or with a clock at odds with the others.
+            self.dropped_blocks += 1
+            return self._finish(step, t0_s)
+        self._high_water_ns[block.key] = max(high or 0, block.end_ns)
+        cid = block.channel_id
+        if cid in self.accels:
+            step.extend(self._accel(block, t0_s))
+        elif cid in LOAD_CELLS:
+            if self.monitor is not None:
+                self._lc[block.first_sample_index][cid] = block
+                step.extend(self._force())
+        elif block.quantity == "tray_mass" and self.monitor is not None:
+            self._tray.append(block)
+        return self._finish(step, t0_s)
+
+    def _finish(self, step: Step, t0_s: float) -> Step:
+        now = self.quality.latest_s
+        if step.quality or now >= self._health_t_s + RULE_TICK_S:
+            # On every change, and regularly (run clock) so that the advisory also clears.
+            self._health_t_s = now
+            step.alerts += self._health(t0_s if step.quality else now)
+        return step
+
+    def _update_live(self) -> None:
+        self._live = {
+            cid
+            for cid, a in self.accels.items()
+            if self.quality.state(a.info.key) not in BAD_STATES
+        }
+
+    def ingest_malformed(self, key: str, error: str) -> Step:
+        step = Step(quality=self.quality.observe_malformed(self.quality.latest_s, key, error))
+        if step.quality:
+            self._update_live()
+            step.alerts += self._health(self.quality.latest_s)
+        return step
+
+    # ---------------------------------------------------------------- accelerometers
+    def _accel(self, block: wire.Block, t0_s: float) -> Step:
+        step = Step(accel=[block])
+        a = self.accels[block.channel_id]
+        if block.channel_id not in self._live:
+            # A block in a bad data-quality state never enters a level, HHT or motion window;
+            # the filters start afresh when the channel is back (a gap for them).
+            a.last_seq, a.next_ns = -2, None
+            return step
+        # Contiguous in numbering and in time: a clock jump restarts the filters like a gap.
+        contiguous = a.last_seq == -1 or (
+            a.last_seq >= 0
+            and block.seq == a.last_seq + 1
+            and abs(block.t0_ns - (a.next_ns or block.t0_ns)) <= CLOCK_TOLERANCE_S * 1e9
+        )
+        a.last_seq = block.seq
+        a.next_ns = block.end_ns
+        x = block.samples.astype(np.float64)
+        end_s = t0_s + block.n / block.sample_rate_hz
+        level = a.levels.update(end_s, x, contiguous)
+        step.levels[block.channel_id] = level
+        if a.hht is not None:
+            if not contiguous:
+                a.decimator.reset()
+            y, offset = a.decimator.update(x)
+            if y.size:
+                t_first_ns = block.t0_ns + round(offset * 1e9 / block.sample_rate_hz)
+                # The engine finds gaps from t0 itself (the decimated blocks have no seq).
+                for res in a.hht.update(t_first_ns, a.decimator.rate_out_hz, y):
+                    step.spectra.append((block.channel_id, res))
+            step.alerts += self._resonance(step.spectra)
+        if a.eom and self.monitor is not None:  # without load cells there is nothing to pair
+            self._eom[block.first_sample_index][block.channel_id] = block
+            step.extend(self._force())
+        self._tick[block.seq][block.channel_id] = level
+        step.alerts += self._level_rules()
+        return step
+
+    def _level_rules(self) -> list[AlertEvent]:
+        """Evaluate the vote rules for every block number all live channels have delivered."""
+        events: list[AlertEvent] = []
+        live = self._live
+        newest = max(self._tick) if self._tick else -1
+        for seq in sorted(self._tick):
+            got = self._tick[seq]
+            if not live <= set(got) and seq > newest - STRAGGLER_BLOCKS:
+                break
+            del self._tick[seq]
+            t_s = max(lv.t_s for cid, lv in got.items() if cid in live or not live & set(got))
+            # Channels without a valid level this block (not live, settling, missing) vote NaN:
+            # no vote, and any vote they held is withdrawn.
+            nan = math.nan
+            ok = {cid: got[cid] for cid in self.accels if cid in got and cid in live
+                  and got[cid].valid}  # fmt: skip
+            rms = {cid: ok[cid].quake_rms_m_s2 if cid in ok else nan for cid in self.accels}
+            din = {cid: ok[cid].ppv_m_s / ok[cid].din_limit_m_s if cid in ok else nan
+                   for cid in self.accels}  # fmt: skip
+            for rule in ("quake_level", "quake_level_warning"):
+                events += self.alerts.update(t_s, rule, rms)
+            events += self.alerts.update(t_s, "din4150", din)
+        return events
+
+    def _resonance(self, spectra: list[tuple[str, WindowResult]]) -> list[AlertEvent]:
+        events: list[AlertEvent] = []
+        if not math.isfinite(self._natural_hz):
+            return events
+        lateral = self._natural_hz * math.sqrt(self.config.bin.lateral_stiffness_ratio)
+        for cid, res in spectra:
+            if cid not in self._live:
+                events += self.alerts.update(self._t(res.t_end_ns), "resonance", {cid: math.nan})
+                continue
+            f = res.dominant_freq_hz
+            gap = math.nan  # too little quake-band amplitude to judge: no vote
+            if math.isfinite(f) and res.band_amplitude > self.config.bin.resonance_min_m_s2:
+                gap = min(abs(f - fn) / fn for fn in (self._natural_hz, lateral))
+            events += self.alerts.update(self._t(res.t_end_ns), "resonance", {cid: gap})
+        return events
+
+    # ---------------------------------------------------------------- load cells + EOM
+    def _force(self) -> Step:
+        """Feed complete load-cell reads and equation-of-motion accelerations to the monitor.
+
+        A read is summed over LC1..LC4 only when all four arrived with the same length (a sum
+        over three would be a wrong weight); the motion is the mean of the EOM accelerometers
+        that delivered the block. A break in either stream (lost or dropped reads) restarts the
+        monitor, whose filters and buffers assume contiguous data: never a shifted clock.
+        """
+        step = Step()
+        if self.monitor is None:
+            return step
+        for idx in sorted(self._lc):
+            group = self._lc[idx]
+            # Wait for the other cells of this read, except those known to be unusable.
+            expected = {lc for lc in LOAD_CELLS if self.quality.state(self._lc_key(lc))
+                        not in BAD_STATES}  # fmt: skip
+            if not expected <= set(group) and len(self._lc) < STRAGGLER_BLOCKS:
+                break
+            del self._lc[idx]
+            lc_sum, t0, n = self._lc_read(group, step)
+            if lc_sum is None:
+                continue
+            if self._lc_next_s is not None and abs(t0 - self._lc_next_s) > 1e-3:
+                self._restart_monitor()
+            end = t0 + n / self.infos["LC1"].sample_rate_hz
+            self._lc_next_s = end
+            tray = self._take_tray(end)
+            out = self.monitor.update(lc_sum, t0, np.empty(0), 0.0, *tray)
+            if self._lc_t0_s is None:
+                self._lc_t0_s = t0
+            step.extend(self._monitor_step(out))
+        if self._lc_t0_s is None:
+            # The monitor's clock starts with the first load-cell read; until then keep only the
+            # newest 20 s of motion, so a silent load-cell driver cannot grow memory.
+            for idx in sorted(self._eom)[:-200]:
+                del self._eom[idx]
+            return step
+        for idx in sorted(self._eom):
+            group = self._eom[idx]
+            live_eom = {c for c in self.eom_ids if c in self._live}
+            if not live_eom <= set(group) and len(self._eom) < STRAGGLER_BLOCKS:
+                break
+            del self._eom[idx]
+            # Accelerometers in a bad data-quality state never got here: left out of the mean.
+            blocks = [group[c] for c in self.eom_ids if c in group]
+            if not blocks:
+                continue
+            t0 = self._t(blocks[0].t0_ns)
+            if t0 < self._lc_t0_s or len({b.n for b in blocks}) != 1:
+                continue  # motion from before the load cells started, or a malformed read
+            if t0 > (self._lc_next_s or 0.0) + LC_SILENCE_S:
+                continue  # the load cells went silent: motion alone would only pile up
+            if self._eom_next_s is not None and abs(t0 - self._eom_next_s) > 1e-3:
+                self._restart_monitor()  # starts again with the next load-cell read
+                break
+            self._eom_next_s = t0 + blocks[0].n / blocks[0].sample_rate_hz
+            acc = np.mean([b.samples.astype(np.float64) for b in blocks], axis=0)
+            out = self.monitor.update(np.empty(0), 0.0, acc, t0)
+            step.extend(self._monitor_step(out))
+        return step
+
+    def _lc_key(self, lc: str) -> str:
+        info = self.infos.get(lc)
+        return info.key if info is not None else lc
+
+    def _lc_read(
+        self, group: dict[str, wire.Block], step: Step
+    ) -> tuple[np.ndarray | None, float, int]:
+        """Sum of one load-cell read, without any cell in a bad data-quality state.
+
+        All four healthy: their sum (and the cells' shares are learnt or checked,
+        :class:`agent.monitor.quality.LoadShareMonitor`). One cell bad (NaN, flat, saturated,
+        spikes, dead, drifting, silent, clock) once the shares are learnt: the sum is reconstructed
+        from the other three (``mass_status`` 1, ``ore_mass_sigma`` widened by the learnt
+        reconstruction error). Otherwise no sum at all: the mass is held (not published) and
+        ``mass_status`` is 2, unavailable. Returns (sum N or None, t0 s, samples).
+        """
+        blocks = {lc: group[lc] for lc in LOAD_CELLS if lc in group}
+        lost = [lc for lc in LOAD_CELLS if lc not in blocks]
+        if any(self.quality.state(self._lc_key(lc)) not in BAD_STATES for lc in lost):
+            # A healthy cell lost this read (reported as a gap): skip the read; the monitor
+            # restarts at the next one rather than take a sum with a hole in it.
+            first = next(iter(blocks.values()))
+            return None, self._t(first.t0_ns), first.n
+        # The cells of one read share one amplifier clock: a cell stamped elsewhere (its clock
+        # stepped) is left out of this read rather than shift the monitor's time.
+        t0_ns = int(np.median([b.t0_ns for b in blocks.values()]))
+        off = {lc for lc, b in blocks.items() if abs(b.t0_ns - t0_ns) > CLOCK_TOLERANCE_S * 1e9}
+        if len(off) < len(blocks):
+            blocks = {lc: b for lc, b in blocks.items() if lc not in off}
+        ns = {b.n for b in blocks.values()}
+        first = next(iter(blocks.values()))
+        t0 = self._t(first.t0_ns)
+        n = first.n
+        if len(ns) != 1:
+            self._set_mass_status(MASS_UNAVAILABLE, t0, step, "load-cell reads of unequal length")
+            return None, t0, n
+        # Cells bad by their own signal; "dead" and "drift" come from the share check itself,
+        # which keeps judging them (so that a cell that recovers is taken back).
+        share_states = ("dead", "drift")
+        healthy = [
+            lc
+            for lc, b in blocks.items()
+            if self.quality.state(b.key) not in BAD_STATES
+            or self.quality.state(b.key) in share_states
+        ]
+        if len(healthy) == len(LOAD_CELLS):
+            x = [blocks[lc].samples.astype(np.float64) for lc in LOAD_CELLS]
+            means = np.array([v.mean() for v in x])
+            stds = np.array([v.std() for v in x])
+            verdict = self.shares.update(means, n / first.sample_rate_hz, t0, stds)
+            for lc in LOAD_CELLS:
+                key = blocks[lc].key
+                self.quality.set_external(key, *(verdict.bad.get(lc) or (None,)))
+            if verdict.bad:
+                healthy = [lc for lc in healthy if lc not in verdict.bad]
+        if len(healthy) == len(LOAD_CELLS):
+            self._set_mass_status(MASS_OK, t0, step, "")
+            return np.sum([blocks[lc].samples.astype(np.float64) for lc in LOAD_CELLS], 0), t0, n
+        if len(healthy) == len(LOAD_CELLS) - 1 and self.shares.learnt:
+            self._mass_rel_sigma = self.shares.rel_sigma(healthy)
+            bad = sorted(set(LOAD_CELLS) - set(healthy))
+            self._set_mass_status(
+                MASS_RECONSTRUCTED, t0, step, f"sum reconstructed without {', '.join(bad)}"
+            )
+            samples = {lc: blocks[lc].samples for lc in healthy}
+            return self.shares.reconstruct(samples, healthy), t0, n
+        self._set_mass_status(
+            MASS_UNAVAILABLE,
+            t0,
+            step,
+            f"{len(LOAD_CELLS) - len(healthy)} load cell(s) unusable"
+            + ("" if self.shares.learnt else ", shares not learnt yet"),
+        )
+        return None, t0, n
+
+    def _set_mass_status(self, status: int, t_s: float, step: Step, why: str) -> None:
+        if status != self.mass_status:
+            self.mass_status = status
+            self.mass_status_detail = why
+            step.series.append(Series("mass_status", "ratio", t_s, 10.0, np.array([status], float)))
+            self.latest["mass_status"] = float(status)
+        if "mass_degraded" in self.alerts.rules:
+            step.alerts += self.alerts.update(t_s, "mass_degraded", {"mass": float(status)})
+
+    def _restart_monitor(self) -> None:
+        """Start the support monitor afresh after a break in its input streams."""
+        self.monitor = self._make_monitor(list(self.infos.values()))
+        self._lc_t0_s = None
+        self._lc_next_s = None
+        self._eom_next_s = None
+        self.monitor_restarts += 1
+
+    def _take_tray(self, until_s: float) -> tuple[np.ndarray | None, float | None]:
+        ready = [b for b in self._tray if self._t(b.t0_ns) < until_s]
+        if not ready:
+            return None, None
+        self._tray = [b for b in self._tray if self._t(b.t0_ns) >= until_s]
+        x = np.concatenate([b.samples.astype(np.float64) for b in ready])
+        return x, self._t(ready[0].t0_ns)
+
+    def _monitor_step(self, out: MonitorBlock) -> Step:
+        step = Step()
+        n = out.time_s.size
+        if n:
+            rate = self.monitor.grid_rate_hz
+            t0 = float(out.time_s[0])
+            for name, quantity, values in (
+                ("total_mass", "mass", out.mass_kg),
+                ("acc_eom", "accel", out.acc_m_s2),
+                ("thesis_acc", "accel", out.thesis_acc_m_s2),
+                ("reaction", "force", out.reaction_n),
+                ("support_residual", "force", out.residual_n),
+                ("support_residual_norm", "ratio", out.residual_norm),
+                ("excitation", "force", out.excitation_n),
+                ("load_factor", "ratio", out.load_factor_rms),
+                ("thesis_error_norm", "ratio", out.thesis_error_norm),
+                ("stiffness", "stiffness", out.stiffness_n_m),
+                ("natural_freq", "freq", out.natural_freq_hz),
+                ("natural_freq_nominal", "freq", out.natural_freq_nominal_hz),
+            ):
+                step.series.append(Series(name, quantity, t0, rate, values))
+                self.latest[name] = float(values[-1])
+            # The live (identified) natural frequency when the bin moves enough to identify it.
+            fn_id = float(out.natural_freq_hz[-1])
+            fn_ok = bool(out.excited[-1]) and math.isfinite(fn_id) and fn_id > 0
+            self._natural_hz = fn_id if fn_ok else float(out.natural_freq_nominal_hz[-1])
+            step.alerts += self._monitor_rules(out)
+        mb = out.mass_block
+        if mb is not None and mb.time_s.size:
+            rate = self.monitor.mass.fe
+            sigma = mb.ore_mass_sigma_kg
+            if self.mass_status == MASS_RECONSTRUCTED:
+                # Reconstructed sum: its relative error applies to the whole vibrating mass.
+                total = mb.ore_mass_kg + self.config.bin.stationary_mass_kg
+                sigma = np.hypot(sigma, self._mass_rel_sigma * total)
+            for name, quantity, values in (
+                ("ore_mass", "mass", mb.ore_mass_kg),
+                ("ore_mass_sigma", "mass", sigma),
+                ("flow", "flow", mb.flow_kg_s),
+                ("flow_sigma", "flow", mb.flow_sigma_kg_s),
+                ("state", "ratio", mb.state.astype(np.float64)),
+                ("mass_quality", "ratio", mb.quality.astype(np.float64)),  # agent.monitor.mass bits
+            ):
+                step.series.append(Series(name, quantity, float(mb.time_s[0]), rate, values))
+                self.latest[name] = float(values[-1])
+        return step
+
+    def _monitor_rules(self, out: MonitorBlock) -> list[AlertEvent]:
+        """Rules on the monitor's grid, evaluated at the first grid sample of each RULE_TICK_S."""
+        events: list[AlertEvent] = []
+        k_nominal = self.config.bin.stiffness_n_per_m
+        tick = np.floor(out.time_s / RULE_TICK_S).astype(np.int64)
+        new = np.flatnonzero(np.diff(np.concatenate(([self._last_tick], tick))) > 0)
+        self._last_tick = int(tick[-1])
+        # A sum rebuilt from three cells with static shares is fine for the weight but not for
+        # the dynamic reaction (a rocking couple no longer cancels): while the load cells are
+        # degraded the support rules get no vote (NaN withdraws it) rather than false alarms.
+        degraded = self.mass_status != MASS_OK
+        for j in new:
+            if not out.excited[j]:
+                continue  # too little motion to identify anything: no vote
+            t = float(out.time_s[j])
+            ratio = math.nan if degraded else float(out.stiffness_n_m[j] / k_nominal)
+            residual = math.nan if degraded else float(out.residual_norm[j])
+            events += self.alerts.update(t, "stiffness_loss", {"support": ratio})
+            events += self.alerts.update(t, "support_residual", {"support": residual})
+        return events
+
+    def _health(self, t_s: float) -> list[AlertEvent]:
+        bad = self.quality.bad_channels()
+        return self.alerts.update(t_s, "sensor_health", {"channels": float(len(bad))})

@@ -1,0 +1,482 @@
+"""Spectra built on the Hilbert-Huang transform and the classical SDOF response spectrum.
+
+* :func:`marginal_spectrum` - Hilbert marginal spectrum h(f) = integral over time of H(f, t)
+  (thesis 3.6.2, Eq 3-183).
+* :func:`fit_sqrs` - silo quake response spectrum phi(f) = k1 e^(k2 f) + k3 e^(k4 f) (thesis
+  5.3, Eq 5-1) with the goodness-of-fit figures of Table 5-2 (SSE, R-square, DFE, adjusted
+  R-square, RMSE).
+* :func:`response_spectrum` - earthquake-style SDOF response spectrum of an accelerogram
+  (spectral displacement, pseudo-velocity, pseudo-acceleration; the companion design tool the
+  thesis asks for in 3.5.1 and 9.4), by the exact piecewise-linear recurrence of Nigam &
+  Jennings (1969).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+from numba import njit
+
+from agent.monitor.hht.emd import HHTInputError, as_signal
+from agent.monitor.hht.hilbert import (
+    HilbertSpectrum,
+    _as_imfs,
+    _check_rate,
+    bin_points,
+    check_edges,
+    instantaneous,
+)
+
+__all__ = [
+    "MarginalSpectrum",
+    "ResponseSpectrum",
+    "SQRSFit",
+    "fit_sqrs",
+    "marginal_spectrum",
+    "response_spectrum",
+    "sqrs_model",
+]
+
+
+class SpectrumInputError(HHTInputError):
+    """Invalid input to a spectrum function."""
+
+
+# ---- marginal spectrum ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MarginalSpectrum:
+    """Hilbert marginal spectrum on frequency bins.
+
+    ``h[j]`` is the time integral (``normalize="integral"``, unit of the signal times s, Eq 3-183)
+    or time average (``"mean"``, unit of the signal) of the instantaneous amplitude (or energy)
+    of all IMFs whose instantaneous frequency lies in bin j. ``duration_s`` is the time span.
+    """
+
+    freq_edges_hz: np.ndarray
+    h: np.ndarray
+    duration_s: float
+    normalize: str
+    weight: str
+
+    @property
+    def freq_hz(self) -> np.ndarray:
+        """Bin centres, Hz."""
+        return 0.5 * (self.freq_edges_hz[1:] + self.freq_edges_hz[:-1])
+
+
+def marginal_spectrum(
+    imfs: np.ndarray | HilbertSpectrum,
+    sample_rate_hz: float | None = None,
+    *,
+    freq_edges_hz: np.ndarray | None = None,
+    method: str = "nht",
+    weight: str = "amplitude",
+    normalize: str = "integral",
+    decimate: bool = False,
+) -> MarginalSpectrum:
+    """Hilbert marginal spectrum h(f) = integral_0^T H(f, t) dt (thesis Eq 3-183).
+
+    Parameters
+    ----------
+    imfs : (m, n) array or HilbertSpectrum
+        IMFs only (no residue row), e.g. ``emd(x)[:-1]``, in the signal unit (m/s^2); or an
+        already computed :class:`~agent.monitor.hht.hilbert.HilbertSpectrum` (then
+        ``sample_rate_hz``, ``freq_edges_hz``, ``method`` and ``weight`` are taken from it).
+    sample_rate_hz : float
+        Sampling rate, Hz (required with an array).
+    freq_edges_hz : (nf + 1,) array, optional
+        Frequency bin edges, Hz (default 256 bins from 0 to Nyquist).
+    method : {"nht", "hilbert"}
+        Instantaneous frequency method (see :func:`agent.monitor.hht.hilbert.instantaneous`).
+    weight : {"amplitude", "energy"}
+        Integrate a(t) or a(t)^2.
+    normalize : {"integral", "mean"}
+        ``integral``: Eq 3-183 as written (unit x s); ``mean``: divided by the duration T, so
+        windows of different length compare directly (unit of the signal).
+    decimate : bool
+        ``nht``: transform slow carriers on a power-of-two subsampled grid (>= 16 samples per
+        mean period) and interpolate their frequency back (see
+        :func:`agent.monitor.hht.hilbert.instantaneous`): about 1.5x faster, but the interpolation
+        smooths the instantaneous frequency, which moves 5-10 % of the amplitude between
+        neighbouring bins of a 0.1 Hz grid (the total is kept). Default: full rate.
+
+    Returns
+    -------
+    MarginalSpectrum
+    """
+    if normalize not in ("integral", "mean"):
+        raise SpectrumInputError(f"normalize must be 'integral' or 'mean', got {normalize!r}")
+    if isinstance(imfs, HilbertSpectrum):
+        hs = imfs
+        dt_bins = np.diff(hs.time_edges_s)
+        h = hs.H @ dt_bins
+        duration = float(hs.time_edges_s[-1] - hs.time_edges_s[0])
+        edges = hs.freq_edges_hz
+        weight = hs.weight
+    else:
+        if sample_rate_hz is None:
+            raise SpectrumInputError("sample_rate_hz is required when passing IMFs")
+        a = _as_imfs(imfs)
+        fs = _check_rate(sample_rate_hz)
+        if weight not in ("amplitude", "energy"):
+            raise SpectrumInputError(f"weight must be 'amplitude' or 'energy', got {weight!r}")
+        edges = check_edges(freq_edges_hz, fs)
+        amp, freq = instantaneous(a, fs, method, decimate=decimate)
+        w = amp if weight == "amplitude" else amp * amp
+        h = bin_points(w, freq, edges, np.zeros(a.shape[1], np.int64), 1)[:, 0] / fs
+        duration = a.shape[1] / fs
+    if normalize == "mean":
+        h = h / duration
+    return MarginalSpectrum(np.asarray(edges), h, duration, normalize, weight)
+
+
+# ---- silo quake response spectrum (Eq 5-1) --------------------------------------------------
+
+
+def sqrs_model(freq_hz: np.ndarray, k1: float, k2: float, k3: float, k4: float) -> np.ndarray:
+    """phi(f) = k1 exp(k2 f) + k3 exp(k4 f) (thesis Eq 5-1); f in Hz, k2 and k4 in 1/Hz."""
+    f = np.asarray(freq_hz, dtype=np.float64)
+    return k1 * np.exp(k2 * f) + k3 * np.exp(k4 * f)
+
+
+@dataclass(frozen=True)
+class SQRSFit:
+    """Fit of Eq 5-1 with the goodness-of-fit columns of thesis Table 5-2.
+
+    k1, k3 in the unit of the spectrum; k2, k4 in 1/Hz with k2 <= k4 (first term is the faster
+    one). sse = sum of squared residuals; rsquare = 1 - sse/sst; dfe = n - 4 (degrees of freedom
+    of the error); adjrsquare = 1 - (1 - rsquare)(n - 1)/dfe; rmse = sqrt(sse/dfe).
+    """
+
+    k1: float
+    k2: float
+    k3: float
+    k4: float
+    sse: float
+    rsquare: float
+    dfe: int
+    adjrsquare: float
+    rmse: float
+    n_starts: int
+
+    @property
+    def k(self) -> tuple[float, float, float, float]:
+        return (self.k1, self.k2, self.k3, self.k4)
+
+    def __call__(self, freq_hz: np.ndarray) -> np.ndarray:
+        return sqrs_model(freq_hz, *self.k)
+
+
+def _linear_amplitudes(f, y, k2, k4):
+    """Best (k1, k3) and SSE for every pair (k2[i], k4[i]) by 2x2 normal equations."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _linear_amplitudes_unsafe(f, y, k2, k4)
+
+
+def _linear_amplitudes_unsafe(f, y, k2, k4):
+    e1 = np.exp(np.outer(k2, f))
+    e2 = np.exp(np.outer(k4, f))
+    a11 = np.einsum("ij,ij->i", e1, e1)
+    a22 = np.einsum("ij,ij->i", e2, e2)
+    a12 = np.einsum("ij,ij->i", e1, e2)
+    b1 = e1 @ y
+    b2 = e2 @ y
+    det = a11 * a22 - a12 * a12
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        k1 = (b1 * a22 - b2 * a12) / det
+        k3 = (a11 * b2 - a12 * b1) / det
+    resid = y[None, :] - k1[:, None] * e1 - k3[:, None] * e2
+    sse = np.einsum("ij,ij->i", resid, resid)
+    sse[~np.isfinite(sse) | (np.abs(det) <= 1e-12 * a11 * a22)] = np.inf
+    return k1, k3, sse
+
+
+def fit_sqrs(
+    freq_hz: np.ndarray,
+    amplitude: np.ndarray,
+    *,
+    rate_bound_per_hz: float | None = None,
+    n_starts: int = 6,
+    loss: str = "linear",
+) -> SQRSFit:
+    """Least-squares fit of the silo quake response spectrum, Eq 5-1 (thesis 5.3, Table 5-2).
+
+    The model is separable: for fixed decay rates (k2, k4) the amplitudes (k1, k3) follow from
+    linear least squares. A grid over k2 <= k4 (sinh-spaced, both signs) gives starting values;
+    the ``n_starts`` best distinct cells are refined by bounded trust-region least squares over
+    the two rates with the amplitudes solved linearly at every step (variable projection,
+    scipy ``least_squares``), and the lowest-SSE result is returned.
+
+    Parameters
+    ----------
+    freq_hz : (n,) array
+        Frequencies, Hz (n >= 5, finite, not all equal), e.g. the bin centres of an averaged
+        marginal spectrum.
+    amplitude : (n,) array
+        Spectrum values phi at those frequencies (any unit).
+    rate_bound_per_hz : float, optional
+        |k2|, |k4| <= this bound, 1/Hz (default max(100, 60 / span of f), at most 700 / max|f|
+        so that exp cannot overflow). The thesis' fits stay within |k| < 35 /Hz.
+    n_starts : int
+        Number of grid starts refined.
+    loss : str
+        scipy ``least_squares`` loss ("linear" = plain SSE as in Table 5-2; "soft_l1" for a
+        fit robust to outlying bins). The reported SSE is always the plain sum of squares.
+
+    Returns
+    -------
+    SQRSFit
+    """
+    f = np.asarray(freq_hz, dtype=np.float64)
+    y = np.asarray(amplitude, dtype=np.float64)
+    if f.ndim != 1 or y.shape != f.shape:
+        raise SpectrumInputError(
+            f"freq_hz and amplitude must be 1-D of equal length: {f.shape}, {y.shape}"
+        )
+    if f.size < 5:
+        raise SpectrumInputError(f"need at least 5 points to fit 4 parameters, got {f.size}")
+    if not (np.all(np.isfinite(f)) and np.all(np.isfinite(y))):
+        raise SpectrumInputError("freq_hz and amplitude must be finite")
+    span = float(np.ptp(f))
+    if span <= 0:
+        raise SpectrumInputError("freq_hz must not be all equal")
+    fmax = float(np.max(np.abs(f)))
+    bound = max(100.0, 60.0 / span) if rate_bound_per_hz is None else float(rate_bound_per_hz)
+    bound = min(bound, 700.0 / max(fmax, 1e-12))
+    if not bound > 0:
+        raise SpectrumInputError(f"rate_bound_per_hz must be > 0, got {rate_bound_per_hz}")
+    # grid: sinh-spaced so that slow rates (|k| << 1/span) and fast ones are both covered
+    u = np.linspace(-1.0, 1.0, 61)
+    scale = 0.1 / span
+    grid = np.sinh(u * np.arcsinh(bound / scale)) * scale
+    i2, i4 = np.triu_indices(grid.size, k=1)
+    k2g, k4g = grid[i2], grid[i4]
+    k1g, k3g, sseg = _linear_amplitudes(f, y, k2g, k4g)
+    order = np.argsort(sseg)
+    starts = []
+    for idx in order:
+        if not np.isfinite(sseg[idx]):
+            break
+        cand = (i2[idx], i4[idx])
+        if all(
+            abs(cand[0] - s[0]) + abs(cand[1] - s[1]) > 3 for s in [(i2[j], i4[j]) for j in starts]
+        ):
+            starts.append(idx)
+        if len(starts) >= n_starts:
+            break
+    if not starts:
+        raise SpectrumInputError("no finite starting point: check the data")
+
+    def amplitudes(k2, k4):
+        """Best (k1, k3) for fixed rates: linear least squares (minimum norm if the two
+        exponentials are numerically collinear)."""
+        a = np.column_stack([np.exp(k2 * f), np.exp(k4 * f)])
+        c, *_ = np.linalg.lstsq(a, y, rcond=None)
+        return c, a @ c - y
+
+    def resid(q):
+        with np.errstate(over="ignore", invalid="ignore"):
+            r = amplitudes(q[0], q[1])[1]
+        return np.where(np.isfinite(r), r, 1e150)
+
+    # Variable projection (Golub & Pereyra 1973): only the two rates are iterated, the
+    # amplitudes follow linearly, which is far better conditioned than iterating all four
+    # (the near-cancelling pairs k1 ~ -k3, k2 ~ k4 of rise-then-decay spectra otherwise send
+    # the four-parameter search along a long flat valley).
+    lo = np.array([-bound, -bound])
+    hi = np.array([bound, bound])
+    best = None
+    for idx in starts:
+        q0 = np.clip(np.array([k2g[idx], k4g[idx]]), -bound * (1 - 1e-9), bound * (1 - 1e-9))
+        try:
+            sol = scipy.optimize.least_squares(
+                resid, q0, bounds=(lo, hi), loss=loss, x_scale="jac", max_nfev=400
+            )
+            q = sol.x
+        except (ValueError, FloatingPointError, np.linalg.LinAlgError):
+            q = q0
+        try:
+            with np.errstate(over="ignore", invalid="ignore"):
+                c, r = amplitudes(q[0], q[1])
+        except np.linalg.LinAlgError:
+            continue
+        sse = float(np.sum(r**2))
+        if np.isfinite(sse) and (best is None or sse < best[0]):
+            best = (sse, np.array([c[0], q[0], c[1], q[1]]))
+    if best is None:
+        raise SpectrumInputError("the fit did not converge from any starting point")
+    sse, p = best
+    k1, k2, k3, k4 = (float(v) for v in p)
+    if k2 > k4:  # report the faster decay first, as in Table 5-2
+        k1, k2, k3, k4 = k3, k4, k1, k2
+    n = f.size
+    dfe = n - 4
+    sst = float(np.sum((y - y.mean()) ** 2))
+    rsq = 1.0 - sse / sst if sst > 0 else float("nan")
+    adj = 1.0 - (1.0 - rsq) * (n - 1) / dfe if dfe > 0 else float("nan")
+    rmse = float(np.sqrt(sse / dfe)) if dfe > 0 else float("nan")
+    return SQRSFit(k1, k2, k3, k4, sse, rsq, dfe, adj, rmse, len(starts))
+
+
+# ---- SDOF response spectrum (Nigam & Jennings 1969) -----------------------------------------
+
+
+@dataclass(frozen=True)
+class ResponseSpectrum:
+    """Peak responses of linear SDOF oscillators to a base acceleration, per period.
+
+    sd : spectral displacement max|u| (m), u relative to the base
+    psv : pseudo-velocity omega * sd (m/s)
+    psa : pseudo-acceleration omega^2 * sd (m/s^2)
+    sv : peak relative velocity max|u'| (m/s)
+    sa : peak absolute acceleration max|u'' + a_g| (m/s^2)
+    """
+
+    periods_s: np.ndarray
+    damping_ratio: float
+    sd: np.ndarray
+    psv: np.ndarray
+    psa: np.ndarray
+    sv: np.ndarray
+    sa: np.ndarray
+
+
+def _nj_matrices(omega: float, zeta: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact step matrices for u'' + 2 zeta omega u' + omega^2 u = -a_g with a_g linear in a
+    step: [u, v]_{i+1} = A [u, v]_i + B [a_i, a_{i+1}] (Nigam & Jennings 1969; here obtained
+    as the first-order-hold discretisation via one block matrix exponential, Van Loan 1978)."""
+    F = np.array([[0.0, 1.0], [-(omega**2), -2.0 * zeta * omega]])
+    G = np.array([0.0, -1.0])
+    M = np.zeros((4, 4))
+    M[:2, :2] = F * dt
+    M[:2, 2] = G * dt
+    M[2, 3] = 1.0
+    E = scipy.linalg.expm(M)
+    A = E[:2, :2]
+    # with the input a(s) = a_i + (a_{i+1} - a_i) s / dt the augmented exponential gives
+    # x_{i+1} = A x_i + E[:2, 2] a_i + E[:2, 3] (a_{i+1} - a_i)
+    gam0 = E[:2, 2]
+    gam1 = E[:2, 3]
+    B = np.column_stack([gam0 - gam1, gam1])
+    return A, B
+
+
+@njit(cache=True, nogil=True)
+def _sdof_peaks(acc, A, B, omega, zeta, out):
+    """Run the recurrence for every period p; out[p] = (max|u|, max|v|, max|abs acc|)."""
+    n = acc.shape[0]
+    for p in range(A.shape[0]):
+        a11 = A[p, 0, 0]
+        a12 = A[p, 0, 1]
+        a21 = A[p, 1, 0]
+        a22 = A[p, 1, 1]
+        b11 = B[p, 0, 0]
+        b12 = B[p, 0, 1]
+        b21 = B[p, 1, 0]
+        b22 = B[p, 1, 1]
+        w2 = omega[p] * omega[p]
+        c = 2.0 * zeta * omega[p]
+        u = 0.0
+        v = 0.0
+        umax = 0.0
+        vmax = 0.0
+        amax = 0.0
+        for i in range(n - 1):
+            un = a11 * u + a12 * v + b11 * acc[i] + b12 * acc[i + 1]
+            vn = a21 * u + a22 * v + b21 * acc[i] + b22 * acc[i + 1]
+            u = un
+            v = vn
+            au = abs(u)
+            if au > umax:
+                umax = au
+            av = abs(v)
+            if av > vmax:
+                vmax = av
+            # absolute acceleration u'' + a_g = -(c v + w2 u)
+            aa = abs(c * v + w2 * u)
+            if aa > amax:
+                amax = aa
+        out[p, 0] = umax
+        out[p, 1] = vmax
+        out[p, 2] = amax
+
+
+def response_spectrum(
+    acc_m_s2: np.ndarray,
+    dt_s: float,
+    periods_s: np.ndarray,
+    damping_ratio: float = 0.05,
+    *,
+    pad_s: float | None = None,
+) -> ResponseSpectrum:
+    """Linear elastic SDOF response spectrum of a base accelerogram.
+
+    Solves u'' + 2 zeta omega u' + omega^2 u = -a_g(t) from rest for each period T = 2 pi / omega
+    by the Nigam & Jennings (1969) recurrence, which is exact when a_g is linear between samples.
+    The oscillator starts at rest one sample before the record with zero base acceleration. The
+    record is followed by ``pad_s`` of zero acceleration (default: the longest period; 0 for
+    none) so that a peak reached in free vibration after the record ends is not missed.
+
+    Parameters
+    ----------
+    acc_m_s2 : (n,) array
+        Base acceleration, m/s^2, uniformly sampled, finite.
+    dt_s : float
+        Sample interval, s.
+    periods_s : (p,) array
+        Oscillator periods, s (> 0; a period of 0 returns the rigid response: sd = 0,
+        psa = sa = max|a_g|).
+    damping_ratio : float
+        Fraction of critical damping zeta, 0 <= zeta < 1 (the thesis uses 0.02 for the bin).
+    pad_s : float, optional
+        Zero padding after the record, s.
+
+    Returns
+    -------
+    ResponseSpectrum
+        ``sd`` (m), ``psv`` (m/s), ``psa`` (m/s^2) per period, plus ``sv`` and ``sa``.
+    """
+    a = as_signal(acc_m_s2, "acc_m_s2", min_len=2)
+    dt = float(dt_s)
+    if not (np.isfinite(dt) and dt > 0):
+        raise SpectrumInputError(f"dt_s must be positive, got {dt_s}")
+    T = np.atleast_1d(np.asarray(periods_s, dtype=np.float64))
+    if T.ndim != 1 or T.size == 0 or not np.all(np.isfinite(T)) or np.any(T < 0):
+        raise SpectrumInputError("periods_s must be a non-empty 1-D array of finite values >= 0")
+    z = float(damping_ratio)
+    if not (0.0 <= z < 1.0):
+        raise SpectrumInputError(f"damping_ratio must be in [0, 1), got {damping_ratio}")
+    pad = float(np.max(T)) if pad_s is None else float(pad_s)
+    if pad < 0:
+        raise SpectrumInputError(f"pad_s must be >= 0, got {pad_s}")
+    # from rest at t = -dt with a = 0 (the record is reached by one linear step); after the
+    # record, one linear step back to zero and free vibration
+    n_pad = int(np.ceil(pad / dt)) + 1 if pad > 0 else 0
+    acc = np.concatenate([[0.0], a, np.zeros(n_pad)])
+    pos = T > 0
+    Tp = T[pos]
+    omega = 2.0 * np.pi / Tp
+    A = np.empty((Tp.size, 2, 2))
+    B = np.empty((Tp.size, 2, 2))
+    for i, w in enumerate(omega):
+        A[i], B[i] = _nj_matrices(float(w), z, dt)
+    peaks = np.zeros((Tp.size, 3))
+    if Tp.size:
+        _sdof_peaks(acc, A, B, omega, z, peaks)
+    sd = np.zeros(T.size)
+    sv = np.zeros(T.size)
+    sa = np.zeros(T.size)
+    sd[pos], sv[pos], sa[pos] = peaks[:, 0], peaks[:, 1], peaks[:, 2]
+    pga = float(np.max(np.abs(a)))
+    sa[~pos] = pga
+    w_all = np.zeros(T.size)
+    w_all[pos] = omega
+    psv = w_all * sd
+    psa = w_all**2 * sd
+    psa[~pos] = pga
+    return ResponseSpectrum(T, z, sd, psv, psa, sv, sa)

@@ -1,0 +1,1 @@
+"""Offline tools on recordings and CSVs: ``siloquake analyze`` and ``siloquake respond``."""

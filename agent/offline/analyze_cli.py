@@ -1,0 +1,633 @@
+"""``siloquake analyze``: thesis chapter 5 offline analysis of recordings.
+
+Reads MCAP recordings (complete, truncated or damaged: whatever is intact is used), takes every
+accelerometer channel of every run, and runs :mod:`agent.offline.sqrs_pipeline`: marginal spectra
+averaged per hopper opening and accelerometer, Eq 5-1 fits (``sqrs_fits.csv``, the columns of
+Table 5-2), SDOF response spectra, and PNG plots of both. A file that cannot be used (not MCAP,
+no accelerometers, unknown opening, nothing long enough) is reported by name on stderr and
+skipped; the rest of the batch goes on.
+
+Opening of a run: the built-in scenario named in the recording's run metadata (``model-400``:
+400 mm, ``fullscale-loadout``: 1500 mm, ...), else a number followed by "mm" in the scenario
+name or description, else ``--opening-mm``. Analysed window: ``--window-s`` if given, else the
+gate-open period recorded in the run's events (from the first opening to the last closing or
+the end of the record), else the whole record; a built-in scenario whose gate never opens
+(``quiet``) is not a discharge and is skipped unless ``--window-s`` is given. Gaps (lost
+blocks, flagged or non-finite samples) split a channel into pieces that are analysed
+separately.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import re
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from agent.offline.sqrs_pipeline import (
+    CSV_COLUMNS,
+    Accelerogram,
+    AnalysisConfig,
+    ChannelResult,
+    PipelineInputError,
+    SQRSResult,
+    analyze_all,
+    combine_runs,
+    fit_rows,
+)
+from drivers import wire
+
+
+class AnalyzeInputError(ValueError):
+    """A recording that cannot be analysed (the message names the file and the reason)."""
+
+
+@dataclass
+class RunPieces:
+    """Accelerogram pieces of one run of one file, and what was found on the way."""
+
+    file: str
+    bin_id: str
+    scenario: str
+    opening_mm: float
+    opening_source: str
+    window_s: tuple[float, float]
+    pieces: list[Accelerogram] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+def opening_from_run(run: wire.RunInfo | None) -> tuple[float | None, str]:
+    """Hopper opening (mm) of a run from its metadata, and where it came from: the built-in
+    scenario of that name, else "<number> mm" in the scenario name or description, else a
+    trailing "-<number>" in the scenario name (``mybin-350``)."""
+    if run is None:
+        return None, ""
+    from drivers.scenarios import SCENARIOS
+
+    sc = SCENARIOS.get(run.scenario)
+    if sc is not None:
+        return float(sc.bin.outlet_diameter_m * 1000.0), f"scenario {run.scenario}"
+    for text in (run.scenario, run.description):
+        m = re.search(r"(\d+(?:\.\d+)?)\s*mm\b", text or "")
+        if m:
+            return float(m.group(1)), f"'{m.group(0)}' in the run metadata"
+    m = re.search(r"-(\d+(?:\.\d+)?)$", run.scenario or "")
+    if m:
+        return float(m.group(1)), f"scenario name {run.scenario}"
+    return None, ""
+
+
+def gate_window_s(run: wire.RunInfo | None) -> tuple[float, float | None] | None:
+    """(first gate opening, last closing or None) of the run's events, s from the run start."""
+    if run is None:
+        return None
+    gates = [e for e in run.events if e.kind == "gate_open"]
+    if not gates:
+        return None
+    start = min(e.t_start_s for e in gates)
+    ends = [e.t_end_s for e in gates]
+    end = None if any(v is None for v in ends) else max(ends)
+    return start, end
+
+
+def _no_discharge(run: wire.RunInfo | None) -> bool:
+    """True for a built-in scenario whose gate never opens (e.g. ``quiet``)."""
+    if run is None:
+        return False
+    from drivers.scenarios import SCENARIOS
+
+    sc = SCENARIOS.get(run.scenario)
+    return sc is not None and sc.gate.first_open_s is None
+
+
+def _segments(blocks: list[wire.Block]) -> list[tuple[int, int, np.ndarray]]:
+    """Contiguous (t0_ns, rate index, samples) runs of one channel's blocks (sorted by seq):
+    a lost block, a time jump of more than half a sample, a flagged block or a non-finite
+    sample ends a piece."""
+    out = []
+    cur: list[np.ndarray] = []
+    t_start = 0
+    expect_seq = None
+    expect_t = None
+    fs = None
+    for b in blocks:
+        period = 1e9 / b.sample_rate_hz
+        bad = bool(b.quality) or not np.all(np.isfinite(b.samples))
+        contiguous = (
+            cur
+            and b.seq == expect_seq
+            and fs == b.sample_rate_hz
+            and abs(b.t0_ns - expect_t) <= 0.5 * period
+        )
+        if not contiguous and cur:
+            out.append((t_start, fs, np.concatenate(cur)))
+            cur = []
+        if bad:
+            expect_seq = None
+            continue
+        if not cur:
+            t_start = b.t0_ns
+            fs = b.sample_rate_hz
+        cur.append(np.asarray(b.samples, dtype=np.float64))
+        expect_seq = b.seq + 1
+        expect_t = b.t0_ns + round(b.n * period)
+    if cur:
+        out.append((t_start, fs, np.concatenate(cur)))
+    return out
+
+
+def read_recording(
+    path: str,
+    *,
+    opening_mm: float | None = None,
+    window_s: tuple[float, float] | None = None,
+    keys: list[str] | None = None,
+    min_duration_s: float = 5.0,
+) -> tuple[list[RunPieces], list[str]]:
+    """Accelerogram pieces of every run in one recording, and warnings about the file.
+
+    Raises :class:`AnalyzeInputError` when nothing in the file can be analysed.
+    """
+    from replay.keys import KeyFilter
+    from replay.mcap_reader import Recording, RecordingReadError
+
+    name = os.path.basename(path)
+    warnings: list[str] = []
+    try:
+        rec = Recording(path)
+    except RecordingReadError as exc:
+        raise AnalyzeInputError(f"{path}: {exc}") from None
+    with rec:
+        status = rec.recovery.status
+        if status == "not-mcap":
+            raise AnalyzeInputError(f"{path}: not an MCAP recording")
+        if status != "complete":
+            warnings.append(f"{path}: {rec.recovery.summary_line()}")
+        runs = {r.bin_id: r for r in rec.runs()}
+        accept = KeyFilter(keys)
+        by_channel: dict[tuple[str, str], list[wire.Block]] = {}
+        undecodable = 0
+
+        def is_accel(topic: str) -> bool:
+            parts = topic.split("/")
+            return len(parts) == 5 and parts[3] == "accel" and accept(topic)
+
+        for msg in rec.messages(keys=is_accel, include_raw=False):
+            try:
+                b = wire.decode_block(msg.payload)
+            except wire.WireError:
+                undecodable += 1
+                continue
+            if b.quantity != "accel":
+                continue
+            by_channel.setdefault((b.bin_id, b.channel_id), []).append(b)
+        if undecodable:
+            warnings.append(f"{path}: {undecodable} undecodable accelerometer blocks skipped")
+    if not by_channel:
+        raise AnalyzeInputError(f"{path}: no accelerometer channels")
+    out: list[RunPieces] = []
+    problems: list[str] = []
+    for bin_id in sorted({k[0] for k in by_channel}):
+        run = runs.get(bin_id)
+        mm, source = opening_from_run(run)
+        if mm is None and opening_mm is not None:
+            mm, source = float(opening_mm), "--opening-mm"
+        if mm is None:
+            problems.append(
+                f"bin {bin_id}: hopper opening unknown (no known scenario in the run metadata); "
+                "pass --opening-mm"
+            )
+            continue
+        if window_s is None and _no_discharge(run):
+            problems.append(
+                f"bin {bin_id}: no discharge in this run (scenario {run.scenario}: the gate "
+                "stays closed); pass --window-s to analyse it anyway"
+            )
+            continue
+        chans = {ch: blocks for (b, ch), blocks in by_channel.items() if b == bin_id}
+        first_ns = min(bl[0].t0_ns for bl in chans.values())
+        last_ns = max(max(b.end_ns for b in bl) for bl in chans.values())
+        start_ns = run.start_ns if run is not None and run.start_ns else first_ns
+        if window_s is not None:
+            w0, w1 = window_s
+        else:
+            gw = gate_window_s(run)
+            w0, w1 = (gw[0], gw[1]) if gw else (0.0, None)
+        w0_ns = max(first_ns, start_ns + round(w0 * 1e9))
+        w1_ns = last_ns if w1 is None else min(last_ns, start_ns + round(w1 * 1e9))
+        rp = RunPieces(
+            file=path,
+            bin_id=bin_id,
+            scenario=run.scenario if run is not None else "",
+            opening_mm=mm,
+            opening_source=source,
+            window_s=((w0_ns - start_ns) / 1e9, (w1_ns - start_ns) / 1e9),
+        )
+        run_id = f"{name}:{bin_id}"
+        for ch, blocks in sorted(chans.items()):
+            blocks.sort(key=lambda b: (b.seq, b.t0_ns))
+            for t0, fs, x in _segments(blocks):
+                period = 1e9 / fs
+                i0 = max(0, int(np.ceil((w0_ns - t0) / period - 1e-9)))
+                i1 = min(x.size, int(np.floor((w1_ns - t0) / period + 1e-9)))
+                if i1 - i0 < min_duration_s * fs:
+                    if i1 > i0:
+                        rp.notes.append(f"{ch}: a {(i1 - i0) / fs:.1f} s piece is too short")
+                    continue
+                rp.pieces.append(
+                    Accelerogram(
+                        run_id=run_id,
+                        opening_mm=mm,
+                        accelerometer=ch,
+                        samples_m_s2=x[i0:i1],
+                        sample_rate_hz=fs,
+                        t0_s=(t0 + i0 * period - start_ns) / 1e9,
+                    )
+                )
+        if not rp.pieces:
+            problems.append(
+                f"bin {bin_id}: no accelerometer piece of at least {min_duration_s} s in the "
+                f"window {rp.window_s[0]:.1f}-{rp.window_s[1]:.1f} s"
+            )
+            continue
+        out.append(rp)
+    if not out:
+        raise AnalyzeInputError(f"{path}: " + "; ".join(problems))
+    warnings += [f"{path}: {p}" for p in problems]
+    return out, warnings
+
+
+class Progress:
+    """A one-line progress bar on stderr, drawn only when stderr is a terminal."""
+
+    def __init__(self, total: int, label: str, stream=None) -> None:
+        self.total = max(1, int(total))
+        self.done = 0
+        self.label = label
+        self.stream = stream if stream is not None else sys.stderr
+        self.enabled = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.t0 = time.monotonic()
+        self._draw()
+
+    def step(self, n: int = 1) -> None:
+        self.done += n
+        self._draw()
+
+    def _draw(self) -> None:
+        if not self.enabled:
+            return
+        frac = min(1.0, self.done / self.total)
+        width = 30
+        bar = "#" * int(frac * width) + "." * (width - int(frac * width))
+        el = time.monotonic() - self.t0
+        eta = el / frac - el if frac > 0 else 0.0
+        self.stream.write(
+            f"\r{self.label} [{bar}] {self.done}/{self.total} {el:5.1f} s (ETA {eta:4.0f} s) "
+        )
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _write_csv(path: Path, header: list[str] | tuple[str, ...], rows) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        for r in rows:
+            w.writerow(r)
+
+
+def _safe(s: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", s)
+
+
+def _mm(v: float) -> str:
+    return f"{v:g}"
+
+
+def write_outputs(
+    out_dir: Path,
+    results: list[SQRSResult],
+    runs: list[RunPieces],
+    channel_results: list[ChannelResult],
+    config: AnalysisConfig,
+    plots: bool = True,
+) -> list[Path]:
+    """Write the CSV tables and (with ``plots``) the PNG plots; returns the files written."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    p = out_dir / "sqrs_fits.csv"
+    _write_csv(p, CSV_COLUMNS, ([row[c] for c in CSV_COLUMNS] for row in fit_rows(results)))
+    written.append(p)
+    p = out_dir / "marginal_spectra.csv"
+    rows = []
+    for r in results:
+        fitted = r.fit(r.freq_hz) if r.fit is not None else np.full(r.freq_hz.size, np.nan)
+        for f, a, b in zip(r.freq_hz, r.marginal_m_s2, fitted, strict=True):
+            rows.append([r.opening_mm, r.accelerometer, float(f), float(a), float(b), len(r.runs)])
+    _write_csv(
+        p,
+        ["opening_mm", "accelerometer", "freq_hz", "amplitude_m_s2", "fit_m_s2", "n_runs"],
+        rows,
+    )
+    written.append(p)
+    p = out_dir / "response_spectra.csv"
+    rows = []
+    for r in results:
+        for z in sorted(r.sa_mean_m_s2):
+            for name, sa in [("mean", r.sa_mean_m_s2[z])] + list(
+                zip(r.runs, r.sa_runs_m_s2[z], strict=True)
+            ):
+                for f, v in zip(r.sdof_freq_hz, sa, strict=True):
+                    rows.append([r.opening_mm, r.accelerometer, z, name, float(f), float(v)])
+    _write_csv(
+        p,
+        ["opening_mm", "accelerometer", "damping_ratio", "run", "freq_hz", "sa_m_s2"],
+        rows,
+    )
+    written.append(p)
+    p = out_dir / "runs.csv"
+    counts: dict[str, int] = {}
+    for c in channel_results:
+        counts[c.run_id] = counts.get(c.run_id, 0) + 1
+    rows = []
+    for rp in runs:
+        run_id = f"{os.path.basename(rp.file)}:{rp.bin_id}"
+        rows.append(
+            [
+                rp.file,
+                rp.bin_id,
+                rp.scenario,
+                rp.opening_mm,
+                rp.opening_source,
+                rp.window_s[0],
+                rp.window_s[1],
+                len({a.accelerometer for a in rp.pieces}),
+                counts.get(run_id, 0),
+                "; ".join(rp.notes),
+            ]
+        )
+    _write_csv(
+        p,
+        [
+            "file",
+            "bin_id",
+            "scenario",
+            "opening_mm",
+            "opening_source",
+            "window_start_s",
+            "window_end_s",
+            "accelerometers",
+            "pieces_analysed",
+            "notes",
+        ],
+        rows,
+    )
+    written.append(p)
+    if plots:
+        written += write_plots(out_dir / "plots", results)
+    return written
+
+
+def write_plots(plot_dir: Path, results: list[SQRSResult]) -> list[Path]:
+    """Per opening and accelerometer: the averaged marginal spectrum with its Eq 5-1 fit, and
+    the SDOF response spectra (each run thin, the mean thick, per damping ratio); per opening
+    an overview of all accelerometers' averaged spectra."""
+    from agent.offline.pngplot import PALETTE, Series, line_plot
+
+    plot_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for r in results:
+        tag = f"{_mm(r.opening_mm)}mm_{_safe(r.accelerometer)}"
+        label = f"AVERAGE OF {len(r.runs)} RUN(S)"
+        series = [Series(r.freq_hz, r.marginal_m_s2, label, style="both")]
+        if r.fit is not None:
+            ff = np.linspace(r.freq_hz[0], r.freq_hz[-1], 400)
+            series.append(Series(ff, r.fit(ff), f"EQ 5-1 FIT R2={r.fit.rsquare:.3f}", width=2))
+        p = plot_dir / f"sqrs_{tag}.png"
+        line_plot(
+            p,
+            series,
+            title=f"SILO QUAKE RESPONSE SPECTRUM {_mm(r.opening_mm)} MM {r.accelerometer}",
+            xlabel="FREQUENCY (HZ)",
+            ylabel="AMPLITUDE (M/S2)",
+            xlim=(0.0, float(r.freq_hz[-1] + 0.5 * (r.freq_hz[-1] - r.freq_hz[-2]))),
+        )
+        written.append(p)
+        series = []
+        for k, z in enumerate(sorted(r.sa_mean_m_s2)):
+            color = PALETTE[k % len(PALETTE)]
+            for sa in r.sa_runs_m_s2[z]:
+                series.append(Series(r.sdof_freq_hz, sa, "", color=color, width=1, style="dash"))
+            series.append(
+                Series(r.sdof_freq_hz, r.sa_mean_m_s2[z], f"ZETA {z:g} MEAN", color=color, width=3)
+            )
+        p = plot_dir / f"sdof_{tag}.png"
+        line_plot(
+            p,
+            series,
+            title=f"SDOF RESPONSE SPECTRUM {_mm(r.opening_mm)} MM {r.accelerometer}",
+            xlabel="NATURAL FREQUENCY (HZ)",
+            ylabel="SA (M/S2)",
+            xlog=True,
+        )
+        written.append(p)
+    for opening in sorted({r.opening_mm for r in results}):
+        rs = [r for r in results if r.opening_mm == opening]
+        series = [
+            Series(r.freq_hz, r.marginal_m_s2, r.accelerometer if i < 12 else "", width=1)
+            for i, r in enumerate(rs)
+        ]
+        p = plot_dir / f"sqrs_{_mm(opening)}mm_all.png"
+        line_plot(
+            p,
+            series,
+            title=f"AVERAGED MARGINAL SPECTRA {_mm(opening)} MM",
+            xlabel="FREQUENCY (HZ)",
+            ylabel="AMPLITUDE (M/S2)",
+            xlim=(0.0, float(rs[0].freq_hz[-1] + 0.5 * (rs[0].freq_hz[-1] - rs[0].freq_hz[-2]))),
+        )
+        written.append(p)
+    return written
+
+
+def _edges(fmax_hz: float, bin_hz: float) -> tuple[float, ...]:
+    n = int(round(fmax_hz / bin_hz))
+    if n < 5 or abs(n * bin_hz - fmax_hz) > 1e-6 * fmax_hz:
+        raise PipelineInputError(
+            f"--fmax-hz ({fmax_hz}) must be a whole multiple (>= 5) of --bin-hz ({bin_hz})"
+        )
+    return tuple(float(v) for v in np.round(np.arange(n + 1) * bin_hz, 10))
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "analyze",
+        help="thesis chapter 5 pipeline on recordings: marginal spectra, Eq 5-1 fits",
+        description=(
+            "Silo quake response spectra (thesis 5.3) from recordings: the Hilbert marginal "
+            "spectrum of every accelerometer in every run, averaged over the runs of each hopper "
+            "opening and fitted with Eq 5-1 (Table 5-2 columns in sqrs_fits.csv), the SDOF "
+            "response spectrum S_a(f, zeta) of every accelerogram, and PNG plots. Bad or "
+            "unsupported files are reported and skipped."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("files", nargs="+", metavar="IN.mcap", help="MCAP recording(s)")
+    p.add_argument("--output", "-o", required=True, metavar="DIR", help="output directory")
+    p.add_argument(
+        "--opening-mm",
+        type=float,
+        default=None,
+        metavar="MM",
+        help="hopper opening (mm) for runs whose metadata does not give it",
+    )
+    p.add_argument(
+        "--window-s",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("START", "END"),
+        help="analysed window, s from the run start (default: the recorded gate-open period, "
+        "else the whole record)",
+    )
+    p.add_argument("--fmax-hz", type=float, default=8.1, help="top edge of the spectrum grid (Hz)")
+    p.add_argument("--bin-hz", type=float, default=0.1, help="spectrum bin width (Hz)")
+    p.add_argument(
+        "--rate-hz",
+        type=float,
+        default=128.0,
+        help="accelerograms are decimated to about this rate (S/s) before the HHT; 0: full rate",
+    )
+    p.add_argument(
+        "--method",
+        choices=("emd", "eemd", "ceemdan"),
+        default="emd",
+        help="decomposition",
+    )
+    p.add_argument("--trials", type=int, default=50, help="ensemble size for eemd / ceemdan")
+    p.add_argument(
+        "--damping",
+        type=float,
+        nargs="+",
+        default=[0.02, 0.05],
+        metavar="ZETA",
+        help="damping ratios of the SDOF response spectra (fraction of critical)",
+    )
+    p.add_argument(
+        "--sdof-fmin-hz", type=float, default=0.2, help="lowest SDOF natural frequency (Hz)"
+    )
+    p.add_argument(
+        "--sdof-fmax-hz", type=float, default=50.0, help="highest SDOF natural frequency (Hz)"
+    )
+    p.add_argument(
+        "--min-duration-s",
+        type=float,
+        default=5.0,
+        help="shortest accelerogram piece analysed (s); shorter pieces (gaps) are skipped",
+    )
+    p.add_argument(
+        "--keys",
+        action="append",
+        default=None,
+        metavar="KEYEXPR",
+        help="only accelerometer channels matching this key expression (repeatable)",
+    )
+    p.add_argument("--workers", type=int, default=2, help="analysis threads")
+    p.add_argument("--no-plots", action="store_true", help="write the CSV tables only")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    prog = "siloquake analyze"
+    try:
+        config = AnalysisConfig(
+            freq_edges_hz=_edges(args.fmax_hz, args.bin_hz),
+            analysis_rate_hz=None if not args.rate_hz else float(args.rate_hz),
+            method=args.method,
+            trials=int(args.trials),
+            sdof_freqs_hz=tuple(
+                float(v) for v in np.geomspace(args.sdof_fmin_hz, args.sdof_fmax_hz, 60)
+            ),
+            damping_ratios=tuple(float(z) for z in args.damping),
+            min_duration_s=float(args.min_duration_s),
+        )
+        if args.workers < 1:
+            raise PipelineInputError("--workers must be >= 1")
+        if args.window_s is not None and not args.window_s[1] > args.window_s[0]:
+            raise PipelineInputError("--window-s END must be after START")
+        if args.keys:
+            from replay.keys import KeyExprError, KeyFilter
+
+            try:
+                KeyFilter(args.keys)
+            except KeyExprError as exc:
+                raise PipelineInputError(str(exc)) from None
+    except (PipelineInputError, ValueError) as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2
+    runs: list[RunPieces] = []
+    skipped = 0
+    for path in args.files:
+        try:
+            got, warnings = read_recording(
+                path,
+                opening_mm=args.opening_mm,
+                window_s=tuple(args.window_s) if args.window_s else None,
+                keys=args.keys,
+                min_duration_s=config.min_duration_s,
+            )
+        except AnalyzeInputError as exc:
+            print(f"{prog}: {exc}; skipped", file=sys.stderr)
+            skipped += 1
+            continue
+        except Exception as exc:  # noqa: BLE001 - one bad file must not stop the batch
+            print(f"{prog}: {path}: cannot be read ({type(exc).__name__}: {exc}); skipped",
+                  file=sys.stderr)  # fmt: skip
+            skipped += 1
+            continue
+        for w in warnings:
+            print(f"{prog}: warning: {w}", file=sys.stderr)
+        runs += got
+    pieces = [a for rp in runs for a in rp.pieces]
+    if not pieces:
+        print(f"{prog}: nothing to analyse", file=sys.stderr)
+        return 2
+    bar = Progress(len(pieces), "analyze")
+    failures = []
+
+    def done(acc: Accelerogram, res: ChannelResult | None, err: str) -> None:
+        bar.step()
+        if res is None:
+            failures.append(err)
+
+    t0 = time.monotonic()
+    channel_results = analyze_all(pieces, config, workers=int(args.workers), on_done=done)
+    bar.close()
+    for err in failures:
+        print(f"{prog}: warning: {err}", file=sys.stderr)
+    results = combine_runs(channel_results, config)
+    out_dir = Path(args.output)
+    try:
+        written = write_outputs(out_dir, results, runs, channel_results, config, not args.no_plots)
+    except OSError as exc:
+        print(f"{prog}: cannot write to {out_dir}: {exc}", file=sys.stderr)
+        return 2
+    n_fail = sum(1 for r in results if r.fit is None)
+    print(
+        f"{prog}: {len(runs)} run(s) from {len(args.files) - skipped} file(s), "
+        f"{len(channel_results)} accelerogram piece(s) in {time.monotonic() - t0:.1f} s; "
+        f"{len(results)} fit(s) ({n_fail} failed) -> {out_dir / 'sqrs_fits.csv'}; "
+        f"{len(written)} file(s) written" + (f"; {skipped} file(s) skipped" if skipped else ""),
+        file=sys.stderr,
+    )
+    return 1 if skipped else 0

@@ -1,0 +1,403 @@
+"""Offline silo quake response spectrum analysis of accelerograms (thesis chapter 5).
+
+Pure numerical pipeline: arrays in, small dataclasses out (the MCAP side is
+:mod:`agent.offline.analyze_cli`). For each run (one discharge) and accelerometer:
+
+1. the accelerogram (m/s^2) over the analysed window is low-pass filtered without phase shift
+   and decimated to ``analysis_rate_hz`` (the spectrum of interest lies below ~10 Hz; EMD on
+   16x fewer samples is 16x cheaper and gives the same slow modes);
+2. it is decomposed by EMD (or EEMD / CEEMDAN) and its Hilbert marginal spectrum is taken on
+   ``freq_edges_hz`` (thesis 3.6.2, Eq 3-183), as a time average (unit m/s^2) so that runs of
+   different length compare;
+3. the classical SDOF response spectrum S_a(f, zeta) (peak absolute acceleration of linear
+   oscillators of natural frequency f and damping ratio zeta driven by the record, Nigam &
+   Jennings recurrence of :func:`agent.monitor.spectra.response_spectrum`) is computed on the
+   full-rate record.
+
+Then, per hopper opening and accelerometer, the marginal spectra of all runs are averaged (each
+run weighs the same; a run cut by gaps is first averaged over its pieces, weighted by duration)
+and Eq 5-1, phi(f) = k1 e^(k2 f) + k3 e^(k4 f), is fitted to the average (thesis 5.3,
+:func:`agent.monitor.spectra.fit_sqrs`), with the goodness-of-fit columns of Table 5-2. The response
+spectra are averaged over the runs in the same way (the peak over a run's pieces first).
+
+Default grid: 81 bins of 0.1 Hz from 0 to 8.1 Hz (bin centres 0.05 ... 8.05 Hz), i.e. 81 points
+and DFE = 77 as in Table 5-2 (the thesis does not print its grid).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import signal
+
+from agent.monitor.hht import ceemdan, eemd, emd
+from agent.monitor.hht.emd import HHTInputError
+from agent.monitor.spectra import (
+    ResponseSpectrum,
+    SpectrumInputError,
+    SQRSFit,
+    fit_sqrs,
+    marginal_spectrum,
+    response_spectrum,
+)
+
+__all__ = [
+    "CSV_COLUMNS",
+    "Accelerogram",
+    "AnalysisConfig",
+    "ChannelResult",
+    "PipelineInputError",
+    "SQRSResult",
+    "analyze_accelerogram",
+    "analyze_all",
+    "combine_runs",
+    "decimate",
+    "fit_rows",
+]
+
+# Columns of the fits table (Table 5-2 of the thesis, in this order).
+CSV_COLUMNS = (
+    "opening_mm",
+    "accelerometer",
+    "k1",
+    "k2",
+    "k3",
+    "k4",
+    "sse",
+    "rsquare",
+    "dfe",
+    "adj_rsquare",
+    "rmse",
+)
+
+
+class PipelineInputError(ValueError):
+    """Invalid input to the SQRS pipeline (names the accelerogram and the problem)."""
+
+
+def _default_edges() -> tuple[float, ...]:
+    return tuple(float(v) for v in np.round(np.arange(82) * 0.1, 10))
+
+
+def _default_sdof_freqs() -> tuple[float, ...]:
+    return tuple(float(v) for v in np.geomspace(0.2, 50.0, 60))
+
+
+@dataclass(frozen=True)
+class AnalysisConfig:
+    """Settings of the pipeline (units in the names).
+
+    freq_edges_hz : marginal-spectrum bin edges, Hz (default 0 to 8.1 Hz in 0.1 Hz bins).
+    analysis_rate_hz : rate the accelerogram is decimated to before the HHT, S/s (None: full
+        rate). The decimation factor is the integer nearest to rate / analysis_rate_hz (at
+        least 1); the low-pass is an 8th-order Butterworth at 0.8 x the new Nyquist, run
+        forward and backward (no phase shift).
+    method : "emd", "eemd" or "ceemdan"; ``trials`` and ``seed`` for the ensembles.
+    noise_level : EEMD noise std / CEEMDAN epsilon (fraction of the signal std).
+    sdof_freqs_hz : natural frequencies of the SDOF oscillators, Hz (> 0).
+    damping_ratios : damping ratios zeta of the SDOF oscillators (0 <= zeta < 1); the thesis
+        uses 0.02 for the bin, 0.05 is the usual design value.
+    min_duration_s : pieces of accelerogram shorter than this are not analysed, s.
+    """
+
+    freq_edges_hz: tuple[float, ...] = field(default_factory=_default_edges)
+    analysis_rate_hz: float | None = 128.0
+    method: str = "emd"
+    trials: int = 50
+    seed: int = 0
+    noise_level: float = 0.2
+    sdof_freqs_hz: tuple[float, ...] = field(default_factory=_default_sdof_freqs)
+    damping_ratios: tuple[float, ...] = (0.02, 0.05)
+    min_duration_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        e = np.asarray(self.freq_edges_hz, dtype=float)
+        if e.ndim != 1 or e.size < 6 or not np.all(np.isfinite(e)) or np.any(np.diff(e) <= 0):
+            raise PipelineInputError(
+                "freq_edges_hz must be >= 6 strictly increasing finite values (5+ bins to fit)"
+            )
+        if e[0] < 0:
+            raise PipelineInputError("freq_edges_hz must not be negative")
+        if self.analysis_rate_hz is not None and not (
+            np.isfinite(self.analysis_rate_hz) and self.analysis_rate_hz > 2 * e[-1]
+        ):
+            raise PipelineInputError(
+                f"analysis_rate_hz ({self.analysis_rate_hz}) must exceed twice the top bin "
+                f"edge ({e[-1]} Hz)"
+            )
+        if self.method not in ("emd", "eemd", "ceemdan"):
+            raise PipelineInputError(f"method must be emd, eemd or ceemdan, got {self.method!r}")
+        if self.trials < 1:
+            raise PipelineInputError(f"trials must be >= 1, got {self.trials}")
+        f = np.asarray(self.sdof_freqs_hz, dtype=float)
+        if f.ndim != 1 or f.size == 0 or not np.all(np.isfinite(f)) or np.any(f <= 0):
+            raise PipelineInputError("sdof_freqs_hz must be a non-empty list of positive values")
+        z = np.asarray(self.damping_ratios, dtype=float)
+        if z.size == 0 or np.any(z < 0) or np.any(z >= 1):
+            raise PipelineInputError("damping_ratios must be in [0, 1)")
+        if not self.min_duration_s > 0:
+            raise PipelineInputError("min_duration_s must be > 0")
+
+    @property
+    def freq_hz(self) -> np.ndarray:
+        """Marginal-spectrum bin centres, Hz."""
+        e = np.asarray(self.freq_edges_hz, dtype=float)
+        return 0.5 * (e[1:] + e[:-1])
+
+
+@dataclass(frozen=True)
+class Accelerogram:
+    """One contiguous piece of one accelerometer's record in one run.
+
+    ``run_id`` names the run (e.g. the recording file and bin); ``opening_mm`` is the hopper
+    opening of that run, mm; ``accelerometer`` the sensor name (serial, as in Table 5-2);
+    ``samples_m_s2`` the accelerations, m/s^2, uniformly sampled at ``sample_rate_hz``;
+    ``t0_s`` the time of the first sample from the run start, s.
+    """
+
+    run_id: str
+    opening_mm: float
+    accelerometer: str
+    samples_m_s2: np.ndarray
+    sample_rate_hz: float
+    t0_s: float = 0.0
+
+    @property
+    def duration_s(self) -> float:
+        return float(np.asarray(self.samples_m_s2).shape[0] / self.sample_rate_hz)
+
+    @property
+    def label(self) -> str:
+        return f"{self.run_id} {self.accelerometer} @ {self.t0_s:.2f} s"
+
+
+@dataclass(frozen=True)
+class ChannelResult:
+    """Analysis of one :class:`Accelerogram`.
+
+    marginal_m_s2 : (nf,) time-averaged Hilbert marginal spectrum on the config bins, m/s^2.
+    sa_m_s2 : {zeta: (nfreq,) S_a at ``config.sdof_freqs_hz``}, peak absolute acceleration,
+        m/s^2. pga_m_s2 : peak |acceleration| of the record. n_imfs : IMFs of the decomposition.
+    """
+
+    run_id: str
+    opening_mm: float
+    accelerometer: str
+    t0_s: float
+    duration_s: float
+    n_imfs: int
+    marginal_m_s2: np.ndarray
+    sa_m_s2: dict[float, np.ndarray]
+    pga_m_s2: float
+
+
+@dataclass(frozen=True)
+class SQRSResult:
+    """Silo quake response spectrum of one opening and accelerometer (thesis 5.3).
+
+    freq_hz, marginal_m_s2 : the run-averaged marginal spectrum; runs : the runs averaged;
+    fit : Eq 5-1 fit (None if it failed, ``fit_error`` says why);
+    sdof_freq_hz, sa_mean_m_s2 : run-averaged SDOF response spectra per damping ratio,
+    sa_runs_m_s2 : {zeta: (n_runs, nfreq)} the per-run ones.
+    """
+
+    opening_mm: float
+    accelerometer: str
+    freq_hz: np.ndarray
+    marginal_m_s2: np.ndarray
+    runs: tuple[str, ...]
+    fit: SQRSFit | None
+    fit_error: str
+    sdof_freq_hz: np.ndarray
+    sa_mean_m_s2: dict[float, np.ndarray]
+    sa_runs_m_s2: dict[float, np.ndarray]
+
+
+def decimate(x: np.ndarray, sample_rate_hz: float, target_rate_hz: float | None) -> tuple:
+    """Zero-phase low-pass (8th-order Butterworth at 0.8 x the new Nyquist, forward and
+    backward) and keep every q-th sample, q = round(rate / target) >= 1.
+
+    Returns (samples, new rate in Hz). ``target_rate_hz`` None or >= the rate: unchanged.
+    """
+    a = np.asarray(x, dtype=np.float64)
+    fs = float(sample_rate_hz)
+    if target_rate_hz is None or target_rate_hz >= fs:
+        return a, fs
+    q = max(1, int(round(fs / float(target_rate_hz))))
+    if q == 1:
+        return a, fs
+    fs_out = fs / q
+    sos = signal.butter(8, 0.8 * fs_out / 2.0, fs=fs, output="sos")
+    # padlen: reflect a few filter lengths (sosfiltfilt's default is tiny for 8th order)
+    pad = min(a.shape[0] - 1, 6 * q * 8)
+    y = signal.sosfiltfilt(sos, a, padlen=pad)
+    return np.ascontiguousarray(y[::q]), fs_out
+
+
+def _decompose(y: np.ndarray, config: AnalysisConfig) -> np.ndarray:
+    if config.method == "emd":
+        return emd(y)
+    if config.method == "eemd":
+        return eemd(y, trials=config.trials, noise_std=config.noise_level, seed=config.seed)
+    return ceemdan(y, trials=config.trials, epsilon=config.noise_level, seed=config.seed)
+
+
+def analyze_accelerogram(acc: Accelerogram, config: AnalysisConfig | None = None) -> ChannelResult:
+    """Marginal spectrum and SDOF response spectra of one accelerogram piece (module steps 1-3).
+
+    Raises :class:`PipelineInputError` for a piece that is too short, not finite or not 1-D.
+    """
+    cfg = config or AnalysisConfig()
+    x = np.asarray(acc.samples_m_s2, dtype=np.float64)
+    fs = float(acc.sample_rate_hz)
+    if x.ndim != 1:
+        raise PipelineInputError(f"{acc.label}: samples must be 1-D, got shape {x.shape}")
+    if not (np.isfinite(fs) and fs > 0):
+        raise PipelineInputError(f"{acc.label}: sample_rate_hz must be positive, got {fs}")
+    if not np.all(np.isfinite(x)):
+        raise PipelineInputError(f"{acc.label}: non-finite samples (split the record first)")
+    if acc.duration_s < cfg.min_duration_s:
+        raise PipelineInputError(
+            f"{acc.label}: {acc.duration_s:.2f} s is shorter than min_duration_s "
+            f"({cfg.min_duration_s} s)"
+        )
+    edges = np.asarray(cfg.freq_edges_hz, dtype=float)
+    if edges[-1] >= fs / 2:
+        raise PipelineInputError(
+            f"{acc.label}: top bin edge {edges[-1]} Hz is not below Nyquist ({fs / 2} Hz)"
+        )
+    y, fs_a = decimate(x - x.mean(), fs, cfg.analysis_rate_hz)
+    try:
+        parts = _decompose(y, cfg)
+        imfs = parts[:-1]
+        if imfs.shape[0] == 0:
+            marg = np.zeros(edges.size - 1)
+        else:
+            marg = marginal_spectrum(
+                imfs, fs_a, freq_edges_hz=edges, normalize="mean", weight="amplitude"
+            ).h
+    except HHTInputError as exc:
+        raise PipelineInputError(f"{acc.label}: {exc}") from None
+    f_sdof = np.asarray(cfg.sdof_freqs_hz, dtype=float)
+    periods = 1.0 / f_sdof
+    sa = {}
+    for z in cfg.damping_ratios:
+        rs: ResponseSpectrum = response_spectrum(x, 1.0 / fs, periods, float(z))
+        sa[float(z)] = rs.sa
+    return ChannelResult(
+        run_id=acc.run_id,
+        opening_mm=float(acc.opening_mm),
+        accelerometer=acc.accelerometer,
+        t0_s=float(acc.t0_s),
+        duration_s=acc.duration_s,
+        n_imfs=int(parts.shape[0] - 1),
+        marginal_m_s2=np.asarray(marg, dtype=float),
+        sa_m_s2=sa,
+        pga_m_s2=float(np.max(np.abs(x))),
+    )
+
+
+def analyze_all(
+    accelerograms: Iterable[Accelerogram],
+    config: AnalysisConfig | None = None,
+    *,
+    workers: int = 1,
+    on_done: Callable[[Accelerogram, ChannelResult | None, str], None] | None = None,
+) -> list[ChannelResult]:
+    """:func:`analyze_accelerogram` of every piece, in ``workers`` threads (the numba kernels
+    release the GIL). Pieces that fail are left out; ``on_done(acc, result or None, error)``
+    is called as each finishes (progress, error reports). Results keep the input order."""
+    cfg = config or AnalysisConfig()
+    items = list(accelerograms)
+
+    def one(acc: Accelerogram) -> tuple[ChannelResult | None, str]:
+        try:
+            return analyze_accelerogram(acc, cfg), ""
+        except (PipelineInputError, SpectrumInputError, HHTInputError) as exc:
+            return None, str(exc)
+
+    out: list[ChannelResult | None] = [None] * len(items)
+    if workers > 1 and len(items) > 1:
+        with ThreadPoolExecutor(max_workers=int(workers)) as pool:
+            futures = [pool.submit(one, a) for a in items]
+            for i, fut in enumerate(futures):
+                res, err = fut.result()
+                out[i] = res
+                if on_done is not None:
+                    on_done(items[i], res, err)
+    else:
+        for i, a in enumerate(items):
+            res, err = one(a)
+            out[i] = res
+            if on_done is not None:
+                on_done(a, res, err)
+    return [r for r in out if r is not None]
+
+
+def _per_run(results: Sequence[ChannelResult]) -> tuple[np.ndarray, dict[float, np.ndarray]]:
+    """One run's pieces: duration-weighted mean marginal, peak S_a over the pieces."""
+    w = np.array([r.duration_s for r in results])
+    marg = np.sum([r.marginal_m_s2 * wi for r, wi in zip(results, w, strict=True)], axis=0)
+    marg = marg / w.sum()
+    sa = {z: np.max([r.sa_m_s2[z] for r in results], axis=0) for z in results[0].sa_m_s2}
+    return marg, sa
+
+
+def combine_runs(
+    results: Iterable[ChannelResult], config: AnalysisConfig | None = None
+) -> list[SQRSResult]:
+    """Average the runs of each (opening, accelerometer) and fit Eq 5-1 (module notes).
+
+    Sorted by opening, then accelerometer. A failed fit (e.g. an all-zero spectrum) gives
+    ``fit=None`` and the reason in ``fit_error``; it does not stop the others.
+    """
+    cfg = config or AnalysisConfig()
+    groups: dict[tuple[float, str], dict[str, list[ChannelResult]]] = {}
+    for r in results:
+        groups.setdefault((r.opening_mm, r.accelerometer), {}).setdefault(r.run_id, []).append(r)
+    f = cfg.freq_hz
+    f_sdof = np.asarray(cfg.sdof_freqs_hz, dtype=float)
+    out = []
+    for (opening, accel), runs in sorted(groups.items()):
+        names = tuple(sorted(runs))
+        per = [_per_run(runs[name]) for name in names]
+        marg = np.mean([p[0] for p in per], axis=0)
+        zetas = sorted(per[0][1])
+        sa_runs = {z: np.array([p[1][z] for p in per]) for z in zetas}
+        sa_mean = {z: v.mean(axis=0) for z, v in sa_runs.items()}
+        fit, err = None, ""
+        try:
+            if not np.any(marg > 0):
+                raise SpectrumInputError("the averaged spectrum is zero in every bin")
+            fit = fit_sqrs(f, marg)
+        except SpectrumInputError as exc:
+            err = str(exc)
+        out.append(SQRSResult(opening, accel, f, marg, names, fit, err, f_sdof, sa_mean, sa_runs))
+    return out
+
+
+def fit_rows(results: Iterable[SQRSResult]) -> list[dict[str, object]]:
+    """Rows of the fits table with the keys of :data:`CSV_COLUMNS` (failed fits: NaN)."""
+    rows = []
+    for r in results:
+        ft = r.fit
+        nan = float("nan")
+        rows.append(
+            {
+                "opening_mm": r.opening_mm,
+                "accelerometer": r.accelerometer,
+                "k1": ft.k1 if ft else nan,
+                "k2": ft.k2 if ft else nan,
+                "k3": ft.k3 if ft else nan,
+                "k4": ft.k4 if ft else nan,
+                "sse": ft.sse if ft else nan,
+                "rsquare": ft.rsquare if ft else nan,
+                "dfe": ft.dfe if ft else r.freq_hz.size - 4,
+                "adj_rsquare": ft.adjrsquare if ft else nan,
+                "rmse": ft.rmse if ft else nan,
+            }
+        )
+    return rows

@@ -1,0 +1,701 @@
+"""The agent process: a bin's streams in over Zenoh, the pipeline, results and alerts out.
+
+Everything heavy happens on this module's own loop, never in a Zenoh callback: samples wait in
+Zenoh FIFO channels, acknowledgements and history queries are queued or answered from a copy.
+Results are published under ``silo/<bin>/agent/...`` in the wire contract's encoding, alert
+transitions also go to an MCAP journal, and each :class:`agent.monitor.pipeline.Step` is handed to
+an optional viewer that must not block (``submit``).
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import zenoh
+
+from agent.monitor.alerts import AlertEvent, Severity
+from agent.monitor.config import AgentConfig
+from agent.monitor.pipeline import BinPipeline, Step
+from agent.service.resume import (
+    MONITOR_RULES,
+    MONITOR_WARMUP_S,
+    WARMUP_S,
+    ResumeGuard,
+    dedupe_records,
+    open_journal,
+    read_journal,
+    restore_alerts,
+)
+from drivers import wire
+from drivers.publisher import BLOCK_ENCODING, fetch_metadata
+from drivers.transport import PayloadSubscription
+
+RECORD_ENCODINGS = {
+    t: zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(t)
+    for t in (
+        wire.ALERT_RECORD_TYPE,
+        wire.QUALITY_RECORD_TYPE,
+        wire.SPECTRUM_RECORD_TYPE,
+        wire.ACK_TYPE,
+        wire.BIN_STATUS_TYPE,
+    )
+}
+STATUS_EVERY_S = 0.5  # wall seconds between refreshes of the status answered to queries
+
+
+JOURNAL_KEPT = 10_000  # alert transitions kept in memory and answered by the history query
+
+
+class Viewer(Protocol):
+    def submit(self, step: Step) -> None: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass
+class AgentSummary:
+    """What a run of the agent saw: for the console and for tests."""
+
+    blocks: int = 0
+    bad_payloads: int = 0
+    # Bounded, so a months-long run cannot grow memory; the MCAP journal keeps everything.
+    journal: deque[AlertEvent] = field(default_factory=lambda: deque(maxlen=JOURNAL_KEPT))
+    quality: deque[str] = field(default_factory=lambda: deque(maxlen=1000))
+    peak_quake_rms_m_s2: dict[str, float] = field(default_factory=dict)
+    peak_ppv_m_s: dict[str, float] = field(default_factory=dict)
+    latest: dict[str, float] = field(default_factory=dict)
+    start_ns: int | None = None
+    processing_s: float = 0.0
+    # Errors of the viewer (an .rrd that could not be written, a lost viewer), first 20.
+    viewer_errors: list[str] = field(default_factory=list)
+
+    def alarms(self) -> list[AlertEvent]:
+        return [e for e in self.journal if e.kind == "raised" and e.severity == Severity.ALARM]
+
+
+def alert_record(bin_id: str, start_ns: int, e: AlertEvent) -> bytes:
+    names = sorted(e.values)
+    return wire.encode_record(
+        wire.AlertRecordMsg(
+            bin_id=bin_id,
+            t_ns=start_ns + round(e.t_s * 1e9),
+            kind=e.kind,
+            rule=e.rule,
+            severity=e.severity.name.lower(),
+            alert_id=e.alert_id,
+            onset_ns=start_ns + round(e.onset_s * 1e9) if np.isfinite(e.onset_s) else 0,
+            value_names=names,
+            values=[float(e.values[n]) for n in names],
+            channels=list(e.channels),
+            message=e.message,
+        )
+    )
+
+
+class AgentRuntime:
+    """Run one bin's agent on a Zenoh session until stopped, idle, or a duration has passed."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        bin_id: str,
+        config: AgentConfig,
+        make_viewer: Callable[[list[wire.ChannelInfo], int], Viewer] | None = None,
+        journal_path: str | Path | None = None,
+        hht: bool = True,
+        publish: bool = True,
+        metadata_timeout_s: float = 10.0,
+        resume: bool = True,
+        history_timeout_s: float = 2.0,
+        console: Callable[[str], None] | None = None,
+    ) -> None:
+        self.session = session
+        self.console = console or _to_stderr  # operator messages that are not alerts
+        self.bin_id = wire.check_name("bin_id", bin_id)
+        self.config = config
+        self.make_viewer = make_viewer
+        self.viewer: Viewer | None = None
+        self.hht = hht
+        self.publish = publish
+        self.metadata_timeout_s = metadata_timeout_s
+        self.summary = AgentSummary()
+        self.pipeline: BinPipeline | None = None
+        self._stop = threading.Event()
+        self._acks: deque[tuple[int, str]] = deque()
+        self._history: deque[bytes] = deque(maxlen=JOURNAL_KEPT)
+        self._history_lock = threading.Lock()
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._seqs: dict[str, int] = {}
+        self._first_data_t: float | None = None
+        self._unknown: dict[str, wire.Block] = {}  # key -> a block of a channel not yet known
+        self._meta_asked = 0.0
+        self._meta_tries = 0
+        self._meta = _MetadataWorker(session, bin_id, timeout_s=0.5)
+        self._closed = False
+        self._journal = None
+        self.guard: ResumeGuard | None = None
+        # A restarted agent takes over the alerts of its previous life: from its own journal,
+        # else from whatever retains the history on Zenoh (siloquake record --serve-history).
+        previous: list[bytes] = []
+        if resume:
+            previous, how = self._previous_history(journal_path, history_timeout_s)
+            if previous:
+                self.summary.quality.append(f"resumed: {how}")
+        self.restored = restore_alerts([wire.decode_alert(p) for p in previous])
+        self._history.extend(previous)
+        if journal_path is not None:
+            self._journal = open_journal(Path(journal_path), previous)
+        self._sub = PayloadSubscription(session, f"silo/{self.bin_id}/**", remote_only=True)
+        self._ack_sub = session.declare_subscriber(wire.ack_key(self.bin_id), self._on_ack_put)
+        self._ack_q = session.declare_queryable(wire.ack_key(self.bin_id), self._on_ack_query)
+        self._hist_q = session.declare_queryable(
+            wire.alert_history_key(self.bin_id), self._on_history
+        )
+        # Fleet view (siloquake status): a snapshot made on the loop, answered from a copy.
+        self._started_ns = time.time_ns()
+        self._status_blocks = -1
+        self._last_data_wall_ns = 0
+        self._status_made = -math.inf
+        self._mass_t_s = math.nan
+        self._status = self.status_record()
+        self._status_q = session.declare_queryable(wire.status_key(self.bin_id), self._on_status)
+
+    # ------------------------------------------------------------ Zenoh callbacks (cheap only)
+    def _queue_ack(self, payload: bytes) -> str:
+        try:
+            ack = wire.decode_ack(payload)
+        except wire.WireError as exc:
+            return f"refused: {exc}"
+        self._acks.append((int(ack.alert_id), ack.who or "operator"))
+        return "queued"
+
+    def _on_ack_put(self, sample: zenoh.Sample) -> None:
+        self._queue_ack(sample.payload.to_bytes())
+
+    def _on_ack_query(self, query: zenoh.Query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        query.reply(query.key_expr, self._queue_ack(payload).encode())
+
+    def _on_history(self, query: zenoh.Query) -> None:
+        with self._history_lock:
+            records = list(self._history)
+        for rec in records:
+            query.reply(query.key_expr, rec, encoding=RECORD_ENCODINGS[wire.ALERT_RECORD_TYPE])
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        query.reply(
+            wire.status_key(self.bin_id),
+            self._status,
+            encoding=RECORD_ENCODINGS[wire.BIN_STATUS_TYPE],
+        )
+
+    # ------------------------------------------------------------ fleet status
+    def status_record(self) -> bytes:
+        """The bin's ``BinStatus`` now (loop thread): state, mass and flow with their 1-sigma,
+        listed alerts, channel counts. Mass and flow are NaN until estimated."""
+        pipe = self.pipeline
+        latest = pipe.latest if pipe is not None else {}
+        nan = math.nan
+        if self.summary.blocks != self._status_blocks:
+            self._status_blocks = self.summary.blocks
+            self._last_data_wall_ns = time.time_ns() if self.summary.blocks else 0
+        state = "waiting"
+        alerts = []
+        channels = bad = 0
+        t_ns = 0
+        if pipe is not None:
+            from agent.monitor.mass import STATE_NAMES
+            from agent.monitor.quality import BAD_STATES
+
+            code = latest.get("state")
+            state = "unknown" if code is None else STATE_NAMES.get(int(code), "unknown")
+            start_ns = pipe.start_ns or 0
+            t_ns = start_ns + round(self._data_time_s() * 1e9)
+            channels = len(pipe.infos)
+            bad = sum(pipe.quality.state(i.key) in BAD_STATES for i in pipe.infos.values())
+            for a in pipe.alerts.active_alerts():
+                names = sorted(a.values)
+                alerts.append(
+                    wire.AlertRecordMsg(
+                        schema_version=wire.SCHEMA_VERSION,
+                        bin_id=self.bin_id,
+                        t_ns=start_ns + round((a.cleared_s or a.onset_s) * 1e9),
+                        kind="active" if a.active else "latched",
+                        rule=a.rule,
+                        severity=a.severity.name.lower(),
+                        alert_id=a.alert_id,
+                        onset_ns=start_ns + round(a.onset_s * 1e9),
+                        value_names=names,
+                        values=[float(a.values[n]) for n in names],
+                        channels=list(a.channels),
+                    )
+                )
+        msg = wire.BinStatusMsg(
+            bin_id=self.bin_id,
+            t_ns=t_ns,
+            wall_ns=time.time_ns(),
+            state=state,
+            ore_mass_kg=latest.get("ore_mass", nan),
+            ore_mass_sigma_kg=latest.get("ore_mass_sigma", nan),
+            flow_kg_s=latest.get("flow", nan),
+            flow_sigma_kg_s=latest.get("flow_sigma", nan),
+            channels=channels,
+            channels_bad=bad,
+            blocks=self.summary.blocks,
+            last_data_wall_ns=self._last_data_wall_ns,
+            agent_started_ns=self._started_ns,
+            software_version=wire.software_version(),
+            natural_freq_hz=latest.get("natural_freq", nan),
+            mass_t_ns=(pipe.start_ns or 0) + round(self._mass_t_s * 1e9)
+            if pipe is not None and math.isfinite(self._mass_t_s)
+            else 0,
+        )
+        msg.active_alerts.extend(alerts)
+        return wire.encode_record(msg)
+
+    def _refresh_status(self) -> None:
+        if time.monotonic() - self._status_made >= STATUS_EVERY_S:
+            self._status_made = time.monotonic()
+            self._status = self.status_record()  # one reference swap: safe for the callback
+            self._take_viewer_errors()
+
+    def _take_viewer_errors(self) -> None:
+        """New errors of the viewer into the summary and onto the console, once each: the
+        view is not the data of record (the MCAP files are), so monitoring goes on."""
+        errors = list(getattr(self.viewer, "errors", ()))
+        seen = self.summary.viewer_errors
+        for text in errors[len(seen) :]:
+            seen.append(text)
+            self.console(f"agent: Rerun view error: {text} (monitoring goes on)")
+
+    # ------------------------------------------------------------ main loop
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run(
+        self, duration_s: float | None = None, idle_timeout_s: float | None = None, on_step=None
+    ) -> AgentSummary:
+        """Process until :meth:`stop`, ``duration_s`` of data, or ``idle_timeout_s`` of silence.
+
+        The silence is counted from the last data received, once data has come (as the
+        recorder does): drivers that take a while to start (a cold numba cache compiling the
+        simulator, a driver started later) do not end the agent before it saw anything.
+        """
+        last_data: float | None = None
+        pending: list = []
+        try:
+            while not self._stop.is_set() and not self._sub.closed:
+                batch = self._sub.drain()
+                if not batch:
+                    rec = self._sub.poll(0.05)
+                    batch = [rec] if rec is not None else []
+                if batch:
+                    last_data = time.monotonic()
+                elif (
+                    idle_timeout_s is not None
+                    and last_data is not None
+                    and time.monotonic() - last_data > idle_timeout_s
+                ):
+                    break
+                if self.pipeline is None:
+                    pending += batch
+                    self._start_pipeline(pending)
+                    if self.pipeline is None:
+                        del pending[:-20000]  # bounded while waiting for metadata
+                        continue
+                    batch, pending = pending, []
+                t = time.process_time()
+                for rec in batch:
+                    self._handle(rec.key, rec.payload, on_step)
+                self._handle_acks(on_step)
+                self._join_late_channels()
+                self._refresh_status()
+                self.summary.processing_s += time.process_time() - t
+                if duration_s is not None and self._data_time_s() >= duration_s:
+                    break
+        finally:
+            self.close()
+        return self.summary
+
+    def _data_time_s(self) -> float:
+        return self.pipeline.quality.latest_s if self.pipeline is not None else 0.0
+
+    def _previous_history(self, journal_path, timeout_s: float) -> tuple[list[bytes], str]:
+        if journal_path is not None and Path(journal_path).exists():
+            payloads, how = read_journal(journal_path)
+            if payloads:
+                return payloads, how
+        try:
+            payloads = fetch_alert_history_payloads(self.session, self.bin_id, timeout_s)
+        except zenoh.ZError:
+            payloads = []
+        return payloads, f"{len(payloads)} alert records from the retained history on Zenoh"
+
+    def _start_pipeline(self, pending: list) -> None:
+        data = [r for r in pending if _is_input(r.key)]
+        if not data:
+            return
+        if self._first_data_t is None:
+            self._first_data_t = time.monotonic()
+        runs, channels, _ = fetch_metadata(self.session, self.bin_id, timeout_s=1.0)
+        if not channels and time.monotonic() - self._first_data_t < self.metadata_timeout_s:
+            return  # drivers usually answer within a second; keep the data meanwhile
+        if not channels:
+            channels = _infos_from_blocks(data)
+        start_ns = runs[0].start_ns if runs else _first_t0_ns(data)
+        self.summary.start_ns = start_ns
+        self.pipeline = BinPipeline(self.config, channels, start_ns=start_ns, hht=self.hht)
+        first_s = (_first_t0_ns(data) - start_ns) / 1e9
+        newest_ns = max((wire.decode_alert(p).t_ns for p in self._history), default=0)
+        if self.restored and start_ns > newest_ns:
+            # The history is of an earlier run (this one started after its last record): its
+            # alerts do not continue here; the history is still served and journaled.
+            self.summary.quality.append("previous alerts are of an earlier run: not taken over")
+            self.restored = {}
+        if self.restored or first_s > 1.0:
+            # Started mid-run (a restart): hold start-up transients back, adopt the alerts
+            # that were listed before. New alerts get ids after the previous life's.
+            if self.restored:
+                alerts = self.pipeline.alerts
+                alerts._next_id = max(alerts._next_id, max(self.restored) + 1)
+            self.guard = ResumeGuard(self.restored, start_ns, first_s)
+            listed = ", ".join(f"{a.alert_id} {a.rule}" for a in self.restored.values())
+            self.summary.quality.append(
+                f"{first_s:8.2f} s  started mid-run: alerts held back for a {WARMUP_S:g} s "
+                f"warm-up ({MONITOR_WARMUP_S:g} s for {', '.join(sorted(MONITOR_RULES))}); "
+                f"listed before: {listed or 'none'}"
+            )
+        if self.make_viewer is not None:
+            self.viewer = self.make_viewer(channels, start_ns)
+
+    def _handle(self, key: str, payload: bytes, on_step) -> None:
+        if not _is_input(key):
+            return
+        try:
+            block = wire.decode_block(payload)
+        except wire.WireError as exc:
+            self.summary.bad_payloads += 1
+            step = self.pipeline.ingest_malformed(key, str(exc))
+        else:
+            self.summary.blocks += 1
+            if block.channel_id not in self.pipeline.infos:
+                self._unknown.setdefault(block.key, block)
+            step = self.pipeline.ingest(block)
+        self._emit(step, on_step)
+
+    def _join_late_channels(self) -> None:
+        """Channels of a driver that started after the agent: ask for their metadata (at most
+        every 2 s, on a worker thread so a slow query never stalls monitoring); after three
+        unanswered tries, take what the blocks themselves say."""
+        result = self._meta.result()
+        if result is None:
+            if self._unknown and not self._meta.busy and time.monotonic() - self._meta_asked > 2.0:
+                self._meta_asked = time.monotonic()
+                self._meta.request()  # answered on the worker thread, taken on a later pass
+            return
+        if not self._unknown:
+            return
+        self._meta_tries += 1
+        channels = result
+        known = {c.key for c in channels}
+        if self._meta_tries >= 3:
+            channels += [_info_from_block(b) for k, b in self._unknown.items() if k not in known]
+        added = self.pipeline.add_channels(channels)
+        if added:
+            self.summary.quality.append(f"channels joined late: {', '.join(sorted(added))}")
+        self._unknown = {
+            k: b for k, b in self._unknown.items() if b.channel_id not in self.pipeline.infos
+        }
+        if not self._unknown:
+            self._meta_tries = 0
+
+    def _handle_acks(self, on_step) -> None:
+        while self._acks:
+            alert_id, who = self._acks.popleft()
+            t_s = self._data_time_s()
+            if self.guard is not None:
+                events = self.guard.acknowledge(t_s, alert_id or None, who, self.pipeline.alerts)
+            else:
+                events = self.pipeline.alerts.acknowledge(t_s, alert_id or None, who=who)
+            self._emit(Step(alerts=events), on_step)
+
+    def _emit(self, step: Step, on_step) -> None:
+        pipe = self.pipeline
+        start_ns = pipe.start_ns or 0
+        s = self.summary
+        for ser in step.series:
+            if ser.name == "ore_mass" and len(ser.values):  # time of the status' mass
+                self._mass_t_s = ser.t0_s + (len(ser.values) - 1) / ser.rate_hz
+        if self.guard is not None:
+            warming = self.guard.warming
+            step.alerts = self.guard.filter(self._data_time_s(), step.alerts, pipe.alerts)
+            if warming and not self.guard.warming:
+                g = self.guard
+                s.quality.append(
+                    f"{self._data_time_s():8.2f} s  warm-up over: {g.suppressed} start-up "
+                    f"transient(s) suppressed, {g.adopted} alert(s) taken over from before"
+                )
+        for cid, lv in step.levels.items():
+            if lv.valid:
+                s.peak_quake_rms_m_s2[cid] = max(
+                    s.peak_quake_rms_m_s2.get(cid, 0.0), lv.quake_rms_m_s2
+                )
+                s.peak_ppv_m_s[cid] = max(s.peak_ppv_m_s.get(cid, 0.0), lv.ppv_m_s)
+        for q in step.quality:
+            s.quality.append(f"{q.t_s:8.2f} s  {q.key}: {q.previous} -> {q.state} {q.detail}")
+        for e in step.alerts:
+            s.journal.append(e)
+            rec = alert_record(self.bin_id, start_ns, e)
+            with self._history_lock:
+                self._history.append(rec)
+            if self._journal is not None:
+                self._journal.write_record(
+                    wire.alert_key(self.bin_id),
+                    rec,
+                    start_ns + round(e.t_s * 1e9),
+                    wire.ALERT_RECORD_TYPE,
+                )
+            self._put(wire.alert_key(self.bin_id), rec, wire.ALERT_RECORD_TYPE)
+        if self.publish:
+            self._publish(step, start_ns)
+        s.latest = dict(pipe.latest)
+        if self.viewer is not None:
+            self.viewer.submit(step)
+        if on_step is not None:
+            on_step(step)
+
+    def _publish(self, step: Step, start_ns: int) -> None:
+        for ser in step.series:
+            block = wire.Block(
+                bin_id=self.bin_id,
+                source="agent",
+                device_id="siloquake-agent",
+                channel_id=ser.name,
+                quantity=ser.quantity,
+                sample_rate_hz=ser.rate_hz,
+                t0_ns=start_ns + round(ser.t0_s * 1e9),
+                seq=self._next_seq(ser.name),
+                samples=np.asarray(ser.values, dtype=np.float64),
+            )
+            self._put(block.key, wire.encode_block(block), None)
+        for q in step.quality:
+            rec = wire.encode_record(
+                wire.QualityRecordMsg(
+                    bin_id=self.bin_id,
+                    t_ns=start_ns + round(q.t_s * 1e9),
+                    key=q.key,
+                    state=q.state,
+                    previous=q.previous,
+                    detail=q.detail,
+                )
+            )
+            self._put(wire.health_key(self.bin_id, q.key), rec, wire.QUALITY_RECORD_TYPE)
+        for cid, res in step.spectra:
+            rec = wire.encode_record(
+                wire.SpectrumRecordMsg(
+                    bin_id=self.bin_id,
+                    channel_id=cid,
+                    t_start_ns=res.t_start_ns,
+                    t_end_ns=res.t_end_ns,
+                    freq_edges_hz=res.freq_edges_hz.tolist(),
+                    marginal=res.marginal.tolist(),
+                    dominant_freq_hz=res.dominant_freq_hz,
+                    band_amplitude=res.band_amplitude,
+                    n_imfs=res.n_imfs,
+                )
+            )
+            self._put(wire.spectrum_key(self.bin_id, cid), rec, wire.SPECTRUM_RECORD_TYPE)
+
+    def _next_seq(self, name: str) -> int:
+        self._seqs[name] = self._seqs.get(name, -1) + 1
+        return self._seqs[name]
+
+    def _put(self, key: str, payload: bytes, type_name: str | None) -> None:
+        pub = self._pubs.get(key)
+        if pub is None:
+            encoding = BLOCK_ENCODING if type_name is None else RECORD_ENCODINGS[type_name]
+            # Reliable and blocking like the drivers' publishers: under congestion (a slow
+            # recorder behind a router) results and alerts wait instead of being dropped
+            # (Zenoh's default for put is to drop; bench/soak.py found lost result blocks).
+            pub = self._pubs[key] = self.session.declare_publisher(
+                key,
+                encoding=encoding,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+        pub.put(payload)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        ents = (self._sub, self._ack_sub, self._ack_q, self._hist_q, self._status_q)
+        for ent in (*ents, *self._pubs.values()):
+            (ent.close if hasattr(ent, "close") else ent.undeclare)()
+        self._meta.stop()
+        if self._journal is not None:
+            self._journal.close()
+        if self.viewer is not None:
+            self.viewer.close()
+            self._take_viewer_errors()
+
+
+def _to_stderr(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def replay_into_agent(
+    recording: str | Path,
+    bin_id: str = "tlo1",
+    config: AgentConfig | None = None,
+    wait_s: float = 60.0,
+    **runtime_kw,
+) -> AgentRuntime:
+    """Play a recording at max speed (``siloquake replay`` in another process) into an agent.
+
+    Returns the finished runtime (``.summary`` holds the journal). ``runtime_kw`` go to
+    :class:`AgentRuntime`, plus ``on_step`` for :meth:`AgentRuntime.run`.
+    """
+    import subprocess
+    import sys
+
+    from drivers.transport import ZenohOptions, free_port, open_session
+
+    on_step = runtime_kw.pop("on_step", None)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    player = subprocess.Popen(
+        [sys.executable, "-m", "agent.cli", "replay", str(recording), "--speed", "max",
+         "--listen", endpoint, "--wait-subscriber", str(wait_s)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        options = ZenohOptions(mode="client", connect=[endpoint])
+        with open_session(options, wait_s=wait_s) as session:
+            runtime = AgentRuntime(session, bin_id, config or AgentConfig(), **runtime_kw)
+            runtime.run(idle_timeout_s=2.0, on_step=on_step)
+        out, _ = player.communicate(timeout=600)
+    finally:
+        if player.poll() is None:
+            player.kill()
+    if player.returncode != 0:
+        raise RuntimeError(f"replay of {recording} failed: {out}")
+    return runtime
+
+
+def fetch_alert_history(session: zenoh.Session, bin_id: str, timeout_s: float = 5.0) -> list:
+    """The agent's alert journal, oldest first, as decoded ``AlertRecord`` messages.
+
+    All replies share one key, so consolidation must be off or Zenoh keeps only the last one.
+    """
+    return [wire.decode_alert(p) for p in fetch_alert_history_payloads(session, bin_id, timeout_s)]
+
+
+def fetch_alert_history_payloads(
+    session: zenoh.Session, bin_id: str, timeout_s: float = 5.0
+) -> list[bytes]:
+    """The encoded ``AlertRecord`` replies of a history query, oldest first, each once.
+
+    Several sources may answer (the agent and a recorder retaining the history): a record
+    given by more than one is kept once; malformed replies are skipped.
+    """
+    replies = session.get(
+        wire.alert_history_key(bin_id),
+        timeout=timeout_s,
+        consolidation=zenoh.ConsolidationMode.NONE,
+    )
+    payloads = []
+    for r in replies:
+        if r.ok is None:
+            continue
+        payload = r.ok.payload.to_bytes()
+        try:
+            wire.decode_alert(payload)
+        except wire.WireError:
+            continue
+        payloads.append(payload)
+    # Each source answers in journal order; the same record from a second source is dropped.
+    return dedupe_records(payloads)
+
+
+def _is_input(key: str) -> bool:
+    """Driver data only: the agent's own results and the simulator's truth are not inputs."""
+    parts = key.split("/")
+    return len(parts) == 5 and parts[2] not in ("agent", "truth", "meta")
+
+
+def _first_t0_ns(received: list) -> int:
+    """Earliest first-sample time among the decodable blocks (the run clock's origin)."""
+    t0s = []
+    for rec in received:
+        try:
+            t0s.append(wire.decode_block(rec.payload).t0_ns)
+        except wire.WireError:
+            continue
+    return min(t0s) if t0s else time.time_ns()
+
+
+def _info_from_block(b: wire.Block) -> wire.ChannelInfo:
+    return wire.ChannelInfo(b.bin_id, b.source, b.device_id, b.channel_id, b.quantity,
+                            b.sample_rate_hz)  # fmt: skip
+
+
+def _infos_from_blocks(received: list) -> list[wire.ChannelInfo]:
+    """Minimal channel metadata from the blocks themselves, when no driver answers queries."""
+    infos: dict[str, wire.ChannelInfo] = {}
+    for rec in received:
+        try:
+            b = wire.decode_block(rec.payload)
+        except wire.WireError:
+            continue
+        infos.setdefault(b.key, _info_from_block(b))
+    return list(infos.values())
+
+
+class _MetadataWorker:
+    """Runs channel-metadata queries on a worker thread (like the recorder's fetcher)."""
+
+    def __init__(self, session: zenoh.Session, bin_id: str, timeout_s: float) -> None:
+        self.session, self.bin_id, self.timeout_s = session, bin_id, timeout_s
+        self._requests: queue.Queue[bool] = queue.Queue()
+        self._results: queue.Queue[list[wire.ChannelInfo]] = queue.Queue()
+        self.busy = False
+        self._thread: threading.Thread | None = None
+
+    def request(self) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(
+                target=self._run, name="siloquake-agent-meta", daemon=True
+            )
+            self._thread.start()
+        self.busy = True
+        self._requests.put(True)
+
+    def _run(self) -> None:
+        while self._requests.get():
+            try:
+                _, channels, _ = fetch_metadata(self.session, self.bin_id, self.timeout_s)
+            except Exception:  # noqa: BLE001 - a failed query must not stop monitoring
+                channels = []
+            self._results.put(channels)
+            self.busy = False
+
+    def result(self) -> list[wire.ChannelInfo] | None:
+        try:
+            return self._results.get_nowait()
+        except queue.Empty:
+            return None
+
+    def stop(self) -> None:
+        if self._thread is not None:
+            self._requests.put(False)
+            self._thread.join(self.timeout_s + 1.0)
