@@ -100,6 +100,49 @@ def test_every_imf_meets_both_conditions(mixed: np.ndarray) -> None:
     assert ours <= 1.25 * theirs + 0.01
 
 
+def _multitone(seed: int, n: int = 20480) -> np.ndarray:
+    """Three AM/FM tones (0.5-120 Hz) with or without noise, or a train of decaying 2.7 Hz
+    pulses: 10 s records at 2048 S/s of the kind that exhausted the old 100-sift budget."""
+    r = np.random.default_rng(seed)
+    t = _t(n)
+    if seed % 3 == 0:
+        imp = np.zeros(n)
+        imp[r.integers(0, n, 30)] = r.standard_normal(30)
+        k = np.arange(2048)
+        h = np.exp(-k / 200.0) * np.sin(2 * np.pi * 2.7 * k / FS)
+        return np.convolve(imp, h)[:n] + 0.01 * r.standard_normal(n)
+    x = np.zeros(n)
+    for _ in range(3):
+        f, am = r.uniform(0.5, 120), r.uniform(0, 0.8)
+        dev = r.uniform(0, 0.3) * f / r.uniform(0.2, 3)
+        env = 1 + am * np.cos(2 * np.pi * r.uniform(0.1, 3) * t)
+        x += r.uniform(0.2, 1) * env * np.cos(2 * np.pi * f * t + dev * np.sin(2 * np.pi * t))
+    return x + (0.05 * r.standard_normal(n) if seed % 2 else 0.0)
+
+
+@pytest.mark.parametrize("stop", ["cauchy", "snumber", "rilling"])
+def test_every_imf_meets_the_imf_condition_even_past_the_sift_budget(stop: str) -> None:
+    """Huang's condition (|extrema - zero crossings| <= 1) holds for every IMF, also for those
+    whose stopping rule did not converge within ``max_sifts`` (issue 18: before, about half of
+    such records had an IMF with 2-16 more extrema than zero crossings)."""
+    past_budget = 0
+    for seed in (0, 5, 8, 11, 17, 21):
+        x = _multitone(seed)
+        parts, info = emd(x, stop=stop, return_info=True)
+        past_budget += int(np.sum(~info.converged))
+        for k, c in enumerate(parts[:-1]):
+            n_ext, n_zc = _extrema_zc(c)
+            assert abs(n_ext - n_zc) <= 1, (seed, k, n_ext, n_zc, info.sifts[k])
+        assert np.allclose(parts.sum(axis=0), x, rtol=0, atol=1e-9 * np.ptp(x))
+    if stop == "cauchy":
+        assert past_budget >= 3  # the records do exercise the extension
+    # with the old hard budget the same records do break the condition: the test can fail
+    if stop == "cauchy":
+        parts, info = emd(_multitone(5), extra_sifts=0, return_info=True)
+        worst = max(abs(np.subtract(*_extrema_zc(c))) for c in parts[:-1])
+        assert worst > 1 and not info.converged.all()
+
+
 def test_separates_tones_at_least_as_well_as_pyemd() -> None:
     t = _t(4096)
     a = np.sin(2 * np.pi * 5 * t)

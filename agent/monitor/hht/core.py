@@ -27,7 +27,9 @@ Kernels and what they implement
   minima < 0 - on the previous one: PyEMD's default rule), ``STOP_SNUMBER`` (Huang et al. 2003
   S-number), ``STOP_RILLING`` (Rilling et al. 2003 three thresholds theta1, theta2, alpha) and
   ``STOP_FIXED`` (a fixed number of sifts, Wu & Huang 2009). All but the fixed rule demand that
-  extrema and zero crossings differ by at most one; every rule is bounded by ``max_sifts``.
+  extrema and zero crossings differ by at most one; every rule is bounded by ``max_sifts``,
+  past which sifting goes on (at most ``params[P_EXTRA_SIFTS]`` more) only until the candidate
+  meets that IMF condition, so a candidate that ran out of budget is still an IMF.
   One sift is one vectorised pass (subtract the mean envelope and flag the new extrema).
 * :func:`emd_into` - the whole decomposition x = sum of IMFs + residue (thesis Eq 3-161).
 * :func:`local_mean_ws`, :func:`unit_std_rows`, :func:`add_scaled` - the per-trial work of the
@@ -66,7 +68,8 @@ P_FIXED = 5  # fixed number of sifts
 P_NBSYM = 6  # number of mirrored extrema at each end
 P_RANGE_TOL = 7  # stop EMD when the residue range falls below this fraction of the input range
 P_SPLINE = 8  # envelope end condition: SPLINE_NOT_A_KNOT or SPLINE_NATURAL
-N_PARAMS = 9
+P_EXTRA_SIFTS = 9  # sifts allowed past max_sifts to reach |extrema - zero crossings| <= 1
+N_PARAMS = 10
 
 SPLINE_NOT_A_KNOT = 0
 SPLINE_NATURAL = 1
@@ -900,6 +903,13 @@ def sift_imf(h, stop, params, max_sifts, imax, imin, flags, ibuf, kt, ks, env):
 
     Returns ``(n_sifts, status)``: status 1 = converged by the stopping rule, 0 = stopped at
     ``max_sifts``, -1 = ``h`` has fewer than three extrema (a residue: no IMF can be taken).
+
+    A candidate that reaches ``max_sifts`` without meeting its stopping rule is sifted on
+    until its extrema and zero crossings differ by at most one (Huang's IMF condition), for at
+    most ``params[P_EXTRA_SIFTS]`` further sifts: the budget bounds the stopping rule, not the
+    definition of an IMF. (With max_sifts = 100 about half of 10 s multi-tone records had one
+    IMF stopped at the budget with 2-16 more extrema than zero crossings; PyEMD's 1000-sift
+    budget hides most of them, at up to ten times the cost.)
     """
     n = h.shape[0]
     nbsym = int(params[P_NBSYM])
@@ -910,6 +920,8 @@ def sift_imf(h, stop, params, max_sifts, imax, imin, flags, ibuf, kt, ks, env):
     prev_ext = -1
     prev_zc = -1
     prev_shape_ok = nbad == 0
+    cand_ok = abs(nmax + nmin - nzc) <= 1  # the current candidate meets the IMF condition
+    hard_cap = max_sifts if stop == STOP_FIXED else max_sifts + int(params[P_EXTRA_SIFTS])
     n_sifts = 0
     up = env[0, :n]
     lo = env[1, :n]
@@ -935,7 +947,7 @@ def sift_imf(h, stop, params, max_sifts, imax, imin, flags, ibuf, kt, ks, env):
             if ok and abs(nmax + nmin - nzc) <= 1:
                 status = 1
                 break
-        if n_sifts >= max_sifts:
+        if n_sifts >= max_sifts and (cand_ok or n_sifts >= hard_cap):
             status = 0
             break
         num, den, nzc, special = _sift_pass(h, up, lo, flags)
@@ -950,6 +962,9 @@ def sift_imf(h, stop, params, max_sifts, imax, imin, flags, ibuf, kt, ks, env):
             break
         ext = nmax + nmin
         imf_ok = abs(ext - nzc) <= 1
+        cand_ok = imf_ok
+        if n_sifts > max_sifts:
+            continue  # past the budget: only the IMF condition is sought
         if stop == STOP_CAUCHY:
             # the candidate before this sift already had the strict IMF shape (maxima > 0,
             # minima < 0), this sift leaves extrema and zero crossings within one of each

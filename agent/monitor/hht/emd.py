@@ -49,7 +49,12 @@ class Sifting:
         ``fixed``: exactly ``fixed_sifts`` sifts (Wu & Huang 2009 use 10).
         All rules except ``fixed`` also require extrema and zero crossings to differ by <= 1.
     max_sifts : int
-        Hard bound on sifts per IMF (such IMFs are reported in ``EMDInfo.converged``).
+        Bound on sifts per IMF for the stopping rule (such IMFs are reported in
+        ``EMDInfo.converged``).
+    extra_sifts : int
+        Sifts allowed past ``max_sifts`` to a candidate that has not yet met the IMF condition
+        (extrema and zero crossings within one); sifting stops at the first candidate that
+        meets it. Not used by the ``fixed`` rule. 0 restores a hard ``max_sifts`` bound.
     nbsym : int
         Extrema mirrored at each end for the envelopes (Rilling's ``boundary_conditions``).
     spline : {"not-a-knot", "natural"}
@@ -69,6 +74,7 @@ class Sifting:
     thetas: tuple[float, float, float] = (0.05, 0.5, 0.05)
     fixed_sifts: int = 10
     max_sifts: int = 100
+    extra_sifts: int = 1000
     nbsym: int = 2
     range_tol: float = 1e-10
     spline: str = "not-a-knot"
@@ -80,6 +86,8 @@ class Sifting:
             raise HHTInputError(f"sd_threshold must be > 0, got {self.sd_threshold}")
         if self.s_number < 1 or self.fixed_sifts < 1 or self.max_sifts < 1 or self.nbsym < 1:
             raise HHTInputError("s_number, fixed_sifts, max_sifts and nbsym must be >= 1")
+        if self.extra_sifts < 0:
+            raise HHTInputError(f"extra_sifts must be >= 0, got {self.extra_sifts}")
         th1, th2, alpha = self.thetas
         if not (0 < th1 <= th2 and 0 <= alpha < 1):
             raise HHTInputError(
@@ -104,6 +112,7 @@ class Sifting:
         p[core.P_NBSYM] = self.nbsym
         p[core.P_RANGE_TOL] = self.range_tol
         p[core.P_SPLINE] = _SPLINES[self.spline]
+        p[core.P_EXTRA_SIFTS] = self.extra_sifts
         return p
 
 
