@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import os
 import re
 import sys
@@ -30,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.offline.dask_engine import EngineError
 from agent.offline.sqrs_pipeline import (
     CSV_COLUMNS,
     Accelerogram,
@@ -40,6 +42,7 @@ from agent.offline.sqrs_pipeline import (
     analyze_all,
     combine_runs,
     fit_rows,
+    try_analyze,
 )
 from drivers import wire
 
@@ -542,9 +545,75 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="KEYEXPR",
         help="only accelerometer channels matching this key expression (repeatable)",
     )
-    p.add_argument("--workers", type=int, default=2, help="analysis threads")
+    p.add_argument("--workers", type=int, default=2, help="analysis threads (local engine)")
+    p.add_argument(
+        "--engine",
+        choices=("local", "dask"),
+        default="local",
+        help="local: threads on this machine; dask: one task per record and channel on the "
+        "dask.distributed scheduler given by --scheduler (workers read the recordings "
+        "themselves, by absolute path on a file system they share)",
+    )
+    p.add_argument(
+        "--scheduler", metavar="ADDRESS", default=None, help="Dask scheduler, e.g. tcp://host:8786"
+    )
     p.add_argument("--no-plots", action="store_true", help="write the CSV tables only")
     p.set_defaults(func=run)
+
+
+@dataclass(frozen=True)
+class ChannelTask:
+    """One record's one accelerometer, as a worker reads it: the recording by path, the bin
+    and channel, the :func:`read_recording` options and the analysis settings."""
+
+    path: str
+    bin_id: str
+    channel_id: str
+    read_kw: dict
+    config: AnalysisConfig
+
+
+def analyze_channel_task(task: ChannelTask) -> list[tuple[ChannelResult | None, str]]:
+    """The pieces of one channel of one recording, read from the file (on a Dask worker) and
+    analysed: the same pieces, in the same order, as the local engine analyses."""
+    runs, _warnings = read_recording(task.path, **task.read_kw)
+    return [
+        try_analyze(a, task.config)
+        for rp in runs
+        if rp.bin_id == task.bin_id
+        for a in rp.pieces
+        if a.accelerometer == task.channel_id
+    ]
+
+
+def _without_samples(rp: RunPieces) -> RunPieces:
+    """The run's layout (which channels have pieces) without the samples, which the Dask
+    workers read for themselves: the client holds one recording at a time, not the archive."""
+    empty = np.empty(0)
+    pieces = [dataclasses.replace(a, samples_m_s2=empty) for a in rp.pieces]
+    return dataclasses.replace(rp, pieces=pieces)
+
+
+def _analyze_on_dask(runs, read_kw, config, scheduler, done) -> list[ChannelResult]:
+    """One Dask task per record and channel; results in the local engine's order."""
+    from agent.offline.dask_engine import DaskEngine
+
+    tasks = []
+    for rp in runs:
+        path = os.path.abspath(rp.file)
+        for ch in dict.fromkeys(a.accelerometer for a in rp.pieces):
+            tasks.append(ChannelTask(path, rp.bin_id, ch, read_kw, config))
+
+    def one_done(i: int, got: list) -> None:
+        for res, err in got:
+            done(None, res, err)
+
+    engine = DaskEngine(scheduler)
+    try:
+        per_task = engine.map(analyze_channel_task, tasks, on_done=one_done)
+    finally:
+        engine.close()
+    return [res for got in per_task for res, _err in got if res is not None]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -563,6 +632,10 @@ def run(args: argparse.Namespace) -> int:
         )
         if args.workers < 1:
             raise PipelineInputError("--workers must be >= 1")
+        if args.engine == "dask" and not args.scheduler:
+            raise PipelineInputError("--engine dask needs --scheduler ADDRESS")
+        if args.engine != "dask" and args.scheduler:
+            raise PipelineInputError("--scheduler is only used with --engine dask")
         if args.window_s is not None and not args.window_s[1] > args.window_s[0]:
             raise PipelineInputError("--window-s END must be after START")
         if args.keys:
@@ -577,15 +650,15 @@ def run(args: argparse.Namespace) -> int:
         return 2
     runs: list[RunPieces] = []
     skipped = 0
+    read_kw = {
+        "opening_mm": args.opening_mm,
+        "window_s": tuple(args.window_s) if args.window_s else None,
+        "keys": args.keys,
+        "min_duration_s": config.min_duration_s,
+    }
     for path in args.files:
         try:
-            got, warnings = read_recording(
-                path,
-                opening_mm=args.opening_mm,
-                window_s=tuple(args.window_s) if args.window_s else None,
-                keys=args.keys,
-                min_duration_s=config.min_duration_s,
-            )
+            got, warnings = read_recording(path, **read_kw)
         except AnalyzeInputError as exc:
             print(f"{prog}: {exc}; skipped", file=sys.stderr)
             skipped += 1
@@ -597,6 +670,8 @@ def run(args: argparse.Namespace) -> int:
             continue
         for w in warnings:
             print(f"{prog}: warning: {w}", file=sys.stderr)
+        if args.engine == "dask":  # the workers read the samples again: keep only the layout
+            got = [_without_samples(rp) for rp in got]
         runs += got
     pieces = [a for rp in runs for a in rp.pieces]
     if not pieces:
@@ -611,7 +686,15 @@ def run(args: argparse.Namespace) -> int:
             failures.append(err)
 
     t0 = time.monotonic()
-    channel_results = analyze_all(pieces, config, workers=int(args.workers), on_done=done)
+    if args.engine == "dask":
+        try:
+            channel_results = _analyze_on_dask(runs, read_kw, config, args.scheduler, done)
+        except EngineError as exc:
+            bar.close()
+            print(f"{prog}: {exc}", file=sys.stderr)
+            return 2
+    else:
+        channel_results = analyze_all(pieces, config, workers=int(args.workers), on_done=done)
     bar.close()
     for err in failures:
         print(f"{prog}: warning: {err}", file=sys.stderr)

@@ -56,6 +56,7 @@ __all__ = [
     "combine_runs",
     "decimate",
     "fit_rows",
+    "try_analyze",
 ]
 
 # Columns of the fits table (Table 5-2 of the thesis, in this order).
@@ -300,6 +301,17 @@ def analyze_accelerogram(acc: Accelerogram, config: AnalysisConfig | None = None
     )
 
 
+def try_analyze(
+    acc: Accelerogram, config: AnalysisConfig | None = None
+) -> tuple[ChannelResult | None, str]:
+    """:func:`analyze_accelerogram`, with a piece that cannot be analysed given as
+    ``(None, reason)`` instead of an exception."""
+    try:
+        return analyze_accelerogram(acc, config or AnalysisConfig()), ""
+    except (PipelineInputError, SpectrumInputError, HHTInputError) as exc:
+        return None, str(exc)
+
+
 def analyze_all(
     accelerograms: Iterable[Accelerogram],
     config: AnalysisConfig | None = None,
@@ -314,10 +326,7 @@ def analyze_all(
     items = list(accelerograms)
 
     def one(acc: Accelerogram) -> tuple[ChannelResult | None, str]:
-        try:
-            return analyze_accelerogram(acc, cfg), ""
-        except (PipelineInputError, SpectrumInputError, HHTInputError) as exc:
-            return None, str(exc)
+        return try_analyze(acc, cfg)
 
     out: list[ChannelResult | None] = [None] * len(items)
     if workers > 1 and len(items) > 1:

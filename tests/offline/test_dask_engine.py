@@ -1,0 +1,134 @@
+"""``siloquake analyze --engine dask`` on a real dask.distributed LocalCluster.
+
+Worker processes on loopback (no dashboard), the workers reading the recordings themselves:
+the tables equal the local engine's byte for byte, a worker killed mid-run loses nothing, a
+task that fails once is retried, an unreachable scheduler is one clear error.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+from pathlib import Path
+
+import pytest
+
+distributed = pytest.importorskip("distributed")
+
+from agent.cli import main  # noqa: E402
+from agent.offline import analyze_cli  # noqa: E402
+from agent.offline.dask_engine import DaskEngine, EngineError  # noqa: E402
+from agent.offline.sqrs_pipeline import AnalysisConfig  # noqa: E402
+from drivers.transport import free_port  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+RECORDINGS = [ROOT / "recordings" / f for f in ("model-400_seed1.mcap", "model-200_seed2_end.mcap")]
+# three accelerometers per record keep the test quick; the order across files and channels is
+# what a byte-for-byte comparison needs to get right
+KEYS = [f"silo/*/ni/accel/{sn}" for sn in ("SN44330", "SN44331", "SN44437")]
+TABLES = ("sqrs_fits.csv", "marginal_spectra.csv", "response_spectra.csv", "runs.csv")
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    # processes: real worker processes, as on a cluster; nannies restart a killed worker
+    with distributed.LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        scheduler_port=0,
+        dashboard_address=None,
+        silence_logs=40,
+    ) as lc:
+        yield lc
+
+
+def _analyze(out: Path, *extra: str) -> None:
+    argv = ["analyze", *map(str, RECORDINGS), "-o", str(out), "--no-plots", *extra]
+    for k in KEYS:
+        argv += ["--keys", k]
+    assert main(argv) == 0
+
+
+def test_dask_engine_gives_the_local_tables_byte_for_byte(cluster, tmp_path):
+    _analyze(tmp_path / "local", "--workers", "2")
+    _analyze(tmp_path / "dask", "--engine", "dask", "--scheduler", cluster.scheduler_address)
+    for name in TABLES:
+        local = (tmp_path / "local" / name).read_bytes()
+        assert local.count(b"\n") > 2, name  # the comparison is about real tables
+        assert (tmp_path / "dask" / name).read_bytes() == local, name
+
+
+def _tasks(cfg: AnalysisConfig) -> list[analyze_cli.ChannelTask]:
+    read_kw = {"opening_mm": None, "window_s": None, "keys": KEYS, "min_duration_s": 5.0}
+    tasks = []
+    for path in RECORDINGS:
+        runs, _ = analyze_cli.read_recording(str(path), **read_kw)
+        for rp in runs:
+            for ch in dict.fromkeys(a.accelerometer for a in rp.pieces):
+                tasks.append(analyze_cli.ChannelTask(str(path), rp.bin_id, ch, read_kw, cfg))
+    return tasks
+
+
+def test_a_worker_killed_mid_run_loses_nothing(cluster):
+    cfg = AnalysisConfig()
+    tasks = _tasks(cfg)
+    assert len(tasks) == 6
+    expected = [analyze_cli.analyze_channel_task(t) for t in tasks]
+    engine = DaskEngine(cluster.scheduler_address)
+    pids = list(engine.client.run(os.getpid).values())
+    killed = []
+
+    def on_done(i, got):
+        if not killed:  # the first result is in: kill a worker that still has tasks queued
+            os.kill(pids[0], signal.SIGKILL)
+            killed.append(pids[0])
+
+    try:
+        got = engine.map(analyze_channel_task_slow, tasks, on_done=on_done)
+    finally:
+        engine.close()
+    assert killed
+    assert len(got) == len(expected)
+    for g, e in zip(got, expected, strict=True):
+        assert len(g) == len(e)
+        for (rg, _), (re_, _) in zip(g, e, strict=True):
+            assert (rg.marginal_m_s2 == re_.marginal_m_s2).all()
+            assert rg.accelerometer == re_.accelerometer and rg.t0_s == re_.t0_s
+
+
+def analyze_channel_task_slow(task):
+    """The real task, slowed so that the killed worker still holds unfinished ones."""
+    import time
+
+    time.sleep(0.3)
+    return analyze_cli.analyze_channel_task(task)
+
+
+def fails_once(marker: str) -> str:
+    """Raises on its first call (the marker file does not exist yet), succeeds after."""
+    p = Path(marker)
+    if not p.exists():
+        p.write_text("tried")
+        raise RuntimeError("transient failure")
+    return "ok"
+
+
+def test_a_failed_task_is_retried_and_a_dead_end_is_reported(cluster, tmp_path):
+    engine = DaskEngine(cluster.scheduler_address, retries=1)
+    try:
+        assert engine.map(fails_once, [str(tmp_path / "m")]) == ["ok"]
+        with pytest.raises(EngineError, match="failed after 1 attempt"):
+            DaskEngine(client=engine.client, retries=0).map(fails_once, [str(tmp_path / "n")])
+    finally:
+        engine.close()
+
+
+def test_unreachable_scheduler_is_a_clear_error(tmp_path, capsys):
+    address = f"tcp://127.0.0.1:{free_port()}"
+    with pytest.raises(EngineError, match="cannot reach the Dask scheduler"):
+        DaskEngine(address, timeout_s=2.0)
+    out = tmp_path / "out"
+    assert main(["analyze", str(RECORDINGS[1]), "-o", str(out), "--engine", "dask"]) == 2
+    assert "--scheduler" in capsys.readouterr().err
