@@ -10,26 +10,48 @@ import argparse
 import importlib
 import sys
 
-from drivers.transport import TransportError
+from drivers.errors import SiloquakeError
 
-# (subcommand, "module[:function]"); the function (default ``register``) adds the subparser.
-# Order is the order shown in --help.
-SUBCOMMANDS: list[tuple[str, str]] = [
-    ("sim", "drivers.sim_cli"),
-    ("router", "drivers.router_cli"),
-    ("record", "replay.record_cli"),
-    ("replay", "replay.replay_cli"),
-    ("info", "replay.info_cli"),
-    ("repair", "replay.repair_cli"),
-    ("respond", "agent.offline.respond_cli"),
-    ("analyze", "agent.offline.analyze_cli"),
-    ("agent", "agent.service.agent_cli:register_agent"),
-    ("demo", "agent.service.agent_cli:register_demo"),
-    ("status", "agent.service.status_cli"),
-]
+# (subcommand, "module[:function]", help); the function (default ``register``) adds the
+# subparser, which takes its one-line help from here. Order is the order shown in --help.
+SUBCOMMANDS: list[tuple[str, str, str]] = [
+    ("sim", "drivers.sim_cli",
+     "run the discharge simulator and publish the simulated NI and HBM drivers"),
+    ("router", "drivers.router_cli",
+     "run a Zenoh router that drivers, agents and recorders join as clients"),
+    ("record", "replay.record_cli", "record Zenoh streams (or a simulated run) into MCAP files"),
+    ("replay", "replay.replay_cli",
+     "republish a recording on its original key expressions and timing"),
+    ("info", "replay.info_cli",
+     "duration, channels, rates, message counts, gaps and metadata of a recording"),
+    ("repair", "replay.repair_cli",
+     "rewrite a truncated (killed recorder) or damaged recording into a valid file"),
+    ("respond", "agent.offline.respond_cli",
+     "solve the equation of silo quaking (thesis Eq 6-7) for mass and force histories (CSV)"),
+    ("analyze", "agent.offline.analyze_cli",
+     "thesis chapter 5 pipeline on recordings: marginal spectra, Eq 5-1 fits"),
+    ("agent", "agent.service.agent_cli:register_agent",
+     "monitor a bin: mass, flow, spectra, equation-of-motion residual, quake alerts"),
+    ("demo", "agent.service.agent_cli:register_demo",
+     "simulated drivers + agent + recorder in one command, with a summary"),
+    ("status", "agent.service.status_cli",
+     "fleet view: every bin's state, mass, flow and active alerts"),
+]  # fmt: skip
+
+
+class _Subcommands(argparse._SubParsersAction):
+    """Fills in each subcommand's help from :data:`SUBCOMMANDS`, so it is written once."""
+
+    def add_parser(self, name: str, **kwargs):
+        kwargs.setdefault("help", _HELP[name])
+        return super().add_parser(name, **kwargs)
+
+
+_HELP = {name: text for name, _, text in SUBCOMMANDS}
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser with ``only``'s module imported (none for ``None``: the top-level help)."""
     parser = argparse.ArgumentParser(
         prog="siloquake",
         description=(
@@ -38,44 +60,37 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, module in SUBCOMMANDS:
-        if only is not None and name != only:
-            # Cheap placeholder so --help still lists every subcommand.
-            sub.add_parser(name, help=_HELP.get(name, ""), add_help=False)
+    parser.add_argument(
+        "--version", action="store_true", default=argparse.SUPPRESS, help="print the version"
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", action=_Subcommands)
+    for name, module, _ in SUBCOMMANDS:
+        if name != only:
+            # Cheap placeholder so --help lists every subcommand without importing its module.
+            sub.add_parser(name, add_help=False)
             continue
         module_name, _, func = module.partition(":")
         getattr(importlib.import_module(module_name), func or "register")(sub)
     return parser
 
 
-_HELP = {
-    "sim": "run the discharge simulator and publish the simulated NI and HBM drivers",
-    "router": "run a Zenoh router that drivers, agents and recorders join as clients",
-    "record": "record Zenoh streams (or a simulated run) into MCAP files",
-    "replay": "republish a recording on its original key expressions and timing",
-    "info": "duration, channels, rates, message counts, gaps and metadata of a recording",
-    "repair": "rewrite a truncated (killed recorder) or damaged recording into a valid file",
-    "respond": "solve the equation of silo quaking for given mass and force histories (CSV)",
-    "agent": "monitor a bin: mass, flow, spectra, equation-of-motion residual, quake alerts",
-    "demo": "simulated drivers + agent + recorder in one command, with a summary",
-    "status": "fleet view: every bin's state, mass, flow and active alerts",
-    "analyze": "thesis chapter 5 pipeline on recordings: marginal spectra, Eq 5-1 fits",
-}
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    known = {name for name, _ in SUBCOMMANDS}
+    known = {name for name, _, _ in SUBCOMMANDS}
     command = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(command if command in known else None)
     args = parser.parse_args(argv)
+    if getattr(args, "version", False):
+        from drivers.wire import software_version  # the package metadata
+
+        print(f"siloquake {software_version()}")
+        return 0
     if not getattr(args, "func", None):
         parser.print_help()
         return 0 if not argv else 2
     try:
         return int(args.func(args) or 0)
-    except TransportError as exc:  # e.g. a refused login: one clear line, no traceback
+    except SiloquakeError as exc:  # bad input, options or a refused login: one line, no traceback
         print(f"siloquake {args.command}: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -56,7 +56,6 @@ _CACHING = re.compile(r"ACL \(ingress\): caching permissions for `(?P<key>[^`]*)
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "router",
-        help="run a Zenoh router for drivers, agents and recorders connecting as clients",
         description=(
             "Run a Zenoh session in router mode until interrupted. Point every other siloquake "
             "process at it with --mode client --connect ENDPOINT. Listens on loopback by "

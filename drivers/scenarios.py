@@ -28,6 +28,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+from drivers.errors import SiloquakeError
+
 G = 9.80665  # standard gravity (m/s^2)
 
 
@@ -301,8 +303,15 @@ class Scenario:
         _validate(self)
 
 
-class ScenarioError(ValueError):
+class ScenarioError(SiloquakeError, ValueError):
     """Unknown scenario name or inconsistent scenario parameters."""
+
+    def __init__(self, scenario: str, problem: str) -> None:
+        super().__init__(scenario, problem)  # the fields as args: it pickles
+        self.scenario, self.problem = scenario, problem
+
+    def __str__(self) -> str:
+        return f"scenario {self.scenario!r}: {self.problem}"
 
 
 _QUAKE_MODES = ("x", "y", "z", "rz")
@@ -311,7 +320,7 @@ _FAULT_KINDS = ("saturate", "dropout", "flat", "drift")
 
 def _validate(s: Scenario) -> None:
     def bad(msg: str) -> ScenarioError:
-        return ScenarioError(f"scenario {s.name!r}: {msg}")
+        return ScenarioError(s.name, msg)
 
     if not (math.isfinite(s.duration_s) and s.duration_s > 0):
         raise bad(f"duration_s must be > 0, got {s.duration_s}")
@@ -547,4 +556,4 @@ def get_scenario(name: str) -> Scenario:
         return SCENARIOS[name]
     except KeyError:
         valid = ", ".join(sorted(SCENARIOS))
-        raise ScenarioError(f"unknown scenario {name!r}; valid names: {valid}") from None
+        raise ScenarioError(name, f"unknown scenario; valid names: {valid}") from None

@@ -21,7 +21,6 @@ from drivers.transport import (
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "sim",
-        help="run the discharge simulator and publish the simulated NI and HBM drivers",
         description=(
             "Simulate a TLO bin discharging (ore flow, structure, NI-9234 accelerometers, HBM "
             "load cells and tray beams) and publish every channel on "

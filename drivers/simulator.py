@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.discharge import OUT_INDEX, DischargeModel, stream_rng
+from drivers.errors import SiloquakeError
 from drivers.instruments import (
     OVER_RANGE,
     SATURATED,
@@ -81,7 +82,7 @@ __all__ = [
 ]
 
 
-class SimulatorError(ValueError):
+class SimulatorError(SiloquakeError, ValueError):
     """Invalid simulator argument (rates, seed, times)."""
 
 

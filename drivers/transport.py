@@ -21,13 +21,15 @@ from dataclasses import dataclass, field
 
 import zenoh
 
+from drivers.errors import SiloquakeError
+
 DEFAULT_PORT = 7447
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 MODES = ("peer", "client", "router")
 _ENDPOINT = re.compile(r"^(?P<proto>[a-z]+)/(?P<host>\[[^\]]+\]|[^:/]+):(?P<port>\d+)")
 
 
-class TransportError(ValueError):
+class TransportError(SiloquakeError, ValueError):
     """A Zenoh option that is malformed or would open more than the user asked for."""
 
 

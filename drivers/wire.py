@@ -35,6 +35,8 @@ import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from google.protobuf.message import DecodeError
 
+from drivers.errors import SiloquakeError
+
 SCHEMA_VERSION = 1
 PACKAGE = "siloquake.v1"
 KEY_ROOT = "silo"
@@ -68,7 +70,7 @@ MAX_SAMPLE_RATE_HZ = 1e7
 MAX_T_NS = 2**63 - 1
 
 
-class WireError(ValueError):
+class WireError(SiloquakeError, ValueError):
     """A payload or key expression that does not follow the wire contract."""
 
 

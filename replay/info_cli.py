@@ -6,14 +6,13 @@ import argparse
 import sys
 
 from replay.info import describe, format_text, to_json
-from replay.keys import KeyExprError, KeyFilter
+from replay.keys import KeyFilter
 from replay.mcap_reader import RecordingReadError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "info",
-        help="duration, channels, rates, message counts, gaps and metadata of a recording",
         description=(
             "Describe one or more recordings: status (complete / truncated / damaged and how "
             "much was recovered), duration, channels with rates and message counts, gaps "
@@ -34,11 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        KeyFilter(args.keys)
-    except KeyExprError as exc:
-        print(f"siloquake info: {exc}", file=sys.stderr)
-        return 2
+    KeyFilter(args.keys)  # a bad expression: one line from agent.cli, exit 2
     reports, code = [], 0
     for path in args.files:
         try:

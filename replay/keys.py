@@ -12,9 +12,18 @@ from functools import lru_cache
 
 import zenoh
 
+from drivers.errors import SiloquakeError
 
-class KeyExprError(ValueError):
+
+class KeyExprError(SiloquakeError, ValueError):
     """A key expression that is not valid Zenoh syntax."""
+
+    def __init__(self, expr: str, reason: object) -> None:
+        self.expr, self.reason = expr, str(reason)
+        super().__init__(self.expr, self.reason)  # the fields as args: it pickles
+
+    def __str__(self) -> str:
+        return f"{self.expr!r} is not a valid Zenoh key expression: {self.reason}"
 
 
 @lru_cache(maxsize=1024)
@@ -22,7 +31,7 @@ def _key_expr(expr: str) -> zenoh.KeyExpr:
     try:
         return zenoh.KeyExpr(expr)
     except (zenoh.ZError, ValueError) as exc:
-        raise KeyExprError(f"{expr!r} is not a valid Zenoh key expression: {exc}") from None
+        raise KeyExprError(expr, exc) from None
 
 
 def matches(expr: str, key: str) -> bool:

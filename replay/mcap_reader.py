@@ -27,6 +27,7 @@ import lz4.frame
 import zstandard
 
 from drivers import wire
+from drivers.errors import SiloquakeError
 from replay import metadata as md
 from replay.blocks import peek_block
 from replay.keys import KeyFilter
@@ -57,11 +58,18 @@ def _zstd() -> zstandard.ZstdDecompressor:
     return zd
 
 
-class RecordingReadError(ValueError):
+class RecordingReadError(SiloquakeError, ValueError):
     """The input cannot be opened at all (missing file, not a file)."""
 
+    def __init__(self, source: str, reason: object) -> None:
+        self.source, self.reason = source, str(reason)
+        super().__init__(self.source, self.reason)  # the fields as args: it pickles
 
-class _Bad(Exception):
+    def __str__(self) -> str:
+        return f"cannot open {self.source}: {self.reason}"
+
+
+class _Bad(SiloquakeError):
     """Internal: a record whose contents do not parse."""
 
 
@@ -321,7 +329,7 @@ class Recording:
             try:
                 self._file = open(path, "rb")  # noqa: SIM115 - closed in close()
             except OSError as exc:
-                raise RecordingReadError(f"cannot open {path!r}: {exc}") from None
+                raise RecordingReadError(repr(path), exc) from None
             size = os.fstat(self._file.fileno()).st_size
             buf = b""
             if size:
@@ -336,7 +344,7 @@ class Recording:
         elif hasattr(source, "read"):
             buf, name = source.read(), getattr(source, "name", "<stream>")
         else:
-            raise RecordingReadError(f"cannot read a recording from {type(source).__name__}")
+            raise RecordingReadError(type(source).__name__, "not a path or a readable stream")
         self._buf = buf
         self.source = str(name)
         self.size = len(buf)

@@ -24,6 +24,7 @@ from typing import BinaryIO
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType, Writer
 
 from drivers import wire
+from drivers.errors import SiloquakeError
 from replay import metadata as md
 
 DEFAULT_CHUNK_BYTES = 128 * 1024  # about 0.75 s of the 16+4-channel live stream (~170 kB/s)
@@ -35,7 +36,7 @@ COMPRESSIONS = {
 }
 
 
-class RecordingError(ValueError):
+class RecordingError(SiloquakeError, ValueError):
     """A recording cannot be written as asked (bad option, unwritable file)."""
 
 

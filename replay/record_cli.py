@@ -22,7 +22,6 @@ from replay.recorder import SAMPLE_START_NS, RecordingSink, ZenohRecorder, recor
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "record",
-        help="record Zenoh streams (or a simulated run) into MCAP files",
         description=(
             "Write every block received on the selected key expressions into an MCAP file: one "
             "channel per key, protobuf schema embedded, log time = receive time, publish time = "

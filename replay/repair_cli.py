@@ -13,7 +13,6 @@ from replay.repair import RepairError, default_output, repair
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "repair",
-        help="rewrite a truncated (killed recorder) or damaged recording into a valid file",
         description=(
             "Copy everything still readable (messages of all intact chunks, metadata, channel "
             "definitions; bytes and timestamps unchanged) into a new indexed MCAP file with a "

@@ -18,7 +18,6 @@ from replay.player import Player, ProgressBar
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "replay",
-        help="republish a recording on its original key expressions and timing",
         description=(
             "Publish the blocks of one recording (or of the parts of a split recording, in "
             "order) on their original key expressions, bytes unchanged, with the recorded "

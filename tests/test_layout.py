@@ -67,7 +67,8 @@ def test_monitor_core_never_reaches_transport_recording_or_viewer():
         reached = _reach(GRAPH, mod)
         banned = {d for d in reached if d.split(".")[0] in {"zenoh", "mcap", "rerun"}}
         banned |= {d for d in reached if d.startswith(("agent.service", "agent.view", "replay"))}
-        allowed_drivers = {"drivers", "drivers.wire", "drivers.continuity", "drivers.layout"}
+        allowed_drivers = {"drivers", "drivers.errors", "drivers.wire", "drivers.continuity"}
+        allowed_drivers |= {"drivers.layout", "drivers.scenarios", "drivers.constants"}
         banned |= {d for d in reached if d.startswith("drivers") and d not in allowed_drivers}
         assert not banned, f"{mod} reaches {sorted(banned)}"
 

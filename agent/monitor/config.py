@@ -14,13 +14,14 @@ from pathlib import Path
 from typing import Any
 
 from agent.monitor.alerts import RuleConfig, Severity
+from drivers.errors import SiloquakeError
 
 MAX_HHT_WINDOW_S = 600.0
 MAX_HHT_CHANNELS = 256
 MAX_QUAKE_BAND_HZ = 50.0
 
 
-class ConfigError(ValueError):
+class ConfigError(SiloquakeError, ValueError):
     """A configuration value that is missing, mistyped or out of range; names the field."""
 
 

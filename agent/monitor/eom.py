@@ -39,13 +39,15 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from drivers.errors import SiloquakeError
+
 GRAVITY_M_S2 = 9.80665
 
 FORMS = ("thesis", "momentum")
 SCHEMES = ("newmark", "generalized-alpha")
 
 
-class EomInputError(ValueError):
+class EomInputError(SiloquakeError, ValueError):
     """Invalid input to the equation-of-motion integrator (message names the sample)."""
 
 

@@ -33,8 +33,10 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from drivers.errors import SiloquakeError
 
-class IdentifyConfigError(ValueError):
+
+class IdentifyConfigError(SiloquakeError, ValueError):
     """Invalid identification settings."""
 
 

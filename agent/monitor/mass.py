@@ -56,6 +56,8 @@ import numpy as np
 from numba import njit
 from scipy import signal
 
+from drivers.errors import SiloquakeError
+
 GRAVITY_M_S2 = 9.80665
 
 STATE_IDLE = 0
@@ -74,7 +76,7 @@ QUALITY_NAMES = {
 }
 
 
-class MassConfigError(ValueError):
+class MassConfigError(SiloquakeError, ValueError):
     """Invalid mass-estimator settings or input."""
 
 

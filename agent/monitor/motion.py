@@ -36,11 +36,12 @@ import numpy as np
 from scipy import signal
 
 from agent.monitor.sosfilt import sosfilt as sosfilt_kernel
+from drivers.errors import SiloquakeError
 
 QUANTITIES = ("acc", "vel", "disp", "force")
 
 
-class MotionConfigError(ValueError):
+class MotionConfigError(SiloquakeError, ValueError):
     """Invalid filter design parameters."""
 
 

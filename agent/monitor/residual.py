@@ -44,11 +44,12 @@ from numba import njit
 from scipy import signal
 
 from agent.monitor import eom, identify, mass, motion
+from drivers.errors import SiloquakeError
 
 GRAVITY_M_S2 = 9.80665
 
 
-class ResidualConfigError(ValueError):
+class ResidualConfigError(SiloquakeError, ValueError):
     """Invalid residual / monitor settings or inputs."""
 
 

@@ -42,9 +42,10 @@ from agent.offline.sqrs_pipeline import (
     fit_rows,
 )
 from drivers import wire
+from drivers.errors import SiloquakeError
 
 
-class AnalyzeInputError(ValueError):
+class AnalyzeInputError(SiloquakeError, ValueError):
     """A recording that cannot be analysed (the message names the file and the reason)."""
 
 
@@ -472,7 +473,6 @@ def _edges(fmax_hz: float, bin_hz: float) -> tuple[float, ...]:
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "analyze",
-        help="thesis chapter 5 pipeline on recordings: marginal spectra, Eq 5-1 fits",
         description=(
             "Silo quake response spectra (thesis 5.3) from recordings: the Hilbert marginal "
             "spectrum of every accelerometer in every run, averaged over the runs of each hopper "

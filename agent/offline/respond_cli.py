@@ -19,12 +19,13 @@ from pathlib import Path
 import numpy as np
 
 from agent.monitor import eom
+from drivers.errors import SiloquakeError
 
 INPUT_COLUMNS = ("time_s", "ore_mass_kg", "force_n")
 OUTPUT_COLUMNS = ("time_s", "displacement_m", "velocity_m_s", "acceleration_m_s2")
 
 
-class CsvInputError(ValueError):
+class CsvInputError(SiloquakeError, ValueError):
     """The input CSV is unusable; the message names the file, line and column."""
 
 
@@ -147,7 +148,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``respond`` subcommand."""
     p = subparsers.add_parser(
         "respond",
-        help="solve the equation of silo quaking (thesis Eq 6-7) for a CSV of masses and forces",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

@@ -43,6 +43,7 @@ from agent.monitor.spectra import (
     marginal_spectrum,
     response_spectrum,
 )
+from drivers.errors import SiloquakeError
 
 __all__ = [
     "CSV_COLUMNS",
@@ -74,7 +75,7 @@ CSV_COLUMNS = (
 )
 
 
-class PipelineInputError(ValueError):
+class PipelineInputError(SiloquakeError, ValueError):
     """Invalid input to the SQRS pipeline (names the accelerogram and the problem)."""
 
 

@@ -13,7 +13,6 @@ from pathlib import Path
 from agent.monitor.config import ConfigError, load_config
 from agent.service.runtime import AgentRuntime, AgentSummary
 from drivers.transport import (
-    TransportError,
     ZenohOptions,
     add_zenoh_arguments,
     free_port,
@@ -82,7 +81,6 @@ def register_agent(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "agent",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        help="monitor a bin: mass, flow, spectra, equation-of-motion residual, quake alerts",
         description="Subscribe to silo/<bin>/** (live drivers or a replay), run the estimators "
         "and alert rules, and publish results under silo/<bin>/agent/...; alerts are "
         "acknowledged by a put or query on silo/<bin>/agent/alert/ack.",
@@ -128,7 +126,6 @@ def register_demo(subparsers: argparse._SubParsersAction) -> None:
     d = subparsers.add_parser(
         "demo",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        help="simulated drivers + agent + recorder in one command, with a summary",
         description="Start the simulated drivers, the agent and a recorder on loopback Zenoh, "
         "run a scenario with a quake episode, write the MCAP recording (and the .rrd with "
         "--rrd) and print what happened.",
@@ -204,15 +201,11 @@ def _split_connect(args: argparse.Namespace) -> None:
 
 def run_agent(args: argparse.Namespace) -> int:
     _split_connect(args)
-    try:
-        config = load_config(args.config)
-        args.bin_id = args.bin_id or config.bin.id
-        _check_rrd_rotation(args)
-        options = options_from_args(args)
-        options.config()  # checks the options and reads --zenoh-config, with a clear error
-    except (ConfigError, TransportError) as exc:
-        print(f"siloquake agent: {exc}", file=sys.stderr)
-        return 2
+    config = load_config(args.config)  # a bad file or option: one line from agent.cli
+    args.bin_id = args.bin_id or config.bin.id
+    _check_rrd_rotation(args)
+    options = options_from_args(args)
+    options.config()  # checks the options and reads --zenoh-config, with a clear error
     with open_session(options, wait_s=math.inf) as session:
         runtime = AgentRuntime(
             session,

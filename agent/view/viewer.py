@@ -61,12 +61,13 @@ from agent.monitor.pipeline import Series, Step
 from agent.monitor.quality import BAD_STATES, QualityChange
 from agent.monitor.spectra import fit_sqrs
 from drivers import wire
+from drivers.errors import SiloquakeError
 
 TIMELINE = "time"
 APPLICATION_ID = "siloquake"
 
 
-class ViewerError(ValueError):
+class ViewerError(SiloquakeError, ValueError):
     """Bad viewer configuration or a viewer/server that could not be started."""
 
 

@@ -13,9 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.monitor.hht import core
+from drivers.errors import SiloquakeError
 
 
-class HHTInputError(ValueError):
+class HHTInputError(SiloquakeError, ValueError):
     """Invalid input to a Hilbert-Huang function (shape, finiteness, parameter range)."""
 
 
