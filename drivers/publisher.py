@@ -15,11 +15,22 @@ import zenoh
 
 from drivers import wire
 
-BLOCK_ENCODING = zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(wire.SAMPLE_BLOCK_TYPE)
-INFO_ENCODING = zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(wire.CHANNEL_INFO_TYPE)
-RUN_ENCODING = zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(wire.RUN_INFO_TYPE)
-
 T = TypeVar("T")
+
+
+def declare_reliable(session: zenoh.Session, key: str, type_name: str) -> zenoh.Publisher:
+    """A publisher on ``key`` for payloads of message ``type_name`` (its ``wire.ENCODINGS``).
+
+    Reliable with blocking congestion control: under congestion (a slow subscriber, a recorder
+    behind a router) a put waits instead of being dropped, which is Zenoh's default for put
+    (bench/soak.py found lost result blocks).
+    """
+    return session.declare_publisher(
+        key,
+        encoding=wire.ENCODINGS[type_name],
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+    )
 
 
 class BlockPublisher:
@@ -35,11 +46,16 @@ class BlockPublisher:
         self.bytes_sent = 0
         self.blocks_sent = 0
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._meta: list[tuple[zenoh.KeyExpr, bytes, zenoh.Encoding]] = [
-            (zenoh.KeyExpr(wire.run_key(run.bin_id)), wire.encode_run_info(run), RUN_ENCODING)
+        run_key = zenoh.KeyExpr(wire.run_key(run.bin_id))
+        self._meta: list[tuple[zenoh.KeyExpr, bytes, str]] = [
+            (run_key, wire.encode_run_info(run), wire.ENCODINGS[wire.RUN_INFO_TYPE])
         ]
         self._meta += [
-            (zenoh.KeyExpr(ch.meta_key), wire.encode_channel_info(ch), INFO_ENCODING)
+            (
+                zenoh.KeyExpr(ch.meta_key),
+                wire.encode_channel_info(ch),
+                wire.ENCODINGS[wire.CHANNEL_INFO_TYPE],
+            )
             for ch in run.channels
         ]
         self._queryable = session.declare_queryable(
@@ -55,12 +71,9 @@ class BlockPublisher:
     def put_payload(self, key: str, payload: bytes) -> None:
         pub = self._publishers.get(key)
         if pub is None:
-            pub = self._publishers[key] = self.session.declare_publisher(
-                key,
-                encoding=BLOCK_ENCODING,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE,
-            )
+            # A replay republishes the agent's records too: each under its own type.
+            type_name = wire.record_type_for_key(key) or wire.SAMPLE_BLOCK_TYPE
+            pub = self._publishers[key] = declare_reliable(self.session, key, type_name)
         pub.put(payload)
         self.bytes_sent += len(payload)
         self.blocks_sent += 1

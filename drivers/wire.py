@@ -261,6 +261,22 @@ SPECTRUM_RECORD_TYPE = f"{PACKAGE}.SpectrumRecord"
 ACK_TYPE = f"{PACKAGE}.Ack"
 BIN_STATUS_TYPE = f"{PACKAGE}.BinStatus"
 
+# The Zenoh encoding of each message type: Zenoh's application/protobuf with the type as schema.
+# Kept as text (Zenoh takes the string as it is) so that this module needs no zenoh.
+ENCODINGS: dict[str, str] = {
+    t: f"application/protobuf;{t}"
+    for t in (
+        SAMPLE_BLOCK_TYPE,
+        CHANNEL_INFO_TYPE,
+        RUN_INFO_TYPE,
+        ALERT_RECORD_TYPE,
+        QUALITY_RECORD_TYPE,
+        SPECTRUM_RECORD_TYPE,
+        ACK_TYPE,
+        BIN_STATUS_TYPE,
+    )
+}
+
 
 def file_descriptor_set() -> bytes:
     """Serialized ``FileDescriptorSet`` of the schema: what MCAP's protobuf profile embeds."""

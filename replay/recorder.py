@@ -24,8 +24,6 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import zenoh
-
 from drivers import wire
 from drivers.continuity import ContinuityTracker
 from drivers.publisher import fetch_metadata
@@ -41,7 +39,6 @@ from replay.mcap_writer import (
 )
 
 HISTORY_KEPT = 10_000  # alert records retained per bin by --serve-history
-ALERT_ENCODING = zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(wire.ALERT_RECORD_TYPE)
 
 
 class RecordingWriteError(RecordingError):
@@ -459,7 +456,7 @@ class ZenohRecorder:
             key = wire.alert_history_key(bin_id)
             if query.key_expr.intersects(key):
                 for rec in records:
-                    query.reply(key, rec, encoding=ALERT_ENCODING)
+                    query.reply(key, rec, encoding=wire.ENCODINGS[wire.ALERT_RECORD_TYPE])
 
     def _retain_alert(self, key: str, payload: bytes) -> None:
         parts = key.split("/")

@@ -37,19 +37,9 @@ from agent.service.resume import (
     restore_alerts,
 )
 from drivers import wire
-from drivers.publisher import BLOCK_ENCODING, fetch_metadata
+from drivers.publisher import declare_reliable, fetch_metadata
 from drivers.transport import PayloadSubscription
 
-RECORD_ENCODINGS = {
-    t: zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(t)
-    for t in (
-        wire.ALERT_RECORD_TYPE,
-        wire.QUALITY_RECORD_TYPE,
-        wire.SPECTRUM_RECORD_TYPE,
-        wire.ACK_TYPE,
-        wire.BIN_STATUS_TYPE,
-    )
-}
 STATUS_EVERY_S = 0.5  # wall seconds between refreshes of the status answered to queries
 
 
@@ -190,13 +180,13 @@ class AgentRuntime:
         with self._history_lock:
             records = list(self._history)
         for rec in records:
-            query.reply(query.key_expr, rec, encoding=RECORD_ENCODINGS[wire.ALERT_RECORD_TYPE])
+            query.reply(query.key_expr, rec, encoding=wire.ENCODINGS[wire.ALERT_RECORD_TYPE])
 
     def _on_status(self, query: zenoh.Query) -> None:
         query.reply(
             wire.status_key(self.bin_id),
             self._status,
-            encoding=RECORD_ENCODINGS[wire.BIN_STATUS_TYPE],
+            encoding=wire.ENCODINGS[wire.BIN_STATUS_TYPE],
         )
 
     # ------------------------------------------------------------ fleet status
@@ -523,15 +513,9 @@ class AgentRuntime:
     def _put(self, key: str, payload: bytes, type_name: str | None) -> None:
         pub = self._pubs.get(key)
         if pub is None:
-            encoding = BLOCK_ENCODING if type_name is None else RECORD_ENCODINGS[type_name]
-            # Reliable and blocking like the drivers' publishers: under congestion (a slow
-            # recorder behind a router) results and alerts wait instead of being dropped
-            # (Zenoh's default for put is to drop; bench/soak.py found lost result blocks).
-            pub = self._pubs[key] = self.session.declare_publisher(
-                key,
-                encoding=encoding,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE,
+            # Reliable and blocking like the drivers': results and alerts wait, never dropped.
+            pub = self._pubs[key] = declare_reliable(
+                self.session, key, type_name or wire.SAMPLE_BLOCK_TYPE
             )
         pub.put(payload)
 

@@ -146,3 +146,37 @@ def test_secure_example_configs_are_valid_zenoh_configs():
         assert json.loads(cfg.get_json("transport/link/tls/enable_mtls")) is True, f.name
     text = (folder.parent / "security.md").read_text()
     assert all(f"zenoh-secure/{f.name}" in text for f in files), "security.md names every file"
+
+
+def test_each_message_type_goes_out_under_its_own_encoding():
+    """Blocks, a replay's agent records and the metadata carry their ``wire.ENCODINGS`` entry,
+    so a reader knows which schema decodes a payload without looking at the key."""
+    info = wire.ChannelInfo("tlo6", "ni", "NI-9234-M1", "SN1", "accel", 2400.0)
+    run = wire.RunInfo("tlo6", channels=[info])
+    block = _block(0, 0)
+    block.bin_id = "tlo6"
+    alert_key = wire.alert_key("tlo6")
+    listen, connect = loopback_pair()
+    got: dict[str, str] = {}
+    with open_session(listen) as a, BlockPublisher(a, run) as pub, open_session(connect) as b:
+        sub = b.declare_subscriber(
+            "silo/tlo6/**", lambda s: got.update({str(s.key_expr): str(s.encoding)})
+        )
+        probe = a.declare_publisher(block.key)
+        deadline = time.monotonic() + 10
+        while not probe.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.02)
+        pub.put(block)
+        pub.put_payload(alert_key, b"")  # as the replayer republishes a recorded record
+        while len(got) < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        meta = {str(r.ok.key_expr): str(r.ok.encoding) for r in b.get(wire.meta_selector("tlo6"))}
+        sub.undeclare()
+    assert got == {
+        block.key: "application/protobuf;siloquake.v1.SampleBlock",
+        alert_key: "application/protobuf;siloquake.v1.AlertRecord",
+    }
+    assert meta == {
+        wire.run_key("tlo6"): wire.ENCODINGS[wire.RUN_INFO_TYPE],
+        info.meta_key: wire.ENCODINGS[wire.CHANNEL_INFO_TYPE],
+    }
