@@ -1509,13 +1509,6 @@ def _drain(stream: Any) -> None:
         pass
 
 
-def free_port() -> int:
-    """A currently free TCP port on 127.0.0.1 (for tests and ad-hoc servers)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def feed(view: RerunView, steps: Iterable[Step]) -> None:
     """Submit every step (convenience for offline runs)."""
     for step in steps:

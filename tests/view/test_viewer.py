@@ -23,10 +23,10 @@ from agent.view.viewer import (
     ViewerConfig,
     ViewerError,
     _Envelope,
-    free_port,
     level_colors,
 )
 from drivers.sim_drivers import SimulatedDrivers
+from drivers.transport import free_port
 
 DURATION_S = 16.0
 GAP_CHANNEL, GAP_SEQS = "SN44339", (50, 51)  # two blocks lost: a data-quality change
