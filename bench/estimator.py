@@ -60,7 +60,7 @@ def _blocks(scenario: str, duration_s: float):
 def _run_estimator(sc, blocks, beside, corners) -> float:
     st = sc.structure
     cfg = residual.MonitorConfig(
-        stationary_mass_kg=st.stationary_mass_kg, stiffness_n_m=st.k_vertical_n_m,
+        stationary_mass_kg=st.stationary_mass_kg, stiffness_n_per_m=st.k_vertical_n_m,
         damping_ratio=st.zeta, capacity_kg=sc.bin.capacity_kg,
     )  # fmt: skip
     mon = residual.SupportMonitor(cfg, RATE_HZ, RATE_HZ, corners)

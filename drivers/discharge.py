@@ -41,7 +41,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from drivers.scenarios import G, Scenario
+from drivers.constants import GRAVITY_M_S2 as G
+from drivers.scenarios import Scenario
 
 # ---- packed parameter vector indices (module constants are compile-time constants in numba) ----
 P_DT = 0
@@ -155,7 +156,7 @@ def slip_stick_period_s(
     h = max(head_m, 0.05 * d_cyl)
     muk = mu * k_janssen
     dpv0_over_gamma = k_d * ((1.0 - math.exp(-muk * h / r)) * (r / muk - h_s) + h_s)
-    a = 9.80665 * dpv0_over_gamma / (h + h_s)  # dp_v0 / (rho (h + h_s))
+    a = G * dpv0_over_gamma / (h + h_s)  # dp_v0 / (rho (h + h_s))
     v = flow_kg_s / (rho * a_cyl)
     t0 = delta_eps_y / v
     va = v / a

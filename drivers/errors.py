@@ -12,3 +12,19 @@ from __future__ import annotations
 
 class SiloquakeError(Exception):
     """Something the user can act on: bad input, options, files or network refusals."""
+
+
+class InputError(SiloquakeError):
+    """Bad input about one ``subject`` (a path, a key expression, a name) and the ``reason``.
+
+    A subclass states its message once, as ``template`` over those two fields.
+    """
+
+    template = "{subject}: {reason}"
+
+    def __init__(self, subject: str, reason: object) -> None:
+        super().__init__(subject, str(reason))  # the fields as args, so it pickles
+        self.subject, self.reason = subject, str(reason)
+
+    def __str__(self) -> str:
+        return self.template.format(subject=self.subject, reason=self.reason)

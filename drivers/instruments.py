@@ -27,8 +27,9 @@ import math
 import numpy as np
 from numba import njit
 
+from drivers.constants import GRAVITY_M_S2 as G
 from drivers.discharge import stream_rng
-from drivers.scenarios import G, Instruments, SensorFault
+from drivers.scenarios import Instruments, SensorFault
 
 SATURATED = 1
 OVER_RANGE = 2

@@ -27,7 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.scenarios import G, Scenario
+from drivers.constants import GRAVITY_M_S2 as G
+from drivers.scenarios import Scenario
 
 
 @dataclass(frozen=True)

@@ -28,9 +28,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
-from drivers.errors import SiloquakeError
-
-G = 9.80665  # standard gravity (m/s^2)
+from drivers.errors import InputError
 
 
 @dataclass(frozen=True)
@@ -303,15 +301,10 @@ class Scenario:
         _validate(self)
 
 
-class ScenarioError(SiloquakeError, ValueError):
+class ScenarioError(InputError, ValueError):
     """Unknown scenario name or inconsistent scenario parameters."""
 
-    def __init__(self, scenario: str, problem: str) -> None:
-        super().__init__(scenario, problem)  # the fields as args: it pickles
-        self.scenario, self.problem = scenario, problem
-
-    def __str__(self) -> str:
-        return f"scenario {self.scenario!r}: {self.problem}"
+    template = "scenario {subject!r}: {reason}"
 
 
 _QUAKE_MODES = ("x", "y", "z", "rz")

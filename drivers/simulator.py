@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers.constants import GRAVITY_M_S2 as G
 from drivers.discharge import OUT_INDEX, DischargeModel, stream_rng
 from drivers.errors import SiloquakeError
 from drivers.instruments import (
@@ -45,7 +46,7 @@ from drivers.layout import (
     load_cell_positions,
     sensor_table,
 )
-from drivers.scenarios import G, Scenario, scenario_events
+from drivers.scenarios import Scenario, scenario_events
 from drivers.structure import (
     I_AGX,
     I_AGY,

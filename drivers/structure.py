@@ -34,7 +34,8 @@ import math
 import numpy as np
 from numba import njit
 
-from drivers.scenarios import G, Scenario
+from drivers.constants import GRAVITY_M_S2 as G
+from drivers.scenarios import Scenario
 
 # input columns (per grid point)
 I_M = 0  # total vibrating mass (kg)

@@ -12,18 +12,13 @@ from functools import lru_cache
 
 import zenoh
 
-from drivers.errors import SiloquakeError
+from drivers.errors import InputError
 
 
-class KeyExprError(SiloquakeError, ValueError):
+class KeyExprError(InputError, ValueError):
     """A key expression that is not valid Zenoh syntax."""
 
-    def __init__(self, expr: str, reason: object) -> None:
-        self.expr, self.reason = expr, str(reason)
-        super().__init__(self.expr, self.reason)  # the fields as args: it pickles
-
-    def __str__(self) -> str:
-        return f"{self.expr!r} is not a valid Zenoh key expression: {self.reason}"
+    template = "{subject!r} is not a valid Zenoh key expression: {reason}"
 
 
 @lru_cache(maxsize=1024)

@@ -27,7 +27,7 @@ import lz4.frame
 import zstandard
 
 from drivers import wire
-from drivers.errors import SiloquakeError
+from drivers.errors import InputError, SiloquakeError
 from replay import metadata as md
 from replay.blocks import peek_block
 from replay.keys import KeyFilter
@@ -58,15 +58,10 @@ def _zstd() -> zstandard.ZstdDecompressor:
     return zd
 
 
-class RecordingReadError(SiloquakeError, ValueError):
+class RecordingReadError(InputError, ValueError):
     """The input cannot be opened at all (missing file, not a file)."""
 
-    def __init__(self, source: str, reason: object) -> None:
-        self.source, self.reason = source, str(reason)
-        super().__init__(self.source, self.reason)  # the fields as args: it pickles
-
-    def __str__(self) -> str:
-        return f"cannot open {self.source}: {self.reason}"
+    template = "cannot open {subject!r}: {reason}"
 
 
 class _Bad(SiloquakeError):
@@ -329,7 +324,7 @@ class Recording:
             try:
                 self._file = open(path, "rb")  # noqa: SIM115 - closed in close()
             except OSError as exc:
-                raise RecordingReadError(repr(path), exc) from None
+                raise RecordingReadError(str(path), exc) from None
             size = os.fstat(self._file.fileno()).st_size
             buf = b""
             if size:

@@ -50,10 +50,10 @@ def test_errors_built_from_fields_keep_them_and_pickle():
 
     with pytest.raises(ScenarioError) as exc:
         get_scenario("no-such-bin")
-    assert exc.value.scenario == "no-such-bin" and "model-400" in str(exc.value)
+    assert exc.value.subject == "no-such-bin" and "model-400" in str(exc.value)
     with pytest.raises(KeyExprError) as kexc:
         KeyFilter(["silo//x"])
-    assert kexc.value.expr == "silo//x"
+    assert kexc.value.subject == "silo//x"
     for err in (exc.value, kexc.value):  # e.g. from a worker process back to the parent
         back = pickle.loads(pickle.dumps(err))
         assert type(back) is type(err) and str(back) == str(err)

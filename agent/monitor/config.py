@@ -15,6 +15,7 @@ from typing import Any
 
 from agent.monitor.alerts import RuleConfig, Severity
 from drivers.errors import SiloquakeError
+from drivers.layout import LOAD_CELL_IDS
 
 MAX_HHT_WINDOW_S = 600.0
 MAX_HHT_CHANNELS = 256
@@ -56,113 +57,37 @@ class HhtConfig:
     max_channels: int = 16
 
 
-def _rule(name, raise_level, clear_level, severity, min_s, clear_s, above, vote, description):
-    return RuleConfig(
-        name,
-        raise_level,
-        clear_level,
-        severity,
-        min_duration_s=min_s,
-        clear_duration_s=clear_s,
-        above=above,
-        vote=vote,
-        description=description,
-    )
-
-
 # Levels are in the units of the value each rule watches (see docs/agent.md).
+# fmt: off
 DEFAULT_RULES: tuple[RuleConfig, ...] = (
-    # fmt: off
-    _rule(
-        "quake_level",
-        0.6,
-        0.3,
-        Severity.ALARM,
-        0.0,
-        3.0,
-        True,
-        3.0,
-        "quake-band (< 3 Hz) acceleration RMS on the structure, m/s^2",
-    ),
-    _rule(
-        "quake_level_warning",
-        0.5,
-        0.25,
-        Severity.WARNING,
-        0.5,
-        3.0,
-        True,
-        3.0,
-        "quake-band acceleration RMS on the structure approaching the alarm level, m/s^2",
-    ),
-    _rule(
-        "resonance",
-        0.10,
-        0.15,
-        Severity.WARNING,
-        2.0,
-        3.0,
-        False,
-        0.0,
-        "dominant pulsation frequency within this fraction of a natural frequency",
-    ),
-    _rule(
-        "stiffness_loss",
-        0.85,
-        0.92,
-        Severity.ALARM,
-        2.0,
-        5.0,
-        False,
-        0.0,
-        "identified support stiffness as a fraction of the configured stiffness",
-    ),
-    _rule(
-        "support_residual",
-        0.25,
-        0.15,
-        Severity.WARNING,
-        2.0,
-        5.0,
-        True,
-        0.0,
-        "support residual RMS as a fraction of the dynamic reaction RMS",
-    ),
-    _rule(
-        "din4150",
-        1.0,
-        0.8,
-        Severity.WARNING,
-        0.0,
-        5.0,
-        True,
-        0.0,
-        "peak velocity as a fraction of the DIN 4150-3 line 1 guideline value",
-    ),
-    _rule(
-        "sensor_health",
-        0.5,
-        0.5,
-        Severity.ADVISORY,
-        0.0,
-        2.0,
-        True,
-        0.0,
-        "channels in a bad data-quality state (flat, NaN, saturated, silent)",
-    ),
-    _rule(
-        "mass_degraded",
-        0.5,
-        0.5,
-        Severity.WARNING,
-        0.0,
-        2.0,
-        True,
-        0.0,
-        "mass from a sum reconstructed without a bad load cell (1) or unavailable (2)",
-    ),
-    # fmt: on
+    RuleConfig("quake_level", raise_level=0.6, clear_level=0.3, severity=Severity.ALARM,
+               clear_duration_s=3.0, vote=3.0,
+               description="quake-band (< 3 Hz) acceleration RMS on the structure, m/s^2"),
+    RuleConfig("quake_level_warning", raise_level=0.5, clear_level=0.25, min_duration_s=0.5,
+               clear_duration_s=3.0, vote=3.0,
+               description="quake-band acceleration RMS on the structure approaching the alarm "
+                           "level, m/s^2"),
+    RuleConfig("resonance", raise_level=0.1, clear_level=0.15, min_duration_s=2.0,
+               clear_duration_s=3.0, above=False,
+               description="dominant pulsation frequency within this fraction of a natural "
+                           "frequency"),
+    RuleConfig("stiffness_loss", raise_level=0.85, clear_level=0.92, severity=Severity.ALARM,
+               min_duration_s=2.0, clear_duration_s=5.0, above=False,
+               description="identified support stiffness as a fraction of the configured "
+                           "stiffness"),
+    RuleConfig("support_residual", raise_level=0.25, clear_level=0.15, min_duration_s=2.0,
+               clear_duration_s=5.0,
+               description="support residual RMS as a fraction of the dynamic reaction RMS"),
+    RuleConfig("din4150", raise_level=1.0, clear_level=0.8, clear_duration_s=5.0,
+               description="peak velocity as a fraction of the DIN 4150-3 line 1 guideline value"),
+    RuleConfig("sensor_health", raise_level=0.5, clear_level=0.5, severity=Severity.ADVISORY,
+               clear_duration_s=2.0,
+               description="channels in a bad data-quality state (flat, NaN, saturated, silent)"),
+    RuleConfig("mass_degraded", raise_level=0.5, clear_level=0.5, clear_duration_s=2.0,
+               description="mass from a sum reconstructed without a bad load cell (1) or "
+                           "unavailable (2)"),
 )
+# fmt: on
 
 
 @dataclass(frozen=True)
@@ -283,7 +208,7 @@ def _typed(value: Any, kind: type, where: str) -> Any:
 def _channels(table: Any) -> ChannelConfig:
     _only(table, {"eom", "structure", "ignore"}, "channels")
     eom = table.get("eom", {})
-    _only(eom, {"LC1", "LC2", "LC3", "LC4"}, "channels.eom")
+    _only(eom, set(LOAD_CELL_IDS), "channels.eom")
     eom = {k: _typed(v, str, f"channels.eom.{k}") for k, v in eom.items()}
     structure = table.get("structure", {})
     if not isinstance(structure, dict):

@@ -41,8 +41,6 @@ from numba import njit
 
 from drivers.errors import SiloquakeError
 
-GRAVITY_M_S2 = 9.80665
-
 FORMS = ("thesis", "momentum")
 SCHEMES = ("newmark", "generalized-alpha")
 

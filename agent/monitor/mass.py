@@ -56,9 +56,8 @@ import numpy as np
 from numba import njit
 from scipy import signal
 
+from drivers.constants import GRAVITY_M_S2
 from drivers.errors import SiloquakeError
-
-GRAVITY_M_S2 = 9.80665
 
 STATE_IDLE = 0
 STATE_FILLING = 1

@@ -36,9 +36,10 @@ from agent.monitor.levels import Level, LevelTracker
 from agent.monitor.quality import BAD_STATES, LoadShareMonitor, QualityChange, QualityMonitor
 from agent.monitor.residual import MonitorBlock, MonitorConfig, SupportMonitor
 from drivers import continuity, wire
+from drivers.constants import GRAVITY_M_S2
 from drivers.continuity import ContinuityTracker
+from drivers.layout import LOAD_CELL_IDS as LOAD_CELLS
 
-LOAD_CELLS = ("LC1", "LC2", "LC3", "LC4")
 HHT_RATE_HZ = 128.0  # decimated rate of the HHT copy (quake band and global modes < 50 Hz)
 LEVEL_WINDOW_S = 0.2  # short, so a quake alarm can follow its onset within a second
 RULE_TICK_S = 0.1  # cadence of the rules fed from the support monitor
@@ -140,7 +141,7 @@ class BinPipeline:
         self.latest: dict[str, float] = {}  # latest value of every published series
         # A dead cell is judged only while the others carry at least half the empty bin.
         self.shares = LoadShareMonitor(
-            LOAD_CELLS, min_force_n=0.5 * config.bin.stationary_mass_kg * 9.80665
+            LOAD_CELLS, min_force_n=0.5 * config.bin.stationary_mass_kg * GRAVITY_M_S2
         )
         self.mass_status = MASS_OK
         self.mass_status_detail = ""
@@ -196,12 +197,12 @@ class BinPipeline:
         return SupportMonitor(
             MonitorConfig(
                 stationary_mass_kg=b.stationary_mass_kg,
-                stiffness_n_m=b.stiffness_n_per_m,
+                stiffness_n_per_m=b.stiffness_n_per_m,
                 damping_ratio=b.damping_ratio,
                 capacity_kg=b.capacity_kg,
                 tare_kg=None if b.tare_from_data else b.stationary_mass_kg,
             ),
-            force_rate_hz=by_id["LC1"].sample_rate_hz,
+            force_rate_hz=by_id[LOAD_CELLS[0]].sample_rate_hz,
             accel_rate_hz=accel.sample_rate_hz,
             highpass_corners_hz=accel.highpass_corners_hz,
             tray_rate_hz=by_id["TRAY"].sample_rate_hz if "TRAY" in by_id else 10.0,
@@ -381,7 +382,7 @@ class BinPipeline:
                 continue
             if self._lc_next_s is not None and abs(t0 - self._lc_next_s) > 1e-3:
                 self._restart_monitor()
-            end = t0 + n / self.infos["LC1"].sample_rate_hz
+            end = t0 + n / self.infos[LOAD_CELLS[0]].sample_rate_hz
             self._lc_next_s = end
             tray = self._take_tray(end)
             out = self.monitor.update(lc_sum, t0, np.empty(0), 0.0, *tray)

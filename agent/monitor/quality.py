@@ -33,6 +33,7 @@ import numpy as np
 from numba import njit
 
 from drivers import continuity, wire
+from drivers.layout import LOAD_CELL_IDS
 
 STATES = (
     "malformed",
@@ -361,7 +362,7 @@ class LoadShareMonitor:
 
     def __init__(
         self,
-        cells: tuple[str, ...] = ("LC1", "LC2", "LC3", "LC4"),
+        cells: tuple[str, ...] = LOAD_CELL_IDS,
         learn_s: float = 6.0,
         window_s: float = 2.0,
         tolerance: float = 0.03,

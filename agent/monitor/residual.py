@@ -44,9 +44,8 @@ from numba import njit
 from scipy import signal
 
 from agent.monitor import eom, identify, mass, motion
+from drivers.constants import GRAVITY_M_S2
 from drivers.errors import SiloquakeError
-
-GRAVITY_M_S2 = 9.80665
 
 
 class ResidualConfigError(SiloquakeError, ValueError):
@@ -162,7 +161,7 @@ class ThesisComparison:
 class MonitorConfig:
     """Settings of :class:`SupportMonitor` (SI).
 
-    stationary_mass_kg, stiffness_n_m, damping_ratio : the nominal model (Table 6-2 / 6-5).
+    stationary_mass_kg, stiffness_n_per_m, damping_ratio : the nominal model (Table 6-2 / 6-5).
     capacity_kg : bin capacity (mass-estimator thresholds and tolerances).
     tare_kg : mass on the load cells with the bin empty; default = stationary mass.
     band : shared band filter of the excitation, load factor and thesis mode (quake band).
@@ -180,7 +179,7 @@ class MonitorConfig:
     """
 
     stationary_mass_kg: float
-    stiffness_n_m: float
+    stiffness_n_per_m: float
     damping_ratio: float
     capacity_kg: float
     tare_kg: float | None = None
@@ -292,13 +291,13 @@ class SupportMonitor:
         self.mass = mass.MassEstimator(mcfg, self.grid_rate_hz, tray_rate_hz)
         m_nominal = config.stationary_mass_kg + 0.5 * config.capacity_kg
         c_ref = float(eom.damping_coefficient(max(config.damping_ratio, 0.01),
-                                              config.stiffness_n_m, m_nominal))  # fmt: skip
+                                              config.stiffness_n_per_m, m_nominal))  # fmt: skip
         self.ident = identify.StiffnessIdentifier(
-            self.grid_rate_hz, config.stiffness_n_m, c_ref, memory_s=config.memory_s,
+            self.grid_rate_hz, config.stiffness_n_per_m, c_ref, memory_s=config.memory_s,
             noise_floor_n=config.noise_floor_n,
             min_excitation_n=config.min_snr * config.noise_floor_n,
         )  # fmt: skip
-        self.thesis = ThesisComparison(config.stiffness_n_m, config.damping_ratio, config.form)
+        self.thesis = ThesisComparison(config.stiffness_n_per_m, config.damping_ratio, config.form)
         self._rms = {
             name: EwRms(self.grid_rate_hz, config.window_s)
             for name in ("res", "model", "lf", "terr", "acc")
@@ -394,8 +393,8 @@ class SupportMonitor:
         else:
             ore = np.full(n_grid, self._ore_last)
         m_tot = cfg.stationary_mass_kg + np.maximum(ore, 0.0)
-        c_nom = eom.damping_coefficient(cfg.damping_ratio, cfg.stiffness_n_m, m_tot)
-        model_force = cfg.stiffness_n_m * disp_id + c_nom * vel_id
+        c_nom = eom.damping_coefficient(cfg.damping_ratio, cfg.stiffness_n_per_m, m_tot)
+        model_force = cfg.stiffness_n_per_m * disp_id + c_nom * vel_id
         res = band_id - model_force
         floor = cfg.noise_floor_n
         res_rms = self._rms["res"].update(res)
@@ -417,7 +416,7 @@ class SupportMonitor:
             stiffness_n_m=k_id, stiffness_sigma_n_m=idf.stiffness_sigma_n_m,
             damping_n_s_m=idf.damping_n_s_m, damping_ratio=idf.damping_ratio(m_tot),
             natural_freq_hz=idf.natural_frequency_hz(m_tot),
-            natural_freq_nominal_hz=eom.natural_frequency_hz(cfg.stiffness_n_m, m_tot),
+            natural_freq_nominal_hz=eom.natural_frequency_hz(cfg.stiffness_n_per_m, m_tot),
             excited=model_rms > cfg.min_snr * floor, mass_block=mb,
         )  # fmt: skip
 

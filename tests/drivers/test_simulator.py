@@ -16,13 +16,13 @@ import pytest
 from scipy.integrate import cumulative_trapezoid, solve_ivp
 from scipy.signal import butter, lfilter, welch
 
+from drivers.constants import GRAVITY_M_S2 as G
 from drivers.discharge import discharge_duration_s, simulate_discharge, slip_stick_period_s
 from drivers.instruments import OVER_RANGE, HighPass, LoadCellChain, quantize
 from drivers.layout import ACCEL_SERIALS, sensor_table
 from drivers.scenarios import (
     DEFAULT_SCENARIO,
     SCENARIOS,
-    G,
     QuakeEpisode,
     ScenarioError,
     get_scenario,

@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 
 from agent.monitor import mass
+from drivers.constants import GRAVITY_M_S2 as G
 from drivers.scenarios import get_scenario
 from drivers.simulator import Simulator
 
 FS = 2400.0
-G = 9.80665
 
 
 def _run(name, seed=0, duration=None, scenario=None):

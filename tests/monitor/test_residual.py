@@ -15,6 +15,7 @@ import pytest
 from scipy import signal
 
 from agent.monitor import eom, identify, mass, motion, residual
+from drivers.constants import GRAVITY_M_S2
 from drivers.scenarios import StiffnessLoss, get_scenario
 from drivers.simulator import Simulator
 
@@ -49,7 +50,7 @@ def _at(truth, name, t):
 
 def _model_cfg(**kw):
     return residual.MonitorConfig(
-        stationary_mass_kg=175.0, stiffness_n_m=K_MODEL, damping_ratio=0.02, capacity_kg=2500.0,
+        stationary_mass_kg=175.0, stiffness_n_per_m=K_MODEL, damping_ratio=0.02, capacity_kg=2500.0,
         **kw,
     )  # fmt: skip
 
@@ -120,7 +121,7 @@ def test_normalisation_same_on_full_scale_tlo():
     sc = replace(base, duration_s=60.0, stiffness_losses=(StiffnessLoss(t_s=35.0, fraction=0.3),))
     k0 = base.structure.k_vertical_n_m
     cfg = residual.MonitorConfig(
-        stationary_mass_kg=base.structure.stationary_mass_kg, stiffness_n_m=k0,
+        stationary_mass_kg=base.structure.stationary_mass_kg, stiffness_n_per_m=k0,
         damping_ratio=0.02, capacity_kg=base.bin.capacity_kg,
         mass=mass.MassConfig.full_scale(base.bin.capacity_kg, base.structure.stationary_mass_kg),
     )  # fmt: skip
@@ -146,7 +147,7 @@ def test_reconstructed_excitation_matches_truth(healthy):
     assert np.corrcoef(ref[sel], out.excitation_n[sel])[0, 1] > 0.99
     assert np.std(out.excitation_n[sel] - ref[sel]) < 0.15 * np.std(ref[sel])
     # the normalised level: F / (M g) with the true mass
-    lf_true = ref / (_at(truth, "total_mass", t) * 9.80665)
+    lf_true = ref / (_at(truth, "total_mass", t) * GRAVITY_M_S2)
     assert np.std(out.load_factor[sel] - lf_true[sel]) < 0.15 * np.std(lf_true[sel])
     f, p = residual.excitation_spectrum(out.load_factor[sel], mon.grid_rate_hz)
     # pulsation of the model bin lies between 1 and 4 Hz (pulse rate 1.7-3 Hz)
@@ -227,7 +228,7 @@ def test_pointwise_definitions_on_exact_data():
                                     r.damping_n_s_m)  # fmt: skip
     np.testing.assert_allclose(res, -0.1 * K_MODEL * r.displacement_m, atol=1e-9)
     lf = residual.load_factor(exc, m)
-    np.testing.assert_allclose(lf, f / (m * 9.80665))
+    np.testing.assert_allclose(lf, f / (m * GRAVITY_M_S2))
 
 
 def test_monitor_rejects_bad_config():
