@@ -40,10 +40,12 @@ SUBCOMMANDS: list[tuple[str, str, str]] = [
 
 
 class _Subcommands(argparse._SubParsersAction):
-    """Fills in each subcommand's help from :data:`SUBCOMMANDS`, so it is written once."""
+    """Gives each subcommand its help from :data:`SUBCOMMANDS` (written once) and, unless it
+    asks for another, a help formatter that shows every option's default."""
 
     def add_parser(self, name: str, **kwargs):
         kwargs.setdefault("help", _HELP[name])
+        kwargs.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
         return super().add_parser(name, **kwargs)
 
 

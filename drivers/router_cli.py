@@ -62,7 +62,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "default; a plant-network endpoint needs --allow-network and should use TLS, "
             "authentication and access control (docs/security.md, docs/zenoh-secure/)."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     add_zenoh_arguments(p, role="router")
     p.add_argument(

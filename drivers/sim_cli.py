@@ -27,7 +27,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "silo/<bin>/<source>/<quantity>/<channel>. Channel metadata and run context are "
             "served on silo/<bin>/meta/**."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--list", action="store_true", help="list the scenarios and exit")
     p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario name (see --list)")

@@ -18,7 +18,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "much was recovered), duration, channels with rates and message counts, gaps "
             "recomputed from the blocks' sequence numbers, run context and sensor table."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("files", nargs="+", metavar="FILE", help="MCAP recording(s)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")

@@ -31,7 +31,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "report). With --from-sim, records a simulated run straight from the simulator, "
             "without Zenoh, reproducibly."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument(
         "out", metavar="OUT.mcap", help="output file (parts OUT_000.mcap, ... with --split-every)"

@@ -19,7 +19,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "siloquake.repair record saying what was lost. The input is left untouched unless "
             "--in-place."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("input", metavar="IN.mcap")
     p.add_argument(

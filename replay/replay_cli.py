@@ -25,7 +25,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "are served as recorded, marked is_replay = true. Truncated files (killed recorder) "
             "are played as far as they are readable."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("inputs", nargs="+", metavar="IN.mcap", help="recording(s), played in order")
     p.add_argument(

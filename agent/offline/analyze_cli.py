@@ -480,7 +480,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "response spectrum S_a(f, zeta) of every accelerogram, and PNG plots. Bad or "
             "unsupported files are reported and skipped."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("files", nargs="+", metavar="IN.mcap", help="MCAP recording(s)")
     p.add_argument("--output", "-o", required=True, metavar="DIR", help="output directory")

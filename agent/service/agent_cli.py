@@ -80,7 +80,6 @@ def _viewer_options(p: argparse.ArgumentParser) -> None:
 def register_agent(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "agent",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         description="Subscribe to silo/<bin>/** (live drivers or a replay), run the estimators "
         "and alert rules, and publish results under silo/<bin>/agent/...; alerts are "
         "acknowledged by a put or query on silo/<bin>/agent/alert/ack.",
@@ -125,7 +124,6 @@ def register_agent(subparsers: argparse._SubParsersAction) -> None:
 def register_demo(subparsers: argparse._SubParsersAction) -> None:
     d = subparsers.add_parser(
         "demo",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         description="Start the simulated drivers, the agent and a recorder on loopback Zenoh, "
         "run a scenario with a quake episode, write the MCAP recording (and the .rrd with "
         "--rrd) and print what happened.",

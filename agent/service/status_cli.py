@@ -186,7 +186,6 @@ def format_table(rows: list[BinRow], problems: list[str] = ()) -> str:
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "status",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         description="Ask every agent on the Zenoh network (silo/*/agent/status) and every set of "
         "drivers (silo/*/meta/run) and list each bin: agent alive or down, state "
         "(idle/filling/discharging), remaining ore mass and flow with 1-sigma, channels in a "
