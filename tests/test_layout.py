@@ -68,6 +68,7 @@ def test_monitor_core_never_reaches_transport_recording_or_viewer():
         banned = {d for d in reached if d.split(".")[0] in {"zenoh", "mcap", "rerun"}}
         banned |= {d for d in reached if d.startswith(("agent.service", "agent.view", "replay"))}
         allowed_drivers = {"drivers", "drivers.errors", "drivers.wire", "drivers.continuity"}
+        # the sensor layout (load-cell ids) is built from a scenario's plain dataclasses
         allowed_drivers |= {"drivers.layout", "drivers.scenarios", "drivers.constants"}
         banned |= {d for d in reached if d.startswith("drivers") and d not in allowed_drivers}
         assert not banned, f"{mod} reaches {sorted(banned)}"
@@ -94,3 +95,9 @@ def test_cli_modules_are_not_imported_by_library_code():
         if mod == "agent.cli" or mod.endswith("_cli"):
             continue
         assert not (deps & clis), f"{mod} imports {sorted(deps & clis)}"
+
+
+def test_the_root_error_and_the_constants_import_nothing_of_ours():
+    """Every package derives its errors from drivers.errors: it must sit below all of them."""
+    for mod in ("drivers.errors", "drivers.constants"):
+        assert not {d for d in _reach(GRAPH, mod) if d.split(".")[0] in OURS}, mod
