@@ -56,14 +56,12 @@ _CACHING = re.compile(r"ACL \(ingress\): caching permissions for `(?P<key>[^`]*)
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "router",
-        help="run a Zenoh router for drivers, agents and recorders connecting as clients",
         description=(
             "Run a Zenoh session in router mode until interrupted. Point every other siloquake "
             "process at it with --mode client --connect ENDPOINT. Listens on loopback by "
             "default; a plant-network endpoint needs --allow-network and should use TLS, "
             "authentication and access control (docs/security.md, docs/zenoh-secure/)."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     add_zenoh_arguments(p, role="router")
     p.add_argument(

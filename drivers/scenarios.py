@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
-G = 9.80665  # standard gravity (m/s^2)
+from drivers.errors import InputError
 
 
 @dataclass(frozen=True)
@@ -301,8 +301,10 @@ class Scenario:
         _validate(self)
 
 
-class ScenarioError(ValueError):
+class ScenarioError(InputError, ValueError):
     """Unknown scenario name or inconsistent scenario parameters."""
+
+    template = "scenario {subject!r}: {reason}"
 
 
 _QUAKE_MODES = ("x", "y", "z", "rz")
@@ -311,7 +313,7 @@ _FAULT_KINDS = ("saturate", "dropout", "flat", "drift")
 
 def _validate(s: Scenario) -> None:
     def bad(msg: str) -> ScenarioError:
-        return ScenarioError(f"scenario {s.name!r}: {msg}")
+        return ScenarioError(s.name, msg)
 
     if not (math.isfinite(s.duration_s) and s.duration_s > 0):
         raise bad(f"duration_s must be > 0, got {s.duration_s}")
@@ -547,4 +549,4 @@ def get_scenario(name: str) -> Scenario:
         return SCENARIOS[name]
     except KeyError:
         valid = ", ".join(sorted(SCENARIOS))
-        raise ScenarioError(f"unknown scenario {name!r}; valid names: {valid}") from None
+        raise ScenarioError(name, f"unknown scenario; valid names: {valid}") from None

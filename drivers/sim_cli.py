@@ -21,14 +21,12 @@ from drivers.transport import (
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "sim",
-        help="run the discharge simulator and publish the simulated NI and HBM drivers",
         description=(
             "Simulate a TLO bin discharging (ore flow, structure, NI-9234 accelerometers, HBM "
             "load cells and tray beams) and publish every channel on "
             "silo/<bin>/<source>/<quantity>/<channel>. Channel metadata and run context are "
             "served on silo/<bin>/meta/**."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--list", action="store_true", help="list the scenarios and exit")
     p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario name (see --list)")

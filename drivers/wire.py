@@ -35,6 +35,8 @@ import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from google.protobuf.message import DecodeError
 
+from drivers.errors import SiloquakeError
+
 SCHEMA_VERSION = 1
 PACKAGE = "siloquake.v1"
 KEY_ROOT = "silo"
@@ -68,7 +70,7 @@ MAX_SAMPLE_RATE_HZ = 1e7
 MAX_T_NS = 2**63 - 1
 
 
-class WireError(ValueError):
+class WireError(SiloquakeError, ValueError):
     """A payload or key expression that does not follow the wire contract."""
 
 
@@ -258,6 +260,22 @@ QUALITY_RECORD_TYPE = f"{PACKAGE}.QualityRecord"
 SPECTRUM_RECORD_TYPE = f"{PACKAGE}.SpectrumRecord"
 ACK_TYPE = f"{PACKAGE}.Ack"
 BIN_STATUS_TYPE = f"{PACKAGE}.BinStatus"
+
+# The Zenoh encoding of each message type: Zenoh's application/protobuf with the type as schema.
+# Kept as text (Zenoh takes the string as it is) so that this module needs no zenoh.
+ENCODINGS: dict[str, str] = {
+    t: f"application/protobuf;{t}"
+    for t in (
+        SAMPLE_BLOCK_TYPE,
+        CHANNEL_INFO_TYPE,
+        RUN_INFO_TYPE,
+        ALERT_RECORD_TYPE,
+        QUALITY_RECORD_TYPE,
+        SPECTRUM_RECORD_TYPE,
+        ACK_TYPE,
+        BIN_STATUS_TYPE,
+    )
+}
 
 
 def file_descriptor_set() -> bytes:

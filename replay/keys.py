@@ -12,9 +12,13 @@ from functools import lru_cache
 
 import zenoh
 
+from drivers.errors import InputError
 
-class KeyExprError(ValueError):
+
+class KeyExprError(InputError, ValueError):
     """A key expression that is not valid Zenoh syntax."""
+
+    template = "{subject!r} is not a valid Zenoh key expression: {reason}"
 
 
 @lru_cache(maxsize=1024)
@@ -22,7 +26,7 @@ def _key_expr(expr: str) -> zenoh.KeyExpr:
     try:
         return zenoh.KeyExpr(expr)
     except (zenoh.ZError, ValueError) as exc:
-        raise KeyExprError(f"{expr!r} is not a valid Zenoh key expression: {exc}") from None
+        raise KeyExprError(expr, exc) from None
 
 
 def matches(expr: str, key: str) -> bool:

@@ -13,14 +13,12 @@ from replay.repair import RepairError, default_output, repair
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "repair",
-        help="rewrite a truncated (killed recorder) or damaged recording into a valid file",
         description=(
             "Copy everything still readable (messages of all intact chunks, metadata, channel "
             "definitions; bytes and timestamps unchanged) into a new indexed MCAP file with a "
             "siloquake.repair record saying what was lost. The input is left untouched unless "
             "--in-place."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("input", metavar="IN.mcap")
     p.add_argument(

@@ -18,7 +18,6 @@ from replay.player import Player, ProgressBar
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "replay",
-        help="republish a recording on its original key expressions and timing",
         description=(
             "Publish the blocks of one recording (or of the parts of a split recording, in "
             "order) on their original key expressions, bytes unchanged, with the recorded "
@@ -26,7 +25,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "are served as recorded, marked is_replay = true. Truncated files (killed recorder) "
             "are played as far as they are readable."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("inputs", nargs="+", metavar="IN.mcap", help="recording(s), played in order")
     p.add_argument(

@@ -39,13 +39,13 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-GRAVITY_M_S2 = 9.80665
+from drivers.errors import SiloquakeError
 
 FORMS = ("thesis", "momentum")
 SCHEMES = ("newmark", "generalized-alpha")
 
 
-class EomInputError(ValueError):
+class EomInputError(SiloquakeError, ValueError):
     """Invalid input to the equation-of-motion integrator (message names the sample)."""
 
 

@@ -56,7 +56,8 @@ import numpy as np
 from numba import njit
 from scipy import signal
 
-GRAVITY_M_S2 = 9.80665
+from drivers.constants import GRAVITY_M_S2
+from drivers.errors import SiloquakeError
 
 STATE_IDLE = 0
 STATE_FILLING = 1
@@ -74,7 +75,7 @@ QUALITY_NAMES = {
 }
 
 
-class MassConfigError(ValueError):
+class MassConfigError(SiloquakeError, ValueError):
     """Invalid mass-estimator settings or input."""
 
 

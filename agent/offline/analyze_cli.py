@@ -45,9 +45,10 @@ from agent.offline.sqrs_pipeline import (
     try_analyze,
 )
 from drivers import wire
+from drivers.errors import SiloquakeError
 
 
-class AnalyzeInputError(ValueError):
+class AnalyzeInputError(SiloquakeError, ValueError):
     """A recording that cannot be analysed (the message names the file and the reason)."""
 
 
@@ -475,7 +476,6 @@ def _edges(fmax_hz: float, bin_hz: float) -> tuple[float, ...]:
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "analyze",
-        help="thesis chapter 5 pipeline on recordings: marginal spectra, Eq 5-1 fits",
         description=(
             "Silo quake response spectra (thesis 5.3) from recordings: the Hilbert marginal "
             "spectrum of every accelerometer in every run, averaged over the runs of each hopper "
@@ -483,7 +483,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "response spectrum S_a(f, zeta) of every accelerogram, and PNG plots. Bad or "
             "unsupported files are reported and skipped."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("files", nargs="+", metavar="IN.mcap", help="MCAP recording(s)")
     p.add_argument("--output", "-o", required=True, metavar="DIR", help="output directory")

@@ -61,12 +61,13 @@ from agent.monitor.pipeline import Series, Step
 from agent.monitor.quality import BAD_STATES, QualityChange
 from agent.monitor.spectra import fit_sqrs
 from drivers import wire
+from drivers.errors import SiloquakeError
 
 TIMELINE = "time"
 APPLICATION_ID = "siloquake"
 
 
-class ViewerError(ValueError):
+class ViewerError(SiloquakeError, ValueError):
     """Bad viewer configuration or a viewer/server that could not be started."""
 
 
@@ -1506,13 +1507,6 @@ def _drain(stream: Any) -> None:
             pass
     except (OSError, ValueError):
         pass
-
-
-def free_port() -> int:
-    """A currently free TCP port on 127.0.0.1 (for tests and ad-hoc servers)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def feed(view: RerunView, steps: Iterable[Step]) -> None:
