@@ -13,8 +13,10 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from drivers.errors import SiloquakeError
 
-class EngineError(RuntimeError):
+
+class EngineError(SiloquakeError, RuntimeError):
     """The engine cannot run (no scheduler at the address, dask not installed, a task that
     failed on every retry); the message says which."""
 
