@@ -18,15 +18,11 @@ import rerun as rr
 from agent.monitor.alerts import Severity
 from agent.monitor.config import AgentConfig
 from agent.monitor.pipeline import BinPipeline, Step
-from agent.view.viewer import (
-    RerunView,
-    ViewerConfig,
-    ViewerError,
-    _Envelope,
-    free_port,
-    level_colors,
-)
+from agent.view.draw import _Envelope
+from agent.view.style import bin_outline, level_colors
+from agent.view.viewer import RerunView, ViewerConfig, ViewerError
 from drivers.sim_drivers import SimulatedDrivers
+from drivers.transport import free_port
 
 DURATION_S = 16.0
 GAP_CHANNEL, GAP_SEQS = "SN44339", (50, 51)  # two blocks lost: a data-quality change
@@ -454,8 +450,6 @@ def test_level_colors_scale_and_nan():
 
 
 def test_bin_outline_passes_through_the_sensors_and_matches_the_geometry(run):
-    from agent.view.viewer import bin_outline
-
     infos = run["infos"]
     derived = bin_outline(infos)
     rings = [s for s in derived["hopper"] if len(s) > 10]  # circles

@@ -111,8 +111,9 @@ def test_web_viewer_page_shows_the_plots(tmp_path):
 
     from agent.monitor.config import AgentConfig
     from agent.monitor.pipeline import BinPipeline
-    from agent.view.viewer import RerunView, free_port
+    from agent.view.viewer import RerunView
     from drivers.sim_drivers import SimulatedDrivers
+    from drivers.transport import free_port
 
     drivers = SimulatedDrivers("model-400-quake", seed=1)
     infos = drivers.channel_infos()

@@ -1,0 +1,98 @@
+"""How the view is fed: a bounded drop-oldest queue of Steps that never blocks its producer.
+
+:class:`StepQueue` is the back-pressure policy of every view, in the process that draws
+(:class:`agent.view.viewer.RerunView`) and in the agent that hands steps to a view process
+(:class:`agent.view.process.ViewProcess`): :meth:`StepQueue.put` appends and returns at once;
+when the queue is full the oldest step goes, counted in :attr:`StepQueue.dropped`, but its alerts,
+data-quality changes and latest levels are kept in their own bounded queue (``events_max``), so
+the text logs and the 3D colours survive a stall. No rerun import here.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+from typing import Any
+
+from agent.monitor.alerts import AlertEvent
+from agent.monitor.pipeline import Step
+from agent.monitor.quality import QualityChange
+
+
+def worth_drawing(step: Step) -> bool:
+    return bool(step.series or step.levels or step.spectra or step.alerts or step.quality
+                or step.accel)  # fmt: skip
+
+
+class StepQueue:
+    """Bounded drop-oldest queue of steps plus the events and levels of dropped ones.
+
+    ``cond`` is the condition variable guarding it (shared with the consumer's own state).
+    """
+
+    def __init__(self, max_steps: int, events_max: int, cond: threading.Condition | None = None):
+        self.cond = cond or threading.Condition()
+        self.steps: collections.deque[Step] = collections.deque(maxlen=int(max_steps))
+        self.events: collections.deque[AlertEvent | QualityChange] = collections.deque(
+            maxlen=int(events_max)
+        )
+        self.kept_levels: dict[str, Any] = {}
+        self.submitted = 0
+        self.dropped = 0  # steps dropped (queue full, closed, or no consumer)
+        self.events_dropped = 0  # alerts/quality changes lost beyond events_max
+        self.closed = False
+
+    def put(self, step: Step) -> None:
+        """Queue ``step`` and return at once; drop the oldest when full (its events are kept).
+        Steps with nothing to draw are ignored."""
+        if not worth_drawing(step):
+            return
+        with self.cond:
+            self.submitted += 1
+            if self.closed:
+                self.dropped += 1
+                return
+            if len(self.steps) == self.steps.maxlen:
+                self.keep_events(self.steps.popleft())
+                self.dropped += 1
+            self.steps.append(step)
+            self.cond.notify()
+
+    def keep_events(self, step: Step) -> None:
+        """Keep what must survive a dropped step (caller holds ``cond``)."""
+        for ev in [*step.alerts, *step.quality]:
+            if len(self.events) == self.events.maxlen:
+                self.events_dropped += 1
+            self.events.append(ev)
+        self.kept_levels.update(step.levels)  # the latest level per channel survives a drop
+
+    def put_kept(self, events: list, levels: dict[str, Any]) -> None:
+        """Take the kept events and levels of steps dropped upstream (by a view process's
+        agent-side queue), under the same bound."""
+        with self.cond:
+            for ev in events:
+                if len(self.events) == self.events.maxlen:
+                    self.events_dropped += 1
+                self.events.append(ev)
+            self.kept_levels.update(levels)
+            self.cond.notify()
+
+    def pending(self) -> bool:
+        return bool(self.steps or self.events)
+
+    def take(self) -> tuple[list[Step], list[AlertEvent | QualityChange], dict[str, Any]]:
+        """Everything queued: (steps, kept events, kept levels); caller holds ``cond``."""
+        batch = list(self.steps)
+        self.steps.clear()
+        events = list(self.events)
+        self.events.clear()
+        kept, self.kept_levels = self.kept_levels, {}
+        return batch, events, kept
+
+    def discard(self) -> None:
+        """Count everything queued as dropped (no consumer); caller holds ``cond``."""
+        self.dropped += len(self.steps)
+        self.events_dropped += len(self.events)
+        self.steps.clear()
+        self.events.clear()
+        self.kept_levels = {}
