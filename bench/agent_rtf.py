@@ -1,10 +1,14 @@
 """Agent real-time factor on a 16-channel replay at max speed, everything on, and its peak memory.
 
-A recording of the quake scenario is made offline, replayed by ``siloquake replay --speed max``
-in another process, and consumed by the agent in this one with the Hilbert-Huang spectrum,
-result publishing, the alert journal and (if available) a headless Rerun recording all on.
-Reference measured in the same run: the time this process needs just to decode every block.
-Last line: JSON with ``agent_realtime_factor`` and ``peak_rss_mb``.
+A recording of the quake scenario is made offline (in a child process, so that the simulator's
+memory is not counted as the agent's), replayed by ``siloquake replay --speed max`` in another
+process, and consumed by the agent in this one with the Hilbert-Huang spectrum, result
+publishing, the alert journal and a headless Rerun recording all on; the Rerun view runs in its
+own process (``agent.view.process.ViewProcess``, as ``siloquake agent`` runs it). Wall time is
+taken from the first to the last block processed. Reference measured in the same run: the time
+this process needs just to decode every block.
+Last line: JSON with ``agent_realtime_factor``, ``peak_rss_mb`` (this process, the agent) and
+``viewer_process_rss_mb`` (peak of the view process).
 
     python bench/agent_rtf.py [--duration 60]
 """
@@ -14,6 +18,8 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -21,7 +27,6 @@ from pathlib import Path
 from agent.service.runtime import replay_into_agent
 from drivers import wire
 from replay.mcap_reader import Recording
-from replay.recorder import record_from_sim
 
 
 def main() -> None:
@@ -31,29 +36,37 @@ def main() -> None:
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="siloquake-bench-"))
     rec_path = tmp / "run.mcap"
-    record_from_sim(str(rec_path), args.scenario, 1, args.duration)
+    code = (
+        "import sys; from replay.recorder import record_from_sim as r; "
+        "r(sys.argv[1], sys.argv[2], 1, float(sys.argv[3]))"
+    )
+    subprocess.run(
+        [sys.executable, "-c", code, str(rec_path), args.scenario, str(args.duration)], check=True
+    )
     payloads = [m.payload for m in Recording(str(rec_path)).messages()]
     t = time.perf_counter()
     for p in payloads:
         wire.decode_block(p)
     decode_s = time.perf_counter() - t
 
-    from agent.view.viewer import RerunView
+    del payloads
+    from agent.view.process import ViewProcess
 
     def make_viewer(channels, start_ns):
-        return RerunView(channels, "tlo1", start_ns=start_ns, rrd=str(tmp / "run.rrd"))
+        return ViewProcess(channels, "tlo1", start_ns=start_ns, rrd=str(tmp / "run.rrd"))
 
     first: list[float] = []
+    last = [0.0]
 
     def on_step(_step) -> None:
+        last[0] = time.perf_counter()
         if not first:
-            first.append(time.perf_counter())
+            first.append(last[0])
 
     runtime = replay_into_agent(
         rec_path, make_viewer=make_viewer, journal_path=tmp / "alerts.mcap", on_step=on_step
     )
-    end = time.perf_counter() - 2.0  # the idle timeout is not work
-    wall = end - first[0]
+    wall = last[0] - first[0]  # the idle timeout and closing the view are not work
     s = runtime.summary
     rtf = args.duration / wall
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -66,15 +79,26 @@ def main() -> None:
         f"{s.processing_s:.1f} s = {args.duration / max(s.processing_s, 1e-9):.1f}x"
     )
     print(
-        f"  reference: decoding the same {len(payloads)} blocks alone takes {decode_s:.2f} s "
+        f"  reference: decoding the same {s.blocks} blocks alone takes {decode_s:.2f} s "
         f"({args.duration / decode_s:.0f}x real time)"
     )
+    vs = runtime.viewer.stats()
     print(
-        f"  alerts raised: {sum(e.kind == 'raised' for e in s.journal)}, "
-        f"viewer drops: {getattr(runtime.viewer, 'dropped', 0)}"
+        f"  alerts raised: {sum(e.kind == 'raised' for e in s.journal)}, view: "
+        f"{vs['logged_steps']} steps drawn, {vs['dropped']} dropped (drop-oldest), "
+        f"{vs['busy_s']:.1f} s of drawing in its process, errors {s.viewer_errors or 'none'}"
     )
-    print(f"  peak RSS {rss_mb:.0f} MB")
-    print(json.dumps({"agent_realtime_factor": round(rtf, 2), "peak_rss_mb": round(rss_mb, 1)}))
+    view_mb = vs["process_rss_mb"]
+    print(f"  peak RSS: agent {rss_mb:.0f} MB, view process {view_mb:.0f} MB")
+    print(
+        json.dumps(
+            {
+                "agent_realtime_factor": round(rtf, 2),
+                "peak_rss_mb": round(rss_mb, 1),
+                "viewer_process_rss_mb": round(view_mb, 1),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

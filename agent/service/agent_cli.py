@@ -155,9 +155,11 @@ def _viewer_factory(args, bin_id: str):
         return None
 
     def make(channels, start_ns: int):
-        from agent.view.viewer import RerunView  # rerun is imported only when a view is wanted
+        # The view runs in a process of its own (drawing never competes with the estimators;
+        # a crashed view is restarted); rerun is imported there, never in the agent.
+        from agent.view.process import ViewProcess
 
-        view = RerunView(
+        view = ViewProcess(
             channels,
             bin_id,
             start_ns=start_ns,

@@ -1,0 +1,93 @@
+"""The Rerun view in its own process (agent.view.process): a real agent on a real replay over
+Zenoh, the view process killed mid-run; monitoring and alerts go on unchanged, the kill is
+reported, the view comes back and both .rrd files read with Rerun's own API."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+import rerun as rr
+
+from agent.monitor.config import AgentConfig
+from agent.monitor.pipeline import BinPipeline
+from agent.service.runtime import replay_into_agent
+from agent.view.process import ViewProcess
+from drivers import wire
+from replay.mcap_reader import Recording
+from replay.recorder import record_from_sim
+
+DURATION_S = 14.0
+KILL_AT_S = 3.0  # run clock: before the quake of model-400-quake (lock-in at 10 s)
+
+
+def _accel_times(path: str, channel: str) -> np.ndarray:
+    ts = [
+        c.to_record_batch().column("time").cast("int64").to_numpy() / 1e9
+        for c in rr.chunk.RrdReader(path).stream()
+        if c.entity_path == f"/accel/{channel}" and not c.is_static
+    ]
+    return np.concatenate(ts) if ts else np.zeros(0)
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the killed file: expected
+def test_killed_view_process_is_reported_and_restarted_while_monitoring_goes_on(tmp_path):
+    rec_path = tmp_path / "run.mcap"
+    record_from_sim(str(rec_path), "model-400-quake", 1, DURATION_S)
+    # What the agent must raise whatever happens to the view: the pipeline on the recording.
+    blocks = [wire.decode_block(m.payload) for m in Recording(str(rec_path)).messages()]
+    infos = None
+    views: list[ViewProcess] = []
+    killed: dict[str, float] = {}
+
+    def make_viewer(channels, start_ns):
+        nonlocal infos
+        infos = channels
+        view = ViewProcess(channels, "tlo1", start_ns=start_ns, rrd=tmp_path / "view.rrd")
+        assert view.wait_ready(60.0)
+        views.append(view)
+        return view
+
+    def on_step(step) -> None:
+        t = max((b.end_ns for b in step.accel), default=0)
+        if not killed and views and t and (t - start_ns[0]) / 1e9 > KILL_AT_S:
+            killed["pid"] = views[0].pid
+            killed["t_s"] = (t - start_ns[0]) / 1e9
+            views[0].kill_child_for_test()
+
+    start_ns = [blocks[0].t0_ns]
+    runtime = replay_into_agent(rec_path, make_viewer=make_viewer, on_step=on_step)
+    start_ns[0] = runtime.summary.start_ns
+    view = views[0]
+    s = runtime.summary
+
+    pipe = BinPipeline(AgentConfig(), infos, start_ns=s.start_ns)
+    expected = [e for b in blocks for e in pipe.ingest(b).alerts]
+    assert s.blocks == len(blocks)  # every block was processed
+    key = [(e.kind, e.rule, e.alert_id, round(e.t_s, 6)) for e in s.journal]
+    assert key == [(e.kind, e.rule, e.alert_id, round(e.t_s, 6)) for e in expected]
+    assert any(e.kind == "raised" and e.rule == "quake_level" for e in s.journal)
+
+    # reported (summary and console) and restarted
+    assert killed and view.restarts >= 1 and view.pid != killed["pid"]
+    assert any(f"{killed['pid']} exited with signal 9" in e for e in s.viewer_errors)
+    files = view.rrd_files
+    assert files[0] == str(tmp_path / "view.rrd")
+    assert files[1] == str(tmp_path / "view.restart1.rrd")  # never over the killed one
+    accel = next(c.channel_id for c in infos if c.quantity == "accel")
+    before = _accel_times(files[0], accel)  # the killed file: what Rerun had flushed
+    after = _accel_times(files[1], accel)
+    reader = rr.chunk.RrdReader(files[1])
+    assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1
+    assert (
+        reader.recordings()[0].recording_id
+        == rr.chunk.RrdReader(files[0]).recordings()[0].recording_id
+    )  # one recording: the two files open together
+    assert after.size and after.max() > DURATION_S - 1.0  # the view came back to the end
+    assert after.min() > killed["t_s"] - 11.0  # it drew what was queued since, not before
+    assert before.size == 0 or before.max() <= killed["t_s"] + 0.5
+    stats = view.stats()
+    assert stats["logged_steps"] + stats["dropped"] <= stats["submitted"]
+    assert 0 < stats["process_rss_mb"] and os.path.getsize(files[1]) > 0
