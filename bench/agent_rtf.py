@@ -33,6 +33,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--scenario", default="model-400-quake")
+    ap.add_argument(
+        "--view",
+        choices=("process", "thread", "none"),
+        default="process",
+        help="the Rerun view in its own process (as siloquake agent runs it), on a thread of "
+        "the agent (the design before issue 12), or none: for ratios measured on one machine",
+    )
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="siloquake-bench-"))
     rec_path = tmp / "run.mcap"
@@ -50,10 +57,13 @@ def main() -> None:
     decode_s = time.perf_counter() - t
 
     del payloads
-    from agent.view.process import ViewProcess
 
     def make_viewer(channels, start_ns):
-        return ViewProcess(channels, "tlo1", start_ns=start_ns, rrd=str(tmp / "run.rrd"))
+        if args.view == "thread":
+            from agent.view.viewer import RerunView as View
+        else:
+            from agent.view.process import ViewProcess as View
+        return View(channels, "tlo1", start_ns=start_ns, rrd=str(tmp / "run.rrd"))
 
     first: list[float] = []
     last = [0.0]
@@ -64,7 +74,10 @@ def main() -> None:
             first.append(last[0])
 
     runtime = replay_into_agent(
-        rec_path, make_viewer=make_viewer, journal_path=tmp / "alerts.mcap", on_step=on_step
+        rec_path,
+        make_viewer=None if args.view == "none" else make_viewer,
+        journal_path=tmp / "alerts.mcap",
+        on_step=on_step,
     )
     wall = last[0] - first[0]  # the idle timeout and closing the view are not work
     s = runtime.summary
@@ -72,7 +85,7 @@ def main() -> None:
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(
         f"agent on a {args.duration:g} s {args.scenario} replay at max speed "
-        f"({s.blocks} blocks, HHT on, publishing, journal, Rerun .rrd):"
+        f"({s.blocks} blocks, HHT on, publishing, journal, Rerun .rrd: view {args.view}):"
     )
     print(
         f"  {rtf:8.1f}x real time (wall, first to last block), CPU in the agent loop "
@@ -82,7 +95,8 @@ def main() -> None:
         f"  reference: decoding the same {s.blocks} blocks alone takes {decode_s:.2f} s "
         f"({args.duration / decode_s:.0f}x real time)"
     )
-    vs = runtime.viewer.stats()
+    vs = runtime.viewer.stats() if runtime.viewer is not None else {}
+    vs = {"logged_steps": 0, "dropped": 0, "busy_s": 0.0, "process_rss_mb": 0.0, **vs}
     print(
         f"  alerts raised: {sum(e.kind == 'raised' for e in s.journal)}, view: "
         f"{vs['logged_steps']} steps drawn, {vs['dropped']} dropped (drop-oldest), "
@@ -96,6 +110,8 @@ def main() -> None:
                 "agent_realtime_factor": round(rtf, 2),
                 "peak_rss_mb": round(rss_mb, 1),
                 "viewer_process_rss_mb": round(view_mb, 1),
+                "agent_cpu_realtime_factor": round(args.duration / max(s.processing_s, 1e-9), 2),
+                "view": args.view,
             }
         )
     )
