@@ -102,6 +102,7 @@ class ViewProcess:
         self._conn: Connection | None = None
         self._started = 0.0
         self._sent = 0  # steps handed to the current child
+        self._send_lock = threading.Lock()  # one writer on the channel at a time
         self._backoff = RESTART_MIN_S
         self._start_child()
         self._sender = threading.Thread(target=self._send_loop, name="siloquake-view-send",
@@ -161,17 +162,25 @@ class ViewProcess:
         self._sender.join(max(0.1, 0.5 * (t_end - time.monotonic())))
         ok = not self._sender.is_alive() and not self.queue.steps
         conn = self._conn
-        if conn is not None:
+        # A sender still blocked in a write means the child does not read: no close message
+        # then (it would interleave with the blocked write), the child is ended below.
+        grace = 0.0  # time for the child to end after its own close (flush, footer)
+        if conn is not None and self._send_lock.acquire(timeout=0.5):
             try:
                 conn.send_bytes(pickle.dumps(("close", max(0.5, t_end - time.monotonic()))))
+                grace = 5.0
             except OSError:
                 ok = False
-        self._final.wait(max(0.5, t_end - time.monotonic()) + 5.0)
+            finally:
+                self._send_lock.release()
+        else:
+            ok = False
+        self._final.wait(max(0.5, t_end - time.monotonic()) + grace)
         ok = ok and bool(self._child.get("closed_ok"))
         proc = self._proc
         if proc is not None:
             try:
-                proc.wait(max(0.5, t_end - time.monotonic()) + 5.0)
+                proc.wait(max(0.1, t_end - time.monotonic()) + grace)
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait(5.0)
@@ -220,11 +229,12 @@ class ViewProcess:
         spec = dict(self._spec, rrd=self._next_rrd(), rrd_first_index=self._first_index())
         if spec["rrd"] is None:
             del spec["rrd"]
-        env = dict(os.environ)
         try:
+            # Its own session: a Ctrl-C meant for the agent must not kill the view before the
+            # agent closes it (footer); if the agent dies, the child sees end-of-file and closes.
             proc = subprocess.Popen(
                 [sys.executable, "-m", "agent.view.process", str(theirs.fileno())],
-                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, env=env,
+                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, start_new_session=True,
             )  # fmt: skip
         finally:
             theirs.close()
@@ -300,7 +310,11 @@ class ViewProcess:
                 self._final.set()
                 return
             self.restarts += 1
-        self._start_child()
+        try:
+            self._start_child()
+        except OSError as exc:
+            self._error(f"Rerun view process could not be started again: {exc}")
+            self._final.set()
 
     def _send_loop(self) -> None:
         """Agent side: take what is queued, one pickled message per batch, to the child."""
@@ -317,7 +331,8 @@ class ViewProcess:
                 self._sent += len(batch)
             data = pickle.dumps(("steps", batch, events, kept), protocol=pickle.HIGHEST_PROTOCOL)
             try:
-                conn.send_bytes(data)  # waits while the child does not read: here only
+                with self._send_lock:
+                    conn.send_bytes(data)  # waits while the child does not read: here only
             except OSError:
                 with self._cond:  # the child is gone: what it did not get is dropped
                     self.queue.dropped += len(batch)

@@ -91,3 +91,36 @@ def test_killed_view_process_is_reported_and_restarted_while_monitoring_goes_on(
     stats = view.stats()
     assert stats["logged_steps"] + stats["dropped"] <= stats["submitted"]
     assert 0 < stats["process_rss_mb"] and os.path.getsize(files[1]) > 0
+
+
+def test_a_stopped_view_process_never_blocks_the_agent_and_close_ends_it(tmp_path):
+    import signal
+    import threading
+
+    from drivers.sim_drivers import SimulatedDrivers
+
+    drivers = SimulatedDrivers("model-400-quake", seed=1)
+    infos = drivers.channel_infos()
+    pipe = BinPipeline(AgentConfig(), infos, start_ns=0, hht=False)
+    steps = [pipe.ingest(b) for batch in drivers.blocks(4.0) for b in batch]
+    view = ViewProcess(infos, "tlo1", start_ns=0, rrd=tmp_path / "stopped.rrd")
+    assert view.wait_ready(60.0)
+    pid = view.pid
+    os.kill(pid, signal.SIGSTOP)  # hung: alive, reads nothing
+    done = threading.Event()
+
+    def agent():
+        for s in steps * 4:
+            view.submit(s)
+        done.set()
+
+    threading.Thread(target=agent, daemon=True).start()
+    assert done.wait(60.0), "submit blocked on a stopped view process"  # liveness, not timing
+    drawable = sum(1 for s in steps if s.accel or s.series or s.levels or s.alerts or s.quality)
+    stats = view.stats()
+    assert stats["submitted"] == 4 * drawable
+    assert stats["queued"] == 2000 and stats["dropped_in_agent"] > 0  # drop-oldest, bounded
+    assert view.close(timeout_s=3.0) is False  # could not be drawn: reported, not hidden
+    assert any("did not end after closing: killed" in e for e in view.errors)
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)  # nothing left running
