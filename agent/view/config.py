@@ -14,6 +14,19 @@ class ViewerError(ValueError):
     """Bad viewer configuration or a viewer/server that could not be started."""
 
 
+def check_sink(rrd: object, spawn: bool, connect: str | None, web: bool) -> None:
+    """Exactly one sink, and a gRPC url for ``connect`` (ViewerError otherwise)."""
+    if sum([rrd is not None, bool(spawn), connect is not None, bool(web)]) != 1:
+        raise ViewerError("give exactly one sink: rrd=PATH, spawn=True, connect=URL or web=True")
+    if connect is not None and not str(connect).startswith(
+        ("rerun://", "rerun+http://", "rerun+https://")
+    ):
+        raise ViewerError(
+            f"connect url must start with rerun://, rerun+http:// or rerun+https://, "
+            f"got {connect!r}"
+        )
+
+
 @dataclass(frozen=True)
 class ViewerConfig:
     """Display settings. Times in s (run clock), frequencies in Hz, levels in m/s^2.

@@ -80,10 +80,16 @@ class StepQueue:
     def pending(self) -> bool:
         return bool(self.steps or self.events)
 
-    def take(self) -> tuple[list[Step], list[AlertEvent | QualityChange], dict[str, Any]]:
-        """Everything queued: (steps, kept events, kept levels); caller holds ``cond``."""
-        batch = list(self.steps)
-        self.steps.clear()
+    def take(
+        self, max_steps: int | None = None
+    ) -> tuple[list[Step], list[AlertEvent | QualityChange], dict[str, Any]]:
+        """What is queued, oldest first (at most ``max_steps`` steps): (steps, kept events, kept
+        levels); caller holds ``cond``."""
+        if max_steps is None or max_steps >= len(self.steps):
+            batch = list(self.steps)
+            self.steps.clear()
+        else:
+            batch = [self.steps.popleft() for _ in range(max_steps)]
         events = list(self.events)
         self.events.clear()
         kept, self.kept_levels = self.kept_levels, {}

@@ -36,11 +36,16 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from agent.monitor.pipeline import Step
-from agent.view.config import ViewerConfig, ViewerError
+from agent.view.config import ViewerConfig, ViewerError, check_sink
 from agent.view.feed import StepQueue
+from agent.view.sink import RrdFiles
 from drivers import wire
 
 STATUS_EVERY_S = 0.5  # wall time between the child's status messages
+# The agent's side holds steps only while the child does not read (busy, restarting): ~2 s of
+# a 16-accelerometer bin; the child's own queue (ViewerConfig.queue_steps) absorbs the view's
+# stalls. Messages of at most MESSAGE_STEPS steps keep the agent's transient buffers small.
+AGENT_QUEUE_STEPS, MESSAGE_STEPS = 400, 100
 RESTART_MIN_S, RESTART_MAX_S, HEALTHY_S = 1.0, 30.0, 60.0  # restart back-off
 
 
@@ -64,14 +69,13 @@ class ViewProcess:
         **view_kw: Any,
     ) -> None:
         self.config = config or ViewerConfig()
-        sinks = [view_kw.get("rrd") is not None, bool(view_kw.get("spawn")),
-                 view_kw.get("connect") is not None, bool(view_kw.get("web"))]  # fmt: skip
-        if sum(sinks) != 1:
-            raise ViewerError(
-                "give exactly one sink: rrd=PATH, spawn=True, connect=URL or web=True"
-            )
+        check_sink(view_kw.get("rrd"), view_kw.get("spawn", False), view_kw.get("connect"),
+                   view_kw.get("web", False))  # fmt: skip
+        self._files = None
         if view_kw.get("rrd") is not None:
-            view_kw["rrd"] = os.fspath(view_kw["rrd"])
+            view_kw["rrd"] = os.fspath(view_kw["rrd"])  # names only: the child writes them
+            self._files = RrdFiles(view_kw["rrd"], view_kw.get("rrd_rotate_s"),
+                                   view_kw.get("rrd_max_mb"))  # fmt: skip
         self._spec = {
             "channels": list(channels),
             "bin_id": str(bin_id),
@@ -82,7 +86,9 @@ class ViewProcess:
         }
         self.restart = bool(restart)
         self._cond = threading.Condition()
-        self.queue = StepQueue(self.config.queue_steps, self.config.events_max, self._cond)
+        self.queue = StepQueue(
+            min(self.config.queue_steps, AGENT_QUEUE_STEPS), self.config.events_max, self._cond
+        )
         self.errors: list[str] = []  # append-only: the runtime takes new ones by count
         self.rrd_files: list[str] = []
         self.restarts = 0
@@ -201,34 +207,27 @@ class ViewProcess:
             if len(self.errors) < 50:
                 self.errors.append(text)
 
-    def _next_rrd(self) -> str | None:
-        """The sink path for a restarted child: never a file that exists."""
-        rrd = self._spec.get("rrd")
-        if rrd is None or self.restarts == 0:
-            return rrd
-        if self._spec.get("rrd_rotate_s") or self._spec.get("rrd_max_mb"):
-            return rrd  # numbered files: the child starts at the next free number
-        root, ext = os.path.splitext(rrd)
+    def _next_rrd(self) -> tuple[str | None, int]:
+        """(sink path, first file number) for a child: never a file that exists. A restarted
+        child without rotation writes ``<stem>.restart<k>.rrd``; with rotation, the next free
+        number."""
+        files = self._files
+        if files is None or self.restarts == 0:
+            return (files.path if files else None), 0
+        if files.rotating:
+            return files.path, files.next_free_index()
+        root, ext = os.path.splitext(files.path)
         k = self.restarts
         while os.path.exists(f"{root}.restart{k}{ext or '.rrd'}"):
             k += 1
-        return f"{root}.restart{k}{ext or '.rrd'}"
-
-    def _first_index(self) -> int:
-        rrd = self._spec.get("rrd")
-        if rrd is None or not (self._spec.get("rrd_rotate_s") or self._spec.get("rrd_max_mb")):
-            return 0
-        root, ext = os.path.splitext(rrd)
-        k = 0
-        while os.path.exists(f"{root}.{k:04d}{ext or '.rrd'}"):
-            k += 1
-        return k if self.restarts else 0
+        return f"{root}.restart{k}{ext or '.rrd'}", 0
 
     def _start_child(self) -> None:
         ours, theirs = socket.socketpair()
-        spec = dict(self._spec, rrd=self._next_rrd(), rrd_first_index=self._first_index())
-        if spec["rrd"] is None:
-            del spec["rrd"]
+        rrd, first = self._next_rrd()
+        spec = dict(self._spec, rrd_first_index=first)
+        if rrd is not None:
+            spec["rrd"] = rrd
         try:
             # Its own session: a Ctrl-C meant for the agent must not kill the view before the
             # agent closes it (footer); if the agent dies, the child sees end-of-file and closes.
@@ -326,7 +325,7 @@ class ViewProcess:
                     self._cond.wait(0.2)
                 if self._closing and (not self.queue.pending() or self._conn is None):
                     return
-                batch, events, kept = self.queue.take()
+                batch, events, kept = self.queue.take(MESSAGE_STEPS)
                 conn = self._conn
                 self._sent += len(batch)
             data = pickle.dumps(("steps", batch, events, kept), protocol=pickle.HIGHEST_PROTOCOL)

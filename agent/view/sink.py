@@ -14,11 +14,12 @@ import subprocess
 import sys
 import threading
 import time
-from typing import Any
-
-import rerun as rr
+from typing import TYPE_CHECKING, Any
 
 from agent.view.config import ViewerConfig, ViewerError
+
+if TYPE_CHECKING:  # no rerun import at run time: the agent names the files of its view process
+    import rerun as rr
 
 
 class RrdFiles:
@@ -48,6 +49,13 @@ class RrdFiles:
     @property
     def rotating(self) -> bool:
         return self.rotate_s is not None or self.max_bytes is not None
+
+    def next_free_index(self) -> int:
+        """The first file number whose file does not exist (a restarted view starts there)."""
+        k = 0
+        while os.path.exists(self.path_of(k)):
+            k += 1
+        return k
 
     def path_of(self, index: int) -> str:
         """Path of the ``index``-th file: the path itself without rotation, else

@@ -59,7 +59,7 @@ import rerun.blueprint as rrb
 
 from agent.monitor.pipeline import Step
 from agent.view.blueprint import make_blueprint
-from agent.view.config import APPLICATION_ID, TIMELINE, ViewerConfig, ViewerError
+from agent.view.config import APPLICATION_ID, TIMELINE, ViewerConfig, ViewerError, check_sink
 from agent.view.draw import Drawer, _Envelope
 from agent.view.feed import StepQueue
 from agent.view.sink import RerunServer, RrdFiles
@@ -121,11 +121,7 @@ class RerunView:
         rrd_first_index: int = 0,
         recording_id: str | None = None,
     ) -> None:
-        sinks = [rrd is not None, bool(spawn), connect is not None, bool(web)]
-        if sum(sinks) != 1:
-            raise ViewerError(
-                "give exactly one sink: rrd=PATH, spawn=True, connect=URL or web=True"
-            )
+        check_sink(rrd, spawn, connect, web)
         for name, v in (("rrd_rotate_s", rrd_rotate_s), ("rrd_max_mb", rrd_max_mb)):
             if v is not None and rrd is None:
                 raise ViewerError(f"{name} needs an rrd=PATH sink")
@@ -133,13 +129,6 @@ class RerunView:
             None if rrd is None else RrdFiles(rrd, rrd_rotate_s, rrd_max_mb, rrd_first_index)
         )
         self.rrd_files: list[str] = self._files.files if self._files is not None else []
-        if connect is not None and not str(connect).startswith(
-            ("rerun://", "rerun+http://", "rerun+https://")
-        ):
-            raise ViewerError(
-                f"connect url must start with rerun://, rerun+http:// or rerun+https://, "
-                f"got {connect!r}"
-            )
         self.config = config or ViewerConfig()
         self.channels = list(channels)
         self.bin_id = str(bin_id)

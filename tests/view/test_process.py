@@ -13,7 +13,7 @@ import rerun as rr
 from agent.monitor.config import AgentConfig
 from agent.monitor.pipeline import BinPipeline
 from agent.service.runtime import replay_into_agent
-from agent.view.process import ViewProcess
+from agent.view.process import AGENT_QUEUE_STEPS, ViewProcess
 from drivers import wire
 from replay.mcap_reader import Recording
 from replay.recorder import record_from_sim
@@ -119,7 +119,7 @@ def test_a_stopped_view_process_never_blocks_the_agent_and_close_ends_it(tmp_pat
     drawable = sum(1 for s in steps if s.accel or s.series or s.levels or s.alerts or s.quality)
     stats = view.stats()
     assert stats["submitted"] == 4 * drawable
-    assert stats["queued"] == 2000 and stats["dropped_in_agent"] > 0  # drop-oldest, bounded
+    assert stats["queued"] == AGENT_QUEUE_STEPS and stats["dropped_in_agent"] > 0  # bounded
     assert view.close(timeout_s=3.0) is False  # could not be drawn: reported, not hidden
     assert any("did not end after closing: killed" in e for e in view.errors)
     with pytest.raises(ProcessLookupError):
