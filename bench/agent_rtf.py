@@ -100,7 +100,8 @@ def main() -> None:
     print(
         f"  alerts raised: {sum(e.kind == 'raised' for e in s.journal)}, view: "
         f"{vs['logged_steps']} steps drawn, {vs['dropped']} dropped (drop-oldest), "
-        f"{vs['busy_s']:.1f} s of drawing in its process, errors {s.viewer_errors or 'none'}"
+        f"{vs['busy_s']:.1f} s of drawing in its process, {vs.get('send_cpu_s', 0.0):.2f} s of "
+        f"CPU in the agent to hand the steps over, errors {s.viewer_errors or 'none'}"
     )
     view_mb = vs["process_rss_mb"]
     print(f"  peak RSS: agent {rss_mb:.0f} MB, view process {view_mb:.0f} MB")

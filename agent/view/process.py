@@ -44,8 +44,9 @@ from drivers import wire
 STATUS_EVERY_S = 0.5  # wall time between the child's status messages
 # The agent's side holds steps only while the child does not read (busy, restarting): ~2 s of
 # a 16-accelerometer bin; the child's own queue (ViewerConfig.queue_steps) absorbs the view's
-# stalls. Messages of at most MESSAGE_STEPS steps keep the agent's transient buffers small.
-AGENT_QUEUE_STEPS, MESSAGE_STEPS = 400, 100
+# stalls. The sender wakes every SEND_EVERY_S and sends what queued meanwhile as one message:
+# waking per step would hand the interpreter back and forth with the agent's loop for each one.
+AGENT_QUEUE_STEPS, SEND_EVERY_S = 400, 0.05
 RESTART_MIN_S, RESTART_MAX_S, HEALTHY_S = 1.0, 30.0, 60.0  # restart back-off
 
 
@@ -108,6 +109,7 @@ class ViewProcess:
         self._conn: Connection | None = None
         self._started = 0.0
         self._sent = 0  # steps handed to the current child
+        self.send_cpu_s = 0.0  # CPU of the sender thread: pickling and writing (agent side)
         self._send_lock = threading.Lock()  # one writer on the channel at a time
         self._backoff = RESTART_MIN_S
         self._start_child()
@@ -153,6 +155,7 @@ class ViewProcess:
                 "rrd_files": len(self.rrd_files),
                 "restarts": self.restarts,
                 "process_rss_mb": self.process_rss_mb,
+                "send_cpu_s": self.send_cpu_s,
             }
 
     def close(self, timeout_s: float = 10.0) -> bool:
@@ -318,6 +321,8 @@ class ViewProcess:
     def _send_loop(self) -> None:
         """Agent side: take what is queued, one pickled message per batch, to the child."""
         while True:
+            if not self._closing:
+                time.sleep(SEND_EVERY_S)  # steps gather meanwhile (the queue is bounded)
             with self._cond:
                 while not (self.queue.pending() and self._conn is not None) and not (
                     self._closing and (not self.queue.pending() or self._conn is None)
@@ -325,13 +330,17 @@ class ViewProcess:
                     self._cond.wait(0.2)
                 if self._closing and (not self.queue.pending() or self._conn is None):
                     return
-                batch, events, kept = self.queue.take(MESSAGE_STEPS)
+                batch, events, kept = self.queue.take()
                 conn = self._conn
                 self._sent += len(batch)
+            t0 = time.thread_time()
             data = pickle.dumps(("steps", batch, events, kept), protocol=pickle.HIGHEST_PROTOCOL)
+            self.send_cpu_s += time.thread_time() - t0  # the channel's cost to the agent
             try:
+                t0 = time.thread_time()
                 with self._send_lock:
                     conn.send_bytes(data)  # waits while the child does not read: here only
+                self.send_cpu_s += time.thread_time() - t0
             except OSError:
                 with self._cond:  # the child is gone: what it did not get is dropped
                     self.queue.dropped += len(batch)
