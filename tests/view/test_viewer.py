@@ -18,13 +18,9 @@ import rerun as rr
 from agent.monitor.alerts import Severity
 from agent.monitor.config import AgentConfig
 from agent.monitor.pipeline import BinPipeline, Step
-from agent.view.viewer import (
-    RerunView,
-    ViewerConfig,
-    ViewerError,
-    _Envelope,
-    level_colors,
-)
+from agent.view.draw import _Envelope
+from agent.view.style import bin_outline, level_colors
+from agent.view.viewer import RerunView, ViewerConfig, ViewerError
 from drivers.sim_drivers import SimulatedDrivers
 from drivers.transport import free_port
 
@@ -454,8 +450,6 @@ def test_level_colors_scale_and_nan():
 
 
 def test_bin_outline_passes_through_the_sensors_and_matches_the_geometry(run):
-    from agent.view.viewer import bin_outline
-
     infos = run["infos"]
     derived = bin_outline(infos)
     rings = [s for s in derived["hopper"] if len(s) > 10]  # circles
