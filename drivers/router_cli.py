@@ -28,6 +28,7 @@ import time
 from collections.abc import Callable
 from typing import TextIO
 
+from drivers.cli_help import HelpFormatter
 from drivers.transport import (
     TransportError,
     _config_endpoints,
@@ -63,7 +64,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "default; a plant-network endpoint needs --allow-network and should use TLS, "
             "authentication and access control (docs/security.md, docs/zenoh-secure/)."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     add_zenoh_arguments(p, role="router")
     p.add_argument(

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 
 from drivers import wire
+from drivers.cli_help import HelpFormatter
 from drivers.publisher import parse_speed
 from drivers.scenarios import DEFAULT_SCENARIO, SCENARIOS, get_scenario
-from drivers.sim_drivers import SimulatedDrivers
+from drivers.sim_drivers import SimulatedDrivers, cli_message
 from drivers.sim_publish import publish
 from drivers.transport import (
     TransportError,
@@ -28,7 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "silo/<bin>/<source>/<quantity>/<channel>. Channel metadata and run context are "
             "served on silo/<bin>/meta/**."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--list", action="store_true", help="list the scenarios and exit")
     p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario name (see --list)")
@@ -119,33 +121,37 @@ def run(args: argparse.Namespace) -> int:
         options = options_from_args(args)
         options.config()  # checks the options and reads --zenoh-config, with a clear error
         wire.check_name("bin_id", args.bin_id)
-        if args.duration is not None and not args.duration > 0:
-            raise ValueError(f"--duration must be positive, got {args.duration}")
-        if not args.resume_at >= 0:
+        if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+            raise ValueError(
+                f"--duration must be a positive number of seconds, got {args.duration}"
+            )
+        if not (math.isfinite(args.resume_at) and args.resume_at >= 0):
             raise ValueError(f"--resume-at must not be negative, got {args.resume_at}")
+        if not (math.isfinite(args.wait_subscriber) and args.wait_subscriber >= 0):
+            raise ValueError(f"--wait-subscriber must not be negative, got {args.wait_subscriber}")
+        drivers = SimulatedDrivers(
+            scenario,
+            seed=args.seed,
+            bin_id=args.bin_id,
+            accel_rate_hz=args.accel_rate,
+            block_s=args.block,
+            start_ns=time.time_ns() if args.start_ns is None else args.start_ns,
+            truth=args.truth,
+        )
     except (ValueError, TransportError) as exc:
-        print(f"siloquake sim: {exc}", file=sys.stderr)
+        print(f"siloquake sim: {cli_message(exc)}", file=sys.stderr)
         return 2
-    drivers = SimulatedDrivers(
-        scenario,
-        seed=args.seed,
-        bin_id=args.bin_id,
-        accel_rate_hz=args.accel_rate,
-        block_s=args.block,
-        start_ns=time.time_ns() if args.start_ns is None else args.start_ns,
-        truth=args.truth,
-    )
     duration = scenario.duration_s if args.duration is None else args.duration
+    if args.resume_at > 0 and not duration > args.resume_at:
+        print(f"siloquake sim: --resume-at {args.resume_at:g} s is past the end of the run "
+              f"({duration:g} s)", file=sys.stderr)  # fmt: skip
+        return 2
     print(
         f"simulating {scenario.name} ({scenario.description}) for {duration:g} s, seed "
         f"{args.seed}, speed {args.speed}, bin {args.bin_id}, endpoints "
         f"{options.listen + options.connect}",
         flush=True,
     )
-    if args.resume_at > 0 and not duration > args.resume_at:
-        print(f"siloquake sim: --resume-at {args.resume_at:g} s is past the end of the run "
-              f"({duration:g} s)", file=sys.stderr)  # fmt: skip
-        return 2
     return publish(
         drivers, duration, speed, options, args.wait_subscriber, args.watch, args.resume_at
     )

@@ -9,6 +9,7 @@ Zenoh: the same blocks feed the publisher, the recorder's offline generator and 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -35,6 +36,19 @@ TRUTH_QUANTITIES = {
     "stiffness": "stiffness",
 }
 TRUTH_DEVICE = "simulator"
+MAX_BLOCK_S = 10.0  # a choice: longest device read accepted (alert latency grows with it)
+
+
+# The drivers' and simulator's parameter names -> the command-line options that set them.
+_OPTIONS = {"accel_rate_hz": "--accel-rate", "block_s": "--block", "seed": "--seed"}
+
+
+def cli_message(exc: Exception) -> str:
+    """A parameter error of the drivers or simulator, worded with the option a user typed."""
+    text = str(exc)
+    for name, option in _OPTIONS.items():
+        text = text.replace(name, option)
+    return text
 
 
 @dataclass
@@ -76,8 +90,11 @@ class SimulatedDrivers:
         start_ns: int = 0,
         truth: bool = False,
     ) -> None:
-        if not block_s > 0:
-            raise ValueError(f"block_s must be positive, got {block_s}")
+        if not (math.isfinite(block_s) and 0 < block_s <= MAX_BLOCK_S):
+            raise ValueError(
+                f"block_s must be in (0, {MAX_BLOCK_S:g}] s (a longer device read delays every "
+                f"alert by as much), got {block_s}"
+            )
         self.scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
         self.seed = int(seed)
         self.bin_id = wire.check_name("bin_id", bin_id)
@@ -89,6 +106,11 @@ class SimulatedDrivers:
         self._streams: dict[str, _Stream] = {}
         for spec in self.sim.sensors:
             rate = self.sim.rates[spec.channel_id]
+            if rate * self.block_s < 1.0 - 1e-9:
+                raise ValueError(
+                    f"block_s {block_s:g} s is shorter than one sample of {spec.channel_id} at "
+                    f"{rate:g} S/s: a block must hold at least {1 / rate:g} s"
+                )
             self._streams[spec.channel_id] = _Stream(
                 spec.source,
                 spec.device_id,
@@ -164,11 +186,15 @@ class SimulatedDrivers:
             t_next = min(step * self.block_s, end_s)
             if t_next <= self._t_s:
                 break
-            yield self.advance(t_next)
-            if t_next >= end_s:
+            last = t_next >= end_s
+            yield self.advance(t_next, final=last)
+            if last:
                 break
 
-    def advance(self, t_end_s: float) -> list[wire.Block]:
+    def advance(self, t_end_s: float, final: bool = False) -> list[wire.Block]:
+        """Simulate up to ``t_end_s`` and cut the full blocks; with ``final`` (the end of the
+        run, as a driver stopping) also the samples left over, as one shorter last block, so a
+        run of whole seconds gives whole seconds of samples on every channel."""
         chunk = self.sim.advance(t_end_s)
         self._t_s = t_end_s
         out: list[wire.Block] = []
@@ -180,18 +206,27 @@ class SimulatedDrivers:
             if part is None or part.samples.size == 0:
                 continue
             out.extend(self._cut(stream, part.samples, part.flags))
+        if final:
+            for stream in self._streams.values():
+                if stream.buf is not None and stream.buf.size:
+                    out.extend(self._cut(stream, stream.buf[:0], stream.flags[:0], final=True))
         out.sort(key=lambda b: (b.t0_ns, b.source, b.quantity, b.channel_id))
         return out
 
-    def _cut(self, s: _Stream, samples: np.ndarray, flags: np.ndarray) -> Iterator[wire.Block]:
+    def _cut(
+        self, s: _Stream, samples: np.ndarray, flags: np.ndarray, final: bool = False
+    ) -> Iterator[wire.Block]:
         samples = samples.astype(s.dtype, copy=False)
         flags = np.asarray(flags, dtype=np.uint8)
         if s.buf is not None and s.buf.size:
             samples = np.concatenate([s.buf, samples])
             flags = np.concatenate([s.flags, flags])
         n_full = samples.size // s.block_n
-        for i in range(n_full):
-            sl = slice(i * s.block_n, (i + 1) * s.block_n)
+        bounds = [(i * s.block_n, (i + 1) * s.block_n) for i in range(n_full)]
+        if final and samples.size > n_full * s.block_n:
+            bounds.append((n_full * s.block_n, samples.size))
+        for a, b in bounds:
+            sl = slice(a, b)
             yield wire.Block(
                 bin_id=self.bin_id,
                 source=s.source,
@@ -206,6 +241,6 @@ class SimulatedDrivers:
                 quality=int(np.bitwise_or.reduce(flags[sl])),
             )
             s.seq += 1
-            s.next_index += s.block_n
-        rest = n_full * s.block_n
+            s.next_index += b - a
+        rest = bounds[-1][1] if bounds else 0
         s.buf, s.flags = samples[rest:], flags[rest:]

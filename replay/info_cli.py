@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from drivers.cli_help import HelpFormatter
 from replay.info import describe, format_text, to_json
 from replay.keys import KeyExprError, KeyFilter
 from replay.mcap_reader import RecordingReadError
@@ -19,7 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "much was recovered), duration, channels with rates and message counts, gaps "
             "recomputed from the blocks' sequence numbers, run context and sensor table."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("files", nargs="+", metavar="FILE", help="MCAP recording(s)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")

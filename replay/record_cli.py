@@ -8,6 +8,7 @@ import sys
 import time
 
 from drivers import wire
+from drivers.cli_help import HelpFormatter
 from drivers.transport import TransportError, add_zenoh_arguments, open_session, options_from_args
 from replay.keys import KeyExprError, KeyFilter
 from replay.mcap_writer import (
@@ -32,7 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "report). With --from-sim, records a simulated run straight from the simulator, "
             "without Zenoh, reproducibly."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument(
         "out", metavar="OUT.mcap", help="output file (parts OUT_000.mcap, ... with --split-every)"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from drivers.cli_help import HelpFormatter
 from replay.mcap_reader import RecordingReadError
 from replay.mcap_writer import COMPRESSIONS
 from replay.repair import RepairError, default_output, repair
@@ -20,7 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "siloquake.repair record saying what was lost. The input is left untouched unless "
             "--in-place."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("input", metavar="IN.mcap")
     p.add_argument(

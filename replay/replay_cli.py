@@ -8,6 +8,7 @@ import os
 import signal
 import sys
 
+from drivers.cli_help import HelpFormatter
 from drivers.publisher import parse_speed, wait_for_subscriber
 from drivers.transport import TransportError, add_zenoh_arguments, open_session, options_from_args
 from replay.keys import KeyExprError, KeyFilter
@@ -26,7 +27,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "are served as recorded, marked is_replay = true. Truncated files (killed recorder) "
             "are played as far as they are readable."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("inputs", nargs="+", metavar="IN.mcap", help="recording(s), played in order")
     p.add_argument(

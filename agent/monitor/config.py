@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from agent.monitor.alerts import RuleConfig, Severity
+from drivers import wire
 
 MAX_HHT_WINDOW_S = 600.0
 MAX_HHT_CHANNELS = 256
@@ -208,6 +209,7 @@ def parse_config(raw: dict[str, Any]) -> AgentConfig:
         rules=_rules(raw.get("alerts", {})),
     )
     b = cfg.bin
+    _id("bin.id", b.id)
     for name in ("stationary_mass_kg", "stiffness_n_per_m", "capacity_kg"):
         if not getattr(b, name) > 0:
             raise ConfigError(f"bin.{name} must be positive, got {getattr(b, name)}")
@@ -235,6 +237,14 @@ def parse_config(raw: dict[str, Any]) -> AgentConfig:
             f"sampled at 128 S/s), got {h.quake_band_hz}"
         )
     return cfg
+
+
+def _id(where: str, value: str) -> str:
+    """The key-segment rule of the wire contract, as for ``--bin-id`` on the command line."""
+    try:
+        return wire.check_name(where, value)
+    except wire.WireError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 def _only(table: Any, allowed: set[str], where: str) -> None:
@@ -283,18 +293,21 @@ def _channels(table: Any) -> ChannelConfig:
     _only(table, {"eom", "structure", "ignore"}, "channels")
     eom = table.get("eom", {})
     _only(eom, {"LC1", "LC2", "LC3", "LC4"}, "channels.eom")
-    eom = {k: _typed(v, str, f"channels.eom.{k}") for k, v in eom.items()}
+    eom = {k: _id(f"channels.eom.{k}", _typed(v, str, f"channels.eom.{k}")) for k, v in eom.items()}
     structure = table.get("structure", {})
     if not isinstance(structure, dict):
         raise ConfigError("channels.structure must be a table of accelerometer = weight")
-    structure = {k: _typed(v, float, f"channels.structure.{k}") for k, v in structure.items()}
+    structure = {
+        _id("channels.structure key", k): _typed(v, float, f"channels.structure.{k}")
+        for k, v in structure.items()
+    }
     for k, w in structure.items():
         if w < 0:
             raise ConfigError(f"channels.structure.{k} must not be negative, got {w}")
     ignore = table.get("ignore", [])
     if not isinstance(ignore, list):
         raise ConfigError("channels.ignore must be a list of channel ids")
-    ignore = tuple(_typed(v, str, "channels.ignore[]") for v in ignore)
+    ignore = tuple(_id("channels.ignore[]", _typed(v, str, "channels.ignore[]")) for v in ignore)
     return ChannelConfig(eom=eom, structure=structure, ignore=ignore)
 
 

@@ -42,6 +42,7 @@ from agent.offline.sqrs_pipeline import (
     fit_rows,
 )
 from drivers import wire
+from drivers.cli_help import HelpFormatter
 
 
 class AnalyzeInputError(ValueError):
@@ -480,7 +481,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "response spectrum S_a(f, zeta) of every accelerogram, and PNG plots. Bad or "
             "unsupported files are reported and skipped."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("files", nargs="+", metavar="IN.mcap", help="MCAP recording(s)")
     p.add_argument("--output", "-o", required=True, metavar="DIR", help="output directory")

@@ -1,11 +1,6 @@
 """``siloquake respond``: the thesis workflow of 6.5-6.7 on a CSV of masses and forces.
 
-Reads ``time_s, ore_mass_kg, force_n`` (from DEM or from measurements), solves the equation of
-silo quaking (thesis Eq 6-7, :mod:`agent.monitor.eom`) with ``M(t) = stationary mass + ore mass``,
-and writes ``time_s, displacement_m, velocity_m_s, acceleration_m_s2``. With ``--scale-mass`` /
-``--scale-damping`` / ``--scale-stiffness`` it also reruns the same inputs with scaled stationary
-mass, damping ratio or stiffness (thesis 6.7, Table 6-6) and prints peak and RMS acceleration of
-every variant against the baseline.
+The help text is :data:`DESCRIPTION`; the solver is :mod:`agent.monitor.eom`.
 """
 
 from __future__ import annotations
@@ -19,6 +14,17 @@ from pathlib import Path
 import numpy as np
 
 from agent.monitor import eom
+from drivers.cli_help import allow_negative_numbers
+from drivers.outputs import OutputError, atomic_file, check_output
+
+DESCRIPTION = """\
+Reads time_s, ore_mass_kg, force_n (from DEM or from measurements), solves the equation of
+silo quaking (thesis Eq 6-7) with M(t) = stationary mass + ore mass, and writes time_s,
+displacement_m, velocity_m_s, acceleration_m_s2. With --scale-mass / --scale-damping /
+--scale-stiffness it also reruns the same inputs with scaled stationary mass, damping ratio or
+stiffness (thesis 6.7, Table 6-6) and prints peak and RMS acceleration of every variant against
+the baseline. Outputs are written to a temporary file and renamed when complete; an existing
+output is replaced only with --force, and an output may not be the input."""
 
 INPUT_COLUMNS = ("time_s", "ore_mass_kg", "force_n")
 OUTPUT_COLUMNS = ("time_s", "displacement_m", "velocity_m_s", "acceleration_m_s2")
@@ -143,14 +149,25 @@ def _finite(text: str) -> float:
     return val
 
 
+def _damping_ratio(text: str) -> float:
+    val = _nonneg(text)
+    if not val < 1.0:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a damping ratio of a structure: give a fraction of critical in "
+            "[0, 1) (0.02 = 2 %)"
+        )
+    return val
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``respond`` subcommand."""
     p = subparsers.add_parser(
         "respond",
         help="solve the equation of silo quaking (thesis Eq 6-7) for a CSV of masses and forces",
-        description=__doc__,
+        description=DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    allow_negative_numbers(p)
     p.add_argument(
         "--input",
         required=True,
@@ -182,7 +199,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--damping-ratio",
         required=True,
-        type=_nonneg,
+        type=_damping_ratio,
         metavar="Z",
         help="critical damping ratio as a fraction (0.02 = 2 %%); c = 2 Z sqrt(k M(t)); required",
     )
@@ -231,12 +248,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="also write the what-if table as CSV (default: only printed)",
     )
+    p.add_argument(
+        "--force", action="store_true", help="replace existing output files (default: refuse)"
+    )
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Execute ``respond``; returns 0 on success, 2 on bad input (message on stderr)."""
     try:
+        outputs = [("--output", args.output)]
+        if args.whatif_output:
+            outputs.append(("--whatif-output", args.whatif_output))
+        if len(outputs) == 2 and Path(args.output).resolve() == Path(args.whatif_output).resolve():
+            raise OutputError("--output and --whatif-output are the same file")
+        for option, path in outputs:
+            check_output(path, force=args.force, inputs=[args.input], option=option)
+        for s in args.scale_damping:
+            if not args.damping_ratio * s < 1.0:
+                raise eom.EomInputError(
+                    f"--scale-damping {s:g} makes the damping ratio {args.damping_ratio * s:g}: "
+                    "it must stay below 1"
+                )
         t, ore, force = read_input_csv(args.input)
         if args.scheme == "generalized-alpha" and args.rho_inf > 1.0:
             raise eom.EomInputError(f"--rho-inf must be in [0, 1], got {args.rho_inf}")
@@ -248,7 +281,8 @@ def run(args: argparse.Namespace) -> int:
         )
         if not np.all(np.isfinite(resp.displacement_m)):
             raise eom.EomInputError("the response diverged (non-finite values); check the inputs")
-        write_output_csv(args.output, resp)
+        with atomic_file(args.output, force=args.force) as tmp:
+            write_output_csv(tmp, resp)
         variants = (
             [eom.WhatIfVariant(f"stationary mass x{s:g}", scale_mass=s) for s in args.scale_mass]
             + [eom.WhatIfVariant(f"damping ratio x{s:g}", scale_damping=s)
@@ -271,8 +305,9 @@ def run(args: argparse.Namespace) -> int:
             )  # fmt: skip
             _print_what_if(results)
             if args.whatif_output:
-                _write_what_if(args.whatif_output, results)
-    except (CsvInputError, eom.EomInputError) as exc:
+                with atomic_file(args.whatif_output, force=args.force) as tmp:
+                    _write_what_if(tmp, results)
+    except (CsvInputError, eom.EomInputError, OutputError) as exc:
         print(f"siloquake respond: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:

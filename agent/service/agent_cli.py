@@ -12,6 +12,9 @@ from pathlib import Path
 
 from agent.monitor.config import ConfigError, load_config
 from agent.service.runtime import AgentRuntime, AgentSummary
+from drivers import wire
+from drivers.cli_help import HelpFormatter
+from drivers.outputs import OutputError, check_output
 from drivers.transport import (
     TransportError,
     ZenohOptions,
@@ -25,9 +28,18 @@ DEMO_SCENARIO = "model-400-quake"
 RERUN_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
 
 
-def _viewer_options(p: argparse.ArgumentParser) -> None:
+def _viewer_options(p: argparse.ArgumentParser, demo: bool = False) -> None:
     g = p.add_argument_group("Rerun visualisation (pick one; default: none)")
-    g.add_argument("--rrd", metavar="PATH", help="write a headless Rerun recording (.rrd)")
+    if demo:
+        g.add_argument(
+            "--rrd",
+            nargs="?",
+            const="",
+            metavar="PATH",
+            help="write a headless Rerun recording (.rrd): view.rrd in the run's folder, or PATH",
+        )
+    else:
+        g.add_argument("--rrd", metavar="PATH", help="write a headless Rerun recording (.rrd)")
     g.add_argument(
         "--rrd-rotate-s",
         type=float,
@@ -76,12 +88,17 @@ def _viewer_options(p: argparse.ArgumentParser) -> None:
         help="skip the sliding-window Hilbert-Huang spectrum (saves CPU)",
     )
     p.add_argument("--journal", metavar="PATH", help="MCAP file for the alert journal")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an existing --rrd file, or a --journal that is not taken over",
+    )
 
 
 def register_agent(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "agent",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
         help="monitor a bin: mass, flow, spectra, equation-of-motion residual, quake alerts",
         description="Subscribe to silo/<bin>/** (live drivers or a replay), run the estimators "
         "and alert rules, and publish results under silo/<bin>/agent/...; alerts are "
@@ -127,7 +144,7 @@ def register_agent(subparsers: argparse._SubParsersAction) -> None:
 def register_demo(subparsers: argparse._SubParsersAction) -> None:
     d = subparsers.add_parser(
         "demo",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
         help="simulated drivers + agent + recorder in one command, with a summary",
         description="Start the simulated drivers, the agent and a recorder on loopback Zenoh, "
         "run a scenario with a quake episode, write the MCAP recording (and the .rrd with "
@@ -143,9 +160,14 @@ def register_demo(subparsers: argparse._SubParsersAction) -> None:
     )
     d.add_argument("--seed", type=int, default=1, help="simulator seed")
     d.add_argument("--speed", default="4", metavar="X|max", help="simulation pace")
-    d.add_argument("--out", default="out", metavar="DIR", help="folder for the files written")
+    d.add_argument(
+        "--out",
+        default="out",
+        metavar="DIR",
+        help="each run writes into its own new folder DIR/<scenario>-<UTC time>/",
+    )
     d.add_argument("--config", metavar="FILE", help="agent TOML config")
-    _viewer_options(d)
+    _viewer_options(d, demo=True)
     d.set_defaults(func=run_demo)
 
 

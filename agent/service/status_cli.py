@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass, field
 import zenoh
 
 from drivers import wire
+from drivers.cli_help import HelpFormatter
 from drivers.transport import TransportError, add_zenoh_arguments, open_session, options_from_args
 
 
@@ -186,7 +187,7 @@ def format_table(rows: list[BinRow], problems: list[str] = ()) -> str:
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "status",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
         help="fleet view: every bin's state, mass, flow and active alerts",
         description="Ask every agent on the Zenoh network (silo/*/agent/status) and every set of "
         "drivers (silo/*/meta/run) and list each bin: agent alive or down, state "

@@ -1,0 +1,86 @@
+"""The first run explains itself: compile the numba kernels ahead of the live run, saying so.
+
+numba compiles a kernel the first time it is called and caches it on disk (``cache=True``). On a
+fresh clone that is about a minute of CPU spread over the first seconds of a live run, during
+which nothing else would be printed. :func:`ensure_compiled` instead runs the simulated drivers
+and the agent's pipeline offline on a few seconds of a scenario when the cache is cold (one line
+saying why, then a "still compiling" line every few seconds), so the live run that follows
+starts with every kernel loaded. With a warm cache it returns at once.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+MESSAGE = "compiling numerical kernels, first run only, about a minute ..."
+HEARTBEAT_S = 4.0  # a "still compiling" line at least this often
+WARMUP_SIM_S = 12.0  # simulated seconds: the HHT window (10 s) fills and one hop runs
+
+
+def kernels_cached() -> bool:
+    """Whether numba's cache holds the HHT core kernels (the largest set, compiled last)."""
+    from numba.core import config as numba_config
+
+    from agent.monitor.hht import core
+
+    src = Path(core.__file__).resolve()
+    pattern = f"{src.stem}.*.nbi"
+    if numba_config.CACHE_DIR:
+        where = Path(numba_config.CACHE_DIR) / str(src.parent).lstrip(os.sep)
+    else:
+        where = src.parent / "__pycache__"
+    return where.is_dir() and any(where.glob(pattern))
+
+
+class Heartbeat:
+    """Prints ``line()`` every ``every_s`` seconds from a daemon thread until stopped."""
+
+    def __init__(self, line: Callable[[], str], every_s: float = HEARTBEAT_S, stream=None):
+        self.line = line
+        self.every_s = every_s
+        self.stream = stream or sys.stdout
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="siloquake-heartbeat", daemon=True)
+
+    def __enter__(self) -> Heartbeat:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.every_s):
+            text = self.line()
+            if text:
+                print(text, file=self.stream, flush=True)
+
+
+def ensure_compiled(scenario: str = "model-400-quake", hht: bool = True, say=print) -> bool:
+    """Compile (and cache) the simulator's and the agent's kernels if the cache is cold.
+
+    Returns True when it compiled. Prints :data:`MESSAGE` first and a line every
+    :data:`HEARTBEAT_S` seconds while compiling.
+    """
+    if kernels_cached():
+        return False
+    from agent.monitor.config import AgentConfig
+    from agent.monitor.pipeline import BinPipeline
+    from drivers.sim_drivers import SimulatedDrivers
+
+    say(MESSAGE)
+    t0 = time.monotonic()
+    with Heartbeat(lambda: f"  still compiling ({time.monotonic() - t0:.0f} s)"):
+        drivers = SimulatedDrivers(scenario, seed=0, start_ns=0)
+        pipe = BinPipeline(AgentConfig(), drivers.channel_infos(), start_ns=0, hht=hht)
+        for batch in drivers.blocks(WARMUP_SIM_S):
+            for block in batch:
+                pipe.ingest(block)
+    say(f"  kernels compiled and cached in {time.monotonic() - t0:.0f} s")
+    return True
