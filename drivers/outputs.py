@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import secrets
 import shutil
 import tempfile
 from collections.abc import Iterable, Iterator
@@ -61,9 +62,9 @@ def check_output(
         )
     parent = out.parent if str(out.parent) else Path(".")
     if not parent.is_dir():
-        raise OutputError(f"{option} {out}: folder {parent} does not exist")
+        raise OutputError(f"cannot create {option} {out}: folder {parent} does not exist")
     if not os.access(parent, os.W_OK):
-        raise OutputError(f"{option} {out}: folder {parent} is not writable")
+        raise OutputError(f"cannot create {option} {out}: folder {parent} is not writable")
     return out
 
 
@@ -82,8 +83,8 @@ def atomic_file(path: str | os.PathLike, force: bool = False) -> Iterator[str]:
     """Yield a temporary name beside ``path``; on success rename it to ``path``, on error
     remove it (``path`` is untouched either way)."""
     final = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent or ".")
-    os.close(fd)
+    tmp = str(final.with_name(f".{final.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"))
+    os.close(os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))  # umask applies
     try:
         yield tmp
         commit(tmp, final, force)
@@ -115,6 +116,9 @@ def atomic_dir(path: str | os.PathLike, force: bool = False) -> Iterator[Path]:
     final = Path(path)
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
+    umask = os.umask(0o022)  # read it (mkdtemp makes 0700; the folder is the user's output)
+    os.umask(umask)
+    tmp.chmod(0o777 & ~umask)
     try:
         yield tmp
         if final.is_dir():

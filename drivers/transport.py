@@ -258,8 +258,15 @@ def _refusal(options: ZenohOptions) -> str | None:
     )
 
 
+def _zenoh_text(exc: Exception) -> str:
+    """zenoh's message without the Rust source location it ends with (`` at /root/...rs:447.``),
+    which says nothing to a user."""
+    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc)).strip()
+
+
 def join_failure(options: ZenohOptions, exc: Exception) -> str:
     """A clear message for a session that could not open: refused, unreachable, or bad listen."""
+    exc = _zenoh_text(exc)
     cfg = options.config()
     connect = _config_endpoints(cfg, "connect")
     if not connect:

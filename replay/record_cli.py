@@ -3,12 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import glob
+import json
+import math
+import os
 import signal
 import sys
 import time
 
 from drivers import wire
 from drivers.cli_help import HelpFormatter
+from drivers.outputs import OutputError, check_output, partial_path
+from drivers.sim_drivers import cli_message
 from drivers.transport import TransportError, add_zenoh_arguments, open_session, options_from_args
 from replay.keys import KeyExprError, KeyFilter
 from replay.mcap_writer import (
@@ -17,7 +24,13 @@ from replay.mcap_writer import (
     DEFAULT_FLUSH_EVERY_S,
     RecordingError,
 )
-from replay.recorder import SAMPLE_START_NS, RecordingSink, ZenohRecorder, record_from_sim
+from replay.recorder import (
+    SAMPLE_START_NS,
+    RecordingSink,
+    ZenohRecorder,
+    part_path,
+    record_from_sim,
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -31,7 +44,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "metadata records. Small chunks, flushed often: a killed recorder loses at most "
             "--flush-every seconds. Ctrl-C / SIGTERM stop cleanly (summary, index, continuity "
             "report). With --from-sim, records a simulated run straight from the simulator, "
-            "without Zenoh, reproducibly."
+            "without Zenoh, reproducibly. The file is written as OUT.mcap.partial and renamed "
+            "to OUT.mcap when it is closed cleanly; after a kill the .partial is what there "
+            "is (siloquake info reads it, siloquake repair fixes it). An existing OUT.mcap is "
+            "replaced only with --force."
         ),
         formatter_class=HelpFormatter,
     )
@@ -46,22 +62,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=float,
         default=None,
         metavar="S",
-        help="stop after S seconds of wall clock (None: at Ctrl-C / SIGTERM); with --from-sim: "
-        "simulated seconds (None: the scenario's duration)",
+        help="stop after S seconds of wall clock (default: at Ctrl-C / SIGTERM); with "
+        "--from-sim: simulated seconds (default: the scenario's duration)",
     )
     p.add_argument(
         "--idle-timeout",
         type=float,
         default=None,
         metavar="S",
-        help="stop when no block arrived for S seconds after the first one (None: never)",
+        help="stop when no block arrived for S seconds after the first one (default: never)",
     )
     p.add_argument(
         "--split-every",
         type=float,
         default=None,
         metavar="S",
-        help="start a new file every S seconds of log time (None: one file)",
+        help="start a new file every S seconds of log time (default: one file)",
     )
     p.add_argument(
         "--compression", choices=tuple(COMPRESSIONS), default="zstd", help="chunk compression"
@@ -102,6 +118,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="print a status line every S seconds (0: never)",
     )
     p.add_argument("--quiet", action="store_true", help="only print the final summary")
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print the final summary as one JSON object on stdout (everything else on stderr)",
+    )
+    p.add_argument("--force", action="store_true", help="replace an existing OUT.mcap")
     p.add_argument(
         "--serve-history",
         action="store_true",
@@ -150,7 +172,31 @@ def _check(args: argparse.Namespace) -> None:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {v}")
     if args.chunk_size <= 0:
         raise ValueError(f"--chunk-size must be positive, got {args.chunk_size}")
+    for name in ("duration", "idle_timeout", "split_every", "flush_every", "status_every", "skip"):
+        v = getattr(args, name)
+        if v is not None and not math.isfinite(v):
+            raise ValueError(f"--{name.replace('_', '-')} must be finite, got {v}")
+    if args.status_every < 0:
+        raise ValueError(f"--status-every must not be negative, got {args.status_every}")
     wire.check_name("bin_id", args.bin_id)
+    _check_outputs(args)
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Nothing is overwritten without --force, and a killed run's .partial never."""
+    if args.split_every is None:
+        check_output(args.out, force=args.force, partial=True)
+        return
+    first = part_path(args.out, 0)
+    check_output(first, force=args.force, partial=True)
+    stem, ext = os.path.splitext(args.out)
+    pattern = f"{glob.escape(stem)}_[0-9][0-9][0-9]{ext or '.mcap'}"
+    parts = sorted(glob.glob(pattern) + glob.glob(pattern + ".partial"))
+    if parts and not args.force:
+        raise OutputError(
+            f"parts of an earlier recording exist ({', '.join(parts[:3])}"
+            f"{', ...' if len(parts) > 3 else ''}): choose another name or pass --force"
+        )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -163,22 +209,36 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, TransportError, KeyExprError) as exc:
         print(f"siloquake record: {exc}", file=sys.stderr)
         return 2
-    say = (lambda line: None) if args.quiet else (lambda line: print(line, flush=True))
-    try:
-        sink = RecordingSink(
-            args.out,
-            split_every_s=args.split_every,
-            mode="zenoh",
-            selector=args.keys,
-            compression=args.compression,
-            chunk_size=args.chunk_size,
-            flush_every_s=args.flush_every,
-            fsync=not args.no_fsync,
-        )
-    except RecordingError as exc:
-        print(f"siloquake record: {exc}", file=sys.stderr)
-        return 2
-    with open_session(options) as session:
+    console = sys.stderr if args.json else sys.stdout
+    say = (
+        (lambda line: None) if args.quiet else (lambda line: print(line, file=console, flush=True))
+    )
+    t0 = time.monotonic()
+    # As the agent does: wait (until Ctrl-C) for the publisher or router to listen; the file
+    # is created only once the session is open, so a recorder that never joins writes nothing.
+    with contextlib.ExitStack() as stack:
+        try:
+            with contextlib.redirect_stdout(console):  # its "waiting for ..." line
+                session = stack.enter_context(open_session(options, wait_s=math.inf))
+        except KeyboardInterrupt:
+            print("siloquake record: interrupted before anything was recorded", file=sys.stderr)
+            return 130
+        try:
+            sink = RecordingSink(
+                args.out,
+                split_every_s=args.split_every,
+                mode="zenoh",
+                selector=args.keys,
+                compression=args.compression,
+                chunk_size=args.chunk_size,
+                flush_every_s=args.flush_every,
+                fsync=not args.no_fsync,
+                partial=True,
+                force=args.force,
+            )
+        except RecordingError as exc:
+            print(f"siloquake record: {exc}", file=sys.stderr)
+            return 2
         recorder = ZenohRecorder(
             session,
             sink,
@@ -189,9 +249,11 @@ def run(args: argparse.Namespace) -> int:
             on_error=lambda line: print(f"siloquake record: {line}", file=sys.stderr, flush=True),
         )
         previous = _install_signals(recorder)
+        out = sink.stats.paths[-1]
         ready = (
-            f"recording {args.keys} from {options.listen + options.connect} into {args.out} "
-            f"({args.compression}, {args.chunk_size // 1024} KiB chunks, flush every "
+            f"recording {args.keys} from {options.listen + options.connect} into "
+            f"{partial_path(out)} (renamed {os.path.basename(out)} at a clean stop; "
+            f"{args.compression}, {args.chunk_size // 1024} KiB chunks, flush every "
             f"{args.flush_every:g} s); Ctrl-C to stop"
         )
         t0 = time.monotonic()
@@ -204,8 +266,9 @@ def run(args: argparse.Namespace) -> int:
             )
         finally:
             _restore_signals(previous)
-        elapsed = time.monotonic() - t0
-    _final(sink, stats, elapsed, recorder.stop_reason)
+    elapsed = time.monotonic() - t0
+    status = 3 if stats.write_error else (0 if stats.messages else 1)
+    _final(sink, stats, elapsed, recorder.stop_reason, console)
     if stats.write_error:
         print(
             f"siloquake record: RECORDING FAILED: {stats.write_error}. {stats.not_written} "
@@ -215,8 +278,35 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
             flush=True,
         )
-        return 3
-    return 0 if stats.messages else 1
+    elif not stats.messages:
+        print("siloquake record: nothing was received: no block recorded", file=sys.stderr)
+    if args.json:
+        print(json.dumps(_summary(sink, stats, elapsed, recorder.stop_reason, status)), flush=True)
+    return status
+
+
+def _summary(sink: RecordingSink, stats, elapsed_s: float, reason: str, status: int) -> dict:
+    """The --json summary (sizes in bytes, times in s)."""
+    chans = sink.series.channels
+    return {
+        "command": "record",
+        "exit_status": status,
+        "paths": list(stats.paths),
+        "messages": stats.messages,
+        "payload_bytes": stats.payload_bytes,
+        "file_bytes": stats.file_bytes,
+        "elapsed_s": round(elapsed_s, 3),
+        "stop_reason": reason,
+        "channels": len(chans),
+        "dropped_blocks": sum(c.missing_blocks for c in chans.values()),
+        "out_of_order": sum(c.out_of_order for c in chans.values()),
+        "restarts": sum(c.restarts for c in chans.values()),
+        "raw_payload_keys": sorted(stats.bad_payloads),
+        "channels_without_metadata": sorted(k for k in chans if not sink.has_channel_info(k)),
+        "write_error": stats.write_error,
+        "durable_messages": stats.durable_messages if stats.write_error else stats.messages,
+        "not_renamed": list(stats.not_renamed),
+    }
 
 
 def _install_signals(recorder: ZenohRecorder) -> dict:
@@ -241,25 +331,25 @@ def _restore_signals(previous: dict) -> None:
         signal.signal(sig, h)
 
 
-def _final(sink: RecordingSink, stats, elapsed_s: float, reason: str) -> None:
+def _final(sink: RecordingSink, stats, elapsed_s: float, reason: str, console) -> None:
     files = ", ".join(stats.paths)
-    print(
+    lines = [
         f"recorded {stats.messages} blocks, {stats.payload_bytes / 1e6:.2f} MB of payload in "
         f"{elapsed_s:.1f} s into {files} ({stats.file_bytes / 1e6:.2f} MB on disk); "
-        f"stopped: {reason}",
-        flush=True,
-    )
-    for line in sink.series.summary_lines():
-        print(line, flush=True)
-    for key, err in stats.bad_payloads.items():
-        print(f"  {key}: not SampleBlock payloads, kept raw ({err})", flush=True)
+        f"stopped: {reason}"
+    ]
+    lines += sink.series.summary_lines()
+    lines += [f"  {key}: not SampleBlock payloads, kept raw ({err})"
+              for key, err in stats.bad_payloads.items()]  # fmt: skip
+    lines += [f"  {note}" for note in stats.not_renamed]
     missing = sorted(k for k in sink.series.channels if not sink.has_channel_info(k))
     if missing:
-        print(
+        lines.append(
             f"  {len(missing)} channel(s) without channel metadata (no publisher answered): "
-            + ", ".join(missing[:5]),
-            flush=True,
+            + ", ".join(missing[:5])
         )
+    for line in lines:
+        print(line, file=console, flush=True)
 
 
 def _run_offline(args: argparse.Namespace) -> int:
@@ -280,17 +370,26 @@ def _run_offline(args: argparse.Namespace) -> int:
             compression=args.compression,
             chunk_size=args.chunk_size,
             split_every_s=args.split_every,
+            force=args.force,
         )
     except (ValueError, KeyError) as exc:
-        print(f"siloquake record: {exc}", file=sys.stderr)
+        print(f"siloquake record: {cli_message(exc)}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("siloquake record: interrupted (the file holds what was simulated)", file=sys.stderr)
+        return 130
     s = result.stats
+    console = sys.stderr if args.json else sys.stdout
+    elapsed = time.monotonic() - t0
     print(
         f"recorded {s.messages} blocks of simulated {args.from_sim} (seed {args.seed}) in "
-        f"{time.monotonic() - t0:.1f} s into {', '.join(s.paths)} "
-        f"({s.file_bytes / 1e6:.2f} MB)",
+        f"{elapsed:.1f} s into {', '.join(s.paths)} ({s.file_bytes / 1e6:.2f} MB)",
+        file=console,
         flush=True,
     )
     for line in result.summary:
-        print(line, flush=True)
+        print(line, file=console, flush=True)
+    if args.json:
+        doc = _summary(result.sink, s, elapsed, "end of simulated run", 0)
+        print(json.dumps(doc), flush=True)
     return 0

@@ -28,6 +28,7 @@ import zenoh
 
 from drivers import wire
 from drivers.continuity import ContinuityTracker
+from drivers.outputs import commit, partial_path
 from drivers.publisher import fetch_metadata
 from drivers.transport import PayloadSubscription
 from replay import metadata as md
@@ -86,6 +87,7 @@ class SinkStats:
     write_error: str = ""  # set when the output failed; nothing more is written after it
     durable_messages: int = 0  # messages in complete chunks of the failed file
     not_written: int = 0  # payloads received after the output failed
+    not_renamed: list[str] = field(default_factory=list)  # parts left under their .partial
 
 
 class RecordingSink:
@@ -99,6 +101,9 @@ class RecordingSink:
     selector : the key expression recorded (stored in the file's metadata)
     writer_options : compression, chunk_size, flush_every_s, fsync, clock for RecordingWriter
     wall_clock_metadata : store start/stop wall times (off for reproducible files)
+    partial : write each part as ``<part>.partial`` and rename it to ``<part>`` when it is
+        closed cleanly (a killed or failed recorder leaves the ``.partial``, which ``siloquake
+        info`` and ``repair`` read); ``force``: that rename may replace an existing file
     """
 
     def __init__(
@@ -114,6 +119,8 @@ class RecordingSink:
         fsync: bool = True,
         clock: Callable[[], float] = time.monotonic,
         wall_clock_metadata: bool = True,
+        partial: bool = False,
+        force: bool = False,
     ) -> None:
         if split_every_s is not None and not split_every_s > 0:
             raise RecordingError(f"split_every_s must be positive, got {split_every_s}")
@@ -129,6 +136,8 @@ class RecordingSink:
             clock=clock,
         )
         self.wall_clock_metadata = wall_clock_metadata
+        self.partial = partial
+        self.force = force
         self.series = ContinuityTracker()
         self.part = ContinuityTracker()
         self.stats = SinkStats()
@@ -159,7 +168,8 @@ class RecordingSink:
         if self.wall_clock_metadata:
             recording["started_at_ns"] = str(time.time_ns())
             recording["host"] = socket.gethostname()
-        self.writer = RecordingWriter(path, recording=recording, **self._writer_kw)
+        target = partial_path(path) if self.partial else path
+        self.writer = RecordingWriter(target, recording=recording, **self._writer_kw)
         self.stats.paths.append(path)
         # One file: the file's report is the series report (observing twice would cost ~15 %).
         self.part = ContinuityTracker() if self.split_every_ns is not None else self.series
@@ -187,7 +197,16 @@ class RecordingSink:
             records.append((md.CONTINUITY_SERIES, continuity_metadata(self.series, "series")))
         records.append((md.RECORDING_END, end))
         w.close(records)
-        self.stats.file_bytes += os.path.getsize(w.path) if w.path else 0
+        path = w.path
+        if self.partial and path:
+            final = self.stats.paths[-1]
+            try:
+                commit(path, final, self.force)
+                path = w.path = final
+            except FileExistsError:  # appeared while recording: never replaced without force
+                self.stats.paths[-1] = path
+                self.stats.not_renamed.append(f"{final} appeared meanwhile: kept {path}")
+        self.stats.file_bytes += os.path.getsize(path) if path else 0
 
     # ------------------------------------------------------------------ metadata
     def add_run(self, run: wire.RunInfo) -> None:
@@ -296,6 +315,8 @@ class RecordingSink:
         if w is None or w.closed:
             return
         w.closed = True
+        if w.path and self.stats.paths:
+            self.stats.paths[-1] = w.path  # the .partial stays: it is what there is
         stream = getattr(w, "_stream", None)
         if stream is not None:
             try:
@@ -541,6 +562,7 @@ class ZenohRecorder:
 class OfflineResult:
     stats: SinkStats
     summary: list[str]
+    sink: RecordingSink | None = None
 
 
 def record_from_sim(
@@ -559,6 +581,7 @@ def record_from_sim(
     compression: str = "zstd",
     chunk_size: int = DEFAULT_CHUNK_BYTES,
     split_every_s: float | None = None,
+    force: bool = False,
 ) -> OfflineResult:
     """Write a recording of a simulated run without Zenoh, reproducibly.
 
@@ -593,6 +616,8 @@ def record_from_sim(
         flush_every_s=None,
         fsync=False,
         wall_clock_metadata=False,
+        partial=True,
+        force=force,
     )
     reason = "end of simulated run"
     try:
@@ -610,7 +635,7 @@ def record_from_sim(
         raise
     finally:
         stats = sink.close(reason)
-    return OfflineResult(stats, sink.series.summary_lines())
+    return OfflineResult(stats, sink.series.summary_lines(), sink)
 
 
 def _raise(exc: BaseException):

@@ -14,6 +14,7 @@ Exit code: 0 when at least one bin was found and every bin found has a live agen
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -214,6 +215,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="one JSON object per refresh, one line")
     p.add_argument("--timeout", type=float, default=2.0, metavar="S", help="query timeout, seconds")
     p.add_argument(
+        "--wait",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="wait up to S seconds for the router (or a publishing process) to accept the "
+        "connection, saying so; inf: until Ctrl-C",
+    )
+    p.add_argument(
         "--stale",
         type=float,
         default=5.0,
@@ -230,6 +239,8 @@ def run(args: argparse.Namespace) -> int:
             v = getattr(args, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"--{name} must be a positive number of seconds, got {v}")
+        if not args.wait >= 0:  # inf allowed: wait until Ctrl-C
+            raise ValueError(f"--wait must not be negative, got {args.wait}")
         if args.count is not None and args.count < 1:
             raise ValueError(f"--count must be at least 1, got {args.count}")
         options = options_from_args(args)
@@ -238,7 +249,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"siloquake status: {exc}", file=sys.stderr)
         return 2
     try:
-        with open_session(options, wait_s=args.timeout) as session:
+        with contextlib.ExitStack() as stack:
+            with contextlib.redirect_stdout(sys.stderr if args.json else sys.stdout):
+                session = stack.enter_context(open_session(options, wait_s=args.wait))  # waits
             n = 0
             while True:
                 rows, problems = fleet(session, args.timeout, args.stale)
