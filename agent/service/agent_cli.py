@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import glob
 import math
+import os
 import signal
 import sys
 import threading
@@ -11,7 +13,9 @@ import time
 from pathlib import Path
 
 from agent.monitor.config import ConfigError, load_config
+from agent.service.resume import JOURNAL_CONTENT
 from agent.service.runtime import AgentRuntime, AgentSummary
+from agent.service.warmup import Heartbeat, ensure_compiled
 from drivers import wire
 from drivers.cli_help import HelpFormatter
 from drivers.outputs import OutputError, check_output
@@ -224,17 +228,88 @@ def _split_connect(args: argparse.Namespace) -> None:
         args.connect_viewer = args.connect_viewer or viewer[0]
 
 
+def _positive_s(args: argparse.Namespace, *names: str) -> None:
+    for name in names:
+        v = getattr(args, name, None)
+        if v is not None and not (math.isfinite(v) and v > 0):
+            flag = "--" + name.replace("_", "-")
+            raise ConfigError(f"{flag} must be a positive number of seconds, got {v}")
+
+
+def _check_ports(args: argparse.Namespace) -> None:
+    for name in ("viewer_port", "web_port"):
+        v = getattr(args, name)
+        if not 1 <= v <= 65535:
+            raise ConfigError(f"--{name.replace('_', '-')} must be a TCP port (1-65535), got {v}")
+
+
+def _check_rrd_output(args: argparse.Namespace) -> None:
+    """An existing .rrd (or, with rotation, numbered part) is replaced only with --force."""
+    if not args.rrd:
+        return
+    check_output(args.rrd, force=args.force, option="--rrd")
+    if args.rrd_rotate_s is not None or args.rrd_max_mb is not None:
+        root, ext = os.path.splitext(args.rrd)
+        parts = glob.glob(f"{glob.escape(root)}.[0-9][0-9][0-9][0-9]{ext or '.rrd'}")
+        if parts and not args.force:
+            raise OutputError(
+                f"--rrd parts of an earlier run exist ({sorted(parts)[0]}, ...): choose another "
+                "name or pass --force"
+            )
+
+
+def _check_journal(path: str | None, fresh: bool, force: bool) -> None:
+    """A --journal that exists is taken over (rewritten with its records, atomically) when it
+    is an agent journal and the run resumes; anything else there is replaced only with
+    --force: a recording, or a journal that --fresh would drop."""
+    if path is None:
+        return
+    if not Path(path).exists():
+        check_output(path, option="--journal")
+        return
+    if force:
+        return
+    if fresh:
+        raise OutputError(
+            f"--journal {path} holds an earlier run's alerts and --fresh would drop them: "
+            "choose another file or pass --force"
+        )
+    if not _is_journal(path):
+        raise OutputError(
+            f"--journal {path} exists and is not an agent alert journal: choose another file "
+            "or pass --force to replace it"
+        )
+
+
+def _is_journal(path: str) -> bool:
+    from replay import metadata as md
+    from replay.mcap_reader import Recording, RecordingReadError
+
+    try:
+        with Recording(path) as rec:
+            return any(
+                m.get("content") == JOURNAL_CONTENT for m in rec.metadata_named(md.RECORDING)
+            )
+    except (RecordingReadError, OSError):
+        return False
+
+
 def run_agent(args: argparse.Namespace) -> int:
     _split_connect(args)
     try:
         config = load_config(args.config)
-        args.bin_id = args.bin_id or config.bin.id
+        args.bin_id = wire.check_name("--bin-id", args.bin_id or config.bin.id)
+        _positive_s(args, "duration", "idle_timeout")
         _check_rrd_rotation(args)
+        _check_ports(args)
+        _check_rrd_output(args)
+        _check_journal(args.journal, args.fresh, args.force)
         options = options_from_args(args)
         options.config()  # checks the options and reads --zenoh-config, with a clear error
-    except (ConfigError, TransportError) as exc:
+    except (ConfigError, TransportError, OutputError, wire.WireError) as exc:
         print(f"siloquake agent: {exc}", file=sys.stderr)
         return 2
+    ensure_compiled(hht=not args.no_hht, say=lambda line: print(f"agent: {line}", flush=True))
     with open_session(options, wait_s=math.inf) as session:
         runtime = AgentRuntime(
             session,
@@ -338,34 +413,60 @@ def _exit_status(s: AgentSummary, rrd: str | None) -> int:
     return 3 if rrd and s.viewer_errors else 0
 
 
+def _run_folder(out: Path, scenario: str) -> Path:
+    """A new folder ``out/<scenario>-<UTC time>`` (``-2``, ``-3`` ... if taken): each demo run
+    writes only there, so no earlier run's file is ever touched."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    for n in range(1, 1000):
+        folder = out / (f"{scenario}-{stamp}" + (f"-{n}" if n > 1 else ""))
+        try:
+            folder.mkdir(parents=True)
+            return folder
+        except FileExistsError:
+            continue
+    raise OutputError(f"cannot make a new run folder in {out}")
+
+
 def run_demo(args: argparse.Namespace) -> int:
     from drivers.publisher import parse_speed
     from drivers.scenarios import get_scenario
-    from drivers.sim_drivers import SimulatedDrivers
+    from drivers.sim_drivers import SimulatedDrivers, cli_message
     from drivers.sim_publish import publish_on
     from replay.recorder import RecordingSink, ZenohRecorder
 
     try:
         config = load_config(args.config)
-        _check_rrd_rotation(args)
         scenario = get_scenario(args.scenario)
         speed = parse_speed(args.speed)
+        _positive_s(args, "duration")
+        _check_rrd_rotation(args)
+        _check_ports(args)
+        if args.rrd:  # an explicit PATH; a bare --rrd writes into the run folder
+            _check_rrd_output(args)
+        _check_journal(args.journal, fresh=True, force=args.force)
+        out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            raise OutputError(f"--out {out} is a file, not a folder")
+        drivers = SimulatedDrivers(scenario, seed=args.seed, start_ns=time.time_ns())
     except (ConfigError, ValueError) as exc:
-        print(f"siloquake demo: {exc}", file=sys.stderr)
+        print(f"siloquake demo: {cli_message(exc)}", file=sys.stderr)
         return 2
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    mcap_path = out / f"{scenario.name}_seed{args.seed}.mcap"
-    journal_path = Path(args.journal or out / f"{scenario.name}_seed{args.seed}_alerts.mcap")
+    ensure_compiled(scenario.name, hht=not args.no_hht, say=lambda line: print(f"demo: {line}"))
+    folder = _run_folder(out, scenario.name)
+    mcap_path = folder / f"{scenario.name}_seed{args.seed}.mcap"
+    journal_path = Path(args.journal or folder / f"{scenario.name}_seed{args.seed}_alerts.mcap")
+    if args.rrd == "":
+        args.rrd = str(folder / "view.rrd")
     duration = scenario.duration_s if args.duration is None else args.duration
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     sub_opts = ZenohOptions(mode="client", connect=[endpoint])
-    drivers = SimulatedDrivers(scenario, seed=args.seed, start_ns=time.time_ns())
     print(
         f"demo: {scenario.name} ({scenario.description}), {duration:g} s at speed "
-        f"{args.speed}, seed {args.seed}, Zenoh on {endpoint}",
+        f"{args.speed}, seed {args.seed}, Zenoh on {endpoint}, writing into {folder}/",
         flush=True,
     )
+    interrupted = threading.Event()
+    publishing = threading.Event()
     with (
         open_session(ZenohOptions(listen=[endpoint])) as drivers_session,
         open_session(sub_opts, wait_s=10) as agent_session,
@@ -378,11 +479,11 @@ def run_demo(args: argparse.Namespace) -> int:
             make_viewer=_viewer_factory(args, drivers.bin_id),
             journal_path=journal_path,
             hht=not args.no_hht,
-            resume=False,  # a demo is a new run: an earlier demo's journal is overwritten
+            resume=False,  # a demo is a new run, in a new folder
         )
         recorder = ZenohRecorder(
             rec_session,
-            RecordingSink(str(mcap_path)),
+            RecordingSink(str(mcap_path), partial=True),
             selector=f"silo/{drivers.bin_id}/**",
             console=lambda _m: None,
         )
@@ -393,16 +494,86 @@ def run_demo(args: argparse.Namespace) -> int:
         # on a cold numba cache the agent's first compile holds the GIL for seconds, which a
         # recorder thread in this process would take for silence.
         rec_thread = threading.Thread(target=recorder.run)
-        for t in (agent_thread, rec_thread):
-            t.start()
-        publish_on(drivers_session, drivers, duration, speed, wait_subscriber_s=20, min_peers=2)
-        agent_thread.join()
-        recorder.stop("demo finished")
-        rec_thread.join()
+        previous = _demo_signals(interrupted, publishing, runtime, recorder)
+        try:
+            for t in (agent_thread, rec_thread):
+                t.start()
+            with Heartbeat(lambda: _progress(runtime, recorder)):
+                publishing.set()
+                try:
+                    publish_on(
+                        drivers_session, drivers, duration, speed, wait_subscriber_s=20, min_peers=2
+                    )
+                except KeyboardInterrupt:
+                    pass  # the handler has stopped the agent and the recorder
+                finally:
+                    publishing.clear()
+                _join_agent(agent_thread, runtime)
+            recorder.stop("interrupted" if interrupted.is_set() else "demo finished")
+            rec_thread.join()
+        finally:
+            _restore(previous)
     print(format_summary(runtime.summary))
     status = _exit_status(runtime.summary, args.rrd)
     print("files written:")
-    for path in (mcap_path, journal_path, args.rrd):
-        if path:
-            print(f"  {path}" + (" (incomplete, see above)" if status and path == args.rrd else ""))
+    written = [str(p) for p in recorder.sink.stats.paths] + [str(journal_path)]
+    for path in written + ([args.rrd] if args.rrd else []):
+        print(f"  {path}" + (" (incomplete, see above)" if status and path == args.rrd else ""))
+    print("look at them with:")
+    if args.rrd:
+        print(f"  rerun {args.rrd}")
+    print(f"  siloquake info {written[0]}")
+    print(f"  siloquake replay {written[0]}   (to a running siloquake agent)")
+    if interrupted.is_set():
+        print("demo: interrupted", file=sys.stderr)
+        return 130
     return status
+
+
+def _progress(runtime: AgentRuntime, recorder) -> str:
+    """The demo's heartbeat line, every few seconds: a run never goes silent."""
+    return (
+        f"  ... agent {runtime.summary.blocks} blocks, recorder "
+        f"{recorder.sink.stats.messages} blocks"
+    )
+
+
+AGENT_NO_DATA_S = 10.0  # after the drivers finished: an agent that got nothing is stopped
+
+
+def _join_agent(thread: threading.Thread, runtime: AgentRuntime) -> None:
+    """Wait for the agent (it stops 3 s after the data); one that never got data (its idle
+    clock starts at the first block) is stopped rather than waited for forever."""
+    t_end = time.monotonic()
+    while thread.is_alive():
+        thread.join(0.5)
+        if runtime.summary.blocks == 0 and time.monotonic() - t_end > AGENT_NO_DATA_S:
+            print("demo: the agent received nothing; stopping", file=sys.stderr, flush=True)
+            runtime.stop()
+
+
+def _demo_signals(
+    interrupted: threading.Event, publishing: threading.Event, runtime: AgentRuntime, recorder
+) -> dict:
+    """First Ctrl-C (or SIGTERM): stop the drivers, the agent and the recorder, which then close
+    their files and the summary is printed; a second one is told to wait for that."""
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+
+    def handler(signum, _frame):
+        if interrupted.is_set():
+            print("demo: stopping, closing the files ...", file=sys.stderr, flush=True)
+            return
+        interrupted.set()
+        print("\ndemo: stopping (Ctrl-C)", file=sys.stderr, flush=True)
+        runtime.stop()
+        recorder.stop("interrupted")
+        if publishing.is_set():
+            raise KeyboardInterrupt  # ends the drivers' publishing loop in the main thread
+
+    return {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+
+def _restore(previous: dict) -> None:
+    for sig, h in previous.items():
+        signal.signal(sig, h)

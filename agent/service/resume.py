@@ -271,6 +271,9 @@ class ResumeGuard:
         return events
 
 
+JOURNAL_CONTENT = "siloquake agent alert journal"  # the journal's siloquake.recording content
+
+
 def open_journal(path: Path, previous: list[bytes]):
     """Open the journal MCAP, carrying over ``previous`` records (a restart's earlier life).
 
@@ -281,7 +284,7 @@ def open_journal(path: Path, previous: list[bytes]):
 
     target = path if not previous else path.with_name(path.name + ".new")
     writer = RecordingWriter(
-        str(target), flush_every_s=None, recording={"content": "siloquake agent alert journal"}
+        str(target), flush_every_s=None, recording={"content": JOURNAL_CONTENT}
     )
     if previous:
         for p in previous:

@@ -18,7 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 MESSAGE = "compiling numerical kernels, first run only, about a minute ..."
-HEARTBEAT_S = 4.0  # a "still compiling" line at least this often
+HEARTBEAT_S = 3.0  # a line at least this often (a kernel compile can hold the GIL ~1 s)
 WARMUP_SIM_S = 12.0  # simulated seconds: the HHT window (10 s) fills and one hop runs
 
 
