@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
+import math
 import os
 import signal
 import sys
 
-from drivers.cli_help import HelpFormatter
+from drivers.cli_help import HelpFormatter, allow_negative_numbers
 from drivers.publisher import parse_speed, wait_for_subscriber
 from drivers.transport import TransportError, add_zenoh_arguments, open_session, options_from_args
 from replay.keys import KeyExprError, KeyFilter
@@ -42,14 +44,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=float,
         default=None,
         metavar="S",
-        help="begin S seconds after the first recorded block (None: at the beginning)",
+        help="begin S seconds after the first recorded block (default: at the beginning)",
     )
     p.add_argument(
         "--end",
         type=float,
         default=None,
         metavar="S",
-        help="stop S seconds after the first recorded block (None: at the end)",
+        help="stop S seconds after the first recorded block (default: at the end)",
     )
     p.add_argument("--loop", action="store_true", help="start again at the end, until Ctrl-C")
     p.add_argument(
@@ -57,7 +59,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="append",
         default=None,
         metavar="KEYEXPR",
-        help="replay only keys matching this Zenoh key expression (repeatable; None: everything)",
+        help="replay only keys matching this Zenoh key expression (repeatable; default: "
+        "every data channel)",
     )
     p.add_argument(
         "--wait-subscriber",
@@ -71,7 +74,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="no progress bar (it is shown only on a terminal anyway)",
     )
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print the final summary as one JSON object on stdout (everything else on stderr)",
+    )
     add_zenoh_arguments(p, role="publisher")
+    allow_negative_numbers(p)
     p.set_defaults(func=run)
 
 
@@ -81,11 +90,18 @@ def run(args: argparse.Namespace) -> int:
         KeyFilter(args.keys)
         options = options_from_args(args)
         options.config()  # checks the options and reads --zenoh-config, with a clear error
-        if args.wait_subscriber < 0:
+        if not (math.isfinite(args.wait_subscriber) and args.wait_subscriber >= 0):
             raise ValueError(f"--wait-subscriber must not be negative, got {args.wait_subscriber}")
+        for name in ("start", "end"):
+            v = getattr(args, name)
+            if v is not None and not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"--{name} must be a number of seconds >= 0, got {v}")
+        if args.start is not None and args.end is not None and not args.end > args.start:
+            raise ValueError(f"--end ({args.end:g} s) must be after --start ({args.start:g} s)")
     except (ValueError, TransportError, KeyExprError) as exc:
         print(f"siloquake replay: {exc}", file=sys.stderr)
         return 2
+    console = sys.stderr if args.json else sys.stdout
     with contextlib.ExitStack() as stack:
         recordings = []
         for path in args.inputs:
@@ -100,6 +116,10 @@ def run(args: argparse.Namespace) -> int:
             if rec.recovery.status != "complete":
                 print(rec.recovery.summary_line(), file=sys.stderr, flush=True)
             recordings.append(rec)
+        problem = _window_problem(recordings, args)
+        if problem:
+            print(f"siloquake replay: {problem}", file=sys.stderr)
+            return 2
         session = stack.enter_context(open_session(options))
         try:
             player = stack.enter_context(
@@ -116,16 +136,26 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as exc:
             print(f"siloquake replay: {exc}", file=sys.stderr)
             return 2
+        key = _first_key(recordings, player)
+        if key is None:
+            print(
+                "siloquake replay: nothing to replay: no data message "
+                + ("matches --keys " + " ".join(args.keys) if args.keys else "in the file(s)")
+                + (" in the window --start/--end" if args.start or args.end else ""),
+                file=sys.stderr,
+            )
+            return 2
         if not args.no_progress:
             player.progress = ProgressBar(player.total_s)
         print(
             f"replaying {', '.join(os.path.basename(p) for p in args.inputs)} "
             f"({player.total_s:.1f} s) at speed {args.speed} on "
             f"{options.listen + options.connect}",
+            file=console,
             flush=True,
         )
         player.prepare()
-        if args.wait_subscriber > 0 and (key := _first_key(recordings, player)) is not None:
+        if args.wait_subscriber > 0:
             wait_for_subscriber(session, key, args.wait_subscriber)
         previous = signal.signal(signal.SIGTERM, lambda *_: player.stop())
         try:
@@ -140,11 +170,46 @@ def run(args: argparse.Namespace) -> int:
         f"replayed {stats.messages} blocks ({stats.payload_bytes / 1e6:.2f} MB, "
         f"{stats.played_s:.1f} s of recording) in {stats.wall_s:.1f} s"
         + (f", {stats.loops} loops" if stats.loops > 1 else ""),
+        file=console,
         flush=True,
     )
     for p in stats.problems[:5]:
         print(f"  {p}", file=sys.stderr)
-    return 0 if stats.messages else 1
+    status = 0 if stats.messages else 1
+    if not stats.messages:
+        print("siloquake replay: no block was published", file=sys.stderr)
+    if args.json:
+        doc = {
+            "command": "replay",
+            "exit_status": status,
+            "inputs": list(args.inputs),
+            "recovery": {
+                p: r.recovery.status for p, r in zip(args.inputs, recordings, strict=True)
+            },
+            "messages": stats.messages,
+            "payload_bytes": stats.payload_bytes,
+            "played_s": round(stats.played_s, 6),
+            "wall_s": round(stats.wall_s, 3),
+            "loops": stats.loops,
+            "problems": list(stats.problems),
+        }
+        print(json.dumps(doc), flush=True)
+    return status
+
+
+def _window_problem(recordings, args: argparse.Namespace) -> str:
+    """Why --start/--end select nothing of these recordings ("" when they are fine)."""
+    starts = [r.start_ns for r in recordings if r.start_ns is not None]
+    ends = [r.end_ns for r in recordings if r.end_ns is not None]
+    if not starts or not ends:
+        return "nothing to replay: the file(s) hold no readable message"
+    length_s = (max(ends) - min(starts)) / 1e9
+    if args.start is not None and args.start >= length_s:
+        return (
+            f"--start {args.start:g} s is at or past the end of the recording "
+            f"({length_s:.1f} s from its first message)"
+        )
+    return ""
 
 
 def _first_key(recordings, player: Player) -> str | None:

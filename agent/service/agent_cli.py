@@ -11,10 +11,10 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from agent.monitor.config import ConfigError, load_config
 from agent.service.resume import JOURNAL_CONTENT
-from agent.service.runtime import AgentRuntime, AgentSummary
 from agent.service.warmup import Heartbeat, ensure_compiled
 from drivers import wire
 from drivers.cli_help import HelpFormatter
@@ -27,6 +27,9 @@ from drivers.transport import (
     open_session,
     options_from_args,
 )
+
+if TYPE_CHECKING:
+    from agent.service.runtime import AgentRuntime, AgentSummary
 
 DEMO_SCENARIO = "model-400-quake"
 RERUN_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
@@ -309,6 +312,9 @@ def run_agent(args: argparse.Namespace) -> int:
     except (ConfigError, TransportError, OutputError, wire.WireError) as exc:
         print(f"siloquake agent: {exc}", file=sys.stderr)
         return 2
+    print("agent: starting (loading the numerical libraries) ...", flush=True)
+    from agent.service.runtime import AgentRuntime  # scipy and numba: seconds on a busy machine
+
     ensure_compiled(hht=not args.no_hht, say=lambda line: print(f"agent: {line}", flush=True))
     with open_session(options, wait_s=math.inf) as session:
         runtime = AgentRuntime(
@@ -428,6 +434,8 @@ def _run_folder(out: Path, scenario: str) -> Path:
 
 
 def run_demo(args: argparse.Namespace) -> int:
+    print("demo: starting (loading the numerical libraries) ...", flush=True)
+    from agent.service.runtime import AgentRuntime  # scipy and numba: seconds on a busy machine
     from drivers.publisher import parse_speed
     from drivers.scenarios import get_scenario
     from drivers.sim_drivers import SimulatedDrivers, cli_message
@@ -451,7 +459,9 @@ def run_demo(args: argparse.Namespace) -> int:
     except (ConfigError, ValueError) as exc:
         print(f"siloquake demo: {cli_message(exc)}", file=sys.stderr)
         return 2
-    ensure_compiled(scenario.name, hht=not args.no_hht, say=lambda line: print(f"demo: {line}"))
+    ensure_compiled(
+        scenario.name, hht=not args.no_hht, say=lambda line: print(f"demo: {line}", flush=True)
+    )
     folder = _run_folder(out, scenario.name)
     mcap_path = folder / f"{scenario.name}_seed{args.seed}.mcap"
     journal_path = Path(args.journal or folder / f"{scenario.name}_seed{args.seed}_alerts.mcap")
