@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 import re
 import sys
@@ -43,10 +44,15 @@ from agent.offline.sqrs_pipeline import (
 )
 from drivers import wire
 from drivers.cli_help import HelpFormatter
+from drivers.outputs import OutputError, atomic_dir, check_output_dir
 
 
 class AnalyzeInputError(ValueError):
     """A recording that cannot be analysed (the message names the file and the reason)."""
+
+
+class NotADischargeError(AnalyzeInputError):
+    """A recording skipped by design: none of its runs is a discharge (e.g. ``quiet``)."""
 
 
 @dataclass
@@ -194,6 +200,7 @@ def read_recording(
         raise AnalyzeInputError(f"{path}: no accelerometer channels")
     out: list[RunPieces] = []
     problems: list[str] = []
+    by_design = 0  # problems that are runs without a discharge
     for bin_id in sorted({k[0] for k in by_channel}):
         run = runs.get(bin_id)
         mm, source = opening_from_run(run)
@@ -206,6 +213,7 @@ def read_recording(
             )
             continue
         if window_s is None and _no_discharge(run):
+            by_design += 1
             problems.append(
                 f"bin {bin_id}: no discharge in this run (scenario {run.scenario}: the gate "
                 "stays closed); pass --window-s to analyse it anyway"
@@ -259,7 +267,8 @@ def read_recording(
             continue
         out.append(rp)
     if not out:
-        raise AnalyzeInputError(f"{path}: " + "; ".join(problems))
+        error = NotADischargeError if by_design == len(problems) else AnalyzeInputError
+        raise error(f"{path}: " + "; ".join(problems))
     warnings += [f"{path}: {p}" for p in problems]
     return out, warnings
 
@@ -484,7 +493,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=HelpFormatter,
     )
     p.add_argument("files", nargs="+", metavar="IN.mcap", help="MCAP recording(s)")
-    p.add_argument("--output", "-o", required=True, metavar="DIR", help="output directory")
+    p.add_argument(
+        "--output",
+        "-o",
+        required=True,
+        metavar="DIR",
+        help="output folder: written as a temporary folder beside it and renamed when complete; "
+        "an existing non-empty DIR is replaced only with --force",
+    )
+    p.add_argument("--force", action="store_true", help="replace an existing non-empty DIR")
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print the final summary as one JSON object on stdout",
+    )
     p.add_argument(
         "--opening-mm",
         type=float,
@@ -573,11 +595,17 @@ def run(args: argparse.Namespace) -> int:
                 KeyFilter(args.keys)
             except KeyExprError as exc:
                 raise PipelineInputError(str(exc)) from None
+        check_output_dir(args.output, force=args.force, option="--output")
+        for path in args.files:
+            if Path(path).resolve() == Path(args.output).resolve():
+                raise OutputError(f"--output {args.output} is also an input")
     except (PipelineInputError, ValueError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
     runs: list[RunPieces] = []
-    skipped = 0
+    skipped = 0  # files that could not be analysed: a failure (exit 1)
+    not_discharges: list[str] = []  # files skipped by design (exit 0)
+    problems: list[str] = []
     for path in args.files:
         try:
             got, warnings = read_recording(
@@ -587,13 +615,18 @@ def run(args: argparse.Namespace) -> int:
                 keys=args.keys,
                 min_duration_s=config.min_duration_s,
             )
+        except NotADischargeError as exc:
+            print(f"{prog}: {exc}; skipped", file=sys.stderr)
+            not_discharges.append(str(exc))
+            continue
         except AnalyzeInputError as exc:
             print(f"{prog}: {exc}; skipped", file=sys.stderr)
+            problems.append(str(exc))
             skipped += 1
             continue
         except Exception as exc:  # noqa: BLE001 - one bad file must not stop the batch
-            print(f"{prog}: {path}: cannot be read ({type(exc).__name__}: {exc}); skipped",
-                  file=sys.stderr)  # fmt: skip
+            problems.append(f"{path}: cannot be read ({type(exc).__name__}: {exc})")
+            print(f"{prog}: {problems[-1]}; skipped", file=sys.stderr)
             skipped += 1
             continue
         for w in warnings:
@@ -601,7 +634,9 @@ def run(args: argparse.Namespace) -> int:
         runs += got
     pieces = [a for rp in runs for a in rp.pieces]
     if not pieces:
-        print(f"{prog}: nothing to analyse", file=sys.stderr)
+        why = [f"{len(not_discharges)} without a discharge"] if not_discharges else []
+        why += [f"{skipped} could not be analysed"] if skipped else []
+        print(f"{prog}: nothing to analyse ({', '.join(why) or 'no input'})", file=sys.stderr)
         return 2
     bar = Progress(len(pieces), "analyze")
     failures = []
@@ -619,16 +654,47 @@ def run(args: argparse.Namespace) -> int:
     results = combine_runs(channel_results, config)
     out_dir = Path(args.output)
     try:
-        written = write_outputs(out_dir, results, runs, channel_results, config, not args.no_plots)
-    except OSError as exc:
+        with atomic_dir(out_dir, force=args.force) as tmp:
+            written = write_outputs(tmp, results, runs, channel_results, config, not args.no_plots)
+        written = [out_dir / p.relative_to(tmp) for p in written]
+    except (OSError, OutputError) as exc:
         print(f"{prog}: cannot write to {out_dir}: {exc}", file=sys.stderr)
         return 2
     n_fail = sum(1 for r in results if r.fit is None)
+    n_files = len(args.files) - skipped - len(not_discharges)
     print(
-        f"{prog}: {len(runs)} run(s) from {len(args.files) - skipped} file(s), "
+        f"{prog}: {len(runs)} run(s) from {n_files} file(s), "
         f"{len(channel_results)} accelerogram piece(s) in {time.monotonic() - t0:.1f} s; "
         f"{len(results)} fit(s) ({n_fail} failed) -> {out_dir / 'sqrs_fits.csv'}; "
-        f"{len(written)} file(s) written" + (f"; {skipped} file(s) skipped" if skipped else ""),
+        f"{len(written)} file(s) written"
+        + (f"; {len(not_discharges)} file(s) without a discharge skipped" if not_discharges else "")
+        + (f"; {skipped} file(s) could not be analysed" if skipped else ""),
         file=sys.stderr,
     )
-    return 1 if skipped else 0
+    status = 1 if skipped else 0
+    if args.json:
+        doc = {
+            "command": "analyze",
+            "exit_status": status,
+            "output": str(out_dir),
+            "runs": [
+                {
+                    "file": rp.file,
+                    "bin_id": rp.bin_id,
+                    "scenario": rp.scenario,
+                    "opening_mm": rp.opening_mm,
+                    "pieces": len(rp.pieces),
+                }
+                for rp in runs
+            ],  # fmt: skip
+            "accelerogram_pieces": len(channel_results),
+            "piece_failures": failures,
+            "fits": len(results),
+            "fits_failed": n_fail,
+            "written": [str(p) for p in written],
+            "skipped_not_discharge": not_discharges,
+            "failed_files": problems,
+            "elapsed_s": round(time.monotonic() - t0, 3),
+        }
+        print(json.dumps(doc), flush=True)
+    return status
