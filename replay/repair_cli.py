@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from drivers.cli_help import HelpFormatter
+from drivers.outputs import PARTIAL_SUFFIX
 from replay.mcap_reader import RecordingReadError
 from replay.mcap_writer import COMPRESSIONS
 from replay.repair import RepairError, default_output, repair
@@ -29,7 +30,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--output",
         default=None,
         metavar="OUT.mcap",
-        help="output file (None: IN.repaired.mcap)",
+        help="output file (default: IN.repaired.mcap; for a killed recorder's OUT.mcap.partial: "
+        "OUT.mcap, the name it would have had)",
     )
     p.add_argument(
         "--in-place",
@@ -50,11 +52,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _default_output(path: str) -> str:
+    if path.endswith(PARTIAL_SUFFIX) and len(path) > len(PARTIAL_SUFFIX):
+        return path[: -len(PARTIAL_SUFFIX)]
+    return default_output(path)
+
+
 def run(args: argparse.Namespace) -> int:
     if args.in_place and args.output:
         print("siloquake repair: --in-place and --output exclude each other", file=sys.stderr)
         return 2
-    dst = args.input if args.in_place else (args.output or default_output(args.input))
+    dst = args.input if args.in_place else (args.output or _default_output(args.input))
     try:
         result = repair(
             args.input, dst, compression=args.compression, force=args.force, overwrite=args.force

@@ -245,12 +245,13 @@ def _publish_paced(pub: BlockPublisher, batches, speed: float, until=None) -> li
 
 def test_sigkill_leaves_a_file_that_replays_every_block_before_the_last_chunk(tmp_path):
     drivers, batches = sim_blocks(4.0, seed=7)
-    out = str(tmp_path / "killed.mcap")
+    final = str(tmp_path / "killed.mcap")
+    out = final + ".partial"  # a killed recorder never got to rename it
     ep = f"tcp/127.0.0.1:{free_port()}"
     flush_s = 0.25
     with open_session(ZenohOptions(listen=[ep])) as pub_s:
         pub = BlockPublisher(pub_s, drivers.run_info())
-        proc = _start_recorder(ep, out, "--flush-every", str(flush_s))
+        proc = _start_recorder(ep, final, "--flush-every", str(flush_s))
         wait_matching(pub_s, batches[0][0].key)
         killed_at = []
 
@@ -265,6 +266,7 @@ def test_sigkill_leaves_a_file_that_replays_every_block_before_the_last_chunk(tm
         put_times = _publish_paced(pub, batches, speed=1.0, until=kill_after_2_5_s)
         pub.close()
     assert killed_at and proc.returncode == -signal.SIGKILL
+    assert not os.path.exists(final)
     sent = [b for batch in batches for b in batch]
     sent_at = [t for batch, t in zip(batches, put_times, strict=False) for _b in batch]
 
@@ -296,8 +298,8 @@ def test_sigkill_leaves_a_file_that_replays_every_block_before_the_last_chunk(tm
     assert main(["info", out]) == 0
     _stats, replayed, _ = replay_to_fresh_network(out, msgs[0].key, len(msgs))
     assert by_key((k, p) for k, p, _t in replayed) == got
-    assert main(["repair", out]) == 0
-    with open(str(tmp_path / "killed.repaired.mcap"), "rb") as f:
+    assert main(["repair", out]) == 0  # into the name it would have had
+    with open(final, "rb") as f:
         reader = make_reader(f)
         assert reader.get_summary().statistics.message_count == len(msgs)
 

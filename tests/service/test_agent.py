@@ -303,8 +303,10 @@ def test_demo_end_to_end(tmp_path, scenario):
     )
     assert out.returncode == 0, out.stdout + out.stderr
     text = out.stdout
-    assert (tmp_path / f"{scenario}_seed2.mcap").exists()
-    assert (tmp_path / f"{scenario}_seed2_alerts.mcap").exists()
+    (run,) = tmp_path.glob(f"{scenario}-*Z")  # each demo run writes into its own folder
+    assert (run / f"{scenario}_seed2.mcap").exists()
+    assert (run / f"{scenario}_seed2_alerts.mcap").exists()
+    assert f"siloquake info {run / f'{scenario}_seed2.mcap'}" in text
     if scenario == "quiet":
         assert "alerts raised: 0 (none)" in text
     else:
@@ -346,7 +348,8 @@ def test_recorder_keeps_agent_records_with_their_schema(tmp_path):
     from agent.cli import main
 
     assert main(["demo", "--duration", "12", "--speed", "max", "--out", str(tmp_path)]) == 0
-    with open(tmp_path / "model-400-quake_seed1.mcap", "rb") as f:
+    (run,) = tmp_path.glob("model-400-quake-*")
+    with open(run / "model-400-quake_seed1.mcap", "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         alerts = [
             m.rule

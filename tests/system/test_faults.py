@@ -476,7 +476,9 @@ def test_recorder_disk_full_says_so_keeps_its_file_and_agent_goes_on(procs, netw
     err = procs.text("record", "err")
     assert rc == 3, (rc, err, procs.text("record"))
     assert "RECORDING FAILED" in err and "File too large" in err, err
-    assert os.path.getsize(rec_path) <= FSIZE_LIMIT
+    partial = tmp_path / "full.mcap.partial"  # a failed recording keeps its .partial name
+    assert not rec_path.exists() and str(partial) in err
+    assert os.path.getsize(partial) <= FSIZE_LIMIT
 
     # The agent keeps monitoring after the recorder died.
     wait_until(
@@ -491,7 +493,7 @@ def test_recorder_disk_full_says_so_keeps_its_file_and_agent_goes_on(procs, netw
     import re
 
     durable = int(re.search(r"keeps the (\d+) messages", err).group(1))
-    with Recording(str(rec_path)) as rec:
+    with Recording(str(partial)) as rec:
         msgs = list(rec.messages())
         assert rec.recovery.status == "truncated"
         data = list(rec.messages(keys=[f"silo/{BIN}/ni/**", f"silo/{BIN}/hbm/**"]))
@@ -501,7 +503,7 @@ def test_recorder_disk_full_says_so_keeps_its_file_and_agent_goes_on(procs, netw
         assert wire.decode_block(m.payload).key == m.key and m.payload in sent
     # ... and repairable into a complete file.
     fixed = tmp_path / "fixed.mcap"
-    r = subprocess.run(cli("repair", rec_path, "-o", fixed), capture_output=True, text=True)
+    r = subprocess.run(cli("repair", partial, "-o", fixed), capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
     with Recording(str(fixed)) as rec:
         assert rec.recovery.status == "complete"
