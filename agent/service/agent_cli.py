@@ -435,6 +435,16 @@ def _run_folder(out: Path, scenario: str) -> Path:
 
 def run_demo(args: argparse.Namespace) -> int:
     print("demo: starting (loading the numerical libraries) ...", flush=True)
+    t0 = time.monotonic()
+    # What the heartbeat says while nothing else is printed ("" = nothing: another part talks).
+    beat = {
+        "line": lambda: f"  ... loading the numerical libraries ({time.monotonic() - t0:.0f} s)"
+    }
+    with Heartbeat(lambda: beat["line"]()):
+        return _run_demo(args, beat)
+
+
+def _run_demo(args: argparse.Namespace, beat: dict) -> int:
     from agent.service.runtime import AgentRuntime  # scipy and numba: seconds on a busy machine
     from drivers.publisher import parse_speed
     from drivers.scenarios import get_scenario
@@ -459,9 +469,11 @@ def run_demo(args: argparse.Namespace) -> int:
     except (ConfigError, ValueError) as exc:
         print(f"siloquake demo: {cli_message(exc)}", file=sys.stderr)
         return 2
+    beat["line"] = lambda: ""  # ensure_compiled has its own "still compiling" line
     ensure_compiled(
         scenario.name, hht=not args.no_hht, say=lambda line: print(f"demo: {line}", flush=True)
     )
+    beat["line"] = lambda: "  ... starting the drivers, the agent and the recorder"
     folder = _run_folder(out, scenario.name)
     mcap_path = folder / f"{scenario.name}_seed{args.seed}.mcap"
     journal_path = Path(args.journal or folder / f"{scenario.name}_seed{args.seed}_alerts.mcap")
@@ -508,21 +520,23 @@ def run_demo(args: argparse.Namespace) -> int:
         try:
             for t in (agent_thread, rec_thread):
                 t.start()
-            with Heartbeat(lambda: _progress(runtime, recorder)):
-                publishing.set()
-                try:
-                    publish_on(
-                        drivers_session, drivers, duration, speed, wait_subscriber_s=20, min_peers=2
-                    )
-                except KeyboardInterrupt:
-                    pass  # the handler has stopped the agent and the recorder
-                finally:
-                    publishing.clear()
-                _join_agent(agent_thread, runtime)
+            beat["line"] = lambda: _progress(runtime, recorder)
+            publishing.set()
+            try:
+                publish_on(
+                    drivers_session, drivers, duration, speed, wait_subscriber_s=20, min_peers=2
+                )
+            except KeyboardInterrupt:
+                pass  # the handler has stopped the agent and the recorder
+            finally:
+                publishing.clear()
+            _join_agent(agent_thread, runtime)
+            beat["line"] = lambda: "  ... closing the files"
             recorder.stop("interrupted" if interrupted.is_set() else "demo finished")
             rec_thread.join()
         finally:
             _restore(previous)
+    beat["line"] = lambda: ""
     print(format_summary(runtime.summary))
     status = _exit_status(runtime.summary, args.rrd)
     print("files written:")
