@@ -67,7 +67,7 @@ def make(name: str, out_dir: str) -> str:
     from agent.cli import main
 
     path = os.path.join(out_dir, name)
-    code = main(command(name, out_dir)[1:])
+    code = main([*command(name, out_dir)[1:], "--force"])  # replacing is the point here
     if code != 0:
         raise RuntimeError(f"generating {name} failed with exit code {code}")
     return path

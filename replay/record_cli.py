@@ -179,6 +179,10 @@ def _check(args: argparse.Namespace) -> None:
     if args.status_every < 0:
         raise ValueError(f"--status-every must not be negative, got {args.status_every}")
     wire.check_name("bin_id", args.bin_id)
+    if args.from_sim:
+        from drivers.scenarios import get_scenario
+
+        get_scenario(args.from_sim)
     _check_outputs(args)
 
 

@@ -314,7 +314,9 @@ def test_replay_json_summary(capsys):
     doc = json.loads(capsys.readouterr().out)
     with Recording(QUIET) as rec:
         data = [m for m in rec.messages() if "/agent/" not in m.key]
-    assert rc == 0 and doc["command"] == "replay" and doc["messages"] == len(data) == 2084
+    assert (
+        rc == 0 and doc["command"] == "replay" and doc["messages"] == len(data) == 2100
+    )  # 10 s: 16 x 100 + 4 x 100 + 100
     assert doc["recovery"] == {QUIET: "complete"}
 
 
