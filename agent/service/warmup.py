@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-MESSAGE = "compiling numerical kernels, first run only, about a minute ..."
+MESSAGE = "compiling numerical kernels, first run only, about a minute (more on a busy machine) ..."
 HEARTBEAT_S = 3.0  # a line at least this often (a kernel compile can hold the GIL ~1 s)
 WARMUP_SIM_S = 12.0  # simulated seconds: the HHT window (10 s) fills and one hop runs
 
