@@ -460,6 +460,7 @@ def _run_demo(args: argparse.Namespace, beat: dict) -> int:
         _check_rrd_rotation(args)
         _check_ports(args)
         if args.rrd:  # an explicit PATH; a bare --rrd writes into the run folder
+            Path(args.rrd).parent.mkdir(parents=True, exist_ok=True)  # as --out is made
             _check_rrd_output(args)
         _check_journal(args.journal, fresh=True, force=args.force)
         out = Path(args.out)
