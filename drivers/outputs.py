@@ -97,15 +97,13 @@ def atomic_file(path: str | os.PathLike, force: bool = False) -> Iterator[str]:
 def check_output_dir(
     path: str | os.PathLike, *, force: bool = False, option: str = "output"
 ) -> Path:
-    """Refuse an existing non-empty folder unless ``force``, and a path that is a file."""
+    """Refuse an existing non-empty folder unless ``force``, and a path that is a file (missing
+    parent folders are made, as ``mkdir -p`` would)."""
     out = Path(path)
     if out.exists() and not out.is_dir():
         raise OutputError(f"{option} {out} is a file, not a folder")
     if out.is_dir() and any(out.iterdir()) and not force:
         raise OutputError(f"{option} {out} is not empty: choose another folder or pass --force")
-    parent = out.parent if str(out.parent) else Path(".")
-    if not out.exists() and not parent.is_dir():
-        raise OutputError(f"{option} {out}: folder {parent} does not exist")
     return out
 
 
