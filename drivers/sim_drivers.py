@@ -10,6 +10,7 @@ Zenoh: the same blocks feed the publisher, the recorder's offline generator and 
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -47,7 +48,7 @@ def cli_message(exc: Exception) -> str:
     """A parameter error of the drivers or simulator, worded with the option a user typed."""
     text = str(exc)
     for name, option in _OPTIONS.items():
-        text = text.replace(name, option)
+        text = re.sub(rf"(?<![-\w]){name}\b", option, text)
     return text
 
 
