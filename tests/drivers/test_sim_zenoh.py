@@ -77,14 +77,15 @@ def test_subscriber_in_another_process_receives_every_block_of_a_60_s_discharge(
     for key, ch in watcher.continuity.channels.items():
         rate = infos[key].sample_rate_hz
         block_n = max(1, round(rate * 0.1))
-        n_blocks = int(DURATION_S * rate) // block_n
+        n_samples = round(DURATION_S * rate)  # whole seconds: the last block may be shorter
+        n_blocks = -(-n_samples // block_n)
         assert ch.clean, (key, ch)
         assert ch.blocks == n_blocks and ch.last_seq == n_blocks - 1, key
-        assert ch.samples == n_blocks * block_n, key
+        assert ch.samples == n_samples, key
         assert ch.sample_rate_hz == rate
         # Timestamps follow the sample rate from the first sample on.
         assert ch.first_t0_ns == START_NS
-        assert ch.end_ns == wire.sample_time_ns(START_NS, n_blocks * block_n, rate)
+        assert ch.end_ns == wire.sample_time_ns(START_NS, n_samples, rate)
 
 
 def test_published_bytes_equal_the_offline_drivers():
