@@ -187,15 +187,26 @@ class SimulatedDrivers:
             t_next = min(step * self.block_s, end_s)
             if t_next <= self._t_s:
                 break
-            last = t_next >= end_s
-            yield self.advance(t_next, final=last)
-            if last:
+            yield self.advance(t_next)
+            if t_next >= end_s:
+                # As a driver that stops delivers its last partial read: the samples left over,
+                # one shorter block per channel, in a batch of their own (a batch never holds
+                # two blocks of one channel), so whole seconds give whole seconds of samples.
+                rest = self.flush()
+                if rest:
+                    yield rest
                 break
 
-    def advance(self, t_end_s: float, final: bool = False) -> list[wire.Block]:
-        """Simulate up to ``t_end_s`` and cut the full blocks; with ``final`` (the end of the
-        run, as a driver stopping) also the samples left over, as one shorter last block, so a
-        run of whole seconds gives whole seconds of samples on every channel."""
+    def flush(self) -> list[wire.Block]:
+        """The samples cut so far but not yet sent, as one shorter block per channel."""
+        out: list[wire.Block] = []
+        for stream in self._streams.values():
+            if stream.buf is not None and stream.buf.size:
+                out.extend(self._cut(stream, stream.buf[:0], stream.flags[:0], final=True))
+        out.sort(key=lambda b: (b.t0_ns, b.source, b.quantity, b.channel_id))
+        return out
+
+    def advance(self, t_end_s: float) -> list[wire.Block]:
         chunk = self.sim.advance(t_end_s)
         self._t_s = t_end_s
         out: list[wire.Block] = []
@@ -207,10 +218,6 @@ class SimulatedDrivers:
             if part is None or part.samples.size == 0:
                 continue
             out.extend(self._cut(stream, part.samples, part.flags))
-        if final:
-            for stream in self._streams.values():
-                if stream.buf is not None and stream.buf.size:
-                    out.extend(self._cut(stream, stream.buf[:0], stream.flags[:0], final=True))
         out.sort(key=lambda b: (b.t0_ns, b.source, b.quantity, b.channel_id))
         return out
 
