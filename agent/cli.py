@@ -10,6 +10,7 @@ import argparse
 import importlib
 import sys
 
+from drivers.cli_help import HelpFormatter
 from drivers.errors import SiloquakeError
 
 # (subcommand, "module[:function]", help); the function (default ``register``) adds the
@@ -45,7 +46,7 @@ class _Subcommands(argparse._SubParsersAction):
 
     def add_parser(self, name: str, **kwargs):
         kwargs.setdefault("help", _HELP[name])
-        kwargs.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
+        kwargs.setdefault("formatter_class", HelpFormatter)
         return super().add_parser(name, **kwargs)
 
 
@@ -60,7 +61,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
             "Streaming monitoring of silo quaking on iron-ore Train Load Out bins: simulated "
             "drivers, recording and replay over Eclipse Zenoh, online estimation and alerts."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     parser.add_argument(
         "--version", action="store_true", default=argparse.SUPPRESS, help="print the version"

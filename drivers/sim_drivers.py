@@ -9,6 +9,8 @@ Zenoh: the same blocks feed the publisher, the recorder's offline generator and 
 
 from __future__ import annotations
 
+import math
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -35,6 +37,19 @@ TRUTH_QUANTITIES = {
     "stiffness": "stiffness",
 }
 TRUTH_DEVICE = "simulator"
+MAX_BLOCK_S = 10.0  # a choice: longest device read accepted (alert latency grows with it)
+
+
+# The drivers' and simulator's parameter names -> the command-line options that set them.
+_OPTIONS = {"accel_rate_hz": "--accel-rate", "block_s": "--block", "seed": "--seed"}
+
+
+def cli_message(exc: Exception) -> str:
+    """A parameter error of the drivers or simulator, worded with the option a user typed."""
+    text = str(exc)
+    for name, option in _OPTIONS.items():
+        text = re.sub(rf"(?<![-\w]){name}\b", option, text)
+    return text
 
 
 @dataclass
@@ -76,8 +91,11 @@ class SimulatedDrivers:
         start_ns: int = 0,
         truth: bool = False,
     ) -> None:
-        if not block_s > 0:
-            raise ValueError(f"block_s must be positive, got {block_s}")
+        if not (math.isfinite(block_s) and 0 < block_s <= MAX_BLOCK_S):
+            raise ValueError(
+                f"block_s must be in (0, {MAX_BLOCK_S:g}] s (a longer device read delays every "
+                f"alert by as much), got {block_s}"
+            )
         self.scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
         self.seed = int(seed)
         self.bin_id = wire.check_name("bin_id", bin_id)
@@ -89,6 +107,11 @@ class SimulatedDrivers:
         self._streams: dict[str, _Stream] = {}
         for spec in self.sim.sensors:
             rate = self.sim.rates[spec.channel_id]
+            if rate * self.block_s < 1.0 - 1e-9:
+                raise ValueError(
+                    f"block_s {block_s:g} s is shorter than one sample of {spec.channel_id} at "
+                    f"{rate:g} S/s: a block must hold at least {1 / rate:g} s"
+                )
             self._streams[spec.channel_id] = _Stream(
                 spec.source,
                 spec.device_id,
@@ -166,7 +189,22 @@ class SimulatedDrivers:
                 break
             yield self.advance(t_next)
             if t_next >= end_s:
+                # As a driver that stops delivers its last partial read: the samples left over,
+                # one shorter block per channel, in a batch of their own (a batch never holds
+                # two blocks of one channel), so whole seconds give whole seconds of samples.
+                rest = self.flush()
+                if rest:
+                    yield rest
                 break
+
+    def flush(self) -> list[wire.Block]:
+        """The samples cut so far but not yet sent, as one shorter block per channel."""
+        out: list[wire.Block] = []
+        for stream in self._streams.values():
+            if stream.buf is not None and stream.buf.size:
+                out.extend(self._cut(stream, stream.buf[:0], stream.flags[:0], final=True))
+        out.sort(key=lambda b: (b.t0_ns, b.source, b.quantity, b.channel_id))
+        return out
 
     def advance(self, t_end_s: float) -> list[wire.Block]:
         chunk = self.sim.advance(t_end_s)
@@ -183,15 +221,20 @@ class SimulatedDrivers:
         out.sort(key=lambda b: (b.t0_ns, b.source, b.quantity, b.channel_id))
         return out
 
-    def _cut(self, s: _Stream, samples: np.ndarray, flags: np.ndarray) -> Iterator[wire.Block]:
+    def _cut(
+        self, s: _Stream, samples: np.ndarray, flags: np.ndarray, final: bool = False
+    ) -> Iterator[wire.Block]:
         samples = samples.astype(s.dtype, copy=False)
         flags = np.asarray(flags, dtype=np.uint8)
         if s.buf is not None and s.buf.size:
             samples = np.concatenate([s.buf, samples])
             flags = np.concatenate([s.flags, flags])
         n_full = samples.size // s.block_n
-        for i in range(n_full):
-            sl = slice(i * s.block_n, (i + 1) * s.block_n)
+        bounds = [(i * s.block_n, (i + 1) * s.block_n) for i in range(n_full)]
+        if final and samples.size > n_full * s.block_n:
+            bounds.append((n_full * s.block_n, samples.size))
+        for a, b in bounds:
+            sl = slice(a, b)
             yield wire.Block(
                 bin_id=self.bin_id,
                 source=s.source,
@@ -206,6 +249,6 @@ class SimulatedDrivers:
                 quality=int(np.bitwise_or.reduce(flags[sl])),
             )
             s.seq += 1
-            s.next_index += s.block_n
-        rest = n_full * s.block_n
+            s.next_index += b - a
+        rest = bounds[-1][1] if bounds else 0
         s.buf, s.flags = samples[rest:], flags[rest:]
