@@ -17,10 +17,12 @@ import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
+from drivers.errors import SiloquakeError
+
 PARTIAL_SUFFIX = ".partial"
 
 
-class OutputError(ValueError):
+class OutputError(SiloquakeError, ValueError):
     """An output the command must not write (exists, is an input, cannot be created)."""
 
 

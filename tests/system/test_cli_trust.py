@@ -114,7 +114,7 @@ def test_every_bad_argument_is_refused_first_with_one_clear_message(tmp_path, ca
 
 
 def test_help_texts_say_each_default_once_and_hold_no_markup():
-    for name, _module in SUBCOMMANDS:
+    for name, *_rest in SUBCOMMANDS:
         parser = build_parser(name)
         sub = next(a for a in parser._actions if a.dest == "command").choices[name]
         text = sub.format_help()
