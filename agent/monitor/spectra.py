@@ -13,10 +13,10 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 import scipy.optimize
 from numba import njit
 
@@ -346,23 +346,72 @@ class ResponseSpectrum:
     sa: np.ndarray
 
 
-def _nj_matrices(omega: float, zeta: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact step matrices for u'' + 2 zeta omega u' + omega^2 u = -a_g with a_g linear in a
-    step: [u, v]_{i+1} = A [u, v]_i + B [a_i, a_{i+1}] (Nigam & Jennings 1969; here obtained
-    as the first-order-hold discretisation via one block matrix exponential, Van Loan 1978)."""
-    F = np.array([[0.0, 1.0], [-(omega**2), -2.0 * zeta * omega]])
-    G = np.array([0.0, -1.0])
-    M = np.zeros((4, 4))
-    M[:2, :2] = F * dt
-    M[:2, 2] = G * dt
-    M[2, 3] = 1.0
-    E = scipy.linalg.expm(M)
-    A = E[:2, :2]
-    # with the input a(s) = a_i + (a_{i+1} - a_i) s / dt the augmented exponential gives
-    # x_{i+1} = A x_i + E[:2, 2] a_i + E[:2, 3] (a_{i+1} - a_i)
-    gam0 = E[:2, 2]
-    gam1 = E[:2, 3]
-    B = np.column_stack([gam0 - gam1, gam1])
+def _phi12(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """phi1(z) = (e^z - 1) / z and phi2(z) = (e^z - 1 - z) / z^2 of complex ``z``, elementwise,
+    without the cancellation of the direct formulas at small |z| (Taylor series there)."""
+    z = np.asarray(z, dtype=np.complex128)
+    small = np.abs(z) < 1.0
+    # |z| < 1: 22 terms of sum z^k / (k + 1)! and sum z^k / (k + 2)! reach double precision
+    zs = np.where(small, z, 0.0)
+    p1 = np.zeros_like(zs)
+    p2 = np.zeros_like(zs)
+    fact1, fact2 = float(math.factorial(23)), float(math.factorial(24))
+    for k in range(22, -1, -1):
+        p1 = p1 * zs + 1.0 / fact1
+        p2 = p2 * zs + 1.0 / fact2
+        fact1 /= k + 1
+        fact2 /= k + 2
+    zl = np.where(small, 1.0, z)
+    em1 = np.expm1(zl)
+    p1 = np.where(small, p1, em1 / zl)
+    p2 = np.where(small, p2, (em1 - zl) / (zl * zl))
+    return p1, p2
+
+
+def _sdof_coefficients(omega: np.ndarray, zeta: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact step matrices of u'' + 2 zeta omega u' + omega^2 u = -a_g with a_g linear within
+    each step: [u, v]_{i+1} = A [u, v]_i + B [a_i, a_{i+1}] (Nigam & Jennings 1969; Chopra,
+    Dynamics of Structures, 5.2 "interpolation of excitation"), for every omega at once.
+
+    In state form x' = F x + g a_g, g = (0, -1), the step is A = e^(F dt) and, for the input
+    a_i + (a_{i+1} - a_i) s / dt, x_{i+1} = A x_i + dt phi1(F dt) g a_i
+    + dt phi2(F dt) g (a_{i+1} - a_i). F has the eigenvalues lambda = -zeta omega
+    +- i omega_d, so any f(F dt) = Re f(z) I + Im f(z) / (omega_d dt) (F dt - Re z I) with
+    z = lambda dt (Sylvester's formula for a 2 x 2 matrix with conjugate eigenvalues), and f is
+    a scalar function of one complex number per oscillator. The same figures as the 4 x 4
+    block matrix exponential (Van Loan 1978) that the older code took with ``scipy.linalg.expm``
+    per oscillator, to about 1e-13 (tests), in vectorised numpy.
+
+    omega : (p,) natural circular frequencies, rad/s (> 0); zeta in [0, 1); dt in s.
+    Returns A, B of shape (p, 2, 2).
+    """
+    w = np.asarray(omega, dtype=np.float64)
+    wd = w * np.sqrt(1.0 - zeta * zeta)
+    alpha_dt = -zeta * w * dt
+    beta_dt = wd * dt
+    z = alpha_dt + 1j * beta_dt
+    p1, p2 = _phi12(z)
+    ez = np.exp(z)
+
+    def second_column(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # column 2 of f(F dt), F dt - Re(z) I = [[zeta w dt, dt], [-w^2 dt, -zeta w dt]]
+        q = f.imag / beta_dt
+        return q * dt, f.real + q * alpha_dt
+
+    q = ez.imag / beta_dt
+    A = np.empty((w.size, 2, 2))
+    A[:, 0, 0] = ez.real - q * alpha_dt
+    A[:, 0, 1] = q * dt
+    A[:, 1, 0] = -q * w * w * dt
+    A[:, 1, 1] = ez.real + q * alpha_dt
+    g0u, g0v = second_column(p1)
+    g1u, g1v = second_column(p2)
+    # g = (0, -1): gamma0 = -dt phi1[:, 1], gamma1 = -dt phi2[:, 1]; B = [gamma0 - gamma1, gamma1]
+    B = np.empty((w.size, 2, 2))
+    B[:, 0, 0] = -dt * (g0u - g1u)
+    B[:, 1, 0] = -dt * (g0v - g1v)
+    B[:, 0, 1] = -dt * g1u
+    B[:, 1, 1] = -dt * g1v
     return A, B
 
 
@@ -461,10 +510,7 @@ def response_spectrum(
     pos = T > 0
     Tp = T[pos]
     omega = 2.0 * np.pi / Tp
-    A = np.empty((Tp.size, 2, 2))
-    B = np.empty((Tp.size, 2, 2))
-    for i, w in enumerate(omega):
-        A[i], B[i] = _nj_matrices(float(w), z, dt)
+    A, B = _sdof_coefficients(omega, z, dt)
     peaks = np.zeros((Tp.size, 3))
     if Tp.size:
         _sdof_peaks(acc, A, B, omega, z, peaks)

@@ -11,11 +11,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.linalg
 import scipy.signal
 
 from agent.monitor.hht import hilbert_spectrum
 from agent.monitor.spectra import (
     SpectrumInputError,
+    _sdof_coefficients,
+    _sdof_peaks,
     fit_sqrs,
     marginal_spectrum,
     response_spectrum,
@@ -208,6 +211,55 @@ def test_response_spectrum_matches_lsim_and_rk4() -> None:
         if (i + 1) % sub == 0:
             umax = max(umax, abs(u))
     assert rs.sd[periods == T][0] == pytest.approx(umax, rel=1e-6)
+
+
+def _expm_coefficients(omega: float, zeta: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Reference: the step matrices from one 4 x 4 block matrix exponential (Van Loan 1978),
+    what response_spectrum used before its closed form."""
+    M = np.zeros((4, 4))
+    M[:2, :2] = np.array([[0.0, 1.0], [-(omega**2), -2.0 * zeta * omega]]) * dt
+    M[:2, 2] = np.array([0.0, -1.0]) * dt
+    M[2, 3] = 1.0
+    E = scipy.linalg.expm(M)
+    return E[:2, :2], np.column_stack([E[:2, 2] - E[:2, 3], E[:2, 3]])
+
+
+@pytest.mark.parametrize("dt", [1 / 2048, 1 / 200, 0.02])
+@pytest.mark.parametrize("zeta", [0.0, 0.02, 0.05, 0.3, 0.9])
+def test_closed_form_step_coefficients_equal_the_matrix_exponential(dt, zeta) -> None:
+    # the analyze grid (0.2-50 Hz) and beyond: omega dt from 6e-4 (Taylor branch) to 60
+    omega = 2 * np.pi * np.geomspace(0.05, 500.0, 40)
+    A, B = _sdof_coefficients(omega, zeta, dt)
+    for i, w in enumerate(omega):
+        Ae, Be = _expm_coefficients(float(w), zeta, dt)
+        # entries near zero (sin(omega dt) ~ 0) are compared on their natural scale:
+        # displacement ~ 1/omega of velocity; B's rows ~ min(dt, 1/omega)^2 and min(dt, 1/omega)
+        h = min(dt, 1.0 / w)
+        scale_a = np.array([[1.0, 1.0 / w], [w, 1.0]])
+        scale_b = np.array([[h * h, h * h], [h, h]])
+        assert np.all(np.abs(A[i] - Ae) <= 1e-10 * np.abs(Ae) + 1e-13 * scale_a), (w, A[i], Ae)
+        assert np.all(np.abs(B[i] - Be) <= 1e-10 * np.abs(Be) + 1e-13 * scale_b), (w, B[i], Be)
+
+
+def test_response_spectrum_equals_the_expm_recurrence_on_an_accelerogram() -> None:
+    dt = 1 / 2048
+    acc = _synthetic_accelerogram(dt, 12.0, 11)
+    periods = 1 / np.geomspace(0.2, 50.0, 60)
+    for zeta in (0.02, 0.05):
+        rs = response_spectrum(acc, dt, periods, zeta)
+        # the same recurrence with the expm coefficients, run by the same kernel
+        omega = 2 * np.pi / periods
+        A = np.empty((periods.size, 2, 2))
+        B = np.empty((periods.size, 2, 2))
+        for i, w in enumerate(omega):
+            A[i], B[i] = _expm_coefficients(float(w), zeta, dt)
+        n_pad = int(np.ceil(periods.max() / dt)) + 1
+        x = np.concatenate([[0.0], acc, np.zeros(n_pad)])
+        peaks = np.zeros((periods.size, 3))
+        _sdof_peaks(x, A, B, omega, zeta, peaks)
+        np.testing.assert_allclose(rs.sd, peaks[:, 0], rtol=1e-10)
+        np.testing.assert_allclose(rs.sv, peaks[:, 1], rtol=1e-10)
+        np.testing.assert_allclose(rs.sa, peaks[:, 2], rtol=1e-10)
 
 
 def test_response_spectrum_limits() -> None:
