@@ -1,9 +1,12 @@
 """What is in a recording: duration, channels, rates, message counts, gaps, metadata.
 
-Works on complete and on truncated/damaged files (it says how much it recovered). Gaps are
-recomputed from the recovered blocks' sequence numbers and timestamps, so they are reported even
-for a file whose recorder was killed before it could write its own continuity report; the stored
-report, when there is one, is shown beside it.
+Works on complete and on truncated/damaged files: what was recovered and lost is the shared
+:class:`replay.recovery.RecoveryReport` (the same account as ``repair``, ``replay``, ``analyze``
+and ``export`` give). Agent records (alerts, data-quality, spectrum summaries) in a recording and
+the agent's alert journal are decoded and summarised. Gaps are recomputed from the recovered
+blocks' sequence numbers and timestamps, so they are reported even for a file whose recorder was
+killed before it could write its own continuity report; the stored report, when there is one, is
+shown beside it.
 """
 
 from __future__ import annotations
@@ -14,7 +17,9 @@ from drivers import wire
 from drivers.continuity import ContinuityTracker
 from replay import metadata as md
 from replay.blocks import peek_block
+from replay.keys import KeyFilter
 from replay.mcap_reader import Recording
+from replay.recovery import KIND_JOURNAL, build_report, format_report
 
 
 def describe(path: str, keys: list[str] | None = None) -> dict:
@@ -22,10 +27,17 @@ def describe(path: str, keys: list[str] | None = None) -> dict:
     with Recording(path) as rec:
         tracker = ContinuityTracker()
         per_key: dict[str, dict] = {}
+        counts: dict[str, int] = {}
+        records: dict[str, dict] = {}
         raw = undecodable = 0
         t_first = t_last = None
         acq_first = acq_last = None
         for m in rec.messages(keys=keys):
+            counts[m.key] = counts.get(m.key, 0) + 1
+            record_type = rec.record_type(m.channel_id)
+            if record_type is not None:
+                _observe_record(records, record_type, m)
+                continue
             t_first = m.log_time_ns if t_first is None else min(t_first, m.log_time_ns)
             t_last = m.log_time_ns if t_last is None else max(t_last, m.log_time_ns)
             ch = per_key.get(m.key)
@@ -75,12 +87,18 @@ def describe(path: str, keys: list[str] | None = None) -> dict:
             ch["quality_blocks"] = dict(c.quality_blocks) if c else {}
         infos = rec.channel_infos()
         runs = rec.runs()
+        recovery = build_report(rec, counts, tracker, accept=KeyFilter(keys) if keys else None)
+        for r in records.values():
+            r.pop("_alerts", None)
         report = {
             "file": path,
             "file_bytes": rec.size,
-            "status": rec.recovery.status,
-            "recovery": rec.recovery.to_dict(),
-            "recovery_line": rec.recovery.summary_line(),
+            "status": recovery.status,
+            "kind": recovery.kind,
+            "intact": recovery.intact,
+            "recovery": recovery.to_dict(),
+            "recovery_line": format_report(recovery, detail=False),
+            "recovery_text": format_report(recovery, start_ns=rec.start_ns),
             "library": rec.header_library,
             "messages": rec.recovery.messages_read,
             "raw_messages": raw,
@@ -92,6 +110,7 @@ def describe(path: str, keys: list[str] | None = None) -> dict:
             "acquisition_end_ns": acq_last,
             "acquisition_s": (acq_last - acq_first) / 1e9 if acq_first is not None else 0.0,
             "channels": dict(sorted(per_key.items())),
+            "agent_records": dict(sorted(records.items())),
             "channels_with_metadata": sorted(k for k in per_key if k in infos),
             "channels_without_metadata": sorted(k for k in per_key if k not in infos),
             "continuity_clean": all(c.clean for c in tracker.channels.values()),
@@ -147,6 +166,38 @@ def describe(path: str, keys: list[str] | None = None) -> dict:
     return report
 
 
+def _observe_record(records: dict[str, dict], record_type: str, m) -> None:
+    """Count one agent record by type (and alerts by kind, severity and rule)."""
+    name = record_type.rsplit(".", 1)[-1]
+    r = records.setdefault(
+        name,
+        {"messages": 0, "undecodable": 0, "first_ns": None, "last_ns": None, "keys": []},
+    )
+    r["messages"] += 1
+    if m.key not in r["keys"]:
+        r["keys"].append(m.key)
+    r["first_ns"] = m.log_time_ns if r["first_ns"] is None else min(r["first_ns"], m.log_time_ns)
+    r["last_ns"] = m.log_time_ns if r["last_ns"] is None else max(r["last_ns"], m.log_time_ns)
+    decode = wire.RECORD_DECODERS.get(record_type)
+    if decode is None:
+        return
+    try:
+        msg = decode(m.payload)
+    except wire.WireError:
+        r["undecodable"] += 1
+        return
+    if record_type == wire.ALERT_RECORD_TYPE:
+        for field_name, value in (
+            ("kinds", msg.kind),
+            ("severities", msg.severity),
+            ("rules", msg.rule),
+        ):
+            d = r.setdefault(field_name, {})
+            d[value] = d.get(value, 0) + 1
+        r.setdefault("_alerts", set()).add(msg.alert_id)
+        r["alerts"] = len(r["_alerts"])
+
+
 def _stored(rec: Recording, name: str) -> dict | None:
     data = next(iter(rec.metadata_named(name)), None)
     if data is None:
@@ -157,16 +208,29 @@ def _stored(rec: Recording, name: str) -> dict | None:
 
 def format_text(d: dict) -> str:
     """Human-readable report of :func:`describe`."""
-    lines = [f"{d['file']}  ({d['file_bytes'] / 1e6:.2f} MB, {d['status']})"]
-    if d["status"] != "complete":
-        lines.append(f"  {d['recovery_line']}")
-        for p in d["recovery"]["problems"][:5]:
-            lines.append(f"    - {p}")
+    state = "intact" if d["intact"] else d["status"]
+    lines = [f"{d['file']}  ({d['file_bytes'] / 1e6:.2f} MB, {d['kind'] or 'file'}, {state})"]
+    lines += [f"  {s}" for s in d["recovery_text"].splitlines()]
     lines.append(f"  written by: {d['library'] or '?'}")
-    lines.append(
-        f"  duration: {d['duration_s']:.3f} s of log time, {d['acquisition_s']:.3f} s "
-        f"of acquisition; {d['messages']} messages on {len(d['channels'])} channels"
-    )
+    journal = d["kind"] == KIND_JOURNAL
+    if not journal:
+        lines.append(
+            f"  duration: {d['duration_s']:.3f} s of log time, {d['acquisition_s']:.3f} s "
+            f"of acquisition; {d['messages']} messages on {len(d['channels'])} channels"
+        )
+    for name, r in d["agent_records"].items():
+        span = (r["last_ns"] - r["first_ns"]) / 1e9 if r["first_ns"] is not None else 0.0
+        line = (
+            f"  agent records: {r['messages']} {name} on {len(r['keys'])} key(s) over {span:.1f} s"
+        )
+        if "alerts" in r:
+            kinds = ", ".join(f"{v} {k}" for k, v in sorted(r["kinds"].items()))
+            line += f": {r['alerts']} alert(s) ({kinds})"
+            rules = ", ".join(f"{k} x{v}" for k, v in sorted(r["rules"].items()))
+            line += f"; rules {rules}"
+        if r["undecodable"]:
+            line += f"; {r['undecodable']} undecodable"
+        lines.append(line)
     for r in d["runs"]:
         marker = f"  REPLAY of {r['replay_source']}" if r["is_replay"] else ""
         lines.append(
@@ -176,14 +240,26 @@ def format_text(d: dict) -> str:
         )
     if d["recording_end"]:
         lines.append(f"  recorder stopped: {d['recording_end'].get('reason', '?')}")
+    elif journal:
+        closed = "closed cleanly" if d["recovery"]["has_summary"] else "not closed (agent killed?)"
+        lines.append(f"  the agent's alert journal ({closed}); no sample blocks by design")
     elif d["status"] != "complete" or d["recording"]:
         lines.append("  recorder did not stop cleanly (no recording_end record)")
     if d["repair"]:
         lines.append(
             f"  repaired from {d['repair'].get('source')} "
             f"({d['repair'].get('source_status')}, "
-            f"{d['repair'].get('lost_bytes')} bytes lost)"
+            f"{d['repair'].get('lost_bytes')} bytes lost"
+            + (
+                f", {d['repair']['blocks_lost']} block(s) lost"
+                if d["repair"].get("blocks_lost")
+                else ""
+            )
+            + ")"
         )
+    if not d["channels"]:
+        lines.append(f"  metadata records: {d['metadata_kinds']}")
+        return "\n".join(lines)
     lines.append("")
     w = max([len(k) for k in d["channels"]] + [10])
     lines.append(

@@ -131,6 +131,12 @@ class Recovery:
     messages_read: int = 0
     unknown_channel_messages: int = 0
     summary_message_count: int | None = None
+    # From the file's Statistics record (written at clean close; None without a summary).
+    summary_chunk_count: int | None = None
+    summary_channel_counts: dict[int, int] | None = None
+    # Chunks whose framing was intact but whose contents are not (CRC, size, decompression):
+    # (record offset, record end, first and last log time in the chunk header ns, reason).
+    bad_chunk_spans: list[tuple[int, int, int, int, str]] = field(default_factory=list)
     full_pass: bool = False
 
     @property
@@ -169,7 +175,7 @@ class Recovery:
         counted = f"{self.messages_read} messages" if self.full_pass else "messages"
         data = (
             "all data intact, only the summary is missing"
-            if self.has_data_end
+            if self.has_data_end and not self.bad_chunks and not self.skipped_bytes
             else f"recovered {counted} in {self.chunks - self.bad_chunks} intact chunks"
         )
         return (
@@ -275,6 +281,27 @@ def _parse_chunk(buf, offset: int, pos: int, end: int) -> ChunkRef:
     if usize > _MAX_CHUNK_UNCOMPRESSED or (compression and usize > _MAX_INFLATION * dlen + 4096):
         raise _Bad(f"implausible uncompressed chunk size {usize}")
     return ChunkRef(offset, end, t_start, t_end, usize, crc, compression, pos, end)
+
+
+def _statistics(rec: Recovery, buf, pos: int, end: int) -> None:
+    """Message, chunk and per-channel message counts of a Statistics record (MCAP spec)."""
+    head = struct.Struct("<QHIIIIQQ")
+    if pos + head.size + 4 > end:
+        if pos + 8 <= end:
+            (rec.summary_message_count,) = _U64.unpack_from(buf, pos)
+        return
+    n_msg, _s, _c, _a, _m, n_chunks, _t0, _t1 = head.unpack_from(buf, pos)
+    rec.summary_message_count, rec.summary_chunk_count = n_msg, n_chunks
+    pos += head.size
+    (n,) = _U32.unpack_from(buf, pos)
+    pos += 4
+    if pos + n > end or n % 10:
+        return
+    counts = {}
+    for i in range(n // 10):
+        cid, count = struct.unpack_from("<HQ", buf, pos + 10 * i)
+        counts[cid] = count
+    rec.summary_channel_counts = counts
 
 
 def _find_chunk(buf, start: int, size: int) -> int | None:
@@ -408,8 +435,7 @@ class Recording:
                 elif opcode == OP_DATA_END:
                     rec.has_data_end = in_summary = True
                 elif opcode == OP_STATISTICS:
-                    if body + 8 <= end:
-                        (rec.summary_message_count,) = _U64.unpack_from(buf, body)
+                    _statistics(rec, buf, body, end)
                 elif opcode == OP_FOOTER:
                     if end + 8 <= size and bytes(buf[end : end + 8]) == MAGIC:
                         rec.has_footer = True
@@ -503,10 +529,28 @@ class Recording:
         except Exception as exc:  # noqa: BLE001 - any decompressor error means a damaged chunk
             if chunk.offset not in self._bad_chunk_offsets:
                 self._bad_chunk_offsets.add(chunk.offset)
-                self.recovery.bad_chunks += 1
-                self.recovery.problems.append(f"chunk at byte {chunk.offset} is damaged: {exc}")
+                rec = self.recovery
+                rec.bad_chunks += 1
+                rec.skipped_bytes += chunk.end - chunk.offset  # its data is lost
+                rec.bad_chunk_spans.append(
+                    (
+                        chunk.offset,
+                        chunk.end,
+                        chunk.message_start_time,
+                        chunk.message_end_time,
+                        str(exc),
+                    )
+                )
+                rec.problems.append(f"chunk at byte {chunk.offset} is damaged: {exc}")
             return None
         return data
+
+    def verify(self) -> Recovery:
+        """Inflate and CRC-check every chunk (messages are not parsed), so that ``recovery``
+        knows about damaged chunk contents before anything is read; returns it."""
+        for chunk in self.chunks:
+            self._chunk_data(chunk)
+        return self.recovery
 
     def _records(self, data, pos, stop, accept, start_ns, end_ns, include_raw, single=False):
         rec = self.recovery
@@ -580,6 +624,15 @@ class Recording:
     def end_ns(self) -> int | None:
         times = [c.message_end_time for c in self.chunks]
         return max(times) if times else None
+
+    def record_type(self, channel_id: int) -> str | None:
+        """Schema name of an agent record channel (``siloquake.v1.AlertRecord``, ...); None for
+        sample-block channels, raw payloads and unknown channels."""
+        ch = self.channels.get(channel_id)
+        schema = self.schemas.get(ch.schema_id) if ch is not None else None
+        if schema is None or schema.name == wire.SAMPLE_BLOCK_TYPE:
+            return None
+        return schema.name
 
     def metadata_named(self, name: str) -> list[dict[str, str]]:
         """Records of one kind: ``name`` itself or ``name/<anything>`` (run and channel records)."""

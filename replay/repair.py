@@ -9,6 +9,7 @@ target and moved into place only when complete, so a crash during repair never l
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 
@@ -19,6 +20,7 @@ from replay.blocks import peek_block
 from replay.mcap_reader import Recording, Recovery
 from replay.mcap_writer import DEFAULT_CHUNK_BYTES, RecordingError, RecordingWriter
 from replay.recorder import continuity_metadata
+from replay.recovery import RecoveryReport, build_report, format_report
 
 _WRITER_FIELDS = (
     "format_version",
@@ -42,6 +44,7 @@ class RepairResult:
     messages: int
     metadata_records: int
     summary: list[str]
+    report: RecoveryReport  # what the source held and lost (the same account ``info`` gives)
 
 
 def default_output(path: str) -> str:
@@ -72,14 +75,19 @@ def repair(
     with Recording(src) as rec:
         if rec.recovery.status == "not-mcap":
             raise RepairError(f"{src} is not an MCAP file: nothing to repair")
+        # A chunk that fails its CRC is found only when inflated: check them all first, so a
+        # file with an intact footer but a bad chunk is salvaged, not called valid.
+        rec.verify()
         if rec.recovery.status == "complete" and not force:
             raise RepairError(
-                f"{src} is complete and valid: nothing to repair (use force to rewrite it anyway)"
+                f"{src} is intact (footer, summary and every chunk CRC check out): nothing to "
+                "repair (use force to rewrite it anyway)"
             )
         original = dict(next(iter(rec.metadata_named(md.RECORDING)), {}))
         recording = {k: v for k, v in original.items() if k not in _WRITER_FIELDS}
         recording["repaired_from"] = os.path.basename(src)
         tracker = ContinuityTracker()
+        counts: dict[str, int] = {}
         n = 0
         try:
             writer = RecordingWriter(
@@ -104,9 +112,17 @@ def repair(
                         block = None
                 if block is not None:
                     tracker.observe(block)
-                writer.write(m.key, m.payload, m.log_time_ns, m.publish_time_ns, m.sequence, block)
+                if block is None and not m.raw and (rt := rec.record_type(m.channel_id)):
+                    writer.write_record(m.key, m.payload, m.log_time_ns, rt, durable=False)
+                else:
+                    writer.write(
+                        m.key, m.payload, m.log_time_ns, m.publish_time_ns, m.sequence, block
+                    )
+                counts[m.key] = counts.get(m.key, 0) + 1
                 n += 1
             r = rec.recovery
+            report = build_report(rec, counts, tracker)
+            lost = report.channels_with_losses
             repair_record = {
                 "source": os.path.basename(src),
                 "source_status": r.status,
@@ -116,6 +132,13 @@ def repair(
                 "intact_chunks": str(r.chunks - r.bad_chunks),
                 "bad_chunks": str(r.bad_chunks),
                 "recovered_messages": str(n),
+                "listed_messages": ""
+                if report.messages_listed is None
+                else str(report.messages_listed),
+                "lost_messages": "" if report.messages_lost is None else str(report.messages_lost),
+                "blocks_lost": str(report.blocks_lost),
+                "blocks_lost_per_channel": json.dumps({c.key: c.lost for c in lost}),
+                "report": format_report(report, start_ns=rec.start_ns),
                 "problems": "\n".join(r.problems),
                 "software_version": wire.software_version(),
             }
@@ -131,4 +154,4 @@ def repair(
             raise
         recovery = rec.recovery
     os.replace(tmp, dst)
-    return RepairResult(src, dst, recovery, n, n_meta, tracker.summary_lines())
+    return RepairResult(src, dst, recovery, n, n_meta, tracker.summary_lines(), report)

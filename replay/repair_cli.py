@@ -61,11 +61,22 @@ def run(args: argparse.Namespace) -> int:
     except (RepairError, RecordingReadError) as exc:
         print(f"siloquake repair: {exc}", file=sys.stderr)
         return 2
-    print(result.recovery.summary_line())
+    from replay.recovery import format_report
+
+    report = result.report
+    print(format_report(report))
+    lost = (
+        f"{report.messages_lost} message(s) could not be salvaged"
+        if report.messages_lost
+        else "what comes after the cut is unknown (no summary)"
+        if report.messages_lost is None and report.data_lost
+        else "nothing was lost"
+    )
     print(
         f"wrote {result.output}: {result.messages} messages, {result.metadata_records} "
-        "metadata records, with summary and index"
+        f"metadata records, with summary and index; {lost}"
     )
+    print("  continuity of the salvaged blocks:")
     for line in result.summary:
-        print(f"  {line}")
+        print(f"    {line}")
     return 0

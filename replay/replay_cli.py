@@ -13,6 +13,7 @@ from drivers.transport import TransportError, add_zenoh_arguments, open_session,
 from replay.keys import KeyExprError, KeyFilter
 from replay.mcap_reader import Recording, RecordingReadError
 from replay.player import Player, ProgressBar
+from replay.recovery import check, format_report
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -87,17 +88,24 @@ def run(args: argparse.Namespace) -> int:
         return 2
     with contextlib.ExitStack() as stack:
         recordings = []
+        damaged = []  # reports of inputs that are not intact
         for path in args.inputs:
             try:
                 rec = stack.enter_context(Recording(path))
             except RecordingReadError as exc:
                 print(f"siloquake replay: {exc}", file=sys.stderr)
                 return 2
-            if rec.recovery.status == "not-mcap":
-                print(f"siloquake replay: {rec.recovery.summary_line()}", file=sys.stderr)
+            report = check(rec)
+            if report is not None and report.status == "not-mcap":
+                print(f"siloquake replay: {format_report(report)}", file=sys.stderr)
                 return 2
-            if rec.recovery.status != "complete":
-                print(rec.recovery.summary_line(), file=sys.stderr, flush=True)
+            if report is not None:
+                damaged.append(report)
+                print(
+                    f"siloquake replay: warning: {format_report(report, start_ns=rec.start_ns)}",
+                    file=sys.stderr,
+                    flush=True,
+                )
             recordings.append(rec)
         session = stack.enter_context(open_session(options))
         try:
@@ -143,7 +151,22 @@ def run(args: argparse.Namespace) -> int:
     )
     for p in stats.problems[:5]:
         print(f"  {p}", file=sys.stderr)
-    return 0 if stats.messages else 1
+    lost = [r for r in damaged if r.data_lost]
+    if lost:
+        print(
+            f"siloquake replay: {len(lost)} input(s) had lost data ("
+            + "; ".join(_lost_text(r) for r in lost)
+            + "): what was readable was replayed",
+            file=sys.stderr,
+        )
+    return 0 if stats.messages and not lost else 1
+
+
+def _lost_text(report) -> str:
+    n = report.messages_lost
+    return f"{os.path.basename(report.source)}: " + (
+        f"{n} messages, {report.blocks_lost} blocks" if n is not None else "tail after the cut"
+    )
 
 
 def _first_key(recordings, player: Player) -> str | None:

@@ -60,6 +60,7 @@ class RunPieces:
     window_s: tuple[float, float]
     pieces: list[Accelerogram] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    data_lost: bool = False  # the file is damaged or truncated (replay.recovery)
 
 
 def opening_from_run(run: wire.RunInfo | None) -> tuple[float | None, str]:
@@ -154,8 +155,10 @@ def read_recording(
 
     Raises :class:`AnalyzeInputError` when nothing in the file can be analysed.
     """
+    from drivers.continuity import ContinuityTracker
     from replay.keys import KeyFilter
     from replay.mcap_reader import Recording, RecordingReadError
+    from replay.recovery import build_report, format_report
 
     name = os.path.basename(path)
     warnings: list[str] = []
@@ -164,14 +167,13 @@ def read_recording(
     except RecordingReadError as exc:
         raise AnalyzeInputError(f"{path}: {exc}") from None
     with rec:
-        status = rec.recovery.status
-        if status == "not-mcap":
+        if rec.recovery.status == "not-mcap":
             raise AnalyzeInputError(f"{path}: not an MCAP recording")
-        if status != "complete":
-            warnings.append(f"{path}: {rec.recovery.summary_line()}")
         runs = {r.bin_id: r for r in rec.runs()}
         accept = KeyFilter(keys)
         by_channel: dict[tuple[str, str], list[wire.Block]] = {}
+        counts: dict[str, int] = {}
+        tracker = ContinuityTracker()
         undecodable = 0
 
         def is_accel(topic: str) -> bool:
@@ -179,18 +181,29 @@ def read_recording(
             return len(parts) == 5 and parts[3] == "accel" and accept(topic)
 
         for msg in rec.messages(keys=is_accel, include_raw=False):
+            counts[msg.key] = counts.get(msg.key, 0) + 1
             try:
                 b = wire.decode_block(msg.payload)
             except wire.WireError:
                 undecodable += 1
                 continue
+            tracker.observe(b)
             if b.quantity != "accel":
                 continue
             by_channel.setdefault((b.bin_id, b.channel_id), []).append(b)
         if undecodable:
             warnings.append(f"{path}: {undecodable} undecodable accelerometer blocks skipped")
+        # every chunk was inflated by the pass (the key filter applies after inflation)
+        report = build_report(rec, counts, tracker, accept=is_accel)
+        account = format_report(report, start_ns=rec.start_ns)
     if not by_channel:
+        if report.data_lost and not report.messages_recovered:
+            raise AnalyzeInputError(
+                f"{path}: nothing recoverable: {account.splitlines()[0].split(': ', 1)[1]}"
+            )
         raise AnalyzeInputError(f"{path}: no accelerometer channels")
+    if not report.intact:
+        warnings.append(f"{path}: " + account.split(": ", 1)[1])
     out: list[RunPieces] = []
     problems: list[str] = []
     for bin_id in sorted({k[0] for k in by_channel}):
@@ -228,7 +241,15 @@ def read_recording(
             opening_mm=mm,
             opening_source=source,
             window_s=((w0_ns - start_ns) / 1e9, (w1_ns - start_ns) / 1e9),
+            data_lost=report.data_lost,
         )
+        if report.data_lost:
+            lost = sum(c.lost for c in report.channels if c.key.split("/")[1] == bin_id)
+            rp.notes.append(
+                f"damaged file: {lost} accelerometer block(s) lost"
+                if report.has_summary or lost
+                else "truncated file: analysed up to the cut"
+            )
         run_id = f"{name}:{bin_id}"
         for ch, blocks in sorted(chans.items()):
             blocks.sort(key=lambda b: (b.seq, b.t0_ns))
@@ -630,4 +651,11 @@ def run(args: argparse.Namespace) -> int:
         f"{len(written)} file(s) written" + (f"; {skipped} file(s) skipped" if skipped else ""),
         file=sys.stderr,
     )
-    return 1 if skipped else 0
+    partial = sum(1 for rp in runs if rp.data_lost)
+    if partial:
+        print(
+            f"{prog}: {partial} run(s) analysed from damaged or truncated files (see the "
+            "warnings above and the notes in runs.csv)",
+            file=sys.stderr,
+        )
+    return 1 if skipped or partial else 0
