@@ -40,6 +40,7 @@ from agent.offline.sqrs_pipeline import (
     analyze_all,
     combine_runs,
     fit_rows,
+    fit_summary,
 )
 from drivers import wire
 
@@ -327,14 +328,6 @@ def _write_csv(path: Path, header: list[str] | tuple[str, ...], rows) -> None:
             w.writerow(r)
 
 
-def _safe(s: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", s)
-
-
-def _mm(v: float) -> str:
-    return f"{v:g}"
-
-
 def write_outputs(
     out_dir: Path,
     results: list[SQRSResult],
@@ -415,69 +408,9 @@ def write_outputs(
     )
     written.append(p)
     if plots:
+        from agent.offline.plots import write_plots
+
         written += write_plots(out_dir / "plots", results)
-    return written
-
-
-def write_plots(plot_dir: Path, results: list[SQRSResult]) -> list[Path]:
-    """Per opening and accelerometer: the averaged marginal spectrum with its Eq 5-1 fit, and
-    the SDOF response spectra (each run thin, the mean thick, per damping ratio); per opening
-    an overview of all accelerometers' averaged spectra."""
-    from agent.offline.pngplot import PALETTE, Series, line_plot
-
-    plot_dir.mkdir(parents=True, exist_ok=True)
-    written = []
-    for r in results:
-        tag = f"{_mm(r.opening_mm)}mm_{_safe(r.accelerometer)}"
-        label = f"AVERAGE OF {len(r.runs)} RUN(S)"
-        series = [Series(r.freq_hz, r.marginal_m_s2, label, style="both")]
-        if r.fit is not None:
-            ff = np.linspace(r.freq_hz[0], r.freq_hz[-1], 400)
-            series.append(Series(ff, r.fit(ff), f"EQ 5-1 FIT R2={r.fit.rsquare:.3f}", width=2))
-        p = plot_dir / f"sqrs_{tag}.png"
-        line_plot(
-            p,
-            series,
-            title=f"SILO QUAKE RESPONSE SPECTRUM {_mm(r.opening_mm)} MM {r.accelerometer}",
-            xlabel="FREQUENCY (HZ)",
-            ylabel="AMPLITUDE (M/S2)",
-            xlim=(0.0, float(r.freq_hz[-1] + 0.5 * (r.freq_hz[-1] - r.freq_hz[-2]))),
-        )
-        written.append(p)
-        series = []
-        for k, z in enumerate(sorted(r.sa_mean_m_s2)):
-            color = PALETTE[k % len(PALETTE)]
-            for sa in r.sa_runs_m_s2[z]:
-                series.append(Series(r.sdof_freq_hz, sa, "", color=color, width=1, style="dash"))
-            series.append(
-                Series(r.sdof_freq_hz, r.sa_mean_m_s2[z], f"ZETA {z:g} MEAN", color=color, width=3)
-            )
-        p = plot_dir / f"sdof_{tag}.png"
-        line_plot(
-            p,
-            series,
-            title=f"SDOF RESPONSE SPECTRUM {_mm(r.opening_mm)} MM {r.accelerometer}",
-            xlabel="NATURAL FREQUENCY (HZ)",
-            ylabel="SA (M/S2)",
-            xlog=True,
-        )
-        written.append(p)
-    for opening in sorted({r.opening_mm for r in results}):
-        rs = [r for r in results if r.opening_mm == opening]
-        series = [
-            Series(r.freq_hz, r.marginal_m_s2, r.accelerometer if i < 12 else "", width=1)
-            for i, r in enumerate(rs)
-        ]
-        p = plot_dir / f"sqrs_{_mm(opening)}mm_all.png"
-        line_plot(
-            p,
-            series,
-            title=f"AVERAGED MARGINAL SPECTRA {_mm(opening)} MM",
-            xlabel="FREQUENCY (HZ)",
-            ylabel="AMPLITUDE (M/S2)",
-            xlim=(0.0, float(rs[0].freq_hz[-1] + 0.5 * (rs[0].freq_hz[-1] - rs[0].freq_hz[-2]))),
-        )
-        written.append(p)
     return written
 
 
@@ -643,11 +576,10 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"{prog}: cannot write to {out_dir}: {exc}", file=sys.stderr)
         return 2
-    n_fail = sum(1 for r in results if r.fit is None)
     print(
         f"{prog}: {len(runs)} run(s) from {len(args.files) - skipped} file(s), "
         f"{len(channel_results)} accelerogram piece(s) in {time.monotonic() - t0:.1f} s; "
-        f"{len(results)} fit(s) ({n_fail} failed) -> {out_dir / 'sqrs_fits.csv'}; "
+        f"{fit_summary(results)} -> {out_dir / 'sqrs_fits.csv'}; "
         f"{len(written)} file(s) written" + (f"; {skipped} file(s) skipped" if skipped else ""),
         file=sys.stderr,
     )

@@ -56,6 +56,8 @@ __all__ = [
     "combine_runs",
     "decimate",
     "fit_rows",
+    "fit_summary",
+    "POOR_FIT_RSQUARE",
 ]
 
 # Columns of the fits table (Table 5-2 of the thesis, in this order).
@@ -71,7 +73,13 @@ CSV_COLUMNS = (
     "dfe",
     "adj_rsquare",
     "rmse",
+    "fit_quality",  # ours, not the thesis': good / poor / failed (POOR_FIT_RSQUARE)
 )
+
+#: An Eq 5-1 fit with R^2 below this is flagged "poor" (plots, summary, ``fit_quality``): it
+#: explains less than 90 % of the variance of the averaged spectrum across its bins. A choice,
+#: not a thesis figure: Table 5-2's fits are mostly above 0.97, its worst at 0.34.
+POOR_FIT_RSQUARE = 0.9
 
 
 class PipelineInputError(ValueError):
@@ -214,6 +222,15 @@ class SQRSResult:
     sdof_freq_hz: np.ndarray
     sa_mean_m_s2: dict[float, np.ndarray]
     sa_runs_m_s2: dict[float, np.ndarray]
+
+    @property
+    def fit_quality(self) -> str:
+        """``good`` (R^2 >= :data:`POOR_FIT_RSQUARE`), ``poor`` (below, or R^2 not finite) or
+        ``failed`` (no fit)."""
+        if self.fit is None:
+            return "failed"
+        rsq = self.fit.rsquare
+        return "good" if np.isfinite(rsq) and rsq >= POOR_FIT_RSQUARE else "poor"
 
 
 def decimate(x: np.ndarray, sample_rate_hz: float, target_rate_hz: float | None) -> tuple:
@@ -398,6 +415,16 @@ def fit_rows(results: Iterable[SQRSResult]) -> list[dict[str, object]]:
                 "dfe": ft.dfe if ft else r.freq_hz.size - 4,
                 "adj_rsquare": ft.adjrsquare if ft else nan,
                 "rmse": ft.rmse if ft else nan,
+                "fit_quality": r.fit_quality,
             }
         )
     return rows
+
+
+def fit_summary(results: Iterable[SQRSResult]) -> str:
+    """``48 Eq 5-1 fits: 20 good, 26 poor (R^2 < 0.9), 2 failed``."""
+    q = [r.fit_quality for r in results]
+    return (
+        f"{len(q)} Eq 5-1 fit(s): {q.count('good')} good, {q.count('poor')} poor "
+        f"(R^2 < {POOR_FIT_RSQUARE:g}), {q.count('failed')} failed"
+    )

@@ -19,11 +19,11 @@ import pytest
 
 from agent.cli import main
 from agent.offline import analyze_cli
-from agent.offline.pngplot import Canvas, write_png
 from agent.offline.sqrs_pipeline import (
     CSV_COLUMNS,
     Accelerogram,
     AnalysisConfig,
+    ChannelResult,
     PipelineInputError,
     analyze_accelerogram,
     analyze_all,
@@ -146,37 +146,69 @@ def test_bad_pieces_raise_clear_errors() -> None:
     assert "non-finite" in errors[0] and errors[1] == ""
 
 
-def _read_png(path: Path) -> np.ndarray:
-    """Independent PNG decoder for 8-bit RGB, filter 0 (checks signature and CRCs)."""
+def _check_png(path: Path) -> tuple[int, int]:
+    """(width, height) of a valid 8-bit RGB(A) PNG: signature, every chunk's CRC, IHDR, and
+    image data that inflates to one filter byte (0-4) plus the pixels of every row."""
     data = path.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    pos, idat, w, h = 8, b"", 0, 0
+    pos, idat, w, h, channels = 8, b"", 0, 0, 0
+    kinds = []
     while pos < len(data):
         (n,) = struct.unpack(">I", data[pos : pos + 4])
         kind = data[pos + 4 : pos + 8]
         body = data[pos + 8 : pos + 8 + n]
         (crc,) = struct.unpack(">I", data[pos + 8 + n : pos + 12 + n])
         assert crc == zlib.crc32(kind + body) & 0xFFFFFFFF
+        kinds.append(kind)
         if kind == b"IHDR":
             w, h, depth, ctype = struct.unpack(">IIBB", body[:10])
-            assert (depth, ctype) == (8, 2)
+            assert depth == 8 and ctype in (2, 6)
+            channels = 3 if ctype == 2 else 4
         elif kind == b"IDAT":
             idat += body
         pos += 12 + n
-    raw = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(h, 1 + 3 * w)
-    assert np.all(raw[:, 0] == 0)
-    return raw[:, 1:].reshape(h, w, 3)
+    assert kinds[0] == b"IHDR" and kinds[-1] == b"IEND"
+    raw = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(h, 1 + channels * w)
+    assert np.all(raw[:, 0] <= 4)
+    return w, h
 
 
-def test_png_writer_round_trip(tmp_path: Path) -> None:
-    cv = Canvas(37, 23)
-    cv.line(0, 0, 36, 22, (255, 0, 0), 1)
-    cv.text(2, 2, "0.5 HZ", (0, 0, 255), scale=1)
-    write_png(tmp_path / "a.png", cv.rgb)
-    back = _read_png(tmp_path / "a.png")
-    assert np.array_equal(back, cv.rgb)
-    assert tuple(back[0, 0]) == (255, 0, 0) and tuple(back[22, 36]) == (255, 0, 0)
-    assert np.any(np.all(back == (0, 0, 255), axis=2))
+def _result(accel: str, marginal: np.ndarray, cfg: AnalysisConfig) -> ChannelResult:
+    sa = {z: np.linspace(1.0, 2.0, len(cfg.sdof_freqs_hz)) for z in cfg.damping_ratios}
+    return ChannelResult("run1", 400.0, accel, 0.0, 20.0, 5, marginal, sa, 1.0)
+
+
+def test_poor_fits_are_flagged_counted_and_plotted(tmp_path: Path) -> None:
+    from agent.monitor.spectra import sqrs_model
+    from agent.offline.plots import _styles, write_plots
+    from agent.offline.sqrs_pipeline import POOR_FIT_RSQUARE, fit_summary
+
+    cfg = AnalysisConfig()
+    f = cfg.freq_hz
+    clean = sqrs_model(f, 0.8, -1.5, 0.2, -0.3)  # exactly Eq 5-1: R^2 = 1
+    rng = np.random.default_rng(3)
+    noisy = np.abs(0.05 + 0.05 * rng.standard_normal(f.size))  # no decay: a poor fit
+    results = combine_runs(
+        [_result("A1", clean, cfg), _result("A2", noisy, cfg), _result("A3", 0 * f, cfg)]
+        + [_result(f"S{i:02d}", clean * (1 + 0.05 * i), cfg) for i in range(13)],
+        cfg,
+    )
+    by = {r.accelerometer: r for r in results}
+    assert by["A1"].fit.rsquare > 0.999 and by["A1"].fit_quality == "good"
+    assert by["A2"].fit.rsquare < POOR_FIT_RSQUARE and by["A2"].fit_quality == "poor"
+    assert by["A3"].fit is None and by["A3"].fit_quality == "failed"
+    assert fit_summary(results) == "16 Eq 5-1 fit(s): 14 good, 1 poor (R^2 < 0.9), 1 failed"
+    rows = {r["accelerometer"]: r for r in fit_rows(results)}
+    assert [rows[a]["fit_quality"] for a in ("A1", "A2", "A3")] == ["good", "poor", "failed"]
+    written = write_plots(tmp_path / "plots", [by["A1"], by["A2"], by["A3"]])
+    assert len(written) == 2 * 3 + 1 and all(p.exists() for p in written)
+    for p in written:
+        expected = (960, 480) if p.name.endswith("_all.png") else (720, 480)
+        assert _check_png(p) == expected, p
+    assert not list((tmp_path / "plots").glob(".*tmp"))  # written under a temporary name
+    # 16 sensors, 16 different colours; beyond 20 the line style changes
+    styles = _styles(40)
+    assert len({c for c, _ in styles[:16]}) == 16 and len(set(styles)) == 40
 
 
 @pytest.fixture(scope="module")
@@ -222,8 +254,8 @@ def test_analyze_command_outputs_and_skips_a_corrupt_file(recordings, tmp_path, 
     assert all(float(r["window_start_s"]) == pytest.approx(2.0) for r in runs)  # gate opens
     pngs = sorted((out / "plots").glob("*.png"))
     assert len(pngs) == 2 * 16 + 1
-    img = _read_png(out / "plots" / f"sqrs_400mm_{rows[1][1]}.png")
-    assert img.shape == (480, 720, 3) and len(np.unique(img.reshape(-1, 3), axis=0)) > 3
+    assert _check_png(out / "plots" / f"sqrs_400mm_{rows[1][1]}.png") == (720, 480)
+    assert "Eq 5-1 fit(s):" in err and "poor (R^2 < 0.9)" in err
 
 
 def test_opening_comes_from_metadata_or_the_option(recordings, tmp_path, capsys) -> None:
