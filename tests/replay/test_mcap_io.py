@@ -413,7 +413,7 @@ def test_info_json_reports_counts_rates_gaps_and_truncation(tmp_path, capsys):
     assert main(["info", str(cut), "--json"]) == 0
     d2 = json.loads(capsys.readouterr().out)
     assert d2["status"] == "truncated" and 0 < d2["messages"] < len(kept)
-    assert d2["recovery"]["lost_bytes"] == len(data) // 2 - d2["recovery"]["valid_bytes"]
+    assert d2["recovery"]["lost_bytes"] == len(data) // 2 - d2["recovery"]["readable_bytes"]
     assert main(["info", str(cut)]) == 0
     text = capsys.readouterr().out
     assert "truncated" in text and "did not stop cleanly" in text

@@ -23,6 +23,7 @@ from agent.offline.respond_cli import CsvInputError, read_input_csv
 from drivers import wire
 from drivers.continuity import ContinuityTracker
 from replay.mcap_reader import Recording
+from replay.recovery import format_report, scan
 
 ROOT = Path(__file__).resolve().parents[2]
 SAMPLE_MCAP = ROOT / "recordings" / "quiet_seed4.mcap"
@@ -360,6 +361,11 @@ def mcap_target(data: bytes) -> None:
         assert r.status in ("complete", "truncated", "damaged", "not-mcap")
         r.summary_line()
         r.to_dict()
+        # the shared recovery report (info, repair, replay, analyze, export) never raises either
+        report = scan(rec)
+        assert report.messages_recovered == n and report.status == r.status
+        format_report(report, start_ns=rec.start_ns)
+        report.to_dict()
 
 
 @FUZZ
