@@ -68,8 +68,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"{prog}: the output would overwrite the input {args.input}", file=sys.stderr)
         return 2
     out_dir = os.path.dirname(os.path.abspath(args.output))
-    if not os.path.isdir(out_dir):
-        print(f"{prog}: the output folder {out_dir} does not exist", file=sys.stderr)
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+    except OSError as exc:
+        print(f"{prog}: cannot create the output folder {out_dir}: {exc}", file=sys.stderr)
         return 2
 
     from replay.export import ExportError, collect, mat_struct, rate_name, write_csv
