@@ -23,7 +23,12 @@ from replay.recovery import KIND_JOURNAL, build_report, format_report
 
 
 def describe(path: str, keys: list[str] | None = None) -> dict:
-    """JSON-ready description of one recording (one full pass over its messages)."""
+    """JSON-ready description of one recording (one full pass over its messages), or of a
+    Rerun ``.rrd`` file the agent wrote (:mod:`replay.rrd_info`)."""
+    from replay.rrd_info import describe_rrd, is_rrd
+
+    if is_rrd(path):
+        return describe_rrd(path)
     with Recording(path) as rec:
         tracker = ContinuityTracker()
         per_key: dict[str, dict] = {}
@@ -208,6 +213,10 @@ def _stored(rec: Recording, name: str) -> dict | None:
 
 def format_text(d: dict) -> str:
     """Human-readable report of :func:`describe`."""
+    if d.get("kind") == "rerun recording":
+        from replay.rrd_info import format_rrd
+
+        return format_rrd(d)
     state = "intact" if d["intact"] else d["status"]
     lines = [f"{d['file']}  ({d['file_bytes'] / 1e6:.2f} MB, {d['kind'] or 'file'}, {state})"]
     lines += [f"  {s}" for s in d["recovery_text"].splitlines()]

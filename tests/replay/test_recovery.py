@@ -191,3 +191,28 @@ def test_sample_recordings_are_intact(tmp_path) -> None:
     with Recording(str(copy)) as r:
         assert check(r) is None
         assert "intact recording" in format_report(scan(r))
+
+
+def test_info_describes_a_rerun_file_and_a_cut_one(tmp_path, capsys) -> None:
+    import numpy as np
+    import rerun as rr
+
+    path = tmp_path / "agent.rrd"
+    rec = rr.RecordingStream("siloquake", recording_id="info-test")
+    rec.save(str(path))
+    for i in range(50):
+        rec.set_time("time", timestamp=np.datetime64(1_704_067_200_000_000_000 + i * 10**8, "ns"))
+        rec.log("/mass/ore_mass", rr.Scalars(float(i)))
+    rec.flush()
+    rec.disconnect()
+    assert main(["info", str(path), "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["kind"] == "rerun recording" and d["status"] == "readable"
+    assert d["entities"]["/mass/ore_mass"]["rows"] == 50
+    assert d["time_span_s"] == pytest.approx(4.9)
+    assert d["recordings"] == [{"application_id": "siloquake", "recording_id": "info-test"}]
+    cut = tmp_path / "killed.rrd"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size - 100])
+    assert main(["info", str(cut)]) == 0
+    text = capsys.readouterr().out
+    assert "unreadable" in text and "Rerun cannot read it" in text
