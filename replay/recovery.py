@@ -82,6 +82,7 @@ class RecoveryReport:
     readable_bytes: int
     lost_bytes: int
     chunks: int
+    intact_chunks: int
     bad_chunks: tuple[BadChunk, ...]
     bad_records: int
     messages_recovered: int
@@ -138,6 +139,7 @@ class RecoveryReport:
             "readable_bytes": self.readable_bytes,
             "lost_bytes": self.lost_bytes,
             "chunks": self.chunks,
+            "intact_chunks": self.intact_chunks,
             "bad_chunks": [
                 {
                     "offset": b.offset,
@@ -235,6 +237,7 @@ def build_report(
         readable_bytes=r.valid_bytes - r.skipped_bytes,
         lost_bytes=r.lost_bytes,
         chunks=r.chunks,
+        intact_chunks=r.chunks - r.bad_chunks,
         bad_chunks=bad,
         bad_records=bad_records,
         messages_recovered=int(sum(counts.values())),
@@ -320,7 +323,7 @@ def format_report(
         bad += f", {r.bad_records} unreadable record(s)"
     head = (
         f"{name}: {what}: recovered {r.messages_recovered} messages from "
-        f"{r.chunks - len(r.bad_chunks) - max(0, r.bad_records)} intact of {r.chunks} chunks{bad}; "
+        f"{r.intact_chunks} intact of {r.chunks} chunks{bad}; "
         f"{lost}; {r.readable_bytes} of {r.file_bytes} bytes readable, {r.lost_bytes} lost"
     )
     if not r.checked_chunks:
