@@ -131,6 +131,19 @@ def test_analyze_warns_notes_and_exits_1_on_a_damaged_file(bad_crc, tmp_path, ca
     assert f"damaged file: {per[ACCEL]} accelerometer block(s) lost" in notes
 
 
+def test_export_warns_exits_1_and_marks_the_lost_blocks_nan(bad_crc, tmp_path, capsys) -> None:
+    path, per, _ = bad_crc
+    out = tmp_path / "a.csv"
+    assert main(["export", str(path), "--format", "csv", "-o", str(out), "--keys", ACCEL,
+                 "--json"]) == 1  # fmt: skip
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)
+    assert "warning" in captured.err and "1 bad chunk" in captured.err
+    assert summary["recovery"]["channels_with_losses"][ACCEL]["lost"] == per[ACCEL]
+    # the lost blocks (205 samples each) are NaN rows inside the export
+    assert summary["outputs"][0]["nan_samples"] == [205 * per[ACCEL]]
+
+
 def test_a_file_cut_before_its_first_chunk_is_nothing_recoverable(tmp_path, capsys) -> None:
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(SAMPLE.read_bytes()[:60_000])
