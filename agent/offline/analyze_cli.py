@@ -335,8 +335,10 @@ def write_outputs(
     channel_results: list[ChannelResult],
     config: AnalysisConfig,
     plots: bool = True,
+    plot_processes: int = 1,
 ) -> list[Path]:
-    """Write the CSV tables and (with ``plots``) the PNG plots; returns the files written."""
+    """Write the CSV tables and (with ``plots``) the PNG figures, drawn in ``plot_processes``
+    processes; returns the files written."""
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
     p = out_dir / "sqrs_fits.csv"
@@ -410,7 +412,7 @@ def write_outputs(
     if plots:
         from agent.offline.plots import write_plots
 
-        written += write_plots(out_dir / "plots", results)
+        written += write_plots(out_dir / "plots", results, plot_processes)
     return written
 
 
@@ -496,7 +498,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="KEYEXPR",
         help="only accelerometer channels matching this key expression (repeatable)",
     )
-    p.add_argument("--workers", type=int, default=2, help="analysis threads")
+    p.add_argument(
+        "--workers", type=int, default=2, help="analysis threads (and processes for the figures)"
+    )
     p.add_argument("--no-plots", action="store_true", help="write the CSV tables only")
     p.set_defaults(func=run)
 
@@ -572,7 +576,9 @@ def run(args: argparse.Namespace) -> int:
     results = combine_runs(channel_results, config)
     out_dir = Path(args.output)
     try:
-        written = write_outputs(out_dir, results, runs, channel_results, config, not args.no_plots)
+        written = write_outputs(
+            out_dir, results, runs, channel_results, config, not args.no_plots, int(args.workers)
+        )
     except OSError as exc:
         print(f"{prog}: cannot write to {out_dir}: {exc}", file=sys.stderr)
         return 2
