@@ -24,7 +24,9 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
+from drivers import wire
 from drivers.continuity import ContinuityTracker
+from replay import metadata as md
 from replay.mcap_reader import Recording
 
 #: What a file is, from its ``siloquake.recording`` record and its channels.
@@ -174,11 +176,11 @@ class RecoveryReport:
 def file_kind(rec: Recording) -> str:
     """``alert journal`` (the agent's ``--journal``), ``recording with agent output`` (agent
     records beside sample blocks) or ``recording``."""
-    content = next(iter(rec.metadata_named("siloquake.recording")), {}).get("content", "")
+    content = next(iter(rec.metadata_named(md.RECORDING)), {}).get("content", "")
     names = {
         rec.schemas[c.schema_id].name for c in rec.channels.values() if c.schema_id in rec.schemas
     }
-    sample = any(n.endswith(".SampleBlock") for n in names)
+    sample = wire.SAMPLE_BLOCK_TYPE in names
     if "journal" in content or (names and not sample):
         return KIND_JOURNAL
     if sample and len(names) > 1:
@@ -255,7 +257,6 @@ def build_report(
 
 def scan(rec: Recording) -> RecoveryReport:
     """A full pass over every message of ``rec`` (nothing kept): its final report."""
-    from drivers import wire
     from replay.blocks import peek_block
 
     counts: dict[str, int] = {}
