@@ -27,6 +27,8 @@ SUBCOMMANDS: list[tuple[str, str, str]] = [
      "duration, channels, rates, message counts, gaps and metadata of a recording"),
     ("repair", "replay.repair_cli",
      "rewrite a truncated (killed recorder) or damaged recording into a valid file"),
+    ("export", "replay.export_cli",
+     "sample channels of a recording as CSV or MATLAB .mat (time in s, units, gaps NaN)"),
     ("respond", "agent.offline.respond_cli",
      "solve the equation of silo quaking (thesis Eq 6-7) for mass and force histories (CSV)"),
     ("analyze", "agent.offline.analyze_cli",

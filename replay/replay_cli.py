@@ -16,6 +16,7 @@ from drivers.transport import TransportError, add_zenoh_arguments, open_session,
 from replay.keys import KeyExprError, KeyFilter
 from replay.mcap_reader import Recording, RecordingReadError
 from replay.player import Player, ProgressBar
+from replay.recovery import check, format_report
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -102,17 +103,24 @@ def run(args: argparse.Namespace) -> int:
     console = sys.stderr if args.json else sys.stdout
     with contextlib.ExitStack() as stack:
         recordings = []
+        damaged = []  # reports of inputs that are not intact
         for path in args.inputs:
             try:
                 rec = stack.enter_context(Recording(path))
             except RecordingReadError as exc:
                 print(f"siloquake replay: {exc}", file=sys.stderr)
                 return 2
-            if rec.recovery.status == "not-mcap":
-                print(f"siloquake replay: {rec.recovery.summary_line()}", file=sys.stderr)
+            report = check(rec)
+            if report is not None and report.status == "not-mcap":
+                print(f"siloquake replay: {format_report(report)}", file=sys.stderr)
                 return 2
-            if rec.recovery.status != "complete":
-                print(rec.recovery.summary_line(), file=sys.stderr, flush=True)
+            if report is not None:
+                damaged.append(report)
+                print(
+                    f"siloquake replay: warning: {format_report(report, start_ns=rec.start_ns)}",
+                    file=sys.stderr,
+                    flush=True,
+                )
             recordings.append(rec)
         problem = _window_problem(recordings, args)
         if problem:
@@ -173,7 +181,15 @@ def run(args: argparse.Namespace) -> int:
     )
     for p in stats.problems[:5]:
         print(f"  {p}", file=sys.stderr)
-    status = 0 if stats.messages else 1
+    lost = [r for r in damaged if r.data_lost]
+    if lost:
+        print(
+            f"siloquake replay: {len(lost)} input(s) had lost data ("
+            + "; ".join(_lost_text(r) for r in lost)
+            + "): what was readable was replayed",
+            file=sys.stderr,
+        )
+    status = 0 if stats.messages and not lost else 1
     if not stats.messages:
         print("siloquake replay: no block was published", file=sys.stderr)
     if args.json:
@@ -190,6 +206,7 @@ def run(args: argparse.Namespace) -> int:
             "wall_s": round(stats.wall_s, 3),
             "loops": stats.loops,
             "problems": list(stats.problems),
+            "inputs_with_lost_data": [r.source for r in lost],
         }
         print(json.dumps(doc), flush=True)
     return status
@@ -208,6 +225,13 @@ def _window_problem(recordings, args: argparse.Namespace) -> str:
             f"({length_s:.1f} s from its first message)"
         )
     return ""
+
+
+def _lost_text(report) -> str:
+    n = report.messages_lost
+    return f"{os.path.basename(report.source)}: " + (
+        f"{n} messages, {report.blocks_lost} blocks" if n is not None else "tail after the cut"
+    )
 
 
 def _first_key(recordings, player: Player) -> str | None:

@@ -43,6 +43,7 @@ from agent.offline.sqrs_pipeline import (
     analyze_all,
     combine_runs,
     fit_rows,
+    fit_summary,
     try_analyze,
 )
 from drivers import wire
@@ -70,6 +71,7 @@ class RunPieces:
     window_s: tuple[float, float]
     pieces: list[Accelerogram] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    data_lost: bool = False  # the file is damaged or truncated (replay.recovery)
 
 
 def opening_from_run(run: wire.RunInfo | None) -> tuple[float | None, str]:
@@ -164,8 +166,10 @@ def read_recording(
 
     Raises :class:`AnalyzeInputError` when nothing in the file can be analysed.
     """
+    from drivers.continuity import ContinuityTracker
     from replay.keys import KeyFilter
     from replay.mcap_reader import Recording, RecordingReadError
+    from replay.recovery import build_report, format_report
 
     name = os.path.basename(path)
     warnings: list[str] = []
@@ -174,14 +178,13 @@ def read_recording(
     except RecordingReadError as exc:
         raise AnalyzeInputError(f"{path}: {exc}") from None
     with rec:
-        status = rec.recovery.status
-        if status == "not-mcap":
+        if rec.recovery.status == "not-mcap":
             raise AnalyzeInputError(f"{path}: not an MCAP recording")
-        if status != "complete":
-            warnings.append(f"{path}: {rec.recovery.summary_line()}")
         runs = {r.bin_id: r for r in rec.runs()}
         accept = KeyFilter(keys)
         by_channel: dict[tuple[str, str], list[wire.Block]] = {}
+        counts: dict[str, int] = {}
+        tracker = ContinuityTracker()
         undecodable = 0
 
         def is_accel(topic: str) -> bool:
@@ -189,18 +192,29 @@ def read_recording(
             return len(parts) == 5 and parts[3] == "accel" and accept(topic)
 
         for msg in rec.messages(keys=is_accel, include_raw=False):
+            counts[msg.key] = counts.get(msg.key, 0) + 1
             try:
                 b = wire.decode_block(msg.payload)
             except wire.WireError:
                 undecodable += 1
                 continue
+            tracker.observe(b)
             if b.quantity != "accel":
                 continue
             by_channel.setdefault((b.bin_id, b.channel_id), []).append(b)
         if undecodable:
             warnings.append(f"{path}: {undecodable} undecodable accelerometer blocks skipped")
+        # every chunk was inflated by the pass (the key filter applies after inflation)
+        report = build_report(rec, counts, tracker, accept=is_accel)
+        account = format_report(report, start_ns=rec.start_ns)
     if not by_channel:
+        if report.data_lost and not report.messages_recovered:
+            raise AnalyzeInputError(
+                f"{path}: nothing recoverable: {account.splitlines()[0].split(': ', 1)[1]}"
+            )
         raise AnalyzeInputError(f"{path}: no accelerometer channels")
+    if not report.intact:
+        warnings.append(f"{path}: " + account.split(": ", 1)[1])
     out: list[RunPieces] = []
     problems: list[str] = []
     by_design = 0  # problems that are runs without a discharge
@@ -240,7 +254,15 @@ def read_recording(
             opening_mm=mm,
             opening_source=source,
             window_s=((w0_ns - start_ns) / 1e9, (w1_ns - start_ns) / 1e9),
+            data_lost=report.data_lost,
         )
+        if report.data_lost:
+            lost = sum(c.lost for c in report.channels if c.key.split("/")[1] == bin_id)
+            rp.notes.append(
+                f"damaged file: {lost} accelerometer block(s) lost"
+                if report.has_summary or lost
+                else "truncated file: analysed up to the cut"
+            )
         run_id = f"{name}:{bin_id}"
         for ch, blocks in sorted(chans.items()):
             blocks.sort(key=lambda b: (b.seq, b.t0_ns))
@@ -319,14 +341,6 @@ def _write_csv(path: Path, header: list[str] | tuple[str, ...], rows) -> None:
             w.writerow(r)
 
 
-def _safe(s: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", s)
-
-
-def _mm(v: float) -> str:
-    return f"{v:g}"
-
-
 def write_outputs(
     out_dir: Path,
     results: list[SQRSResult],
@@ -334,8 +348,10 @@ def write_outputs(
     channel_results: list[ChannelResult],
     config: AnalysisConfig,
     plots: bool = True,
+    plot_processes: int = 1,
 ) -> list[Path]:
-    """Write the CSV tables and (with ``plots``) the PNG plots; returns the files written."""
+    """Write the CSV tables and (with ``plots``) the PNG figures, drawn in ``plot_processes``
+    processes; returns the files written."""
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
     p = out_dir / "sqrs_fits.csv"
@@ -407,69 +423,9 @@ def write_outputs(
     )
     written.append(p)
     if plots:
-        written += write_plots(out_dir / "plots", results)
-    return written
+        from agent.offline.plots import write_plots
 
-
-def write_plots(plot_dir: Path, results: list[SQRSResult]) -> list[Path]:
-    """Per opening and accelerometer: the averaged marginal spectrum with its Eq 5-1 fit, and
-    the SDOF response spectra (each run thin, the mean thick, per damping ratio); per opening
-    an overview of all accelerometers' averaged spectra."""
-    from agent.offline.pngplot import PALETTE, Series, line_plot
-
-    plot_dir.mkdir(parents=True, exist_ok=True)
-    written = []
-    for r in results:
-        tag = f"{_mm(r.opening_mm)}mm_{_safe(r.accelerometer)}"
-        label = f"AVERAGE OF {len(r.runs)} RUN(S)"
-        series = [Series(r.freq_hz, r.marginal_m_s2, label, style="both")]
-        if r.fit is not None:
-            ff = np.linspace(r.freq_hz[0], r.freq_hz[-1], 400)
-            series.append(Series(ff, r.fit(ff), f"EQ 5-1 FIT R2={r.fit.rsquare:.3f}", width=2))
-        p = plot_dir / f"sqrs_{tag}.png"
-        line_plot(
-            p,
-            series,
-            title=f"SILO QUAKE RESPONSE SPECTRUM {_mm(r.opening_mm)} MM {r.accelerometer}",
-            xlabel="FREQUENCY (HZ)",
-            ylabel="AMPLITUDE (M/S2)",
-            xlim=(0.0, float(r.freq_hz[-1] + 0.5 * (r.freq_hz[-1] - r.freq_hz[-2]))),
-        )
-        written.append(p)
-        series = []
-        for k, z in enumerate(sorted(r.sa_mean_m_s2)):
-            color = PALETTE[k % len(PALETTE)]
-            for sa in r.sa_runs_m_s2[z]:
-                series.append(Series(r.sdof_freq_hz, sa, "", color=color, width=1, style="dash"))
-            series.append(
-                Series(r.sdof_freq_hz, r.sa_mean_m_s2[z], f"ZETA {z:g} MEAN", color=color, width=3)
-            )
-        p = plot_dir / f"sdof_{tag}.png"
-        line_plot(
-            p,
-            series,
-            title=f"SDOF RESPONSE SPECTRUM {_mm(r.opening_mm)} MM {r.accelerometer}",
-            xlabel="NATURAL FREQUENCY (HZ)",
-            ylabel="SA (M/S2)",
-            xlog=True,
-        )
-        written.append(p)
-    for opening in sorted({r.opening_mm for r in results}):
-        rs = [r for r in results if r.opening_mm == opening]
-        series = [
-            Series(r.freq_hz, r.marginal_m_s2, r.accelerometer if i < 12 else "", width=1)
-            for i, r in enumerate(rs)
-        ]
-        p = plot_dir / f"sqrs_{_mm(opening)}mm_all.png"
-        line_plot(
-            p,
-            series,
-            title=f"AVERAGED MARGINAL SPECTRA {_mm(opening)} MM",
-            xlabel="FREQUENCY (HZ)",
-            ylabel="AMPLITUDE (M/S2)",
-            xlim=(0.0, float(rs[0].freq_hz[-1] + 0.5 * (rs[0].freq_hz[-1] - rs[0].freq_hz[-2]))),
-        )
-        written.append(p)
+        written += write_plots(out_dir / "plots", results, plot_processes)
     return written
 
 
@@ -566,7 +522,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="KEYEXPR",
         help="only accelerometer channels matching this key expression (repeatable)",
     )
-    p.add_argument("--workers", type=int, default=2, help="analysis threads (local engine)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=2,
+        help="analysis threads (local engine), and processes for the figures",
+    )
     p.add_argument(
         "--engine",
         choices=("local", "dask"),
@@ -736,7 +697,9 @@ def run(args: argparse.Namespace) -> int:
     out_dir = Path(args.output)
     try:
         with atomic_dir(out_dir, force=args.force) as tmp:
-            written = write_outputs(tmp, results, runs, channel_results, config, not args.no_plots)
+            written = write_outputs(
+                tmp, results, runs, channel_results, config, not args.no_plots, int(args.workers)
+            )
         written = [out_dir / p.relative_to(tmp) for p in written]
     except (OSError, OutputError) as exc:
         print(f"{prog}: cannot write to {out_dir}: {exc}", file=sys.stderr)
@@ -746,13 +709,20 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"{prog}: {len(runs)} run(s) from {n_files} file(s), "
         f"{len(channel_results)} accelerogram piece(s) in {time.monotonic() - t0:.1f} s; "
-        f"{len(results)} fit(s) ({n_fail} failed) -> {out_dir / 'sqrs_fits.csv'}; "
+        f"{fit_summary(results)} -> {out_dir / 'sqrs_fits.csv'}; "
         f"{len(written)} file(s) written"
         + (f"; {len(not_discharges)} file(s) without a discharge skipped" if not_discharges else "")
         + (f"; {skipped} file(s) could not be analysed" if skipped else ""),
         file=sys.stderr,
     )
-    status = 1 if skipped else 0
+    partial = sum(1 for rp in runs if rp.data_lost)
+    if partial:
+        print(
+            f"{prog}: {partial} run(s) analysed from damaged or truncated files (see the "
+            "warnings above and the notes in runs.csv)",
+            file=sys.stderr,
+        )
+    status = 1 if skipped or partial else 0
     if args.json:
         doc = {
             "command": "analyze",
@@ -772,6 +742,7 @@ def run(args: argparse.Namespace) -> int:
             "piece_failures": failures,
             "fits": len(results),
             "fits_failed": n_fail,
+            "runs_with_lost_data": partial,
             "written": [str(p) for p in written],
             "skipped_not_discharge": not_discharges,
             "failed_files": problems,
