@@ -17,10 +17,12 @@ from drivers.transport import TransportError
 SUBCOMMANDS: list[tuple[str, str]] = [
     ("sim", "drivers.sim_cli"),
     ("router", "drivers.router_cli"),
+    ("acquire", "drivers.acquire_cli"),
     ("record", "replay.record_cli"),
     ("replay", "replay.replay_cli"),
     ("info", "replay.info_cli"),
     ("repair", "replay.repair_cli"),
+    ("import", "replay.import_cli"),
     ("respond", "agent.offline.respond_cli"),
     ("analyze", "agent.offline.analyze_cli"),
     ("agent", "agent.service.agent_cli:register_agent"),
@@ -51,6 +53,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 _HELP = {
     "sim": "run the discharge simulator and publish the simulated NI and HBM drivers",
+    "acquire": "acquire a live openDAQ device and publish its signals like the simulated drivers",
+    "import": "turn logged TDMS, MDF4 or CSV files into siloquake MCAP recordings",
     "router": "run a Zenoh router that drivers, agents and recorders join as clients",
     "record": "record Zenoh streams (or a simulated run) into MCAP files",
     "replay": "republish a recording on its original key expressions and timing",

@@ -35,16 +35,25 @@ class BlockPublisher:
         self.bytes_sent = 0
         self.blocks_sent = 0
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._meta: list[tuple[zenoh.KeyExpr, bytes, zenoh.Encoding]] = [
-            (zenoh.KeyExpr(wire.run_key(run.bin_id)), wire.encode_run_info(run), RUN_ENCODING)
-        ]
-        self._meta += [
-            (zenoh.KeyExpr(ch.meta_key), wire.encode_channel_info(ch), INFO_ENCODING)
-            for ch in run.channels
-        ]
+        self._meta = self._encode_meta(run)
         self._queryable = session.declare_queryable(
             wire.meta_selector(run.bin_id), self._answer, complete=True
         )
+
+    @staticmethod
+    def _encode_meta(run: wire.RunInfo) -> list[tuple[zenoh.KeyExpr, bytes, zenoh.Encoding]]:
+        meta = [(zenoh.KeyExpr(wire.run_key(run.bin_id)), wire.encode_run_info(run), RUN_ENCODING)]
+        meta += [
+            (zenoh.KeyExpr(ch.meta_key), wire.encode_channel_info(ch), INFO_ENCODING)
+            for ch in run.channels
+        ]
+        return meta
+
+    def announce(self, run: wire.RunInfo) -> None:
+        """Serve a changed run context and sensor table from now on (a live device that added,
+        removed or re-rated signals). One assignment: a query sees the old list or the new."""
+        self._meta = self._encode_meta(run)
+        self.run = run
 
     def _answer(self, query: zenoh.Query) -> None:
         # Runs on a Zenoh thread: only cheap look-ups of pre-encoded payloads here.

@@ -58,6 +58,9 @@ QUANTITY_UNITS: dict[str, str] = {
     "stiffness": "N/m",
     "angle": "rad",
     "ratio": "1",
+    # A sensor output published without its sensitivity (an unmapped device signal); the agent
+    # does not use it.
+    "voltage": "V",
 }
 
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
