@@ -17,6 +17,8 @@ import re
 import tomllib
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from drivers import wire
 
 G_M_S2 = 9.80665  # standard gravity, m/s^2 (sensitivities in mV/g)
@@ -66,6 +68,9 @@ _ELECTRICAL_QUANTITY = {"V": "voltage", "V/V": "ratio"}
 # ChannelInfo.sensitivity is stored in the units the simulated drivers use.
 _CANONICAL_SENSITIVITY = {("V", "accel"): (1.0, "V/(m/s^2)"), ("V/V", "force"): (1e3, "(mV/V)/N")}
 SOURCES_USED_BY_AGENT = ("ni", "hbm")
+# Quantities whose rated range is a clipping level both ways; a weighing beam reading a little
+# below 0 kg is noise around its lower bound, not over-range.
+RANGE_FLAGGED = frozenset({"accel", "force"})
 
 _FIELDS = {
     "signal",
@@ -163,6 +168,13 @@ class ChannelSpec:
                 f"{self.expected_rate_hz:.6g} S/s (the nearest rate available)"
             )
         return None
+
+
+def over_range(values: np.ndarray, quantity: str, lo: float, hi: float) -> np.ndarray:
+    """Mask of SI ``values`` beyond the sensor's rated range (wire.OVER_RANGE)."""
+    if quantity in RANGE_FLAGGED:
+        return (values > hi) | (values < lo)
+    return values > hi
 
 
 @dataclass
@@ -446,8 +458,8 @@ def resolve(
         if s is None:
             names = ", ".join(s.name for s in signals[:40]) or "none"
             raise MapError(
-                f"{cmap.path}: [[channel]] #{i} names signal {e['signal']!r}, which {what} does "
-                f"not have; it has: {names}"
+                f"{cmap.path}: [[channel]] #{i} names signal {e['signal']!r}, which is not in "
+                f"{what}; available: {names}"
             )
         out.append((s, spec_from_entry(e, s.unit, f"{cmap.path}: [[channel]] #{i}")))
     return out

@@ -37,7 +37,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers import wire
-from drivers.channel_map import ChannelMap, ChannelSpec, MapError, SignalInfo, resolve
+from drivers.channel_map import (
+    ChannelMap,
+    ChannelSpec,
+    MapError,
+    SignalInfo,
+    over_range,
+    resolve,
+)
 
 SOURCE_DEFAULT = "daq"
 NETWORK_PREFIXES = ("daq.ns", "daq.nd", "daq.opcua", "daq.lt", "daq.ws")
@@ -520,7 +527,8 @@ class OpenDaqDriver:
             flags[(raw >= ch.input_high) | (raw <= ch.input_low)] |= wire.SATURATED
         info = ch.info
         if math.isfinite(info.range_max) or math.isfinite(info.range_min):
-            flags[(values > info.range_max) | (values < info.range_min)] |= wire.OVER_RANGE
+            mask = over_range(values, info.quantity, info.range_min, info.range_max)
+            flags[mask] |= wire.OVER_RANGE
         bad = ~np.isfinite(values)
         if ch.faulty:
             flags |= wire.SENSOR_FAULT

@@ -33,7 +33,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers import wire
-from drivers.channel_map import ChannelMap, ChannelSpec, MapError, SignalInfo, resolve
+from drivers.channel_map import (
+    ChannelMap,
+    ChannelSpec,
+    MapError,
+    SignalInfo,
+    over_range,
+    resolve,
+)
 
 DEFAULT_BLOCK_S = 0.1
 TIMING_TOLERANCE = 0.01  # a sample more than this fraction of a period off its grid: irregular
@@ -385,7 +392,7 @@ def _block(s, bin_id, device_id, rate, ref, k, n, vals) -> wire.Block:
     finite = np.isfinite(vals)
     if not finite.all():
         flags |= wire.SENSOR_FAULT
-    if np.any(vals[finite] > rmax) or np.any(vals[finite] < rmin):
+    if over_range(vals[finite], info.quantity, rmin, rmax).any():
         flags |= wire.OVER_RANGE
     return wire.Block(
         bin_id=bin_id,
@@ -446,39 +453,53 @@ def import_logs(
             notes.append(f"{log.path}: truncated ({log.truncated}); its readable samples kept")
         if not log.channels:
             raise LogImportError(f"{log.path}: no channel with regular timing to import")
-    series: dict[tuple[str, str, str], _Series] = {}
+    # The map is resolved against every file's channels together: one file may hold the NI
+    # accelerometers, another the HBM load cells.
+    union: dict[str, tuple[SignalInfo, str]] = {}
     for log in logs:
-        infos = [SignalInfo(c.name, c.aliases, c.unit, c.rate_hz) for c in log.channels]
-        by_name = {c.name: c for c in log.channels}
-        try:
-            pairs = resolve(cmap, infos, f"file {log.path}", DEFAULT_SOURCE[log.fmt])
-        except MapError as exc:
-            raise LogImportError(str(exc)) from None
-        for sig, spec in pairs:
-            c = by_name[sig.name]
-            try:
-                note = spec.check_rate(c.rate_hz, log.path)
-            except MapError as exc:
-                raise LogImportError(str(exc)) from None
-            if note and note not in notes:
-                notes.append(note)
-            ident = (spec.source, spec.quantity, spec.channel_id)
-            s = series.get(ident)
-            if s is None:
-                series[ident] = _Series(spec, c.rate_hz, [c])
-            elif abs(s.rate_hz - c.rate_hz) > 1e-9 * s.rate_hz:
-                raise LogImportError(
-                    f"{log.path}: {c.name} is logged at {c.rate_hz:.6g} S/s, in "
-                    f"{s.segments[0].path} at {s.rate_hz:.6g} S/s: mismatched rates"
-                )
-            else:
-                s.segments.append(c)
+        for c in log.channels:
+            union.setdefault(c.name, (SignalInfo(c.name, c.aliases, c.unit, c.rate_hz), log.fmt))
+    files = ", ".join(os.path.basename(p) for p in paths)
+    try:
+        if cmap is None:
+            pairs = [
+                resolve(None, [info], f"file {files}", DEFAULT_SOURCE[fmt])[0]
+                for info, fmt in union.values()
+            ]
+        else:
+            pairs = resolve(cmap, [info for info, _ in union.values()], f"the files ({files})")
+    except MapError as exc:
+        raise LogImportError(str(exc)) from None
+    series: dict[tuple[str, str, str], _Series] = {}
+    for sig, spec in pairs:
+        ident = (spec.source, spec.quantity, spec.channel_id)
+        if ident in series:
+            raise LogImportError(f"channel {'/'.join(ident)} comes from two signals: use --map")
+        for log in logs:
+            for c in log.channels:
+                if c.name != sig.name:
+                    continue
+                try:
+                    note = spec.check_rate(c.rate_hz, c.path)
+                except MapError as exc:
+                    raise LogImportError(str(exc)) from None
+                if note and note not in notes:
+                    notes.append(note)
+                s = series.get(ident)
+                if s is None:
+                    series[ident] = _Series(spec, c.rate_hz, [c])
+                elif abs(s.rate_hz - c.rate_hz) > 1e-9 * s.rate_hz:
+                    raise LogImportError(
+                        f"{c.path}: {c.name} is logged at {c.rate_hz:.6g} S/s, in "
+                        f"{s.segments[0].path} at {s.rate_hz:.6g} S/s: mismatched rates"
+                    )
+                else:
+                    s.segments.append(c)
     device_id = f"import-{logs[0].fmt}"
     infos = [s.spec.channel_info(bin_id, device_id, s.rate_hz) for s in series.values()]
     first_ns = min(c.start_ns for s in series.values() for c in s.segments)
     last_ns = max(c.end_ns for s in series.values() for c in s.segments)
     run_meta = dict(cmap.run) if cmap else {}
-    files = ", ".join(os.path.basename(p) for p in paths)
     run = wire.RunInfo(
         bin_id=bin_id,
         scenario=str(run_meta.get("scenario", "import")),

@@ -219,7 +219,9 @@ def test_connection_and_map_errors_are_clear(capsys):
     assert f"127.0.0.1:{port}" in err and "refused" in err
     assert main(["acquire", "--device", "daq.ns://no-such-host.invalid:7420"]) == 2
     assert "cannot be resolved" in capsys.readouterr().err
-    with pytest.raises(MapError, match=r"names signal 'AI7', which device daqref://device0 does"):
+    with pytest.raises(
+        MapError, match=r"'AI7', which is not in device daqref://device0; available: AI0, AI1"
+    ):
         OpenDaqDriver("daqref://device0", parse_map(accel_map(("AI0", "AI7")))).open()
     with pytest.raises(DeviceError, match="daqref://device9"):
         OpenDaqDriver("daqref://device9").open()
