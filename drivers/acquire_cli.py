@@ -145,7 +145,7 @@ def publish(driver, options, duration_s: float | None, status_every_s: float = 1
                 print(f"  {c.key}  {c.sample_rate_hz:.6g} S/s  {c.unit}", flush=True)
             t0 = t_status = time.monotonic()
             while not stop["reason"]:
-                for e in driver.poll(0.1):
+                for e in driver.poll(0.02):
                     pub.put(e.block)
                     tracker.observe(e.block)
                 if driver.metadata_version != announced:

@@ -29,7 +29,6 @@ import datetime as _dt
 import math
 import re
 import socket
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -144,10 +143,6 @@ def signal_clock(signal) -> Clock:
     if delta <= 0:
         raise DeviceError(f"signal {signal.local_id!r}: domain delta {delta} is not positive")
     return Clock(origin_ns(d.origin), int(res.numerator), int(res.denominator), delta)
-
-
-def _start(rule_params) -> int:
-    return _int(dict(rule_params).get("start", 0))
 
 
 _NUMPY = {
@@ -321,6 +316,7 @@ class OpenDaqDriver:
     sample_rate_hz : rate to ask of the device (None: leave it as it is)
     console : where notes go (lost connection, gaps, rate chosen, signal changes)
     instance : an openDAQ instance to use (tests serve a device from the same process)
+    device : a device already added to ``instance`` (configured by the caller), used as it is
     """
 
     def __init__(
@@ -335,6 +331,7 @@ class OpenDaqDriver:
         log_level: str = "error",
         connect_timeout_s: float = 3.0,
         reconnect_after_s: float = RECONNECT_AFTER_S,
+        device=None,
     ) -> None:
         if not 0 < block_s <= 10:
             raise ValueError(f"block_s must be in (0, 10] s, got {block_s}")
@@ -349,12 +346,12 @@ class OpenDaqDriver:
         self.reconnect_after_s = reconnect_after_s
         self._own_instance = instance is None
         self.instance = instance
-        self.device = None
+        self.device = device
         self.device_id = "opendaq"
         self.channels: list[_Channel] = []
         self._refs: dict[tuple, int] = {}  # (clock, generation) -> reference tick
-        self._data = threading.Event()
         self.metadata_version = 0
+        self._pending: list[Emitted] = []
         self.start_ns = 0
         self.notes: list[str] = []
         self.reconnects = 0
@@ -371,7 +368,8 @@ class OpenDaqDriver:
         """Connect, set the rate, map the signals; raises DeviceError / MapError."""
         if self.instance is None:
             self.instance = make_instance(self.log_level)
-        self.device = connect(self.instance, self.connection, self.connect_timeout_s)
+        if self.device is None:
+            self.device = connect(self.instance, self.connection, self.connect_timeout_s)
         info = self.device.info
         parts = [
             str(getattr(info, a, "") or "") for a in ("manufacturer", "model", "serial_number")
@@ -392,8 +390,25 @@ class OpenDaqDriver:
             self._attach(ch, by_name[sig_info.name])
             self.channels.append(ch)
         self._known_signals = {s.global_id for s in signals}
-        self.start_ns = min(c.clock.ns(0) for c in self.channels)  # replaced by the first tick
+        self._prime()
         self._announce()
+
+    def _prime(self) -> None:
+        """Read until every channel has delivered (at most the connect timeout), so the run's
+        start time is the device's time of the first sample, known before anything is sent."""
+        deadline = time.monotonic() + max(self.connect_timeout_s, 1.0)
+        while time.monotonic() < deadline:
+            time.sleep(0.02)
+            self._pending += self._read()
+            if all(c.next_tick is not None for c in self.channels if c.reader is not None):
+                break
+        started = [c.clock.ns(self._refs[(c.clock, c.generation)]) for c in self.channels
+                   if (c.clock, c.generation) in self._refs]  # fmt: skip
+        if not started:
+            raise DeviceError(
+                f"{self.connection}: no samples within {max(self.connect_timeout_s, 1.0):g} s"
+            )
+        self.start_ns = min(started)
 
     @staticmethod
     def _by_name(signals) -> dict:
@@ -429,8 +444,12 @@ class OpenDaqDriver:
         if note and note not in self.rate_notes:
             self.rate_notes.append(note)
             self._note(note)
-        ch.reader = daq.PacketReader(signal)
-        ch.reader.on_data_available = daq.Procedure(self._data.set)
+        ch.reader = daq.StreamReader(
+            signal,
+            value_type=daq.SampleType.Float64,
+            domain_type=daq.SampleType.Int64,
+            skip_events=False,
+        )
 
     def _set_clock(self, ch: _Channel, clock: Clock) -> None:
         if ch.clock is not None and clock != ch.clock:
@@ -474,30 +493,53 @@ class OpenDaqDriver:
 
     # ---------------------------------------------------------------- data
     def poll(self, timeout_s: float = 0.1) -> list[Emitted]:
-        """Wait up to ``timeout_s`` for packets; return the blocks they completed."""
-        self._data.wait(timeout_s)
-        self._data.clear()
+        """Wait ``timeout_s``, read what arrived; return the blocks it completed.
+
+        A sleep, not the SDK's data-available callback: a Python callback on the SDK's threads
+        crashed the process when a device was removed (openDAQ 3.40), so it is not used.
+        """
+        if self._pending:
+            out, self._pending = self._pending, []
+            return out
+        if timeout_s > 0:
+            time.sleep(timeout_s)
+        return self._read()
+
+    def _read(self) -> list[Emitted]:
         now = time.monotonic()
         if now - self._last_status >= STATUS_EVERY_S:
             self._last_status = now
             self._check_status(now)
         out: list[Emitted] = []
-        daq = _daq()
+        event_status = _daq().ReadStatus.Event
         for ch in self.channels:
-            if ch.reader is None:
-                continue
-            try:
-                packets = ch.reader.read_all()
-            except RuntimeError as exc:  # reader invalidated (signal removed, device gone)
-                self._note(f"{ch.spec.channel_id}: reading failed ({exc})")
-                ch.reader = None
-                continue
-            for p in packets:
-                if p.type == daq.PacketType.Data:
-                    self._packet(ch, daq.IDataPacket.cast_from(p), out)
-                elif p.type == daq.PacketType.Event:
-                    self._event(ch, daq.IEventPacket.cast_from(p))
+            # One call per channel returns every sample waiting with its domain ticks (converted
+            # in the SDK): per-packet Python calls cost ~10x more. An event (descriptor change)
+            # ends a read; the data after it come with the next.
+            for _ in range(4):
+                if ch.reader is None:
+                    break
+                try:
+                    count = ch.reader.available_count
+                    values, ticks, status = ch.reader.read_with_domain(count, return_status=True)
+                except RuntimeError as exc:  # reader invalidated (signal removed, device gone)
+                    self._note(f"{ch.spec.channel_id}: reading failed ({exc})")
+                    ch.reader = None
+                    break
+                if len(values):
+                    self._chunk(ch, np.asarray(values, np.float64), np.asarray(ticks), out)
+                if status.read_status != event_status:
+                    break
+                self._event(ch, status.event_packet)
         return out
+
+    def _chunk(self, ch: _Channel, values: np.ndarray, ticks: np.ndarray, out) -> None:
+        """Split a read where the ticks are not evenly spaced (a gap) and take each run."""
+        breaks = np.flatnonzero(np.diff(ticks) != ch.clock.delta) + 1
+        start = 0
+        for stop in [*breaks.tolist(), values.size]:
+            self._samples(ch, int(ticks[start]), values[start:stop], out)
+            start = stop
 
     def _event(self, ch: _Channel, event) -> None:
         if event.event_id == "DATA_DESCRIPTOR_CHANGED":
@@ -513,15 +555,11 @@ class OpenDaqDriver:
         elif event.event_id == "IMPLICIT_DOMAIN_GAP_DETECTED":
             pass  # the gap is seen in the ticks of the next packet
 
-    def _packet(self, ch: _Channel, packet, out: list[Emitted]) -> None:
-        n = int(packet.sample_count)
-        dom = packet.domain_packet
-        if n == 0 or dom is None:
-            return
+    def _samples(self, ch: _Channel, tick0: int, raw: np.ndarray, out: list[Emitted]) -> None:
+        """Take ``raw`` samples (device unit) starting at ``tick0``, evenly spaced."""
+        n = raw.size
         clock = ch.clock
-        tick0 = _int(dom.offset) + _start(dom.data_descriptor.rule.parameters)
-        raw = np.frombuffer(packet.data, dtype=ch.dtype, count=n)
-        values = raw.astype(np.float64) * ch.spec.scale + ch.spec.offset
+        values = raw * ch.spec.scale + ch.spec.offset
         flags = np.zeros(n, dtype=np.uint8)
         if np.isfinite(ch.input_high):
             flags[(raw >= ch.input_high) | (raw <= ch.input_low)] |= wire.SATURATED
@@ -578,8 +616,6 @@ class OpenDaqDriver:
             ch.buffered = rest_vals.size
             k = ch.next_block
             t0 = clock.ns(ch.block_tick0)
-            if not self.start_ns or t0 < self.start_ns:
-                self.start_ns = t0
             block = wire.Block(
                 bin_id=self.bin_id,
                 source=ch.spec.source,

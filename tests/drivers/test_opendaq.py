@@ -302,6 +302,6 @@ def test_acquire_recording_replays_into_the_agent(tmp_path, served_device):
     assert runtime.summary.blocks == sent
     expected_rms = 0.2 / 0.1 * G_M_S2 / math.sqrt(2)
     peaks = runtime.summary.peak_quake_rms_m_s2
-    assert set(peaks) == {"SN44327", "SN44328", "SN44329", "SN44330"}
+    assert set(peaks) == {"SN44327", "SN44328", "SN44329", "SN44330"}, list(runtime.summary.quality)
     for cid, rms in peaks.items():
         assert rms == pytest.approx(expected_rms, rel=0.25), cid
