@@ -204,6 +204,21 @@ def load_map(path: str) -> ChannelMap:
     return parse_map(data, path)
 
 
+def merge_maps(maps: list[ChannelMap]) -> ChannelMap:
+    """Several map files as one (e.g. the NI and the HBM device of a bin, for one import)."""
+    if len(maps) == 1:
+        return maps[0]
+    data: dict = {"channel": [e for m in maps for e in m.entries]}
+    for key in ("bin_id", "block_s", "sample_rate_hz"):
+        values = {getattr(m, key) for m in maps} - {None}
+        if key != "sample_rate_hz" and len(values) > 1:
+            raise MapError(f"the maps disagree on {key}: {sorted(values)}")
+        if key != "sample_rate_hz" and values:
+            data[key] = values.pop()
+    data["run"] = {k: v for m in maps for k, v in m.run.items()}
+    return parse_map(data, " + ".join(m.path for m in maps))
+
+
 def parse_map(data: dict, path: str = "<map>") -> ChannelMap:
     unknown = set(data) - _TOP
     if unknown:

@@ -6,7 +6,7 @@ import argparse
 import sys
 import time
 
-from drivers.channel_map import MapError, load_map
+from drivers.channel_map import MapError, load_map, merge_maps
 from drivers.wire import WireError
 from replay.importers import LogImportError, import_logs, parse_start
 from replay.mcap_writer import COMPRESSIONS, RecordingError
@@ -29,7 +29,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("files", nargs="+", metavar="FILE", help=".tdms, .mf4/.mdf or .csv/.txt")
     p.add_argument("-o", "--output", required=True, metavar="OUT.mcap", help="recording to write")
-    p.add_argument("--map", default=None, metavar="FILE.toml", help="channel map")
+    p.add_argument(
+        "--map",
+        action="append",
+        default=None,
+        metavar="FILE.toml",
+        help="channel map, repeatable (e.g. the NI and the HBM map of a bin)",
+    )
     p.add_argument("--bin-id", default=None, help="bin identifier (default: the map's, or tlo1)")
     p.add_argument("--block", type=float, default=None, metavar="S", help="block duration (0.1)")
     p.add_argument(
@@ -51,7 +57,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     try:
-        cmap = load_map(args.map) if args.map else None
+        cmap = merge_maps([load_map(m) for m in args.map]) if args.map else None
         start = parse_start(args.start) if args.start else None
         if args.block is not None and not 0 < args.block <= 10:
             raise ValueError(f"--block must be in (0, 10] s, got {args.block}")

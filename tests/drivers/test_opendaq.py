@@ -253,6 +253,36 @@ def test_channel_map_scaling():
         parse_map({"channel": [{"signal": "a", "quantity": "accel", "scale": 1}] * 2})
 
 
+def test_documented_maps_reproduce_the_sensor_table():
+    """docs/maps/tlo1-{ni,hbm}.toml (the worked example of docs/acquisition.md) give the
+    channel metadata of the simulated drivers' sensor table, sensitivities included."""
+    from pathlib import Path
+
+    from drivers.channel_map import load_map, merge_maps, spec_from_entry
+    from drivers.layout import sensor_table
+    from drivers.scenarios import get_scenario
+
+    docs = Path(__file__).resolve().parents[2] / "docs" / "maps"
+    cmap = merge_maps([load_map(str(docs / "tlo1-ni.toml")), load_map(str(docs / "tlo1-hbm.toml"))])
+    table = {c.channel_id: c for c in sensor_table(get_scenario("model-400"))}
+    units = {"accel": "V", "force": "mV/V"}
+    assert len(cmap.entries) == 20
+    for e in cmap.entries:
+        spec = spec_from_entry(e, units[e["quantity"]], e["signal"])
+        info = spec.channel_info("tlo1", "dev", e["expected_rate_hz"])
+        ref = table[info.channel_id]
+        for f in ("source", "quantity", "location", "direction", "sensor_model", "daq_module",
+                  "daq_channel", "noise_rms", "highpass_corners_hz"):  # fmt: skip
+            assert getattr(info, f) == pytest.approx(getattr(ref, f)), (info.channel_id, f)
+        assert info.beside_load_cell == (ref.beside_load_cell or "")
+        assert info.position_m == pytest.approx(ref.position_m, abs=1e-4)
+        assert info.sensitivity == pytest.approx(ref.sensitivity, rel=1e-4)
+        assert info.sensitivity_unit == ref.sensitivity_unit
+        assert (info.range_min, info.range_max) == pytest.approx(
+            (ref.range_min, ref.range_max), rel=1e-5
+        )
+
+
 def test_acquire_recording_replays_into_the_agent(tmp_path, served_device):
     from agent.monitor.config import AgentConfig
     from agent.service.runtime import replay_into_agent
