@@ -126,7 +126,8 @@ def main() -> None:
 
     def show(r: dict) -> dict:
         print(
-            f"{r['channels']:4d} channels: {r['sent']} blocks after warm-up ({r['expected']} expected), "
+            f"{r['channels']:4d} channels: {r['sent']} blocks after warm-up "
+            f"({r['expected']} expected), "
             f"{r['received']} received, {r['lost_blocks']} lost, latency p50 {r['p50_ms']:.1f} "
             f"ms p99 {r['p99_ms']:.1f} ms -> {'sustained' if r['ok'] else 'OVERRUN'} "
             f"(set-up and run {r['setup_s']:.1f} s)",

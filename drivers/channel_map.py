@@ -67,7 +67,6 @@ ELECTRICAL_UNITS: dict[str, tuple[str, float]] = {
 _ELECTRICAL_QUANTITY = {"V": "voltage", "V/V": "ratio"}
 # ChannelInfo.sensitivity is stored in the units the simulated drivers use.
 _CANONICAL_SENSITIVITY = {("V", "accel"): (1.0, "V/(m/s^2)"), ("V/V", "force"): (1e3, "(mV/V)/N")}
-SOURCES_USED_BY_AGENT = ("ni", "hbm")
 # Quantities whose rated range is a clipping level both ways; a weighing beam reading a little
 # below 0 kg is noise around its lower bound, not over-range.
 RANGE_FLAGGED = frozenset({"accel", "force"})

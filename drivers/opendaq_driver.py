@@ -45,7 +45,6 @@ from drivers.channel_map import (
     resolve,
 )
 
-SOURCE_DEFAULT = "daq"
 NETWORK_PREFIXES = ("daq.ns", "daq.nd", "daq.opcua", "daq.lt", "daq.ws")
 _DEFAULT_PORTS = {"daq.ns": 7420, "daq.nd": 7420, "daq.opcua": 4840, "daq.lt": 7414}
 STATUS_EVERY_S = 0.5  # how often connection, channel status and the signal list are looked at
@@ -145,23 +144,8 @@ def signal_clock(signal) -> Clock:
     return Clock(origin_ns(d.origin), int(res.numerator), int(res.denominator), delta)
 
 
-_NUMPY = {
-    "Float32": np.float32,
-    "Float64": np.float64,
-    "Int8": np.int8,
-    "Int16": np.int16,
-    "Int32": np.int32,
-    "Int64": np.int64,
-    "UInt8": np.uint8,
-    "UInt16": np.uint16,
-    "UInt32": np.uint32,
-    "UInt64": np.uint64,
-}
-
-
-def _dtype(descriptor):
-    name = str(descriptor.sample_type).rsplit(".", 1)[-1]
-    return _NUMPY.get(name), name
+_NUMERIC = {"Float32", "Float64", "Int8", "Int16", "Int32", "Int64", "UInt8", "UInt16", "UInt32",
+            "UInt64"}  # fmt: skip
 
 
 def value_signals(device) -> list:
@@ -282,7 +266,6 @@ class _Channel:
     block_n: int = 0
     input_low: float = -math.inf
     input_high: float = math.inf
-    dtype: object = None
     generation: int = 0
     next_block: int | None = None  # index of the block being filled
     block_tick0: int = 0  # tick of its first sample
@@ -422,11 +405,10 @@ class OpenDaqDriver:
         daq = _daq()
         clock = signal_clock(signal)
         d = signal.descriptor
-        dtype, type_name = _dtype(d)
-        if dtype is None:
+        type_name = str(d.sample_type).rsplit(".", 1)[-1]
+        if type_name not in _NUMERIC:
             raise DeviceError(f"signal {signal.local_id!r} has samples of type {type_name}")
         ch.signal = signal
-        ch.dtype = dtype
         if d.value_range is not None:
             ch.input_low, ch.input_high = (
                 _float(d.value_range.low_value),
