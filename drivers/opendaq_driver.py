@@ -414,7 +414,8 @@ class OpenDaqDriver:
                 _float(d.value_range.low_value),
                 _float(d.value_range.high_value),
             )
-        self._set_clock(ch, clock)
+        if clock != ch.clock:  # a reconnection to the same clock keeps the channel's count
+            self._set_clock(ch, clock)
         where = f"{self.connection}"
         note = ch.spec.check_rate(clock.rate_hz, where)
         asked = self.sample_rate_hz

@@ -167,14 +167,22 @@ def served_device():
         p.wait(10)
 
 
-def test_native_streaming_server_restart_reconnects_and_flags_the_gap(served_device):
+@pytest.mark.parametrize("ours", [False, True], ids=["sdk-reconnects", "driver-reconnects"])
+def test_native_streaming_server_restart_reconnects_and_flags_the_gap(served_device, ours):
+    """The SDK reconnects by itself; with ``reconnect_after_s`` short the driver drops the
+    device and adds it again (refused while the server is down, with back-off) instead."""
     port, procs, start = served_device
     start()
     notes = []
     cmap = parse_map(accel_map(("AI0", "AI1"), rate=2048.0))
     tracker = ContinuityTracker()
     lost_notes = []
-    driver = OpenDaqDriver(f"daq.ns://127.0.0.1:{port}", cmap, console=notes.append)
+    driver = OpenDaqDriver(
+        f"daq.ns://127.0.0.1:{port}",
+        cmap,
+        console=notes.append,
+        reconnect_after_s=0.4 if ours else 10.0,
+    )
     with driver:
         before = collect(driver, 3.0, until=lambda b: len(b) >= 20)
         procs[0].kill()  # the device goes away without a word
@@ -185,13 +193,16 @@ def test_native_streaming_server_restart_reconnects_and_flags_the_gap(served_dev
         downtime = time.monotonic() - t_down
         after = collect(driver, 15.0, until=lambda b: len(b) >= 20)
         # The SDK says "connected" again a little after the data flow again.
-        after += collect(driver, 5.0, until=lambda b: any("back after" in n for n in notes))
+        back = "reconnected to" if ours else "back after"
+        after += collect(driver, 5.0, until=lambda b: any(back in n for n in notes))
     for b in before + after:
         note = tracker.observe(b)
         if note is not None and note.kind == LOST:
             lost_notes.append(note)
     assert len(after) >= 20, notes
-    assert any("lost" in n for n in notes) and any("back after" in n for n in notes), notes
+    assert any("lost" in n for n in notes) and any(back in n for n in notes), notes
+    if ours:
+        assert any("reconnect attempt 1 failed" in n and "refused" in n for n in notes), notes
     # The gap: one LOST note per channel, about the downtime's worth of 0.1 s blocks.
     assert len(lost_notes) == 2
     for key, ch in tracker.channels.items():
