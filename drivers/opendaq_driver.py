@@ -148,6 +148,19 @@ _NUMERIC = {"Float32", "Float64", "Int8", "Int16", "Int32", "Int64", "UInt8", "U
             "UInt64"}  # fmt: skip
 
 
+def channel_status(signal) -> str:
+    """``Ok``, ``Warning`` or ``Error``: the component status of the channel owning ``signal``
+    (``Ok`` when the device reports none, as streaming-only connections do)."""
+    try:
+        channel = signal.parent.parent if signal.parent is not None else None
+        statuses = channel.status_container if channel is not None else None
+        if statuses is None or "ComponentStatus" not in statuses.statuses.keys():
+            return "Ok"
+        return str(statuses.get_status("ComponentStatus")).rsplit(".", 1)[-1]
+    except RuntimeError:
+        return "Ok"
+
+
 def value_signals(device) -> list:
     """The device's public value signals that have a domain signal (not the time signals)."""
     return [s for s in device.signals_recursive if s.domain_signal is not None]
@@ -667,20 +680,7 @@ class OpenDaqDriver:
         for ch in self.channels:
             if ch.signal is None:
                 continue
-            try:
-                parent = ch.signal.parent
-                st = (
-                    parent.parent.status_container
-                    if parent is not None and parent.parent is not None
-                    else None
-                )
-                status = (
-                    str(st.get_status("ComponentStatus")).rsplit(".", 1)[-1]
-                    if st is not None and "ComponentStatus" in st.statuses.keys()
-                    else "Ok"
-                )
-            except RuntimeError:
-                status = "Ok"
+            status = channel_status(ch.signal)
             faulty = status == "Error"
             if faulty != ch.faulty:
                 ch.faulty = faulty
