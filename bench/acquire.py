@@ -15,7 +15,8 @@ Sustained without overrun at N channels: over the run no samples were lost (no g
 device ticks), every expected block arrived at the subscriber, and the driver kept up (latency
 p99 below 250 ms, so no backlog builds up). N doubles from 4 until it fails, then the last
 step is bisected. Last line: JSON with ``acquire_latency_ms_p50``, ``acquire_latency_ms_p99``
-(at 20 channels, the bin's 16 accelerometers and 4 load cells) and
+(at 20 channels, the bin's 16 accelerometers and 4 load cells), ``acquire_cpu_fraction_20ch``
+(CPU seconds of this process per second of data: the reference real time is 1.0) and
 ``acquire_max_channels_at_2048``. Figures vary with machine load.
 
     python bench/acquire.py [--seconds 4] [--max-channels 512]
@@ -83,6 +84,7 @@ def run(n_channels: int, seconds: float) -> dict:
             with BlockPublisher(session, driver.run_info()) as pub:
                 time.sleep(0.3)  # the subscriber's declaration reaches us
                 t_start = time.monotonic()
+                cpu0 = None
                 t_warm, t_end = t_start + WARM_UP_S, t_start + WARM_UP_S + seconds
                 while (now_s := time.monotonic()) < t_end:
                     for e in driver.poll(0.02):
@@ -92,6 +94,9 @@ def run(n_channels: int, seconds: float) -> dict:
                             lat_ms.append((now - e.packet_end_ns) / 1e6)
                             measured += 1
                         sent += 1
+                    if cpu0 is None and now_s >= t_warm:
+                        cpu0 = time.process_time()
+                cpu_s = time.process_time() - (cpu0 or time.process_time())
                 lost = sum(c.lost_blocks for c in driver.channels)
         finally:
             driver.close()
@@ -112,6 +117,7 @@ def run(n_channels: int, seconds: float) -> dict:
         "received": received,
         "expected": round(expected),
         "lost_blocks": lost,
+        "cpu_fraction": cpu_s / seconds,
         "p50_ms": float(np.percentile(lat, 50)),
         "p99_ms": float(np.percentile(lat, 99)),
         "ok": ok,
@@ -129,7 +135,8 @@ def main() -> None:
             f"{r['channels']:4d} channels: {r['sent']} blocks after warm-up "
             f"({r['expected']} expected), "
             f"{r['received']} received, {r['lost_blocks']} lost, latency p50 {r['p50_ms']:.1f} "
-            f"ms p99 {r['p99_ms']:.1f} ms -> {'sustained' if r['ok'] else 'OVERRUN'} "
+            f"ms p99 {r['p99_ms']:.1f} ms, CPU {r['cpu_fraction']:.0%} of real time (this process: "
+            f"device + driver + publisher) -> {'sustained' if r['ok'] else 'OVERRUN'} "
             f"(set-up and run {r['setup_s']:.1f} s)",
             flush=True,
         )
@@ -154,6 +161,7 @@ def main() -> None:
             {
                 "acquire_latency_ms_p50": round(base["p50_ms"], 2),
                 "acquire_latency_ms_p99": round(base["p99_ms"], 2),
+                "acquire_cpu_fraction_20ch": round(base["cpu_fraction"], 3),
                 "acquire_max_channels_at_2048": best,
                 "max_channels_searched": args.max_channels,
                 "seconds_per_step": args.seconds,

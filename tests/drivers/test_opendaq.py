@@ -142,6 +142,12 @@ def test_saturation_flag_and_unmapped_default_and_signal_changes():
         rerated = [b for b in later if b.channel_id == "AI0" and b.sample_rate_hz == 500.0]
         assert rerated and rerated[0].seq == 0
         assert any("changed the signal's clock" in n for n in notes)
+        # ... and removes it again: the channel stops and leaves the served metadata.
+        version = driver.metadata_version
+        driver.device.set_property_value("NumberOfChannels", 2)
+        collect(driver, 3.0, until=lambda b: any("AI2" in n and "removed" in n for n in notes))
+        assert driver.metadata_version > version
+        assert "silo/tlo1/daq/voltage/AI2" not in {c.key for c in driver.run_info().channels}
 
 
 @pytest.fixture
