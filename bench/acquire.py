@@ -83,8 +83,7 @@ def run(n_channels: int, seconds: float) -> dict:
         try:
             with BlockPublisher(session, driver.run_info()) as pub:
                 time.sleep(0.3)  # the subscriber's declaration reaches us
-                t_start = time.monotonic()
-                cpu0 = None
+                t_start, cpu0 = time.monotonic(), time.process_time()
                 t_warm, t_end = t_start + WARM_UP_S, t_start + WARM_UP_S + seconds
                 while (now_s := time.monotonic()) < t_end:
                     for e in driver.poll(0.02):
@@ -94,9 +93,7 @@ def run(n_channels: int, seconds: float) -> dict:
                             lat_ms.append((now - e.packet_end_ns) / 1e6)
                             measured += 1
                         sent += 1
-                    if cpu0 is None and now_s >= t_warm:
-                        cpu0 = time.process_time()
-                cpu_s = time.process_time() - (cpu0 or time.process_time())
+                cpu_fraction = (time.process_time() - cpu0) / (time.monotonic() - t_start)
                 lost = sum(c.lost_blocks for c in driver.channels)
         finally:
             driver.close()
@@ -117,7 +114,7 @@ def run(n_channels: int, seconds: float) -> dict:
         "received": received,
         "expected": round(expected),
         "lost_blocks": lost,
-        "cpu_fraction": cpu_s / seconds,
+        "cpu_fraction": cpu_fraction,
         "p50_ms": float(np.percentile(lat, 50)),
         "p99_ms": float(np.percentile(lat, 99)),
         "ok": ok,
