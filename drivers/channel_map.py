@@ -336,9 +336,8 @@ def scaling(e: dict, device_unit: str, where: str) -> tuple[str, float, float, d
                 f"needs a signal in {family} (or a multiple such as m{family})"
             )
         per_si = sens * ef / pf  # electrical base units per SI unit
-        factor, canon = _CANONICAL_SENSITIVITY.get((family, q), (1.0, f"{family}/({q})"))
-        if (family, q) not in _CANONICAL_SENSITIVITY:
-            canon = f"{family}/{wire.QUANTITY_UNITS[q]}"
+        default = (1.0, f"{family}/{wire.QUANTITY_UNITS[q]}")
+        factor, canon = _CANONICAL_SENSITIVITY.get((family, q), default)
         fields = {"sensitivity": per_si * factor, "sensitivity_unit": canon}
         return q, dev_factor / per_si, offset, fields
     if dev in PHYSICAL_UNITS:
