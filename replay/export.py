@@ -28,11 +28,12 @@ import numpy as np
 
 from drivers import wire
 from drivers.continuity import ContinuityTracker
+from drivers.errors import SiloquakeError
 from replay.mcap_reader import Recording
 from replay.recovery import RecoveryReport, build_report
 
 
-class ExportError(ValueError):
+class ExportError(SiloquakeError, ValueError):
     """Nothing to export (no sample channel selected, empty window)."""
 
 
