@@ -83,20 +83,58 @@ P_FEED = 35
 P_FEED_V = 36
 P_MSTAT = 37
 P_RG2 = 38
-N_PARAMS = 39
+P_VBOUND = 39  # velocity scale (m/s) of the pulse impulse bound, sqrt(2 g de_y)
+N_PARAMS = 40
 
 # ---- state vector indices ----
 S_ORE = 0
 S_DISCH = 1
 S_FED = 2
 S_EPS = 3
-S_PHASE = 4  # pulse-cycle phase (fires when the next centre is 4 sigma ahead)
+S_PHASE = 4  # pulse-cycle phase (fires when the next centre is PULSE_HALF_WIDTH sigma ahead)
 S_COUNT = 5  # pulses fired so far (= row of the pulse random table of the current cycle)
 N_STATE = 6
 
-N_RING = 16  # active pulse slots: [t_c, A, sigma, ux, uy, uz, ecc]
+N_RING = 16  # active pulse slots: [t_c, A, sigma, ux, uy, uz, ecc, |u|]
+N_RING_COLS = 8
 N_PULSE_RAND = 6
 MAX_PULSE_RATE_HZ = 60.0
+# Pulse support: |s| <= PULSE_HALF_WIDTH, tapered to zero with zero slope and curvature over
+# the last PULSE_TAPER sigma, so every pulse starts and ends smoothly (no step for the local
+# hopper mode to ring on).
+PULSE_HALF_WIDTH = 4.0
+PULSE_TAPER = 1.0
+# Impulse of one lobe of A s exp((1 - s^2)/2) (s > 0) is A sigma sqrt(e): the bound compares it
+# with what the ore present can deliver.
+LOBE_IMPULSE = math.sqrt(math.e)
+
+
+@njit(cache=True)
+def pulse_shape(s: float) -> float:
+    """Tapered derivative-of-Gaussian s exp((1 - s^2)/2) (dimensionless, peak 1 at s = 1).
+
+    Zero for |s| >= PULSE_HALF_WIDTH; over the last PULSE_TAPER the quintic smoothstep window
+    1 - (10 x^3 - 15 x^4 + 6 x^5) brings value, slope and curvature to zero (C2 onset).
+    """
+    a = abs(s)
+    if a >= PULSE_HALF_WIDTH:
+        return 0.0
+    h = s * math.exp(0.5 * (1.0 - s * s))
+    x = (a - (PULSE_HALF_WIDTH - PULSE_TAPER)) / PULSE_TAPER
+    if x > 0.0:
+        h *= 1.0 - x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
+    return h
+
+
+@njit(cache=True)
+def impulse_bound_factor(ore_kg: float, v_bound: float, amp: float, unorm: float, sig: float):
+    """Scale factor <= 1 so that one pulse lobe's impulse |A| |u| sigma sqrt(e) (N s) does not
+    exceed the momentum ore_kg * v_bound the ore present can deliver (0 once the ore is gone)."""
+    imp = abs(amp) * unorm * sig * LOBE_IMPULSE
+    cap = ore_kg * v_bound
+    if imp <= cap:
+        return 1.0
+    return cap / imp
 
 
 def beverloo_flow_kg_s(
@@ -105,15 +143,18 @@ def beverloo_flow_kg_s(
     particle_diameter_m: float,
     c: float,
     k: float = 1.5,
+    exponent: float = 2.5,
 ) -> float:
-    """Beverloo mass flow W = C rho_b sqrt(g) (D0 - k d_p)^2.5 (kg/s) of a circular orifice."""
+    """Beverloo mass flow W = C rho_b sqrt(g) (D0 - k d_p)^n (kg/s) of a circular orifice
+    (n = 2.5 in Beverloo's law; the model bin's durations ask for n ~ 2.16, docs/simulator.md).
+    C carries the units m^(2.5 - n) when n != 2.5."""
     d_eff = outlet_diameter_m - k * particle_diameter_m
     if d_eff <= 0:
         raise ValueError(
             f"outlet {outlet_diameter_m} m too small for particles "
             f"{particle_diameter_m} m (D0 - k d_p <= 0)"
         )
-    return c * bulk_density_kg_m3 * math.sqrt(G) * d_eff**2.5
+    return c * bulk_density_kg_m3 * math.sqrt(G) * d_eff**exponent
 
 
 @njit(cache=True)
@@ -205,7 +246,7 @@ def _period(p, w, ore, quake_mode, k_z, k_x, k_y, k_rz):
 def discharge_kernel(
     p,  # (N_PARAMS,) float64
     state,  # (N_STATE,) float64, updated in place
-    ring,  # (N_RING, 7) float64, updated in place
+    ring,  # (N_RING, N_RING_COLS) float64, updated in place
     n0,  # first grid index
     gate,  # (n,) gate opening fraction 0..1
     gate_mult,  # (n,) gate fraction x initial surge factor
@@ -222,7 +263,7 @@ def discharge_kernel(
     xi_flow,  # (n,) standard normals for the flow fluctuation
     prand,  # (n_rows, N_PULSE_RAND) pulse random table, row = pulse number - row0
     row0,  # pulse number of prand[0]
-    out,  # (n, 13) outputs, see OUT_* in the Python wrapper
+    out,  # (n, len(OUT_NAMES)) outputs, see OUT_NAMES
 ):
     """Advance the discharge model over grid points n0 .. n0 + n - 1 (values at each t_n)."""
     n = gate.shape[0]
@@ -262,7 +303,7 @@ def discharge_kernel(
             sig = min(p[P_WFRAC] * T, p[P_WMAX])
             rate_now = 1.0 / T
             state[S_PHASE] += dt / T
-            if (1.0 - state[S_PHASE]) * T <= 4.0 * sig:
+            if (1.0 - state[S_PHASE]) * T <= PULSE_HALF_WIDTH * sig:
                 # fire: the pulse centre lies (1 - phase) T ahead; amplitude from the flow now
                 a = p[P_AMP_REF] * (w / p[P_FLOW_REF]) ** p[P_AMP_EXP]
                 a *= math.exp(p[P_AMP_LOG] * prand[row, 1] - 0.5 * p[P_AMP_LOG] ** 2)
@@ -286,7 +327,7 @@ def discharge_kernel(
                 best = 0
                 oldest = 1e300
                 for j in range(N_RING):
-                    end_j = ring[j, 0] + 5.0 * ring[j, 2]
+                    end_j = ring[j, 0] + PULSE_HALF_WIDTH * ring[j, 2]
                     if end_j < oldest:
                         oldest = end_j
                         best = j
@@ -297,6 +338,7 @@ def discharge_kernel(
                 ring[best, 4] = uy
                 ring[best, 5] = uz
                 ring[best, 6] = ecc
+                ring[best, 7] = math.sqrt(ux * ux + uy * uy + uz * uz)
                 state[S_COUNT] += 1.0
                 state[S_PHASE] -= 1.0
         else:
@@ -310,17 +352,25 @@ def discharge_kernel(
             if sig <= 0.0:
                 continue
             s = (t - ring[j, 0]) / sig
-            if s < -5.0 or s > 5.0:
+            if s <= -PULSE_HALF_WIDTH or s >= PULSE_HALF_WIDTH:
                 continue
-            h = ring[j, 1] * s * math.exp(0.5 * (1.0 - s * s))
+            # the bound uses the ore present now, so a pulse fired just before the bin runs
+            # empty fades with it and nothing is emitted once the ore is gone
+            h = (
+                ring[j, 1]
+                * impulse_bound_factor(ore, p[P_VBOUND], ring[j, 1], ring[j, 7], sig)
+                * pulse_shape(s)
+            )
             fz += ring[j, 5] * h
             fx += ring[j, 3] * h
             fy += ring[j, 4] * h
             tz += ring[j, 6] * h
         thrust = 0.0
-        if p[P_THRUST] > 0.0 and w > 0.0:
+        v_out = 0.0
+        if w > 0.0:
             v_out = w / (p[P_RHO] * p[P_A_OUT] * max(gate[i], 0.05))
-            thrust = -w * v_out
+            if p[P_THRUST] > 0.0:
+                thrust = -w * v_out
         feed_imp = feed * p[P_FEED_V]
         # ---------------- outputs at t_n ----------------
         out[i, 0] = ore
@@ -336,6 +386,7 @@ def discharge_kernel(
         out[i, 10] = 1.0 if (qe >= 0 and flowing) else 0.0
         out[i, 11] = state[S_DISCH]
         out[i, 12] = state[S_FED]
+        out[i, 13] = v_out
         # ---------------- integrate the masses to t_{n+1} ----------------
         state[S_ORE] = max(ore - w * dt + feed * dt, 0.0)
         state[S_DISCH] += w * dt
@@ -356,6 +407,7 @@ OUT_NAMES = (
     "quake",
     "discharged_mass",
     "fed_mass",
+    "outlet_velocity",  # v_out = W / (rho_b A_out gate) (m/s), speed of the stream leaving
 )
 OUT_INDEX = {name: i for i, name in enumerate(OUT_NAMES)}
 
@@ -396,6 +448,21 @@ def gate_profile(
     return frac, frac * surge
 
 
+def pulse_velocity_bound_m_s(pu) -> float:
+    """Velocity scale (m/s) of the pulse impulse bound: sqrt(2 g de_y).
+
+    In the slip-stick cycle (thesis 3.3, Roberts 2003) the dilating plug drops momentarily by the
+    dynamic displacement de_y (Eq 3-9) and is then arrested. Gravity is the only driving force and
+    wall friction only slows the drop, so the plug can reach at most the free-fall speed over
+    de_y; the momentum the ore present can give the structure in one pulse lobe is therefore at
+    most m_ore sqrt(2 g de_y) (0.49 m/s for de_y = 12 mm). ``Pulsation.impulse_velocity_m_s``
+    overrides it when set.
+    """
+    if pu.impulse_velocity_m_s is not None:
+        return float(pu.impulse_velocity_m_s)
+    return math.sqrt(2.0 * G * pu.delta_eps_y_m)
+
+
 @dataclass(frozen=True)
 class RunVariation:
     """Run-to-run random factors drawn from the seed (moisture, wall abrasion, 5.2)."""
@@ -433,6 +500,7 @@ class DischargeModel:
             ore.particle_diameter_m,
             fl.beverloo_c,
             fl.beverloo_k,
+            fl.beverloo_exponent,
         )
         self.w_full_kg_s = w_full * self.variation.flow_factor
         p = np.zeros(N_PARAMS)
@@ -479,10 +547,11 @@ class DischargeModel:
             p[P_FEED_V] = math.sqrt(2.0 * G * s.feed.drop_height_m)
         p[P_MSTAT] = st.stationary_mass_kg
         p[P_RG2] = st.gyration_radius_m**2
+        p[P_VBOUND] = pulse_velocity_bound_m_s(pu)
         self.params = p
         self.state = np.zeros(N_STATE)
         self.state[S_ORE] = s.initial_ore_kg
-        self.ring = np.zeros((N_RING, 7))
+        self.ring = np.zeros((N_RING, N_RING_COLS))
         self.ring[:, 0] = -1e300  # expired
         self._rng_flow = stream_rng(seed, "flow-fluctuation")
         self._rng_pulse = stream_rng(seed, "pulses")

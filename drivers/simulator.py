@@ -144,6 +144,7 @@ TRUTH_UNITS: dict[str, str] = {
     "natural_freq_rz": "Hz",
     "discharged_mass": "kg",  # cumulative, left the outlet
     "in_flight_mass": "kg",  # between outlet and tray
+    "outlet_velocity": "m/s",  # v_out = W / (rho_b A_out gate), speed of the discharged stream
     "fed_mass": "kg",  # cumulative conveyor feed
     "gate": "1",  # gate opening fraction 0..1
     "pulse_rate": "Hz",  # instantaneous pulse rate (0 when not pulsing)
@@ -260,11 +261,14 @@ class Simulator:
         self._amb_sigma = np.array([amb.vertical_ratio, 1.0, 1.0]) * amb.ground_acc_rms_m_s2 * gain
         self._amb_state = np.zeros(3)
         self._rng_ground = stream_rng(self.seed, "ground-microtremor")
-        # fall to the tray
-        self.fall_time_s = math.sqrt(2 * s.bin.fall_height_m / G)
+        # fall to the tray: the stream leaves at v_out, so it falls for
+        # t_f = (sqrt(v_out^2 + 2 g h) - v_out) / g <= sqrt(2 h / g) (the latter at v_out = 0)
+        self.fall_time_s = fall_time_s(s.bin.fall_height_m, 0.0)
         self._hist_len = int(math.ceil(self.fall_time_s * fs)) + 3
         self._hist_disch = np.zeros(self._hist_len)
-        self._hist_flow = np.zeros(self._hist_len)
+        self._hist_impact = np.zeros(self._hist_len)
+        # arrival positions (grid units) of the virtual, flow-less points before t = 0
+        self._hist_arrive = np.arange(-self._hist_len, 0, dtype=np.float64) + self.fall_time_s * fs
         # streaming state
         k0 = st.k_vertical_n_m
         m0 = st.stationary_mass_kg + s.initial_ore_kg
@@ -469,6 +473,7 @@ class Simulator:
             "natural_freq_rz": np.sqrt(krz / j_rz) / (2 * math.pi),
             "discharged_mass": col["discharged_mass"],
             "fed_mass": col["fed_mass"],
+            "outlet_velocity": col["outlet_velocity"],
             "gate": col["gate"],
             "pulse_rate": col["pulse_rate"],
             "quake": col["quake"],
@@ -505,15 +510,27 @@ class Simulator:
         d_all: np.ndarray,
         t1: float,
     ) -> None:
+        """Tray truth and beam readings. Ore leaving the outlet at grid point j lands at the
+        (fractional) grid position j + t_f(v_out_j) fs; the beams read the landed mass plus the
+        stream's impact W v_impact / g with v_impact = v_out + g t_f = sqrt(v_out^2 + 2 g h), i.e.
+        W (t_f + v_out / g) kg. With the jet thrust -W v_out on the bin, bin + tray readings add up
+        to the initial ore for steady flow (ore + W t_f in flight + landed)."""
         fs = self.truth_rate_hz
         n = n1 - n0
+        h = self.scenario.bin.fall_height_m
+        v_out = d_all[: n + 1, OUT_INDEX["outlet_velocity"]]
+        t_f = fall_time_s(h, v_out)
+        arrive_new = np.arange(n0, n1 + 1, dtype=np.float64) + t_f * fs
+        arrive = np.concatenate([self._hist_arrive, arrive_new])
+        # a faster stream overtaking slower ore would need a crossing model; t_f changes far
+        # too slowly for that, but keep the arrival order monotone whatever the input
+        arrive = np.maximum.accumulate(arrive)
         disch = np.concatenate([self._hist_disch, d_all[: n + 1, OUT_INDEX["discharged_mass"]]])
-        flow = np.concatenate([self._hist_flow, d_all[: n + 1, OUT_INDEX["flow"]]])
-        base = n0 - self._hist_len  # grid index of disch[0]
-        lag = self.fall_time_s * fs
-        # positions are absolute grid coordinates so the interpolation weights depend only on
-        # the sample index, never on the chunking
-        tray_true = _interp_abs(disch, base, np.arange(n0, n1, dtype=np.float64) - lag)
+        impact = np.concatenate(
+            [self._hist_impact, d_all[: n + 1, OUT_INDEX["flow"]] * (t_f + v_out / G)]
+        )
+        # the weights depend only on the absolute grid positions, never on the chunking
+        tray_true = np.interp(np.arange(n0, n1, dtype=np.float64), arrive, disch)
         truth["tray_mass"] = StreamChunk(n0, tray_true, np.zeros(n, dtype=np.uint8))
         truth["in_flight_mass"] = StreamChunk(
             n0, truth["discharged_mass"].samples - tray_true, np.zeros(n, dtype=np.uint8)
@@ -521,15 +538,16 @@ class Simulator:
         if self._tray_chain is not None:
             k0 = self._k_tray_emitted
             k1 = _count_before(t1, self.tray_rate_hz)
-            p = np.arange(k0, k1) * (fs / self.tray_rate_hz) - lag  # grid position
-            reading = _interp_abs(disch, base, p) + _interp_abs(flow, base, p) * self.fall_time_s
+            pos = np.arange(k0, k1) * (fs / self.tray_rate_hz)  # grid position
+            reading = np.interp(pos, arrive, disch) + np.interp(pos, arrive, impact)
             smp, flg = self._tray_chain.process(reading)
             if "TRAY" in self._faults:
                 self._faults["TRAY"].apply(np.arange(k0, k1) / self.tray_rate_hz, smp, flg)
             measured["TRAY"] = StreamChunk(k0, smp, flg)
             self._k_tray_emitted = k1
+        self._hist_arrive = arrive[n : n + self._hist_len].copy()
         self._hist_disch = disch[n : n + self._hist_len].copy()
-        self._hist_flow = flow[n : n + self._hist_len].copy()
+        self._hist_impact = impact[n : n + self._hist_len].copy()
 
     def run(self, duration_s: float, chunk_s: float = 1.0) -> SimChunk:
         """Advance by ``duration_s`` in chunks of ``chunk_s`` and return one concatenated chunk."""
@@ -572,13 +590,12 @@ def concat_chunks(chunks: list[SimChunk]) -> SimChunk:
     )
 
 
-def _interp_abs(series: np.ndarray, base: int, pos: np.ndarray) -> np.ndarray:
-    """Linear interpolation of ``series`` (grid points base, base + 1, ...) at absolute grid
-    positions ``pos`` (clamped to the series)."""
-    i = np.floor(pos)
-    w = pos - i
-    j = np.clip(i.astype(np.int64) - base, 0, series.shape[0] - 2)
-    return series[j] * (1.0 - w) + series[j + 1] * w
+def fall_time_s(height_m: float, v_out_m_s):
+    """Free-fall time (s) of a stream leaving the outlet downward at ``v_out_m_s`` over
+    ``height_m``: (sqrt(v_out^2 + 2 g h) - v_out) / g (scalar or array)."""
+    v = np.asarray(v_out_m_s, dtype=np.float64)
+    t = (np.sqrt(v * v + 2.0 * G * height_m) - v) / G
+    return float(t) if t.ndim == 0 else t
 
 
 def _lowpass(white: np.ndarray, alpha: float, state: np.ndarray) -> np.ndarray:

@@ -1,0 +1,127 @@
+"""The simulator's truth against the thesis' numbers and against first principles (issue 14).
+
+Pulse impulse bounded by the momentum the ore present can deliver (3.3), smooth pulse onsets,
+the tray's momentum balance with the outlet velocity, the discharge durations of all five
+openings (5.2, Table 4-2 data volume).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from drivers.discharge import (
+    PULSE_HALF_WIDTH,
+    discharge_duration_s,
+    pulse_shape,
+    pulse_velocity_bound_m_s,
+    simulate_discharge,
+)
+from drivers.scenarios import G, get_scenario
+from drivers.simulator import Simulator, fall_time_s
+
+FS = 2400.0
+
+
+def _lobes(f: np.ndarray):
+    """(start, end) index pairs of the sign-constant lobes of ``f`` (zero samples end a lobe)."""
+    s = np.sign(f)
+    edges = np.nonzero(np.diff(s) != 0)[0] + 1
+    bounds = np.concatenate([[0], edges, [f.size]])
+    return [(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if s[a] != 0]
+
+
+@pytest.mark.parametrize("mm", [400, 300, 200])
+def test_pulse_impulse_bounded_by_the_ore_present(mm):
+    """Pulses at least 2 s apart (no overlap): every lobe's impulse |F| dt (vertical and
+    lateral together) <= m_ore sqrt(2 g de_y) at the lobe's start; nothing once the bin is
+    empty. Unbounded, the last lobes carried 100-1400x what the ore could deliver."""
+    base = get_scenario(f"model-{mm}")
+    s = replace(base, pulsation=replace(base.pulsation, min_period_s=2.0, period_jitter=0.0))
+    v_b = pulse_velocity_bound_m_s(s.pulsation)
+    assert v_b == pytest.approx(math.sqrt(2 * G * 0.012))
+    for seed in (0, 1):
+        r = simulate_discharge(s, seed=seed, rate_hz=FS)
+        ore = r["ore_mass"]
+        f = np.sqrt(r["pulse_z"] ** 2 + r["pulse_x"] ** 2 + r["pulse_y"] ** 2) * np.sign(
+            r["pulse_z"]
+        )
+        ratios = [np.sum(np.abs(f[a:b])) / FS / (ore[a] * v_b) for a, b in _lobes(f) if ore[a] > 0]
+        assert max(ratios) <= 1.0 + 1e-6
+        assert sum(x > 0.5 for x in ratios) >= 1  # the bound is met, not vacuous
+        empty = np.nonzero(ore <= 0)[0]
+        assert empty.size and np.all(r["pulse_z"][empty[0] :] == 0.0)
+        assert np.all(r["pulse_x"][empty[0] :] == 0.0) and np.all(r["pulse_y"][empty[0] :] == 0)
+
+
+def test_default_pulses_vanish_with_the_ore():
+    """Built-in discharges (overlapping pulses): nothing after the bin is empty, and in its last
+    0.3 s no lobe carries more than the neighbours' share of the ore's momentum."""
+    s = get_scenario("model-400")
+    v_b = pulse_velocity_bound_m_s(s.pulsation)
+    for seed in (0, 1, 2):
+        r = simulate_discharge(s, seed=seed, rate_hz=FS)
+        ore, fz = r["ore_mass"], r["pulse_z"]
+        last = np.nonzero(ore > 0)[0][-1]
+        assert np.all(fz[last + 1 :] == 0.0)
+        tail = fz[last - int(0.3 * FS) : last + 1]
+        ore_t = ore[last - int(0.3 * FS) : last + 1]
+        for a, b in _lobes(tail):
+            # a lobe may sum the tails of the two or three pulses that overlap it
+            assert np.sum(np.abs(tail[a:b])) / FS <= 3.0 * ore_t[a] * v_b + 1e-9
+
+
+def test_pulses_start_smoothly():
+    """The tapered pulse: zero outside +-4 sigma, and value, slope and curvature reach zero
+    at the ends (C2), so the 35 Hz local hopper mode sees no step at a pulse onset."""
+    s = np.linspace(-PULSE_HALF_WIDTH, PULSE_HALF_WIDTH, 80001)
+    h = np.array([pulse_shape(x) for x in s])
+    assert h.max() == pytest.approx(1.0, abs=1e-6) and h.min() == pytest.approx(-1.0, abs=1e-6)
+    assert np.max(np.abs(h + h[::-1])) < 1e-12  # antisymmetric: zero net impulse
+    ds = s[1] - s[0]
+    for eps in (1e-3, 1e-2):
+        x = -PULSE_HALF_WIDTH + eps
+        assert abs(pulse_shape(x)) < 0.6 * eps**3  # ~ 10 x^3 h(3): C2 contact
+    assert pulse_shape(-PULSE_HALF_WIDTH) == 0.0 and pulse_shape(PULSE_HALF_WIDTH + 1) == 0.0
+    d2 = np.diff(h, 2) / ds**2
+    assert np.max(np.abs(np.diff(d2))) < 1e-3  # curvature continuous everywhere
+    # in the simulator: the first nonzero samples of the force are tiny against the peak
+    r = simulate_discharge(get_scenario("model-400"), seed=0, duration_s=6.0, rate_hz=FS)
+    fz = r["pulse_z"]
+    first = np.nonzero(fz != 0.0)[0][0]
+    assert np.max(np.abs(fz[first : first + 5])) < 1e-6 * np.max(np.abs(fz))
+
+
+def test_tray_balance_with_outlet_velocity():
+    """Steady flow without pulses: support force / g - stationary mass + tray reading == initial
+    ore to 0.2 kg. The stream leaves at v_out, falls for t_f = (sqrt(v_out^2 + 2 g h) - v_out)/g
+    and hits the tray with W (t_f + v_out / g); the jet thrust W v_out / g (~1.6 kg) that the
+    bin loses is what the tray gains."""
+    b = get_scenario("model-400")
+    s = replace(
+        b,
+        pulsation=replace(b.pulsation, enabled=False),
+        flow=replace(b.flow, fluct_rel_std=0.0, run_to_run_cov=0.0, head_run_to_run_cov=0.0),
+    )
+    c = Simulator(s, seed=0).run(18.0)
+    tr = {k: v.samples for k, v in c.truth.items()}
+    bin_kg = tr["support_force"] / G - s.structure.stationary_mass_kg
+    tray = c.measured["TRAY"].samples
+    h = s.bin.fall_height_m
+    for t in (8.0, 12.0, 16.0):
+        i = int(t * FS)
+        w, v = tr["flow"][i], tr["outlet_velocity"][i]
+        assert v == pytest.approx(w / (s.ore.bulk_density_kg_m3 * s.bin.outlet_area_m2))
+        t_f = fall_time_s(h, v)
+        assert t_f == pytest.approx((math.sqrt(v * v + 2 * G * h) - v) / G)
+        assert tr["in_flight_mass"][i] == pytest.approx(w * t_f, rel=2e-3)
+        total = (
+            bin_kg[int((t - 1) * FS) : int((t + 1) * FS) + 1].mean()
+            + tray[int((t - 1) * 10) : int((t + 1) * 10) + 1].mean()
+        )
+        assert abs(total - 2000.0) < 0.2
+        assert w * v / G > 1.0  # the term the balance used to miss is well above the tolerance
+
