@@ -99,12 +99,12 @@ class FlowModel:
     # Model bin calibration (docs/simulator.md "Durations"): 400 mm ~20 s + ~3 s fast, 300 mm
     # ~40 s + 3 s (5.2); the exponent 2.08 (not Beverloo's 2.5) matches the 400/300 mm ratio and
     # keeps the Table 4-2 runs within the 71.5 M samples recorded (4.4).
-    beverloo_c: float = 0.228  # units m^(2.5 - beverloo_exponent)
+    beverloo_c: float = 0.1648  # units m^(2.5 - beverloo_exponent)
     beverloo_k: float = 1.5
-    beverloo_exponent: float = 2.5
-    head_factor_min: float = 0.40
-    head_transition_fraction: float = 0.10
-    head_transition_width: float = 0.035
+    beverloo_exponent: float = 2.08
+    head_factor_min: float = 0.38
+    head_transition_fraction: float = 0.16
+    head_transition_width: float = 0.05
     surge_gain: float = 0.6  # initial surge when the gate opens (6.3: "increased rapidly ...")
     surge_tau_s: float = 1.2
     tail_mass_kg: float = 15.0  # below this the last ore drains with W ~ sqrt(ore): sharp end

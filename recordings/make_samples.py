@@ -30,9 +30,9 @@ SAMPLES: dict[str, list[str]] = {
         "--seed",
         "2",
         "--skip",
-        "130",
+        "75",
         "--duration",
-        "160",
+        "105",
     ],
     "fullscale-loadout_seed3_wagon1.mcap": [
         "--from-sim",

@@ -125,3 +125,37 @@ def test_tray_balance_with_outlet_velocity():
         assert abs(total - 2000.0) < 0.2
         assert w * v / G > 1.0  # the term the balance used to miss is well above the tolerance
 
+
+def _phases(r: dict[str, np.ndarray], rate_hz: float) -> tuple[float, float]:
+    """(total, fast) s: total to 99.9 % discharged; fast = the final part in which the 0.5 s
+    mean flow exceeds 1.5x the steady flow (median while 70 %..40 % of the ore remain)."""
+    t, w, ore = r["t"], r["flow"], r["ore_mass"]
+    t0 = t[np.nonzero(w > 0)[0][0]]
+    k = int(0.5 * rate_hz)
+    ws = np.convolve(w, np.ones(k) / k, mode="same")
+    steady = np.median(w[(ore < 0.7 * ore[0]) & (ore > 0.4 * ore[0]) & (w > 0)])
+    total = discharge_duration_s(r, 0.999)
+    fast_from = t[np.nonzero((ws > 1.5 * steady) & (t > t0 + 3.0))[0][0]]
+    return total, t0 + total - fast_from
+
+
+def test_durations_of_the_five_openings():
+    """Thesis 5.2: 400 mm ~20 s slow + ~3 s fast, 300 mm ~40 s + ~3 s. Table 4-2 + 4.4: the
+    6 (400), 9 (300), 7 (250) and 10 (200 mm) runs with data hold 71.5 M samples of 16 channels
+    at 2048 S/s = 2182 s of record, which bounds the 200/250 mm durations from above (with
+    Beverloo's exponent 2.5 the discharges alone would last ~2570 s). 12 seeds per opening."""
+    med = {}
+    for mm in (200, 250, 300, 350, 400):
+        s = get_scenario(f"model-{mm}")
+        res = np.array(
+            [_phases(simulate_discharge(s, seed, rate_hz=100.0), 100.0) for seed in range(12)]
+        )
+        med[mm] = np.median(res, axis=0)
+        assert np.max(res[:, 0]) < s.duration_s - 5.0  # every run ends inside the scenario
+    assert med[400][0] == pytest.approx(23.0, abs=1.5) and 2.0 <= med[400][1] <= 4.5
+    assert med[300][0] == pytest.approx(43.0, abs=2.5) and 2.0 <= med[300][1] <= 8.0
+    assert med[200][0] > med[250][0] > med[300][0] > med[350][0] > med[400][0]
+    runs = {400: 6, 300: 9, 250: 7, 200: 10}
+    recorded_s = 71.5e6 / (16 * 2048.0)
+    discharging_s = sum(n * med[mm][0] for mm, n in runs.items())
+    assert 0.8 * recorded_s < discharging_s < recorded_s
