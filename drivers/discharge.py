@@ -227,11 +227,10 @@ def _mode_freq(
 
 
 @njit(cache=True)
-def _period(p, w, ore, quake_mode, k_z, k_x, k_y, k_rz):
-    """Pulse period (s) for the current flow; the locked mode's natural period in a quake."""
-    if quake_mode >= 0:
-        f = _mode_freq(quake_mode, k_z, k_x, k_y, k_rz, p[P_MSTAT] + ore, p[P_RG2])
-        return max(1.0 / f, p[P_TMIN])
+def _period(p, w, ore, quake_mode, detune, lock, k_z, k_x, k_y, k_rz):
+    """Pulse period (s) for the current flow. In a quake episode the pulse frequency is pulled
+    towards (1 + detune) x the natural frequency of the locked mode: f = lock f_lock +
+    (1 - lock) f_free (lock = 1: fully locked)."""
     if p[P_MECH] == 0.0:
         h = fill_head_m(ore, p[P_RHO], p[P_V_HOPPER], p[P_A_CYL])
         t = slip_stick_period_s(
@@ -239,7 +238,12 @@ def _period(p, w, ore, quake_mode, k_z, k_x, k_y, k_rz):
         )
     else:
         t = 1.0 / p[P_ARCH_F]
-    return min(max(t, p[P_TMIN]), p[P_TMAX])
+    t = min(max(t, p[P_TMIN]), p[P_TMAX])
+    if quake_mode >= 0:
+        f = _mode_freq(quake_mode, k_z, k_x, k_y, k_rz, p[P_MSTAT] + ore, p[P_RG2])
+        f = lock * f * (1.0 + detune) + (1.0 - lock) / t
+        return max(1.0 / f, p[P_TMIN])
+    return t
 
 
 @njit(cache=True)
@@ -256,6 +260,8 @@ def discharge_kernel(
     ep_gain,  # (n_ep,)
     ep_axis,  # (n_ep,)
     ep_jit,  # (n_ep,)
+    ep_det,  # (n_ep,) detuning of the locked pulse frequency from the mode
+    ep_lock,  # (n_ep,) lock-in strength 0..1
     k_z,  # (n,) stiffness per grid point (N/m)
     k_x,
     k_y,
@@ -299,7 +305,9 @@ def discharge_kernel(
             row = int(state[S_COUNT]) - row0
             jit = ep_jit[qe] if qe >= 0 else p[P_JIT]
             jfac = max(0.2, 1.0 + jit * prand[row, 0])
-            T = _period(p, w, ore, qmode, k_z[i], k_x[i], k_y[i], k_rz[i]) * jfac
+            det = ep_det[qe] if qe >= 0 else 0.0
+            lck = ep_lock[qe] if qe >= 0 else 0.0
+            T = _period(p, w, ore, qmode, det, lck, k_z[i], k_x[i], k_y[i], k_rz[i]) * jfac
             sig = min(p[P_WFRAC] * T, p[P_WMAX])
             rate_now = 1.0 / T
             state[S_PHASE] += dt / T
@@ -563,6 +571,8 @@ class DischargeModel:
         self._ep_gain = np.array([q.gain for q in s.quakes] + [1.0])
         self._ep_axis = np.array([q.axis_fraction for q in s.quakes] + [0.0])
         self._ep_jit = np.array([q.jitter for q in s.quakes] + [0.0])
+        self._ep_det = np.array([q.detuning for q in s.quakes] + [0.0])
+        self._ep_lock = np.array([q.lock_strength for q in s.quakes] + [1.0])
         self.n_next = 0
 
     def _ensure_pulse_table(self, n_steps: int) -> None:
@@ -621,6 +631,8 @@ class DischargeModel:
             self._ep_gain,
             self._ep_axis,
             self._ep_jit,
+            self._ep_det,
+            self._ep_lock,
             np.ascontiguousarray(k_z, dtype=np.float64),
             np.ascontiguousarray(k_x, dtype=np.float64),
             np.ascontiguousarray(k_y, dtype=np.float64),

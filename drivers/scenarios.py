@@ -156,8 +156,12 @@ class QuakeEpisode:
     """Pulsation locked onto a global mode (pulse rate = its natural frequency) in [start, end).
 
     ``mode``: "x", "y" (lateral), "z" (vertical) or "rz" (torsion). During the episode each pulse
-    has amplitude times ``gain``, lateral components along the mode axis of ``axis_fraction``
-    times the vertical amplitude, and period jitter ``jitter``.
+    has amplitude times ``gain`` (before the impulse bound of the ore present), lateral
+    components along the mode axis of ``axis_fraction`` times the vertical amplitude (for "rz" an
+    eccentricity of ``axis_fraction`` gyration radii), and period jitter ``jitter``. The pulse
+    frequency is ``lock_strength`` x (1 + ``detuning``) x the mode's natural frequency plus
+    (1 - ``lock_strength``) x the free slip-stick frequency: lock_strength 1 and detuning 0 is a
+    full resonant lock-in; a weaker or detuned lock drives the mode less.
     """
 
     t_start_s: float
@@ -166,6 +170,8 @@ class QuakeEpisode:
     gain: float = 2.0
     axis_fraction: float = 0.5
     jitter: float = 0.01
+    detuning: float = 0.0
+    lock_strength: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -336,6 +342,12 @@ def _validate(s: Scenario) -> None:
             raise bad(f"quake mode {q.mode!r} not in {_QUAKE_MODES}")
         if not q.t_end_s > q.t_start_s:
             raise bad(f"quake episode end {q.t_end_s} <= start {q.t_start_s}")
+        if not (0.0 <= q.lock_strength <= 1.0):
+            raise bad(f"quake lock_strength must be in [0, 1], got {q.lock_strength}")
+        if not (-0.5 < q.detuning < 1.0):
+            raise bad(f"quake detuning must be in (-0.5, 1), got {q.detuning}")
+        if not (q.gain >= 0.0 and q.jitter >= 0.0):
+            raise bad("quake gain and jitter must be >= 0")
     for loss in s.stiffness_losses:
         if not (0.0 < loss.fraction < 1.0):
             raise bad(f"stiffness loss fraction must be in (0, 1), got {loss.fraction}")
@@ -476,6 +488,27 @@ def _build() -> dict[str, Scenario]:
         quakes=(
             QuakeEpisode(t_start_s=10.0, t_end_s=16.0, mode="x", gain=6.0, axis_fraction=0.75),
         ),
+    )
+    sc["model-400-quake-plausible"] = replace(
+        base,
+        name="model-400-quake-plausible",
+        description=(
+            "model-400 with a plausible x lock-in 10-16 s (gain 0.6): peaks 5-8 m/s^2, sway "
+            "13-17 mm (< 1 % drift of the 1.8 m columns); quake alarm 1.5-1.7 s after onset"
+        ),
+        quakes=(
+            QuakeEpisode(t_start_s=10.0, t_end_s=16.0, mode="x", gain=0.6, axis_fraction=0.75),
+        ),
+    )
+    sc["model-400-quake-saturation"] = replace(
+        base,
+        name="model-400-quake-saturation",
+        description=(
+            "model-400 with an implausibly strong x lock-in 6-14 s (gain 6, lateral 3x the "
+            "vertical): hopper channels reach ~95 % of the 49 m/s^2 range, ~12 cm sway; for "
+            "sensor-range checks, not a bin that would survive"
+        ),
+        quakes=(QuakeEpisode(t_start_s=6.0, t_end_s=14.0, mode="x", gain=6.0, axis_fraction=3.0),),
     )
     sc["model-400-stiffness-loss"] = replace(
         base,

@@ -159,3 +159,76 @@ def test_durations_of_the_five_openings():
     recorded_s = 71.5e6 / (16 * 2048.0)
     discharging_s = sum(n * med[mm][0] for mm, n in runs.items())
     assert 0.8 * recorded_s < discharging_s < recorded_s
+
+
+_MODE_CHANNEL = {"x": "SN44328", "y": "SN44329", "z": "SN44327", "rz": "SN44331"}
+
+
+def test_graded_quake_family_is_plausible_and_spans_the_grades():
+    """Every other member of the 28-member family (all modes, detunings 0 / +-5 / +-10 / +-20 %,
+    three onsets): peaks below half the 49 m/s^2 range, sway below 1 % of the 1.8 m column
+    height, and the mode channel's RMS in the episode window from ~1.2x to tens of times the
+    same window without the episode (measured on the full family: 1.45-80x, median ~12x)."""
+    from drivers.quake_family import DETUNINGS, MODES, quake_family
+
+    fam = quake_family("model-400", seed=0)
+    assert len(fam) == len(MODES) * len(DETUNINGS) == 28
+    assert {s.quakes[0].mode for s in fam} == set(MODES)
+    assert {s.quakes[0].detuning for s in fam} == set(DETUNINGS)
+    assert {s.name.rsplit("-", 1)[1] for s in fam} == {"early", "mid", "late"}
+    assert all(2.0 <= s.quakes[0].t_end_s - s.quakes[0].t_start_s <= 8.0 for s in fam)
+    ordinary = Simulator(get_scenario("model-400"), seed=0).run(30.0)
+    height = fam[0].bin.support_z_m - fam[0].bin.floor_z_m
+    ratios = []
+    for s in fam[::2]:
+        q = s.quakes[0]
+        end = min(q.t_end_s, 29.0)
+        c = Simulator(s, seed=0).run(end + 1.0)
+        ch = _MODE_CHANNEL[q.mode]
+        a, b = int(q.t_start_s * 2048), int(end * 2048)
+        ratios.append(
+            np.std(c.measured[ch].samples[a:b]) / np.std(ordinary.measured[ch].samples[a:b])
+        )
+        peak = max(np.max(np.abs(c.measured[k].samples)) for k in c.measured if k[:2] == "SN")
+        assert peak < 0.5 * 49.0, s.name
+        sway = max(np.max(np.abs(c.truth[k].samples)) for k in ("disp_x", "disp_y"))
+        assert sway < 0.01 * height, s.name
+    # the subset (every other member): 2.5-73x, median ~13x
+    assert min(ratios) < 3.0 and 5.0 < np.median(ratios) < 20.0 and max(ratios) < 100.0
+
+
+def test_quake_lock_strength_and_detuning_pull_the_pulse_rate():
+    """f = lock (1 + detuning) f_mode + (1 - lock) f_free inside the episode."""
+    from drivers.scenarios import QuakeEpisode
+
+    b = get_scenario("model-400")
+    ep = QuakeEpisode(8.0, 12.0, mode="x", gain=1.0, detuning=0.1, lock_strength=0.6)
+    r_free = Simulator(b, seed=4).run(12.0).truth
+    r = Simulator(replace(b, quakes=(ep,)), seed=4).run(12.0).truth
+    w = slice(int(9 * FS), int(11 * FS))
+    f_mode = r["natural_freq_x"].samples[w]
+    expect = 0.6 * 1.1 * f_mode + 0.4 * r_free["pulse_rate"].samples[w]
+    # pulse-to-pulse jitter (1 %) and the free rate's own jitter (15 %, 40 % weight)
+    assert np.median(r["pulse_rate"].samples[w] / expect) == pytest.approx(1.0, abs=0.08)
+    with pytest.raises(ValueError, match="lock_strength"):
+        replace(b, quakes=(replace(ep, lock_strength=1.5),))
+
+
+def test_saturation_scenario_reaches_the_sensor_range():
+    c = Simulator(get_scenario("model-400-quake-saturation"), seed=0).run(15.0)
+    peak = max(np.max(np.abs(c.measured[k].samples)) for k in c.measured if k[:2] == "SN")
+    assert 0.85 * 49.0 < peak <= 49.0
+
+
+def test_plausible_quake_scenario_bounds():
+    """Peaks below half the sensor range, sway below 1 % drift, yet > 5x the ordinary lateral
+    RMS in the lock-in window."""
+    s = get_scenario("model-400-quake-plausible")
+    c = Simulator(s, seed=1).run(17.0)
+    calm = Simulator(get_scenario("model-400"), seed=1).run(17.0)
+    peak = max(np.max(np.abs(c.measured[k].samples)) for k in c.measured if k[:2] == "SN")
+    assert peak < 0.5 * 49.0
+    assert np.max(np.abs(c.truth["disp_x"].samples)) < 0.01 * (s.bin.support_z_m - s.bin.floor_z_m)
+    w = slice(12 * 2048, 16 * 2048)
+    x, x0 = c.measured["SN44328"].samples[w], calm.measured["SN44328"].samples[w]
+    assert np.std(x) > 5.0 * np.std(x0)
