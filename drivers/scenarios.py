@@ -597,9 +597,17 @@ DEFAULT_SCENARIO = "model-400"
 
 
 def get_scenario(name: str) -> Scenario:
-    """The built-in scenario called ``name``; ScenarioError (a ValueError) if unknown."""
+    """The built-in scenario called ``name``, or the scenario file at ``name`` (a path ending in
+    .toml or containing a directory separator, drivers/scenario_file.py); ScenarioError (a
+    ValueError) if unknown or invalid."""
+    from drivers.scenario_file import is_scenario_path, load_scenario_file
+
+    if is_scenario_path(name):
+        return load_scenario_file(name)
     try:
         return SCENARIOS[name]
     except KeyError:
         valid = ", ".join(sorted(SCENARIOS))
-        raise ScenarioError(f"unknown scenario {name!r}; valid names: {valid}") from None
+        raise ScenarioError(
+            f"unknown scenario {name!r}; valid names: {valid} (or a path to a .toml file)"
+        ) from None

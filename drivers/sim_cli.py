@@ -31,7 +31,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--list", action="store_true", help="list the scenarios and exit")
-    p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario name (see --list)")
+    p.add_argument(
+        "--scenario",
+        default=DEFAULT_SCENARIO,
+        help="scenario name (see --list) or path to a scenario .toml file (see --dump-scenario)",
+    )
+    p.add_argument(
+        "--dump-scenario",
+        metavar="NAME",
+        default=None,
+        help="print scenario NAME (built-in or file) as a TOML scenario file to edit, and exit",
+    )
     p.add_argument(
         "--duration",
         type=float,
@@ -112,6 +122,15 @@ def list_scenarios() -> str:
 def run(args: argparse.Namespace) -> int:
     if args.list:
         print(list_scenarios())
+        return 0
+    if args.dump_scenario is not None:
+        from drivers.scenario_file import scenario_to_toml
+
+        try:
+            print(scenario_to_toml(get_scenario(args.dump_scenario)), end="")
+        except ValueError as exc:
+            print(f"siloquake sim: {exc}", file=sys.stderr)
+            return 2
         return 0
     try:
         speed = parse_speed(args.speed)

@@ -113,7 +113,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--from-sim",
         metavar="SCENARIO",
         default=None,
-        help="record this simulator scenario directly (see `siloquake sim --list`)",
+        help="record this simulator scenario (name, see `siloquake sim --list`, or .toml file) "
+        "directly",
     )
     g.add_argument("--seed", type=int, default=0, help="simulator seed")
     g.add_argument(

@@ -133,7 +133,7 @@ def register_demo(subparsers: argparse._SubParsersAction) -> None:
         "run a scenario with a quake episode, write the MCAP recording (and the .rrd with "
         "--rrd) and print what happened.",
     )
-    d.add_argument("--scenario", default=DEMO_SCENARIO, help="scenario (siloquake sim --list)")
+    d.add_argument("--scenario", default=DEMO_SCENARIO, help="scenario (sim --list) or .toml file")
     d.add_argument(
         "--duration",
         type=float,
