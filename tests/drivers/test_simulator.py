@@ -194,7 +194,7 @@ def test_truth_integrator_matches_scipy_with_time_varying_mass():
 
 # ------------------------------------------------------------------------------ discharge
 def test_discharge_durations_and_flow_shape():
-    """400 mm ~25 s, 300 mm > 40 s, slower for smaller openings (5.2); slow start, sharp end;
+    """400 mm ~23 s, 300 mm ~43 s, slower for smaller openings (5.2); slow start, sharp end;
     stronger pulses with more flow."""
     for seed in (0, 1, 2):
         dur, pulse_rms = {}, {}
@@ -210,8 +210,10 @@ def test_discharge_durations_and_flow_shape():
                 mid = r["flow"][on & (ore < 0.7 * 2000) & (ore > 0.4 * 2000)].mean()
                 end = r["flow"][on & (ore < 0.12 * 2000) & (ore > 0.02 * 2000)].mean()
                 assert end > 1.5 * mid
-        assert 20.0 <= dur[400] <= 30.0
-        assert 40.0 < dur[300] < 70.0
+        # thesis 5.2: ~23 s and ~43 s; single runs scatter by ~+-15 % (run-to-run C and
+        # surcharge factor, flow fluctuation): 30 seeds give 19.7-26.8 s and 36.4-50.0 s
+        assert 18.0 <= dur[400] <= 28.0
+        assert 34.0 < dur[300] < 52.0
         assert dur[200] > dur[250] > dur[300] > dur[350] > dur[400]
         rms = [pulse_rms[mm] for mm in (200, 250, 300, 350, 400)]
         assert all(a < b for a, b in zip(rms, rms[1:], strict=False))
