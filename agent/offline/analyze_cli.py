@@ -40,6 +40,7 @@ from agent.offline.sqrs_pipeline import (
     analyze_all,
     combine_runs,
     fit_rows,
+    thesis_grid_edges,
 )
 from drivers import wire
 
@@ -466,7 +467,7 @@ def _edges(fmax_hz: float, bin_hz: float) -> tuple[float, ...]:
         raise PipelineInputError(
             f"--fmax-hz ({fmax_hz}) must be a whole multiple (>= 5) of --bin-hz ({bin_hz})"
         )
-    return tuple(float(v) for v in np.round(np.arange(n + 1) * bin_hz, 10))
+    return thesis_grid_edges(fmax_hz, bin_hz)  # centres 0, bin, ..., fmax (Table 5-2's grid)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -500,8 +501,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="analysed window, s from the run start (default: the recorded gate-open period, "
         "else the whole record)",
     )
-    p.add_argument("--fmax-hz", type=float, default=8.1, help="top edge of the spectrum grid (Hz)")
-    p.add_argument("--bin-hz", type=float, default=0.1, help="spectrum bin width (Hz)")
+    p.add_argument(
+        "--fmax-hz",
+        type=float,
+        default=10.0,
+        help="highest spectrum grid point (Hz); the default grid 0, 0.125, ..., 10 Hz is the "
+        "thesis' (recovered from Table 5-2's SSE and R^2)",
+    )
+    p.add_argument("--bin-hz", type=float, default=0.125, help="spectrum grid step (Hz)")
     p.add_argument(
         "--rate-hz",
         type=float,

@@ -78,8 +78,22 @@ class PipelineInputError(ValueError):
     """Invalid input to the SQRS pipeline (names the accelerogram and the problem)."""
 
 
+def thesis_grid_edges(fmax_hz: float = 10.0, bin_hz: float = 0.125) -> tuple[float, ...]:
+    """Marginal-spectrum bin edges (Hz) whose centres are the thesis' grid 0, 0.125, ..., 10 Hz.
+
+    The grid is not printed in the thesis; Table 5-2 pins it: for a least-squares fit
+    SST = SSE / (1 - R^2) and SST - SSE = sum (phi(f_i) - mean phi)^2 of the fitted Eq 5-1, so each
+    row's k1..k4, SSE and R^2 fix the grid. 81 points (DFE 77) from 0 Hz in steps of 0.125 Hz match
+    that sum to a median 0.4 % over the 46 rows with R^2 > 0.9 (43 within 2 %; a best-fit search
+    gives step 0.1256 Hz, start 0); the DFE 76 rows match (0.2-4 %) without the 0 Hz point.
+    Instantaneous frequencies are >= 0, so the 0 Hz point is the half bin [0, bin/2) (centre
+    bin/4); the others are [f - bin/2, f + bin/2)."""
+    n = int(round(fmax_hz / bin_hz))
+    return (0.0,) + tuple(float(v) for v in np.round((np.arange(n + 1) + 0.5) * bin_hz, 10))
+
+
 def _default_edges() -> tuple[float, ...]:
-    return tuple(float(v) for v in np.round(np.arange(82) * 0.1, 10))
+    return thesis_grid_edges()
 
 
 def _default_sdof_freqs() -> tuple[float, ...]:
@@ -90,7 +104,8 @@ def _default_sdof_freqs() -> tuple[float, ...]:
 class AnalysisConfig:
     """Settings of the pipeline (units in the names).
 
-    freq_edges_hz : marginal-spectrum bin edges, Hz (default 0 to 8.1 Hz in 0.1 Hz bins).
+    freq_edges_hz : marginal-spectrum bin edges, Hz (default: the thesis' grid recovered from
+        Table 5-2, centres 0, 0.125, ..., 10 Hz, see :func:`thesis_grid_edges`).
     analysis_rate_hz : rate the accelerogram is decimated to before the HHT, S/s (None: full
         rate). The decimation factor is the integer nearest to rate / analysis_rate_hz (at
         least 1); the low-pass is an 8th-order Butterworth at 0.8 x the new Nyquist, run

@@ -232,3 +232,49 @@ def test_plausible_quake_scenario_bounds():
     w = slice(12 * 2048, 16 * 2048)
     x, x0 = c.measured["SN44328"].samples[w], calm.measured["SN44328"].samples[w]
     assert np.std(x) > 5.0 * np.std(x0)
+
+
+def _table_5_2_rows():
+    import csv
+    import os
+
+    path = os.path.join(os.path.dirname(__file__), "table5-2.csv")  # thesis Table 5-2
+    rows = []
+    with open(path) as f:
+        for r in csv.DictReader(f):
+            try:
+                k = [float(r[c]) for c in ("k1", "k2", "k3", "k4")]
+                sse, r2, dfe = float(r["sse"]), float(r["rsquare"]), int(r["dfe"])
+            except ValueError:
+                continue  # rows with a missing coefficient
+            if r2 > 0.9:
+                rows.append((k, sse, r2, dfe))
+    return rows
+
+
+def _grid_mismatch(rows, freqs_for_dfe):
+    """|log((SST - SSE) / sum (phi - mean phi)^2)| per row for a candidate grid."""
+    out = []
+    for k, sse, r2, dfe in rows:
+        f = freqs_for_dfe(dfe)
+        phi = k[0] * np.exp(k[1] * f) + k[2] * np.exp(k[3] * f)
+        out.append(abs(math.log(np.sum((phi - phi.mean()) ** 2) / (sse * r2 / (1.0 - r2)))))
+    return np.array(out)
+
+
+def test_thesis_frequency_grid_recovered_from_table_5_2():
+    """For a least-squares fit SST = SSE / (1 - R^2) and SST - SSE = the spread of the fitted
+    curve over the grid: 0, 0.125, ..., 10 Hz (81 points, DFE 77; the DFE 76 rows without 0 Hz)
+    reproduces it for the rows with R^2 > 0.9; the old 0.05-8.05 Hz grid does not. analyze's
+    default grid has those centres."""
+    from agent.offline.sqrs_pipeline import AnalysisConfig
+
+    rows = _table_5_2_rows()
+    assert len(rows) >= 40
+    thesis = _grid_mismatch(rows, lambda dfe: np.arange(77 - dfe, 81) * 0.125)
+    assert np.median(thesis) < 0.01 and np.mean(thesis < 0.02) > 0.9 and thesis.max() < 0.06
+    old = _grid_mismatch(rows, lambda dfe: 0.05 + 0.1 * np.arange(dfe + 4))
+    assert np.median(old) > 0.1
+    centres = AnalysisConfig().freq_hz
+    assert centres.size == 81 and np.allclose(centres[1:], np.arange(1, 81) * 0.125)
+    assert 0.0 < centres[0] < 0.0625  # the 0 Hz point: the half bin [0, 0.0625)
