@@ -71,7 +71,8 @@ def test_discharge_spectra_decay_and_eq_5_1_fits(discharges) -> None:
         assert r.fit.dfe == 77  # 81 points, 4 parameters, as in Table 5-2
         # decaying spectrum: both rates negative and most amplitude below 4 Hz
         assert r.fit.k2 < 0 and r.fit.k4 < 0, (r.accelerometer, r.fit)
-        assert r.marginal_m_s2[f < 4].sum() > 3 * r.marginal_m_s2[f >= 4].sum()
+        # over the 0-8 Hz this check was set on (the default grid now reaches 10 Hz)
+        assert r.marginal_m_s2[f < 4].sum() > 3 * r.marginal_m_s2[(f >= 4) & (f < 8.1)].sum()
         assert r.fit(8.0) < 0.25 * np.max(r.fit(f))
         assert 0.1 < r.fit.rsquare <= 1.0  # Table 5-2 itself goes down to 0.34
         # the reported statistics are those of the reported curve
