@@ -858,7 +858,8 @@ class MassConfig:
     transition_search_s: float = 4.0
     calibration_sigma_kg: float | None = None
     tray_tolerance_kg: float | None = None
-    fall_time_s: float = 0.35
+    # stream leaving at v_out ~0.15-0.5 m/s over 0.6 m: (sqrt(v^2 + 2 g h) - v) / g = 0.30-0.34 s
+    fall_time_s: float = 0.32
     tray_hold_s: float = 1.0
     gravity_m_s2: float = GRAVITY_M_S2
     fuse_tray: bool = True
