@@ -427,12 +427,13 @@ def stream_rng(seed: int, purpose: str) -> np.random.Generator:
 
 
 def gate_profile(
-    t: np.ndarray, s: Scenario, surge_gain: float, surge_tau_s: float
+    t: np.ndarray, s: Scenario, surge_gain, surge_tau_s: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Gate opening fraction (0..1) and fraction x surge factor at times ``t`` (s).
 
     Linear opening/closing over ``gate.ramp_s``; after each opening the flow surges by
-    ``1 + surge_gain exp(-(t - t_open)/surge_tau_s)``.
+    ``1 + surge_gain exp(-(t - t_open)/surge_tau_s)``. ``surge_gain`` is a number, or a
+    function of the opening's index (0, 1, ...) returning its gain.
     """
     g = s.gate
     frac = np.zeros_like(t)
@@ -441,9 +442,14 @@ def gate_profile(
         return frac, frac.copy()
     if g.period_s is None:
         t_open = np.full_like(t, g.first_open_s)
+        cyc = np.zeros_like(t)
     else:
-        cyc = np.floor((t - g.first_open_s) / g.period_s)
-        t_open = g.first_open_s + np.maximum(cyc, 0.0) * g.period_s
+        cyc = np.maximum(np.floor((t - g.first_open_s) / g.period_s), 0.0)
+        t_open = g.first_open_s + cyc * g.period_s
+    if callable(surge_gain):
+        idx = cyc.astype(np.int64)
+        gains = {int(k): float(surge_gain(int(k))) for k in np.unique(idx)}
+        surge_gain = np.array([gains[int(k)] for k in idx]) if idx.size else np.zeros(0)
     since = t - t_open
     opening = np.clip(since / g.ramp_s, 0.0, 1.0)
     if g.open_s is not None:
@@ -574,6 +580,22 @@ class DischargeModel:
         self._ep_det = np.array([q.detuning for q in s.quakes] + [0.0])
         self._ep_lock = np.array([q.lock_strength for q in s.quakes] + [1.0])
         self.n_next = 0
+        self._seed = int(seed)
+        self._surge_cache: dict[int, float] = {}
+
+    def surge_gain_of_opening(self, k: int) -> float:
+        """Surge gain of gate opening ``k`` (0, 1, ...): ``flow.surge_gain``, or, with
+        ``flow.surge_gain_range = (lo, hi)``, uniform in [lo, hi] from the seed and k (its own
+        random stream per opening, so no other stream shifts and chunking does not matter)."""
+        rng_range = self.scenario.flow.surge_gain_range
+        if rng_range is None:
+            return self.scenario.flow.surge_gain
+        if k not in self._surge_cache:
+            lo, hi = rng_range
+            self._surge_cache[k] = lo + (hi - lo) * float(
+                stream_rng(self._seed, f"surge-gain:{k}").random()
+            )
+        return self._surge_cache[k]
 
     def _ensure_pulse_table(self, n_steps: int) -> None:
         # Rows are drawn in fixed blocks of 1024 so row r holds the same numbers whatever the
@@ -608,7 +630,7 @@ class DischargeModel:
             return out
         s = self.scenario
         t = np.arange(n0, n1, dtype=np.float64) / self.rate_hz
-        gate, gmult = gate_profile(t, s, s.flow.surge_gain, s.flow.surge_tau_s)
+        gate, gmult = gate_profile(t, s, self.surge_gain_of_opening, s.flow.surge_tau_s)
         if s.feed is not None:
             feed_on = (t >= s.feed.start_s).astype(np.float64)
         else:

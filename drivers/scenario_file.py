@@ -71,10 +71,19 @@ def _convert(value: Any, tp: Any, field: str, path: str) -> Any:
             raise bad(f"expected a table, got {value!r}")
         return _build(tp, value, field, path)
     if typing.get_origin(tp) is tuple:
-        (elem, _ellipsis) = typing.get_args(tp)
+        args = typing.get_args(tp)
         if not isinstance(value, list):
             raise bad(f"expected an array, got {value!r}")
-        return tuple(_convert(v, elem, f"{field}[{i}]", path) for i, v in enumerate(value))
+        if len(args) == 2 and args[1] is Ellipsis:
+            elems = [args[0]] * len(value)
+        elif len(value) != len(args):
+            raise bad(f"expected an array of {len(args)} values, got {value!r}")
+        else:
+            elems = list(args)
+        return tuple(
+            _convert(v, e, f"{field}[{i}]", path)
+            for i, (v, e) in enumerate(zip(value, elems, strict=True))
+        )
     if tp is bool:
         if not isinstance(value, bool):
             raise bad(f"expected true or false, got {value!r}")

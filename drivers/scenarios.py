@@ -107,6 +107,9 @@ class FlowModel:
     head_transition_width: float = 0.05
     surge_gain: float = 0.6  # initial surge when the gate opens (6.3: "increased rapidly ...")
     surge_tau_s: float = 1.2
+    # None: every opening surges by surge_gain; (lo, hi): each opening draws its gain uniformly
+    # from the range (real openings differ; issue 14 asks for 0.3-1.2 across openings)
+    surge_gain_range: tuple[float, float] | None = None
     tail_mass_kg: float = 15.0  # below this the last ore drains with W ~ sqrt(ore): sharp end
     fluct_rel_std: float = 0.12  # Ornstein-Uhlenbeck relative flow fluctuation
     fluct_tau_s: float = 0.6
@@ -330,6 +333,9 @@ def _validate(s: Scenario) -> None:
         raise bad(f"duration_s must be > 0, got {s.duration_s}")
     if not (0.0 <= s.initial_ore_kg <= s.bin.capacity_kg):
         raise bad(f"initial_ore_kg {s.initial_ore_kg} outside [0, capacity {s.bin.capacity_kg}]")
+    sr = s.flow.surge_gain_range
+    if sr is not None and not (len(sr) == 2 and 0.0 <= sr[0] <= sr[1]):
+        raise bad(f"flow.surge_gain_range must be (lo, hi) with 0 <= lo <= hi, got {sr}")
     st = s.structure
     if st.stationary_mass_kg <= 0 or st.k_vertical_n_m <= 0 or not (0 <= st.zeta < 1):
         raise bad("structure needs stationary_mass_kg > 0, k_vertical_n_m > 0, 0 <= zeta < 1")

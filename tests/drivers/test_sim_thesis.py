@@ -278,3 +278,35 @@ def test_thesis_frequency_grid_recovered_from_table_5_2():
     centres = AnalysisConfig().freq_hz
     assert centres.size == 81 and np.allclose(centres[1:], np.arange(1, 81) * 0.125)
     assert 0.0 < centres[0] < 0.0625  # the 0 Hz point: the half bin [0, 0.0625)
+
+
+def test_gate_surge_gain_varies_between_openings():
+    """flow.surge_gain_range = (0.3, 1.2): each opening of the full-scale wagon cycle draws its
+    own surge gain (the flow just after each opening shows it); chunking does not matter and
+    the built-ins keep their fixed gain."""
+    from drivers.discharge import DischargeModel
+
+    base = get_scenario("fullscale-loadout")
+    s = replace(base, flow=replace(base.flow, surge_gain_range=(0.3, 1.2)))
+    m = DischargeModel(s, seed=7, rate_hz=10.0)
+    gains = [m.surge_gain_of_opening(k) for k in range(40)]
+    assert all(0.3 <= g <= 1.2 for g in gains) and max(gains) - min(gains) > 0.6
+    assert gains == [DischargeModel(s, 7, 10.0).surge_gain_of_opening(k) for k in range(40)]
+    assert DischargeModel(base, 7, 10.0).surge_gain_of_opening(3) == base.flow.surge_gain
+    from drivers.discharge import gate_profile
+
+    opens = [t0 for t0, _ in s.gate.windows(300.0)]
+    t = np.array(opens) + s.gate.ramp_s  # fully open
+    frac, mult = gate_profile(t, s, m.surge_gain_of_opening, s.flow.surge_tau_s)
+    expect = 1.0 + np.array(gains[: len(opens)]) * math.exp(-s.gate.ramp_s / s.flow.surge_tau_s)
+    assert np.allclose(frac, 1.0) and np.allclose(mult, expect)
+    fixed = simulate_discharge(base, seed=7, duration_s=20.0, rate_hz=20.0)["flow"]
+    varied = simulate_discharge(s, seed=7, duration_s=20.0, rate_hz=20.0)["flow"]
+    g0 = gains[0]
+    sel = slice(14 * 20, 16 * 20)  # 1-3 s after the gate is fully open at 13 s
+    ratio = np.mean(varied[sel] / fixed[sel])
+    decay = np.exp(-np.arange(14 * 20, 16 * 20) / 20.0 / s.flow.surge_tau_s + 10.0 / 3.0)
+    expect_ratio = np.mean((1 + g0 * decay) / (1 + base.flow.surge_gain * decay))
+    assert ratio == pytest.approx(expect_ratio, rel=0.02)
+    with pytest.raises(ValueError, match="surge_gain_range"):
+        replace(s, flow=replace(s.flow, surge_gain_range=(1.2, 0.3)))
