@@ -25,7 +25,7 @@ def _all_field_paths(obj, prefix=""):
         key = f"{prefix}{f.name}"
         if dataclasses.is_dataclass(v):
             out |= _all_field_paths(v, key + ".")
-        else:
+        elif v is not None or f.default is not None:  # None against a None default: omitted
             out.add(key)
     return out
 
@@ -46,7 +46,6 @@ def test_every_builtin_round_trips(name, tmp_path):
         p
         for p in _all_field_paths(s)
         if p.split(".")[0] not in ("quakes", "stiffness_losses", "sensor_faults", "feed")
-        and p not in ("gate.open_s", "gate.period_s", "pulsation.impulse_velocity_m_s")
     }
     assert expected <= written
 
