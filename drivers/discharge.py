@@ -84,20 +84,58 @@ P_FEED = 35
 P_FEED_V = 36
 P_MSTAT = 37
 P_RG2 = 38
-N_PARAMS = 39
+P_VBOUND = 39  # velocity scale (m/s) of the pulse impulse bound, sqrt(2 g de_y)
+N_PARAMS = 40
 
 # ---- state vector indices ----
 S_ORE = 0
 S_DISCH = 1
 S_FED = 2
 S_EPS = 3
-S_PHASE = 4  # pulse-cycle phase (fires when the next centre is 4 sigma ahead)
+S_PHASE = 4  # pulse-cycle phase (fires when the next centre is PULSE_HALF_WIDTH sigma ahead)
 S_COUNT = 5  # pulses fired so far (= row of the pulse random table of the current cycle)
 N_STATE = 6
 
-N_RING = 16  # active pulse slots: [t_c, A, sigma, ux, uy, uz, ecc]
+N_RING = 16  # active pulse slots: [t_c, A, sigma, ux, uy, uz, ecc, |u|]
+N_RING_COLS = 8
 N_PULSE_RAND = 6
 MAX_PULSE_RATE_HZ = 60.0
+# Pulse support: |s| <= PULSE_HALF_WIDTH, tapered to zero with zero slope and curvature over
+# the last PULSE_TAPER sigma, so every pulse starts and ends smoothly (no step for the local
+# hopper mode to ring on).
+PULSE_HALF_WIDTH = 4.0
+PULSE_TAPER = 1.0
+# Impulse of one lobe of A s exp((1 - s^2)/2) (s > 0) is A sigma sqrt(e): the bound compares it
+# with what the ore present can deliver.
+LOBE_IMPULSE = math.sqrt(math.e)
+
+
+@njit(cache=True)
+def pulse_shape(s: float) -> float:
+    """Tapered derivative-of-Gaussian s exp((1 - s^2)/2) (dimensionless, peak 1 at s = 1).
+
+    Zero for |s| >= PULSE_HALF_WIDTH; over the last PULSE_TAPER the quintic smoothstep window
+    1 - (10 x^3 - 15 x^4 + 6 x^5) brings value, slope and curvature to zero (C2 onset).
+    """
+    a = abs(s)
+    if a >= PULSE_HALF_WIDTH:
+        return 0.0
+    h = s * math.exp(0.5 * (1.0 - s * s))
+    x = (a - (PULSE_HALF_WIDTH - PULSE_TAPER)) / PULSE_TAPER
+    if x > 0.0:
+        h *= 1.0 - x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
+    return h
+
+
+@njit(cache=True)
+def impulse_bound_factor(ore_kg: float, v_bound: float, amp: float, unorm: float, sig: float):
+    """Scale factor <= 1 so that one pulse lobe's impulse |A| |u| sigma sqrt(e) (N s) does not
+    exceed the momentum ore_kg * v_bound the ore present can deliver (0 once the ore is gone)."""
+    imp = abs(amp) * unorm * sig * LOBE_IMPULSE
+    cap = ore_kg * v_bound
+    if imp <= cap:
+        return 1.0
+    return cap / imp
 
 
 def beverloo_flow_kg_s(
@@ -106,15 +144,18 @@ def beverloo_flow_kg_s(
     particle_diameter_m: float,
     c: float,
     k: float = 1.5,
+    exponent: float = 2.5,
 ) -> float:
-    """Beverloo mass flow W = C rho_b sqrt(g) (D0 - k d_p)^2.5 (kg/s) of a circular orifice."""
+    """Beverloo mass flow W = C rho_b sqrt(g) (D0 - k d_p)^n (kg/s) of a circular orifice
+    (n = 2.5 in Beverloo's law; the model bin's durations ask for n ~ 2.16, docs/simulator.md).
+    C carries the units m^(2.5 - n) when n != 2.5."""
     d_eff = outlet_diameter_m - k * particle_diameter_m
     if d_eff <= 0:
         raise ValueError(
             f"outlet {outlet_diameter_m} m too small for particles "
             f"{particle_diameter_m} m (D0 - k d_p <= 0)"
         )
-    return c * bulk_density_kg_m3 * math.sqrt(G) * d_eff**2.5
+    return c * bulk_density_kg_m3 * math.sqrt(G) * d_eff**exponent
 
 
 @njit(cache=True)
@@ -187,11 +228,10 @@ def _mode_freq(
 
 
 @njit(cache=True)
-def _period(p, w, ore, quake_mode, k_z, k_x, k_y, k_rz):
-    """Pulse period (s) for the current flow; the locked mode's natural period in a quake."""
-    if quake_mode >= 0:
-        f = _mode_freq(quake_mode, k_z, k_x, k_y, k_rz, p[P_MSTAT] + ore, p[P_RG2])
-        return max(1.0 / f, p[P_TMIN])
+def _period(p, w, ore, quake_mode, detune, lock, k_z, k_x, k_y, k_rz):
+    """Pulse period (s) for the current flow. In a quake episode the pulse frequency is pulled
+    towards (1 + detune) x the natural frequency of the locked mode: f = lock f_lock +
+    (1 - lock) f_free (lock = 1: fully locked)."""
     if p[P_MECH] == 0.0:
         h = fill_head_m(ore, p[P_RHO], p[P_V_HOPPER], p[P_A_CYL])
         t = slip_stick_period_s(
@@ -199,14 +239,19 @@ def _period(p, w, ore, quake_mode, k_z, k_x, k_y, k_rz):
         )
     else:
         t = 1.0 / p[P_ARCH_F]
-    return min(max(t, p[P_TMIN]), p[P_TMAX])
+    t = min(max(t, p[P_TMIN]), p[P_TMAX])
+    if quake_mode >= 0:
+        f = _mode_freq(quake_mode, k_z, k_x, k_y, k_rz, p[P_MSTAT] + ore, p[P_RG2])
+        f = lock * f * (1.0 + detune) + (1.0 - lock) / t
+        return max(1.0 / f, p[P_TMIN])
+    return t
 
 
 @njit(cache=True)
 def discharge_kernel(
     p,  # (N_PARAMS,) float64
     state,  # (N_STATE,) float64, updated in place
-    ring,  # (N_RING, 7) float64, updated in place
+    ring,  # (N_RING, N_RING_COLS) float64, updated in place
     n0,  # first grid index
     gate,  # (n,) gate opening fraction 0..1
     gate_mult,  # (n,) gate fraction x initial surge factor
@@ -216,6 +261,8 @@ def discharge_kernel(
     ep_gain,  # (n_ep,)
     ep_axis,  # (n_ep,)
     ep_jit,  # (n_ep,)
+    ep_det,  # (n_ep,) detuning of the locked pulse frequency from the mode
+    ep_lock,  # (n_ep,) lock-in strength 0..1
     k_z,  # (n,) stiffness per grid point (N/m)
     k_x,
     k_y,
@@ -223,7 +270,7 @@ def discharge_kernel(
     xi_flow,  # (n,) standard normals for the flow fluctuation
     prand,  # (n_rows, N_PULSE_RAND) pulse random table, row = pulse number - row0
     row0,  # pulse number of prand[0]
-    out,  # (n, 13) outputs, see OUT_* in the Python wrapper
+    out,  # (n, len(OUT_NAMES)) outputs, see OUT_NAMES
 ):
     """Advance the discharge model over grid points n0 .. n0 + n - 1 (values at each t_n)."""
     n = gate.shape[0]
@@ -259,11 +306,13 @@ def discharge_kernel(
             row = int(state[S_COUNT]) - row0
             jit = ep_jit[qe] if qe >= 0 else p[P_JIT]
             jfac = max(0.2, 1.0 + jit * prand[row, 0])
-            T = _period(p, w, ore, qmode, k_z[i], k_x[i], k_y[i], k_rz[i]) * jfac
+            det = ep_det[qe] if qe >= 0 else 0.0
+            lck = ep_lock[qe] if qe >= 0 else 0.0
+            T = _period(p, w, ore, qmode, det, lck, k_z[i], k_x[i], k_y[i], k_rz[i]) * jfac
             sig = min(p[P_WFRAC] * T, p[P_WMAX])
             rate_now = 1.0 / T
             state[S_PHASE] += dt / T
-            if (1.0 - state[S_PHASE]) * T <= 4.0 * sig:
+            if (1.0 - state[S_PHASE]) * T <= PULSE_HALF_WIDTH * sig:
                 # fire: the pulse centre lies (1 - phase) T ahead; amplitude from the flow now
                 a = p[P_AMP_REF] * (w / p[P_FLOW_REF]) ** p[P_AMP_EXP]
                 a *= math.exp(p[P_AMP_LOG] * prand[row, 1] - 0.5 * p[P_AMP_LOG] ** 2)
@@ -287,7 +336,7 @@ def discharge_kernel(
                 best = 0
                 oldest = 1e300
                 for j in range(N_RING):
-                    end_j = ring[j, 0] + 5.0 * ring[j, 2]
+                    end_j = ring[j, 0] + PULSE_HALF_WIDTH * ring[j, 2]
                     if end_j < oldest:
                         oldest = end_j
                         best = j
@@ -298,6 +347,7 @@ def discharge_kernel(
                 ring[best, 4] = uy
                 ring[best, 5] = uz
                 ring[best, 6] = ecc
+                ring[best, 7] = math.sqrt(ux * ux + uy * uy + uz * uz)
                 state[S_COUNT] += 1.0
                 state[S_PHASE] -= 1.0
         else:
@@ -311,17 +361,25 @@ def discharge_kernel(
             if sig <= 0.0:
                 continue
             s = (t - ring[j, 0]) / sig
-            if s < -5.0 or s > 5.0:
+            if s <= -PULSE_HALF_WIDTH or s >= PULSE_HALF_WIDTH:
                 continue
-            h = ring[j, 1] * s * math.exp(0.5 * (1.0 - s * s))
+            # the bound uses the ore present now, so a pulse fired just before the bin runs
+            # empty fades with it and nothing is emitted once the ore is gone
+            h = (
+                ring[j, 1]
+                * impulse_bound_factor(ore, p[P_VBOUND], ring[j, 1], ring[j, 7], sig)
+                * pulse_shape(s)
+            )
             fz += ring[j, 5] * h
             fx += ring[j, 3] * h
             fy += ring[j, 4] * h
             tz += ring[j, 6] * h
         thrust = 0.0
-        if p[P_THRUST] > 0.0 and w > 0.0:
+        v_out = 0.0
+        if w > 0.0:
             v_out = w / (p[P_RHO] * p[P_A_OUT] * max(gate[i], 0.05))
-            thrust = -w * v_out
+            if p[P_THRUST] > 0.0:
+                thrust = -w * v_out
         feed_imp = feed * p[P_FEED_V]
         # ---------------- outputs at t_n ----------------
         out[i, 0] = ore
@@ -337,6 +395,7 @@ def discharge_kernel(
         out[i, 10] = 1.0 if (qe >= 0 and flowing) else 0.0
         out[i, 11] = state[S_DISCH]
         out[i, 12] = state[S_FED]
+        out[i, 13] = v_out
         # ---------------- integrate the masses to t_{n+1} ----------------
         state[S_ORE] = max(ore - w * dt + feed * dt, 0.0)
         state[S_DISCH] += w * dt
@@ -357,6 +416,7 @@ OUT_NAMES = (
     "quake",
     "discharged_mass",
     "fed_mass",
+    "outlet_velocity",  # v_out = W / (rho_b A_out gate) (m/s), speed of the stream leaving
 )
 OUT_INDEX = {name: i for i, name in enumerate(OUT_NAMES)}
 
@@ -368,12 +428,13 @@ def stream_rng(seed: int, purpose: str) -> np.random.Generator:
 
 
 def gate_profile(
-    t: np.ndarray, s: Scenario, surge_gain: float, surge_tau_s: float
+    t: np.ndarray, s: Scenario, surge_gain, surge_tau_s: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Gate opening fraction (0..1) and fraction x surge factor at times ``t`` (s).
 
     Linear opening/closing over ``gate.ramp_s``; after each opening the flow surges by
-    ``1 + surge_gain exp(-(t - t_open)/surge_tau_s)``.
+    ``1 + surge_gain exp(-(t - t_open)/surge_tau_s)``. ``surge_gain`` is a number, or a
+    function of the opening's index (0, 1, ...) returning its gain.
     """
     g = s.gate
     frac = np.zeros_like(t)
@@ -382,9 +443,14 @@ def gate_profile(
         return frac, frac.copy()
     if g.period_s is None:
         t_open = np.full_like(t, g.first_open_s)
+        cyc = np.zeros_like(t)
     else:
-        cyc = np.floor((t - g.first_open_s) / g.period_s)
-        t_open = g.first_open_s + np.maximum(cyc, 0.0) * g.period_s
+        cyc = np.maximum(np.floor((t - g.first_open_s) / g.period_s), 0.0)
+        t_open = g.first_open_s + cyc * g.period_s
+    if callable(surge_gain):
+        idx = cyc.astype(np.int64)
+        gains = {int(k): float(surge_gain(int(k))) for k in np.unique(idx)}
+        surge_gain = np.array([gains[int(k)] for k in idx]) if idx.size else np.zeros(0)
     since = t - t_open
     opening = np.clip(since / g.ramp_s, 0.0, 1.0)
     if g.open_s is not None:
@@ -395,6 +461,21 @@ def gate_profile(
         since >= 0.0, 1.0 + surge_gain * np.exp(-np.maximum(since, 0.0) / surge_tau_s), 1.0
     )
     return frac, frac * surge
+
+
+def pulse_velocity_bound_m_s(pu) -> float:
+    """Velocity scale (m/s) of the pulse impulse bound: sqrt(2 g de_y).
+
+    In the slip-stick cycle (thesis 3.3, Roberts 2003) the dilating plug drops momentarily by the
+    dynamic displacement de_y (Eq 3-9) and is then arrested. Gravity is the only driving force and
+    wall friction only slows the drop, so the plug can reach at most the free-fall speed over
+    de_y; the momentum the ore present can give the structure in one pulse lobe is therefore at
+    most m_ore sqrt(2 g de_y) (0.49 m/s for de_y = 12 mm). ``Pulsation.impulse_velocity_m_s``
+    overrides it when set.
+    """
+    if pu.impulse_velocity_m_s is not None:
+        return float(pu.impulse_velocity_m_s)
+    return math.sqrt(2.0 * G * pu.delta_eps_y_m)
 
 
 @dataclass(frozen=True)
@@ -434,6 +515,7 @@ class DischargeModel:
             ore.particle_diameter_m,
             fl.beverloo_c,
             fl.beverloo_k,
+            fl.beverloo_exponent,
         )
         self.w_full_kg_s = w_full * self.variation.flow_factor
         p = np.zeros(N_PARAMS)
@@ -480,10 +562,11 @@ class DischargeModel:
             p[P_FEED_V] = math.sqrt(2.0 * G * s.feed.drop_height_m)
         p[P_MSTAT] = st.stationary_mass_kg
         p[P_RG2] = st.gyration_radius_m**2
+        p[P_VBOUND] = pulse_velocity_bound_m_s(pu)
         self.params = p
         self.state = np.zeros(N_STATE)
         self.state[S_ORE] = s.initial_ore_kg
-        self.ring = np.zeros((N_RING, 7))
+        self.ring = np.zeros((N_RING, N_RING_COLS))
         self.ring[:, 0] = -1e300  # expired
         self._rng_flow = stream_rng(seed, "flow-fluctuation")
         self._rng_pulse = stream_rng(seed, "pulses")
@@ -495,7 +578,25 @@ class DischargeModel:
         self._ep_gain = np.array([q.gain for q in s.quakes] + [1.0])
         self._ep_axis = np.array([q.axis_fraction for q in s.quakes] + [0.0])
         self._ep_jit = np.array([q.jitter for q in s.quakes] + [0.0])
+        self._ep_det = np.array([q.detuning for q in s.quakes] + [0.0])
+        self._ep_lock = np.array([q.lock_strength for q in s.quakes] + [1.0])
         self.n_next = 0
+        self._seed = int(seed)
+        self._surge_cache: dict[int, float] = {}
+
+    def surge_gain_of_opening(self, k: int) -> float:
+        """Surge gain of gate opening ``k`` (0, 1, ...): ``flow.surge_gain``, or, with
+        ``flow.surge_gain_range = (lo, hi)``, uniform in [lo, hi] from the seed and k (its own
+        random stream per opening, so no other stream shifts and chunking does not matter)."""
+        rng_range = self.scenario.flow.surge_gain_range
+        if rng_range is None:
+            return self.scenario.flow.surge_gain
+        if k not in self._surge_cache:
+            lo, hi = rng_range
+            self._surge_cache[k] = lo + (hi - lo) * float(
+                stream_rng(self._seed, f"surge-gain:{k}").random()
+            )
+        return self._surge_cache[k]
 
     def _ensure_pulse_table(self, n_steps: int) -> None:
         # Rows are drawn in fixed blocks of 1024 so row r holds the same numbers whatever the
@@ -530,7 +631,7 @@ class DischargeModel:
             return out
         s = self.scenario
         t = np.arange(n0, n1, dtype=np.float64) / self.rate_hz
-        gate, gmult = gate_profile(t, s, s.flow.surge_gain, s.flow.surge_tau_s)
+        gate, gmult = gate_profile(t, s, self.surge_gain_of_opening, s.flow.surge_tau_s)
         if s.feed is not None:
             feed_on = (t >= s.feed.start_s).astype(np.float64)
         else:
@@ -553,6 +654,8 @@ class DischargeModel:
             self._ep_gain,
             self._ep_axis,
             self._ep_jit,
+            self._ep_det,
+            self._ep_lock,
             np.ascontiguousarray(k_z, dtype=np.float64),
             np.ascontiguousarray(k_x, dtype=np.float64),
             np.ascontiguousarray(k_y, dtype=np.float64),

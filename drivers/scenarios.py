@@ -91,18 +91,25 @@ class FlowModel:
     W = C rho_b sqrt(g) (D0 - k d_p)^2.5 is the fully developed (no surcharge) flow; the surcharge
     slows it to ``head_factor_min`` of that while the fill fraction x = ore / capacity is well
     above ``head_transition_fraction`` (logistic transition of width ``head_transition_width``),
-    which makes the flow slow at first and fast in the last seconds (5.2). ``beverloo_c`` is
-    calibrated (moist cohesive fines flow far slower than the textbook C ~ 0.58) so that 2 t
-    leave the 400 mm opening in ~25 s.
+    which makes the flow slow at first and fast in the last seconds (5.2). ``beverloo_c`` and
+    ``beverloo_exponent`` are calibrated on the model bin's durations (moist cohesive fines flow
+    far slower than the textbook C ~ 0.58 suggests).
     """
 
-    beverloo_c: float = 0.228
+    # Model bin calibration (docs/simulator.md "Durations"): 400 mm ~20 s + ~3 s fast, 300 mm
+    # ~40 s + 3 s (5.2); the exponent 2.08 (not Beverloo's 2.5) matches the 400/300 mm ratio and
+    # keeps the Table 4-2 runs within the 71.5 M samples recorded (4.4).
+    beverloo_c: float = 0.1648  # units m^(2.5 - beverloo_exponent)
     beverloo_k: float = 1.5
-    head_factor_min: float = 0.40
-    head_transition_fraction: float = 0.10
-    head_transition_width: float = 0.035
+    beverloo_exponent: float = 2.08
+    head_factor_min: float = 0.38
+    head_transition_fraction: float = 0.16
+    head_transition_width: float = 0.05
     surge_gain: float = 0.6  # initial surge when the gate opens (6.3: "increased rapidly ...")
     surge_tau_s: float = 1.2
+    # None: every opening surges by surge_gain; (lo, hi): each opening draws its gain uniformly
+    # from the range (real openings differ; issue 14 asks for 0.3-1.2 across openings)
+    surge_gain_range: tuple[float, float] | None = None
     tail_mass_kg: float = 15.0  # below this the last ore drains with W ~ sqrt(ore): sharp end
     fluct_rel_std: float = 0.12  # Ornstein-Uhlenbeck relative flow fluctuation
     fluct_tau_s: float = 0.6
@@ -142,6 +149,9 @@ class Pulsation:
     max_period_s: float = 5.0
     min_flow_kg_s: float = 0.5  # no pulses below this flow
     momentum_thrust: bool = True  # add -W * v_out (Sommerfeld term) to the vertical force
+    # velocity scale of the impulse bound |pulse lobe impulse| <= ore * v (m/s); None:
+    # sqrt(2 g delta_eps_y_m), the free-fall speed over the dilation displacement (3.3)
+    impulse_velocity_m_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -149,8 +159,12 @@ class QuakeEpisode:
     """Pulsation locked onto a global mode (pulse rate = its natural frequency) in [start, end).
 
     ``mode``: "x", "y" (lateral), "z" (vertical) or "rz" (torsion). During the episode each pulse
-    has amplitude times ``gain``, lateral components along the mode axis of ``axis_fraction``
-    times the vertical amplitude, and period jitter ``jitter``.
+    has amplitude times ``gain`` (before the impulse bound of the ore present), lateral
+    components along the mode axis of ``axis_fraction`` times the vertical amplitude (for "rz" an
+    eccentricity of ``axis_fraction`` gyration radii), and period jitter ``jitter``. The pulse
+    frequency is ``lock_strength`` x (1 + ``detuning``) x the mode's natural frequency plus
+    (1 - ``lock_strength``) x the free slip-stick frequency: lock_strength 1 and detuning 0 is a
+    full resonant lock-in; a weaker or detuned lock drives the mode less.
     """
 
     t_start_s: float
@@ -159,6 +173,8 @@ class QuakeEpisode:
     gain: float = 2.0
     axis_fraction: float = 0.5
     jitter: float = 0.01
+    detuning: float = 0.0
+    lock_strength: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -319,6 +335,9 @@ def _validate(s: Scenario) -> None:
         raise bad(f"duration_s must be > 0, got {s.duration_s}")
     if not (0.0 <= s.initial_ore_kg <= s.bin.capacity_kg):
         raise bad(f"initial_ore_kg {s.initial_ore_kg} outside [0, capacity {s.bin.capacity_kg}]")
+    sr = s.flow.surge_gain_range
+    if sr is not None and not (len(sr) == 2 and 0.0 <= sr[0] <= sr[1]):
+        raise bad(f"flow.surge_gain_range must be (lo, hi) with 0 <= lo <= hi, got {sr}")
     st = s.structure
     if st.stationary_mass_kg <= 0 or st.k_vertical_n_m <= 0 or not (0 <= st.zeta < 1):
         raise bad("structure needs stationary_mass_kg > 0, k_vertical_n_m > 0, 0 <= zeta < 1")
@@ -331,6 +350,12 @@ def _validate(s: Scenario) -> None:
             raise bad(f"quake mode {q.mode!r} not in {_QUAKE_MODES}")
         if not q.t_end_s > q.t_start_s:
             raise bad(f"quake episode end {q.t_end_s} <= start {q.t_start_s}")
+        if not (0.0 <= q.lock_strength <= 1.0):
+            raise bad(f"quake lock_strength must be in [0, 1], got {q.lock_strength}")
+        if not (-0.5 < q.detuning < 1.0):
+            raise bad(f"quake detuning must be in (-0.5, 1), got {q.detuning}")
+        if not (q.gain >= 0.0 and q.jitter >= 0.0):
+            raise bad("quake gain and jitter must be >= 0")
     for loss in s.stiffness_losses:
         if not (0.0 < loss.fraction < 1.0):
             raise bad(f"stiffness loss fraction must be in (0, 1), got {loss.fraction}")
@@ -472,6 +497,27 @@ def _build() -> dict[str, Scenario]:
             QuakeEpisode(t_start_s=10.0, t_end_s=16.0, mode="x", gain=6.0, axis_fraction=0.75),
         ),
     )
+    sc["model-400-quake-plausible"] = replace(
+        base,
+        name="model-400-quake-plausible",
+        description=(
+            "model-400 with a plausible x lock-in 10-16 s (gain 0.6): peaks 5-8 m/s^2, sway "
+            "13-17 mm (< 1 % drift of the 1.8 m columns); quake alarm 1.5-1.7 s after onset"
+        ),
+        quakes=(
+            QuakeEpisode(t_start_s=10.0, t_end_s=16.0, mode="x", gain=0.6, axis_fraction=0.75),
+        ),
+    )
+    sc["model-400-quake-saturation"] = replace(
+        base,
+        name="model-400-quake-saturation",
+        description=(
+            "model-400 with an implausibly strong x lock-in 6-14 s (gain 6, lateral 3x the "
+            "vertical): hopper channels reach ~95 % of the 49 m/s^2 range, ~12 cm sway; for "
+            "sensor-range checks, not a bin that would survive"
+        ),
+        quakes=(QuakeEpisode(t_start_s=6.0, t_end_s=14.0, mode="x", gain=6.0, axis_fraction=3.0),),
+    )
     sc["model-400-stiffness-loss"] = replace(
         base,
         name="model-400-stiffness-loss",
@@ -484,6 +530,9 @@ def _build() -> dict[str, Scenario]:
     sc["model-400-sensor-faults"] = replace(
         base,
         name="model-400-sensor-faults",
+        # 45 s: the LC3 drift (2.04 kg/s) crosses the tray cross-check's 50 kg + 3 sigma at
+        # ~36 s; the estimator's 3.5 s latency must still leave output there
+        duration_s=45.0,
         description=(
             "model-400 with sensor faults: SN44329 drops out 8-10 s, SN44338 goes flat "
             "12-18 s, SN44345 saturates 20-21 s, LC3 drifts +20 N/s from 5 s"
@@ -514,7 +563,19 @@ def _build() -> dict[str, Scenario]:
         duration_s=300.0,
         bin=FULLSCALE_BIN,
         initial_ore_kg=1.5e6,
-        flow=FlowModel(surge_gain=0.3, surge_tau_s=3.0, tail_mass_kg=2000.0, fluct_tau_s=2.0),
+        # Beverloo's own exponent and the earlier head law: the full-scale wagon cycle (50 s
+        # gate, Table 6-5) was calibrated with them; the model-bin fit does not extrapolate x10
+        flow=FlowModel(
+            beverloo_c=0.228,
+            beverloo_exponent=2.5,
+            head_factor_min=0.40,
+            head_transition_fraction=0.10,
+            head_transition_width=0.035,
+            surge_gain=0.3,
+            surge_tau_s=3.0,
+            tail_mass_kg=2000.0,
+            fluct_tau_s=2.0,
+        ),
         pulsation=Pulsation(
             delta_eps_y_m=0.011,
             amplitude_ref_n=1.2e5,
@@ -544,9 +605,17 @@ DEFAULT_SCENARIO = "model-400"
 
 
 def get_scenario(name: str) -> Scenario:
-    """The built-in scenario called ``name``; ScenarioError (a ValueError) if unknown."""
+    """The built-in scenario called ``name``, or the scenario file at ``name`` (a path ending in
+    .toml or containing a directory separator, drivers/scenario_file.py); ScenarioError (a
+    ValueError) if unknown or invalid."""
+    from drivers.scenario_file import is_scenario_path, load_scenario_file
+
+    if is_scenario_path(name):
+        return load_scenario_file(name)
     try:
         return SCENARIOS[name]
     except KeyError:
         valid = ", ".join(sorted(SCENARIOS))
-        raise ScenarioError(name, f"unknown scenario; valid names: {valid}") from None
+        raise ScenarioError(
+            name, f"unknown scenario; valid names: {valid} (or a path to a .toml file)"
+        ) from None
