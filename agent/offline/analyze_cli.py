@@ -44,8 +44,8 @@ from agent.offline.sqrs_pipeline import (
     combine_runs,
     fit_rows,
     fit_summary,
-    try_analyze,
     thesis_grid_edges,
+    try_analyze,
 )
 from drivers import wire
 from drivers.errors import SiloquakeError
