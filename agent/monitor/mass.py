@@ -61,7 +61,13 @@ GRAVITY_M_S2 = 9.80665
 STATE_IDLE = 0
 STATE_FILLING = 1
 STATE_DISCHARGING = 2
-STATE_NAMES = {STATE_IDLE: "idle", STATE_FILLING: "filling", STATE_DISCHARGING: "discharging"}
+STATE_DISCHARGING_FILLING = 3  # gate open while the conveyor feeds
+STATE_NAMES = {
+    STATE_IDLE: "idle",
+    STATE_FILLING: "filling",
+    STATE_DISCHARGING: "discharging",
+    STATE_DISCHARGING_FILLING: "discharging_filling",
+}
 
 QUALITY_OK = 0
 QUALITY_TRAY_MISMATCH = 1
@@ -82,8 +88,8 @@ class MassConfigError(ValueError):
 # Live Kalman filter + state machine (estimator rate)
 # --------------------------------------------------------------------------------------------
 
-_R_HAT, _NU2, _REP, _HOLD, _STATE, _CAND, _INIT, _SEG_FLOW, _SEG_N = range(9)
-_N_STATE = 9
+_R_HAT, _NU2, _REP, _HOLD, _STATE, _CAND, _INIT, _SEG_FLOW, _SEG_N, _FEED, _FEED_SIG = range(11)
+_N_STATE = 11
 
 
 @njit(cache=True)
@@ -99,6 +105,8 @@ def _kf_kernel(
     rel_off: float,
     nsig: float,
     hold_n: int,
+    leave_n: int,
+    seg_n_max: float,
     x: np.ndarray,
     p: np.ndarray,
     st: np.ndarray,
@@ -108,11 +116,20 @@ def _kf_kernel(
     out_state: np.ndarray,
     out_switch: np.ndarray,
     out_zw: np.ndarray,
+    out_feed: np.ndarray,
 ) -> None:
     """Constant-velocity Kalman filter and state machine over block means ``z`` (kg, NaN =
     missing). ``x`` (2,), ``p`` (2, 2), ``st`` (_N_STATE,) carry the state between calls.
     ``out_switch[n]`` is 1 where the state changed at sample n; ``out_zw`` is ``z`` winsorised
-    at ``clip_sigma`` innovation sigmas about the prediction (input of the settled fits)."""
+    at ``clip_sigma`` innovation sigmas about the prediction (input of the settled fits);
+    ``out_feed`` the feed (kg/s) the state machine assumes (measured while filling, held while
+    the gate is open, 0 otherwise).
+
+    States and their tests are in outflow terms, ``outflow = feed - dM/dt``: idle -> filling /
+    discharging when the net rate exceeds ``max(thr_on, nsig sigma)``; filling ->
+    discharging_filling when the outflow does; a discharge ends when the outflow stays below
+    ``max(thr_off, rel_off x segment mean outflow)`` for ``leave_n`` samples; every other
+    change must hold for ``hold_n`` samples. ``seg_n_max``: memory of the segment means."""
     w4 = omega_b**4
     for n in range(z.shape[0]):
         zn = z[n]
@@ -131,6 +148,7 @@ def _kf_kernel(
             out_md[n] = x[1]
             out_smd[n] = np.sqrt(p[1, 1])
             out_state[n] = st[_STATE]
+            out_feed[n] = 0.0
             continue
         r = st[_R_HAT]
         qc = r * dt * w4
@@ -160,21 +178,34 @@ def _kf_kernel(
         p[1, 0] = p01
         p[1, 1] = p11
         sig_md = np.sqrt(max(p11, 0.0))
-        flow = -x[1]
+        rate = x[1]  # net dM/dt, kg/s (positive: filling)
         cur = st[_STATE]
+        if cur == 1.0 and st[_HOLD] == 0.0:
+            # gate closed, conveyor on: the feed is the net rate (segment mean, kg/s), held
+            # from the moment a change is pending (the gate may be opening)
+            st[_FEED] = st[_SEG_FLOW] if st[_SEG_N] > 0.0 else rate
+            st[_FEED_SIG] = sig_md
+        feed = st[_FEED] if (cur == 1.0 or cur == 3.0) else 0.0
+        outflow = feed - rate
         off = max(thr_off, rel_off * st[_SEG_FLOW]) if cur != 0.0 else thr_off
         lim_on = max(thr_on, nsig * sig_md)
         cand = cur
-        if cur == 2.0:
-            if flow < off:
-                cand = 0.0
+        if cur == 2.0 or cur == 3.0:
+            if outflow < off:
+                cand = 1.0 if cur == 3.0 else 0.0
+            elif cur == 2.0 and rate > lim_on:
+                cand = 1.0
         elif cur == 1.0:
-            if -flow < off:
+            # the feed is known: a fall of the rate below half of it is a gate opening (a
+            # feed that stops reads the same; docs/estimator.md)
+            if outflow > min(lim_on, 0.5 * feed):
+                cand = 3.0
+            elif rate < off:
                 cand = 0.0
         else:
-            if flow > lim_on:
+            if -rate > lim_on:
                 cand = 2.0
-            elif -flow > lim_on:
+            elif rate > lim_on:
                 cand = 1.0
         if cand != cur:
             if cand == st[_CAND]:
@@ -182,23 +213,35 @@ def _kf_kernel(
             else:
                 st[_CAND] = cand
                 st[_HOLD] = 1.0
-            if st[_HOLD] >= hold_n:
+            # a discharge ends only once the outflow has stayed below its threshold for
+            # leave_n samples (the mass stopped falling), so a pulse that stalls the live rate
+            # for a fraction of a second never reads as idle
+            leaving = (cur == 2.0 or cur == 3.0) and (cand == 0.0 or cand == 1.0)
+            if st[_HOLD] >= (leave_n if leaving else hold_n):
                 st[_STATE] = cand
                 st[_HOLD] = 0.0
-                st[_SEG_FLOW] = 0.0
                 st[_SEG_N] = 0.0
                 out_switch[n] = 1
+                st[_SEG_FLOW] = 0.0
         else:
             st[_HOLD] = 0.0
             st[_CAND] = cand
-        # running mean |flow| of the current segment (relative off-threshold)
+        # running mean of the segment's rate: the feed while filling (signed), else |outflow|
+        cur = st[_STATE]
+        feed = st[_FEED] if (cur == 1.0 or cur == 3.0) else 0.0
+        seg_x = rate if cur == 1.0 else abs(feed - rate)
         st[_SEG_N] += 1.0
-        st[_SEG_FLOW] += (abs(flow) - st[_SEG_FLOW]) / min(st[_SEG_N], 500.0)
-        viol = (st[_STATE] == 2.0 and x[1] > 0.0) or (st[_STATE] == 1.0 and x[1] < 0.0)
-        if viol and p[1, 1] > 0.0:
+        st[_SEG_FLOW] += (seg_x - st[_SEG_FLOW]) / min(st[_SEG_N], seg_n_max)
+        # projection onto the state's constraint: outflow >= 0 while the gate is open,
+        # dM/dt >= 0 while filling
+        hi = 0.0 if cur == 2.0 else (feed if cur == 3.0 else np.inf)
+        lo = 0.0 if cur == 1.0 else -np.inf
+        target = min(max(x[1], lo), hi)
+        if target != x[1] and p[1, 1] > 0.0:
             g = p[0, 1] / p[1, 1]
-            x[0] -= g * x[1]
-            x[1] = 0.0
+            x[0] -= g * (x[1] - target)
+            x[1] = target
+        out_feed[n] = feed
         out_m[n] = x[0]
         out_md[n] = x[1]
         out_smd[n] = sig_md
@@ -259,13 +302,17 @@ def _smooth_kernel(
     out_km2: np.ndarray,
     out_kv2: np.ndarray,
     out_state: np.ndarray,
+    out_idle_dm: np.ndarray,
+    out_idle_md: np.ndarray,
 ) -> None:
     """Local weighted quadratic fits centred on global sample indices j in [j_start, j_end).
 
     ``z`` holds global samples g0 .. g0 + len(z) - 1. Segment i starts at global position
     ``seg_pos[i]`` (float, sample units) with state ``seg_state[i]``; a fit only uses samples of
     the segment of its centre. ``st`` = (running reported mass, start of its segment).
-    Outputs: mass, dM/dt, sums of squared mass / slope kernel weights (noise variance), state.
+    Outputs: mass, dM/dt, sums of squared mass / slope kernel weights (noise variance), state;
+    in idle (order 0) also the departure of a linear fit from it: mass offset and slope, so
+    that the sigmas can cover a flow the state machine did not see.
     """
     n_seg = seg_pos.shape[0]
     ata = np.zeros((3, 3))
@@ -318,6 +365,8 @@ def _smooth_kernel(
         if cnt < 3 or seg_state[seg] == 0:
             order = 0  # idle: the mass is constant by definition
         npar = order + 1
+        out_idle_dm[o] = 0.0
+        out_idle_md[o] = 0.0
         if cnt == 0:
             out_m[o] = np.nan
             out_md[o] = np.nan
@@ -326,6 +375,10 @@ def _smooth_kernel(
             out_state[o] = seg_state[seg]
             continue
         coef = _solve3(ata, atb, npar)
+        if npar == 1 and cnt >= 3:
+            lin = _solve3(ata, atb, 2)
+            out_idle_dm[o] = lin[0] - coef[0]
+            out_idle_md[o] = lin[1]
         # kernel weight norms: e^T A^-1 B A^-1 e for e = e0 (mass) and e1 (slope)
         e0 = np.zeros(3)
         e0[0] = 1.0
@@ -815,11 +868,21 @@ class MassConfig:
     noise_floor_kg : floor of the noise standard deviation at the estimator rate, kg.
     noise_time_s : time constant of the running noise statistics, s.
     clip_sigma : innovations of the live filter beyond this many sigma are winsorised.
-    flow_on_kg_s / flow_off_kg_s : rate thresholds to enter / leave a state (defaults 2e-4 and
-        1e-4 of capacity per second); leaving also happens below ``flow_off_relative`` of the
-        segment's mean rate.
+    flow_on_kg_s / flow_off_kg_s : rate thresholds to enter / leave a state (defaults 1/160
+        and 1/320 of ``rated_outflow_kg_s``; 2e-4 and 1e-4 of capacity per second on the model
+        bin); leaving also happens below ``flow_off_relative`` of the segment's mean outflow.
     significance : the live rate must exceed this many of its sigmas to enter a state.
     hold_s : a new state must persist this long (s).
+    leave_hold_s : a discharge ends only after its outflow stayed below the off threshold this
+        long (s): the mass-rate hysteresis that keeps a pulse-stalled rate from reading idle.
+    rated_outflow_kg_s : the bin's flow scale (typical outflow with the gate fully open), kg/s;
+        default ``capacity / 31.25 s`` (80 kg/s for the 2.5 t model: 2 t in 25 s at 400 mm).
+        The default rate thresholds are 1/160 (on) and 1/320 (off) of it.
+    unresolved_flow_relative : 1-sigma of the flow's own fluctuation faster than the settled
+        fit (thesis 5.2: the flow varies within a run), as a fraction of the outflow; added to
+        the load-cell-only flow sigmas while the gate is open, so they cover the raw flow.
+    feed_sigma_relative : assumed steadiness of the conveyor feed while the gate is open (the
+        feed is measured while the gate is closed and held): 1-sigma fraction of the feed.
     transition_search_s : how far back a detected transition is looked for (s).
     calibration_sigma_kg : systematic 1-sigma of the mass (load-cell zero and gain, jet thrust
         of the outflow), added to the noise term; default 1e-3 of capacity.
@@ -855,6 +918,10 @@ class MassConfig:
     flow_off_relative: float = 0.25
     significance: float = 3.0
     hold_s: float = 0.3
+    leave_hold_s: float = 0.9
+    rated_outflow_kg_s: float | None = None
+    feed_sigma_relative: float = 0.03
+    unresolved_flow_relative: float = 0.10
     transition_search_s: float = 4.0
     calibration_sigma_kg: float | None = None
     tray_tolerance_kg: float | None = None
@@ -875,29 +942,72 @@ class MassConfig:
             raise MassConfigError(f"tare_kg must be >= 0, got {self.tare_kg}")
         for name in ("est_rate_hz", "smooth_half_width_s", "live_bandwidth_hz", "noise_time_s",
                      "clip_sigma", "hold_s", "tare_calibration_s", "gravity_m_s2",
-                     "transition_search_s", "tray_hold_s", "tray_noise_kg",
+                     "transition_search_s", "tray_hold_s", "tray_noise_kg", "leave_hold_s",
                      "flow_diffusion_per_s", "offset_memory_s", "fall_time_s",
                      "tray_smoother_lag_s"):  # fmt: skip
             val = getattr(self, name)
             if not (np.isfinite(val) and val > 0):
                 raise MassConfigError(f"{name} must be positive, got {val}")
+        w = self.rated_outflow_kg_s
+        if w is not None and not (np.isfinite(w) and w > 0):
+            raise MassConfigError(f"rated_outflow_kg_s must be positive, got {w}")
+
+    @classmethod
+    def for_bin(
+        cls,
+        capacity_kg: float,
+        tare_kg: float | None,
+        *,
+        rated_outflow_kg_s: float | None = None,
+        reference_capacity_kg: float = 2500.0,
+        **kw: float,
+    ) -> MassConfig:
+        """Settings that follow from the bin's description (docs/estimator.md, "Settings from
+        the bin"): every time constant of the defaults (those of the 1:10 model bin, 2.5 t)
+        times the Froude time scale ``(capacity / 2.5 t)^(1/6)`` (a bin ``L`` times larger holds
+        ``L^3`` the ore, and gravity-driven flow, its pulses and the structure's quasi-static
+        response scale their times by ``sqrt(L)``); the live filter's bandwidth divided by its
+        3/2 power (its rate noise must stay the same fraction of the flow scale);
+        rate thresholds from the flow scale ``rated_outflow_kg_s``. The model bin is the
+        instance with factor 1, the 2000 t TLO the one with factor 3.05. Keywords override."""
+        if not (np.isfinite(capacity_kg) and capacity_kg > 0):
+            raise MassConfigError(f"capacity_kg must be positive, got {capacity_kg}")
+        f = (capacity_kg / reference_capacity_kg) ** (1.0 / 6.0)
+        base = cls(capacity_kg=capacity_kg)
+        derived = dict(
+            smooth_half_width_s=base.smooth_half_width_s * f,
+            settle_margin_s=base.settle_margin_s * f,
+            live_bandwidth_hz=base.live_bandwidth_hz / f**1.5,
+            hold_s=base.hold_s * f,
+            leave_hold_s=base.leave_hold_s * f,
+            transition_search_s=base.transition_search_s * f,
+            noise_time_s=base.noise_time_s * f,
+            rated_outflow_kg_s=rated_outflow_kg_s,
+        )
+        derived.update(kw)
+        return cls(capacity_kg=capacity_kg, tare_kg=tare_kg, **derived)
 
     @classmethod
     def full_scale(cls, capacity_kg: float, tare_kg: float | None, **kw: float) -> MassConfig:
-        """Settings for a full-scale TLO (2000 t class): its pulse force lies at 0.1-2 Hz
-        (against 0.5-4 Hz on the 1:10 model), so the smoothing is longer (8 s) and the live
-        filter slower (0.05 Hz). Keyword arguments override."""
-        base = dict(smooth_half_width_s=8.0, live_bandwidth_hz=0.05, transition_search_s=10.0)
-        base.update(kw)
-        return cls(capacity_kg=capacity_kg, tare_kg=tare_kg, **base)
+        """A 2000 t-class TLO (thesis Table 6-5): :meth:`for_bin` with its flow scale, 2 t/s
+        (a 100 t wagon in the 50 s of Table 6-5). Keyword arguments override."""
+        kw.setdefault("rated_outflow_kg_s", 2000.0 * capacity_kg / 2.0e6)
+        return cls.for_bin(capacity_kg, tare_kg, **kw)
+
+    @property
+    def flow_scale(self) -> float:
+        """Rated outflow, kg/s (the flow scale of the thresholds)."""
+        if self.rated_outflow_kg_s is not None:
+            return self.rated_outflow_kg_s
+        return self.capacity_kg / 31.25
 
     @property
     def flow_on(self) -> float:
-        return self.flow_on_kg_s if self.flow_on_kg_s is not None else 2e-4 * self.capacity_kg
+        return self.flow_on_kg_s if self.flow_on_kg_s is not None else self.flow_scale / 160.0
 
     @property
     def flow_off(self) -> float:
-        return self.flow_off_kg_s if self.flow_off_kg_s is not None else 1e-4 * self.capacity_kg
+        return self.flow_off_kg_s if self.flow_off_kg_s is not None else self.flow_scale / 320.0
 
     @property
     def noise_floor(self) -> float:
@@ -940,6 +1050,9 @@ class MassBlock:
     ``sum / g - tare``. Tray check: balance ``bin + tray`` (kg) and mismatch flag per tray sample.
     Where ``fused`` is True the settled mass and flow are tray-aided; ``lc_*`` are always the
     load-cell-only settled estimates (same times), which the tray cross-check uses.
+    ``flow_kg_s`` is the net outflow ``-dM/dt``; ``outflow_kg_s`` and ``feed_kg_s`` (with their
+    1-sigma) split it where the states tell them apart: the feed is measured while the gate is
+    closed and assumed to go on unchanged while the gate is open (docs/estimator.md).
     """
 
     time_s: np.ndarray
@@ -963,6 +1076,10 @@ class MassBlock:
     lc_flow_kg_s: np.ndarray = field(default_factory=lambda: np.empty(0))
     lc_flow_sigma_kg_s: np.ndarray = field(default_factory=lambda: np.empty(0))
     fused: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=bool))
+    outflow_kg_s: np.ndarray = field(default_factory=lambda: np.empty(0))
+    outflow_sigma_kg_s: np.ndarray = field(default_factory=lambda: np.empty(0))
+    feed_kg_s: np.ndarray = field(default_factory=lambda: np.empty(0))
+    feed_sigma_kg_s: np.ndarray = field(default_factory=lambda: np.empty(0))
 
     @staticmethod
     def concat(blocks: list[MassBlock]) -> MassBlock:
@@ -1024,6 +1141,8 @@ class MassEstimator:
         self._g0 = 0
         self._seg_pos = np.array([-1e18])
         self._seg_state = np.array([STATE_IDLE], dtype=np.int64)
+        self._seg_feed = np.zeros(1)  # held feed of a discharging_filling segment, kg/s
+        self._seg_feed_sig = np.zeros(1)
         self._j_out = 0
         self._smooth_st = np.array([0.0, np.nan])
         # noise PSD around the smoother's cut-off: two octave band-passes of z, running
@@ -1124,13 +1243,14 @@ class MassEstimator:
         self._g_next += n
         # --- live filter and state machine
         m_l, md_l, smd_l = np.empty(n), np.empty(n), np.empty(n)
-        st_l, sw, zw = np.empty(n), np.empty(n), np.empty(n)
+        st_l, sw, zw, feed_l = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
         c = self.cfg
         _kf_kernel(
             z, self.dt, 2 * np.pi * c.live_bandwidth_hz, c.noise_floor**2,
             min(1.0, self.dt / c.noise_time_s), c.clip_sigma, c.flow_on, c.flow_off,
             c.flow_off_relative, c.significance, max(1, round(c.hold_s / self.dt)),
-            self._x, self._p, self._st, m_l, md_l, smd_l, st_l, sw, zw,
+            max(1, round(c.leave_hold_s / self.dt)), max(1.0, c.noise_time_s / self.dt),
+            self._x, self._p, self._st, m_l, md_l, smd_l, st_l, sw, zw, feed_l,
         )  # fmt: skip
         # --- history and noise level
         self._z = np.concatenate([self._z, z])
@@ -1156,6 +1276,9 @@ class MassEstimator:
             pos = max(pos, float(self._seg_pos[-1]) + 1.0)
             self._seg_pos = np.append(self._seg_pos, pos)
             self._seg_state = np.append(self._seg_state, int(st_l[i]))
+            # the feed a discharge-while-filling assumes: the one measured before the gate opened
+            self._seg_feed = np.append(self._seg_feed, feed_l[i] if new_state == 3 else 0.0)
+            self._seg_feed_sig = np.append(self._seg_feed_sig, smd_l[i] if new_state == 3 else 0.0)
         # --- settled outputs for centres up to g_last - half_n
         j_end = self._g_next - self.half_n - self.margin_n
         j0 = self._j_out
@@ -1172,17 +1295,27 @@ class MassEstimator:
         if self._seg_pos.size > 8:
             self._seg_pos = self._seg_pos[-8:]
             self._seg_state = self._seg_state[-8:]
+            self._seg_feed = self._seg_feed[-8:]
+            self._seg_feed_sig = self._seg_feed_sig[-8:]
         live_t = self._time(np.arange(g_first, g_first + n))
         times, m_s, sm_s, f_s, sf_s, state_s, q_s = settled
         m_f, sm_f, f_f, sf_f, ok = fused
+        feed, sig_feed, out_lc, sig_out_lc = self._last_feed
+        # the tray weighs the outflow itself: there, outflow = W and net = W - feed
+        outflow = np.where(ok, f_f, out_lc)
+        sig_out = np.where(ok, sf_f, sig_out_lc)
         block = MassBlock(
             times, np.where(ok, m_f, m_s), np.where(ok, sm_f, sm_s), np.where(ok, f_f, f_s),
             np.where(ok, sf_f, sf_s), state_s, q_s,
             live_time_s=live_t, live_ore_mass_kg=m_l, live_flow_kg_s=-md_l,
             live_flow_sigma_kg_s=smd_l, live_state=st_l.astype(np.uint8), observed_mass_kg=z,
             lc_ore_mass_kg=m_s, lc_ore_mass_sigma_kg=sm_s, lc_flow_kg_s=f_s,
-            lc_flow_sigma_kg_s=sf_s, fused=ok,
+            lc_flow_sigma_kg_s=sf_s, fused=ok, outflow_kg_s=outflow,
+            outflow_sigma_kg_s=sig_out, feed_kg_s=feed, feed_sigma_kg_s=sig_feed,
         )  # fmt: skip
+        if ok.any() and np.any(feed[ok] != 0.0):
+            block.flow_kg_s[ok] = f_f[ok] - feed[ok]
+            block.flow_sigma_kg_s[ok] = np.hypot(sf_f[ok], sig_feed[ok])
         self._check_tray(block)
         # where the cross-check flags a mismatch, one of the two instruments is wrong and the
         # data cannot say which: the tray-aided sigma is widened by the disagreement
@@ -1276,21 +1409,62 @@ class MassEstimator:
     def _settle(self, j_end: int) -> tuple[np.ndarray, ...]:
         j0 = self._j_out
         n = max(0, j_end - j0)
-        m, md, km2, kv2, st = (np.empty(n) for _ in range(5))
+        m, md, km2, kv2, st, idm, imd = (np.empty(n) for _ in range(7))
         if n:
             _smooth_kernel(
                 self._z, self._g0, j0, j_end, self.half_n, self.dt, self._seg_pos,
-                self._seg_state, self._smooth_st, m, md, km2, kv2, st,
+                self._seg_state, self._smooth_st, m, md, km2, kv2, st, idm, imd,
             )  # fmt: skip
             self._j_out = j_end
         var_m, var_v = self._interior_variances()
         sig_m = np.sqrt(var_m * km2 / self._k2[0] + self.cfg.calibration_sigma**2)
         sig_v = np.sqrt(var_v * kv2 / self._k2[1])
+        # idle holds mass and flow constant: where a linear fit departs from that by more
+        # than its noise, the sigmas grow to cover it (a state must not force a value its
+        # sigma does not cover)
+        idle = st == STATE_IDLE
+        if idle.any():
+            sig_v = np.where(idle, np.hypot(sig_v, np.maximum(np.abs(imd) - sig_v, 0.0)), sig_v)
+            sig_m = np.where(idle, np.hypot(sig_m, np.maximum(np.abs(idm) - sig_m, 0.0)), sig_m)
+        self._last_feed = self._settled_feed(j0, n, st, -md, sig_v)
+        open_ = (st == STATE_DISCHARGING) | (st == STATE_DISCHARGING_FILLING)
+        if open_.any():
+            extra = self.cfg.unresolved_flow_relative * np.abs(self._last_feed[2])
+            sig_v = np.where(open_, np.hypot(sig_v, extra), sig_v)
+            f, sf, o, so = self._last_feed
+            self._last_feed = (f, sf, o, np.where(open_, np.hypot(so, extra), so))
         times = self._time(np.arange(j0, j0 + n))
         g_rel = np.arange(j0, j0 + n) - self._g0
         zz = self._z[np.clip(g_rel, 0, max(self._z.size - 1, 0))] if self._z.size else m
         quality = np.where(np.isfinite(zz), QUALITY_OK, QUALITY_LOAD_CELL_GAP).astype(np.uint8)
         return times, m, sig_m, -md, sig_v, st.astype(np.uint8), quality
+
+    def _settled_feed(
+        self, j0: int, n: int, state: np.ndarray, net: np.ndarray, sig_net: np.ndarray
+    ) -> tuple[np.ndarray, ...]:
+        """Feed and outflow (kg/s, with 1-sigma) at the settled outputs j0 .. j0 + n - 1.
+
+        Gate closed: outflow 0, the feed is what the load cells see (filling: the net rate).
+        Gate open while the conveyor feeds: the feed measured before the gate opened is assumed
+        to go on (sigma: its measurement plus ``feed_sigma_relative`` of it), outflow = feed +
+        net outflow. Without feed (discharging): feed 0, outflow = net outflow."""
+        feed = np.zeros(n)
+        sig_f = np.zeros(n)
+        if n:
+            j = np.arange(j0, j0 + n, dtype=float)
+            seg = np.searchsorted(self._seg_pos, j, side="right") - 1
+            seg = np.clip(seg, 0, self._seg_pos.size - 1)
+            df = self._seg_state[seg] == STATE_DISCHARGING_FILLING
+            f_held = self._seg_feed[seg]
+            s_held = np.hypot(self._seg_feed_sig[seg], self.cfg.feed_sigma_relative * f_held)
+            fill = state == STATE_FILLING
+            feed = np.where(df, f_held, np.where(fill, -net, 0.0))
+            sig_f = np.where(df, s_held, np.where(fill, sig_net, 0.0))
+        gate_shut = (state == STATE_FILLING) | (state == STATE_IDLE)
+        outflow = np.where(gate_shut, 0.0, net + feed)
+        # gate shut: outflow 0, with the net-rate sigma (what a missed opening would show)
+        sig_o = np.where(gate_shut, sig_net, np.hypot(sig_net, sig_f))
+        return feed, sig_f, outflow, sig_o
 
     def _interior_variances(self) -> tuple[float, float]:
         """Noise variance of the interior mass and slope fits from the power-law noise PSD."""
