@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from agent.monitor.alerts import RuleConfig, Severity
+from agent.monitor.mass import MassConfig
 
 MAX_HHT_WINDOW_S = 600.0
 MAX_HHT_CHANNELS = 256
@@ -36,6 +37,12 @@ class BinConfig:
     tare_from_data: bool = False  # calibrate the tare from an empty-bin period instead
     lateral_stiffness_ratio: float = 0.1  # lateral / vertical stiffness (DOMAIN: about 1/10)
     resonance_min_m_s2: float = 0.05  # HHT band amplitude below which resonance is not judged
+    # The flow scale and instruments: the mass estimator's settings follow from these
+    # (agent.monitor.mass.MassConfig.for_bin, docs/estimator.md "Settings from the bin").
+    rated_outflow_kg_s: float = 80.0  # gate fully open (model: 2 t in 25 s at 400 mm)
+    feed_rate_kg_s: float = 0.0  # nominal conveyor feed onto the bin, 0: no feed
+    has_tray: bool = True  # discharged ore lands on weighed tray beams (model bin, App. A)
+    load_cell_rated_kg: float = 5000.0  # rated capacity of each of the 4 load cells (RSCC3/5T)
 
 
 @dataclass(frozen=True)
@@ -150,6 +157,19 @@ DEFAULT_RULES: tuple[RuleConfig, ...] = (
         "channels in a bad data-quality state (flat, NaN, saturated, silent)",
     ),
     _rule(
+        "bin_config",
+        0.05,
+        0.02,
+        Severity.ADVISORY,
+        5.0,
+        5.0,
+        True,
+        0.0,
+        "load cells weigh outside [bin.stationary_mass_kg, bin.stationary_mass_kg + "
+        "bin.capacity_kg]: excess as a fraction of bin.capacity_kg (the configuration does not "
+        "describe this bin)",
+    ),
+    _rule(
         "mass_degraded",
         0.5,
         0.5,
@@ -208,12 +228,22 @@ def parse_config(raw: dict[str, Any]) -> AgentConfig:
         rules=_rules(raw.get("alerts", {})),
     )
     b = cfg.bin
-    for name in ("stationary_mass_kg", "stiffness_n_per_m", "capacity_kg"):
+    for name in ("stationary_mass_kg", "stiffness_n_per_m", "capacity_kg", "rated_outflow_kg_s",
+                 "load_cell_rated_kg"):  # fmt: skip
         if not getattr(b, name) > 0:
             raise ConfigError(f"bin.{name} must be positive, got {getattr(b, name)}")
     if not 0 < b.lateral_stiffness_ratio <= 10:
         raise ConfigError(
             f"bin.lateral_stiffness_ratio must be in (0, 10], got {b.lateral_stiffness_ratio}"
+        )
+    if not b.feed_rate_kg_s >= 0:
+        raise ConfigError(f"bin.feed_rate_kg_s must not be negative, got {b.feed_rate_kg_s}")
+    if 4 * 1.5 * b.load_cell_rated_kg < b.stationary_mass_kg + b.capacity_kg:
+        # a full bin beyond the cells' safe overload (150 % of rated) cannot be weighed
+        raise ConfigError(
+            f"bin.capacity_kg + bin.stationary_mass_kg ({b.capacity_kg + b.stationary_mass_kg:g}"
+            f" kg) exceed the safe load of the four load cells (4 x 1.5 x "
+            f"bin.load_cell_rated_kg = {6 * b.load_cell_rated_kg:g} kg)"
         )
     if not 0 <= b.damping_ratio < 1:
         raise ConfigError(f"bin.damping_ratio must be in [0, 1), got {b.damping_ratio}")
@@ -235,6 +265,16 @@ def parse_config(raw: dict[str, Any]) -> AgentConfig:
             f"sampled at 128 S/s), got {h.quake_band_hz}"
         )
     return cfg
+
+
+def mass_config(b: BinConfig) -> MassConfig:
+    """The mass estimator's settings for the bin described by ``b`` (MassConfig.for_bin)."""
+    return MassConfig.for_bin(
+        b.capacity_kg,
+        None if b.tare_from_data else b.stationary_mass_kg,
+        rated_outflow_kg_s=b.rated_outflow_kg_s,
+        expect_tray=b.has_tray,
+    )
 
 
 def _only(table: Any, allowed: set[str], where: str) -> None:

@@ -878,6 +878,7 @@ class MassConfig:
     rated_outflow_kg_s : the bin's flow scale (typical outflow with the gate fully open), kg/s;
         default ``capacity / 31.25 s`` (80 kg/s for the 2.5 t model: 2 t in 25 s at 400 mm).
         The default rate thresholds are 1/160 (on) and 1/320 (off) of it.
+    expect_tray : False for a bin without tray beams (full-scale TLO): no ``QUALITY_NO_TRAY``.
     unresolved_flow_relative : 1-sigma of the flow's own fluctuation faster than the settled
         fit (thesis 5.2: the flow varies within a run), as a fraction of the outflow; added to
         the load-cell-only flow sigmas while the gate is open, so they cover the raw flow.
@@ -922,6 +923,7 @@ class MassConfig:
     rated_outflow_kg_s: float | None = None
     feed_sigma_relative: float = 0.03
     unresolved_flow_relative: float = 0.10
+    expect_tray: bool = True
     transition_search_s: float = 4.0
     calibration_sigma_kg: float | None = None
     tray_tolerance_kg: float | None = None
@@ -1506,7 +1508,8 @@ class MassEstimator:
                                               block.lc_flow_kg_s, block.state])], axis=0,
             )[-512:]  # fmt: skip
         if not self._tray_seen:
-            block.quality |= QUALITY_NO_TRAY
+            if self.cfg.expect_tray:
+                block.quality |= QUALITY_NO_TRAY
             return
         if not self._tray_buf.size or not self._hist_t.size:
             return

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from agent.monitor.alerts import AlertEvent, AlertManager
-from agent.monitor.config import AgentConfig
+from agent.monitor.config import AgentConfig, mass_config
 from agent.monitor.decimate import Decimator
 from agent.monitor.hht.stream import HHTStream, WindowResult
 from agent.monitor.levels import Level, LevelTracker
@@ -200,6 +200,7 @@ class BinPipeline:
                 damping_ratio=b.damping_ratio,
                 capacity_kg=b.capacity_kg,
                 tare_kg=None if b.tare_from_data else b.stationary_mass_kg,
+                mass=mass_config(b),
             ),
             force_rate_hz=by_id["LC1"].sample_rate_hz,
             accel_rate_hz=accel.sample_rate_hz,
@@ -558,12 +559,33 @@ class BinPipeline:
                 ("ore_mass_sigma", "mass", sigma),
                 ("flow", "flow", mb.flow_kg_s),
                 ("flow_sigma", "flow", mb.flow_sigma_kg_s),
+                ("outflow", "flow", mb.outflow_kg_s),
+                ("outflow_sigma", "flow", mb.outflow_sigma_kg_s),
+                ("feed", "flow", mb.feed_kg_s),
+                ("feed_sigma", "flow", mb.feed_sigma_kg_s),
                 ("state", "ratio", mb.state.astype(np.float64)),
                 ("mass_quality", "ratio", mb.quality.astype(np.float64)),  # agent.monitor.mass bits
             ):
                 step.series.append(Series(name, quantity, float(mb.time_s[0]), rate, values))
                 self.latest[name] = float(values[-1])
+        if mb is not None and mb.live_time_s.size and "bin_config" in self.alerts.rules:
+            step.alerts += self._bin_fit(mb)
         return step
+
+    def _bin_fit(self, mb) -> list[AlertEvent]:
+        """Rule ``bin_config``: what the load cells weigh against the configured bin. The ore
+        seen (``sum / g - stationary``) beyond ``[0, capacity]``, as a fraction of the
+        capacity; the rule's minimum duration lets transients (pulses, a gate opening) pass."""
+        b = self.config.bin
+        ore = mb.observed_mass_kg
+        good = np.isfinite(ore)
+        if self.mass_status != MASS_OK or not good.any():
+            return []
+        ore = float(np.mean(ore[good]))
+        if self.monitor.mass.tare_kg is not None and b.tare_from_data:
+            ore += self.monitor.mass.tare_kg - b.stationary_mass_kg
+        excess = max(ore - b.capacity_kg, -ore, 0.0) / b.capacity_kg
+        return self.alerts.update(float(mb.live_time_s[-1]), "bin_config", {"bin": excess})
 
     def _monitor_rules(self, out: MonitorBlock) -> list[AlertEvent]:
         """Rules on the monitor's grid, evaluated at the first grid sample of each RULE_TICK_S."""

@@ -8,9 +8,11 @@ import signal
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
-from agent.monitor.config import ConfigError, load_config
+from agent.monitor.config import BinConfig, ConfigError, load_config
 from agent.service.runtime import AgentRuntime, AgentSummary
 from drivers.transport import (
     TransportError,
@@ -207,6 +209,16 @@ def run_agent(args: argparse.Namespace) -> int:
     try:
         config = load_config(args.config)
         args.bin_id = args.bin_id or config.bin.id
+        if args.config is None:
+            b = config.bin
+            print(
+                f"siloquake agent: no --config: assuming the built-in 1:10 model bin "
+                f"({b.capacity_kg:g} kg capacity, {b.stationary_mass_kg:g} kg stationary); "
+                "for any other bin pass --config FILE (full scale: "
+                "docs/agent-config-fullscale.toml). A bin that does not fit raises the "
+                "bin_config advisory.",
+                file=sys.stderr,
+            )
         _check_rrd_rotation(args)
         options = options_from_args(args)
         options.config()  # checks the options and reads --zenoh-config, with a clear error
@@ -316,6 +328,28 @@ def _exit_status(s: AgentSummary, rrd: str | None) -> int:
     return 3 if rrd and s.viewer_errors else 0
 
 
+def bin_config_from_scenario(scenario: Any, bin_id: str = "tlo1") -> BinConfig:
+    """The bin a simulator scenario (drivers.scenarios.Scenario) describes; the flow scale is
+    the simulator's Beverloo flow for its outlet under the surcharge of a full bin."""
+    from drivers.discharge import beverloo_flow_kg_s
+
+    st, geo, fl, ore = scenario.structure, scenario.bin, scenario.flow, scenario.ore
+    w_full = beverloo_flow_kg_s(ore.bulk_density_kg_m3, geo.outlet_diameter_m,
+                                ore.particle_diameter_m, fl.beverloo_c, fl.beverloo_k)  # fmt: skip
+    return BinConfig(
+        id=bin_id,
+        stationary_mass_kg=st.stationary_mass_kg,
+        stiffness_n_per_m=st.k_vertical_n_m,
+        damping_ratio=st.zeta,
+        capacity_kg=geo.capacity_kg,
+        lateral_stiffness_ratio=st.lateral_ratio_x,
+        rated_outflow_kg_s=fl.head_factor_min * w_full,
+        feed_rate_kg_s=scenario.feed.rate_kg_s if scenario.feed is not None else 0.0,
+        has_tray=geo.has_tray,
+        load_cell_rated_kg=scenario.instruments.lc_rated_kg,
+    )
+
+
 def run_demo(args: argparse.Namespace) -> int:
     from drivers.publisher import parse_speed
     from drivers.scenarios import get_scenario
@@ -328,6 +362,9 @@ def run_demo(args: argparse.Namespace) -> int:
         _check_rrd_rotation(args)
         scenario = get_scenario(args.scenario)
         speed = parse_speed(args.speed)
+        if args.config is None:
+            # the demo knows the bin it simulates: the agent is configured for that bin
+            config = replace(config, bin=bin_config_from_scenario(scenario, config.bin.id))
     except (ConfigError, ValueError) as exc:
         print(f"siloquake demo: {exc}", file=sys.stderr)
         return 2

@@ -195,30 +195,25 @@ def test_states_and_monotone_discharge(model_runs, name):
 
 
 def test_loadout_alternates_discharge_and_refill():
-    """Full-scale TLO: gate open 50 s every 70 s while the conveyor feeds 1.2 t/s; the net rate
-    decides the state, and the constraint never spans a change."""
+    """Full-scale TLO: gate open 50 s every 70 s while the conveyor feeds 1.2 t/s: filling while
+    the gate is closed, discharging while filling while it is open (the net rate changes sign
+    within a wagon; the state follows the gate), and the constraints never span a change."""
     sc, lc, _, tr = _run("fullscale-loadout", duration=220.0)
     cfg = mass.MassConfig.full_scale(sc.bin.capacity_kg, sc.structure.stationary_mass_kg)
     est = mass.estimate_mass(lc, FS, cfg)
-    flow = tr["flow"].samples
-    fed = tr["fed_mass"].samples
-    net = np.interp(est.time_s, np.arange(flow.size) / FS, flow - np.gradient(fed, 1 / FS))
-    truth_state = np.where(net > 0, mass.STATE_DISCHARGING, mass.STATE_FILLING)
-    busy = est.state != mass.STATE_IDLE
+    gate = _truth_at(tr, "gate", est.time_s)
+    truth_state = np.where(gate > 0, mass.STATE_DISCHARGING_FILLING, mass.STATE_FILLING)
     t_change = est.time_s[np.flatnonzero(np.diff(truth_state.astype(int)) != 0)]
-    # gate ramps of 3 s and a live filter of 0.05 Hz: transitions are called up to ~7 s late
+    # gate ramps of 3 s and a live filter of 0.056 Hz: transitions are called up to ~7 s late
     clear = np.min(np.abs(est.time_s[:, None] - t_change[None, :]), axis=1) > 8.0
-    assert np.mean(est.state[busy & clear] == truth_state[busy & clear]) > 0.99
-    assert np.mean(busy[clear]) > 0.9
+    assert np.mean(est.state[clear] == truth_state[clear]) > 0.99
     seq = est.state[np.r_[True, np.diff(est.state.astype(int)) != 0]]
-    seq = seq[seq != mass.STATE_IDLE]
-    assert list(seq[:5]) == [1, 2, 1, 2, 1]  # filling, discharging, filling, ... no flapping
+    assert list(seq[:5]) == [1, 3, 1, 3, 1]  # filling, discharging while filling, ... no flapping
     err = np.abs(est.ore_mass_kg - _truth_at(tr, "ore_mass", est.time_s))
     assert np.max(err) < 0.01 * sc.bin.capacity_kg
-    for s in (mass.STATE_DISCHARGING, mass.STATE_FILLING):
-        seg = est.ore_mass_kg[est.state == s]
-        steps = np.diff(seg)[np.diff(np.flatnonzero(est.state == s)) == 1]
-        assert np.all(steps <= 0.0) if s == mass.STATE_DISCHARGING else np.all(steps >= 0.0)
+    seg = est.ore_mass_kg[est.state == mass.STATE_FILLING]
+    steps = np.diff(seg)[np.diff(np.flatnonzero(est.state == mass.STATE_FILLING)) == 1]
+    assert np.all(steps >= 0.0)
 
 
 def test_tray_cross_check_flags_drifting_load_cell(model_runs):
