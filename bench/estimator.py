@@ -17,9 +17,18 @@ Figures:
   :func:`agent.monitor.eom.integrate_eom` with M, c, k and F changing at every step, and
   generalized-alpha for comparison.
 
-Last line: JSON with ``estimator_core_fraction`` and ``integrator_steps_per_s``.
+* full-scale load-out (issue 19): ``fullscale-loadout`` 300 s on seeds 100-104 (no test uses
+  them), the mass estimator configured from the bin's description alone
+  (``docs/agent-config-fullscale.toml``): mass max / RMS error (% of capacity), net flow RMS
+  error while the gate is open (% of the mean outflow), 2-sigma coverage of mass and net flow,
+  state changes per real gate/feed event; model bin (every opening, seeds 100-102): seconds
+  of idle while ore flows, away from the first and last second of the flow.
+
+Last line: JSON with ``estimator_core_fraction``, ``integrator_steps_per_s`` and the
+``fullscale_*`` / ``model_false_idle_s`` figures.
 
     python bench/estimator.py [--duration 30] [--scenario model-400-stiffness-loss] [--repeat 3]
+        [--fullscale-seeds 100,101,102,103,104] [--model-seeds 100,101,102]
 """
 
 from __future__ import annotations
@@ -30,7 +39,7 @@ import time
 
 import numpy as np
 
-from agent.monitor import eom, residual
+from agent.monitor import eom, mass, residual
 from drivers.scenarios import get_scenario
 from drivers.simulator import Simulator
 
@@ -96,13 +105,96 @@ def _integrator_rate(n_steps: int, scheme: str) -> float:
     return n_steps / best
 
 
+def _fullscale(seeds: list[int]) -> dict[str, float]:
+    from pathlib import Path
+
+    from agent.monitor.config import load_config, mass_config
+
+    doc = Path(__file__).resolve().parents[1] / "docs" / "agent-config-fullscale.toml"
+    cfg = mass_config(load_config(doc).bin)
+    sc = get_scenario("fullscale-loadout")
+    cap = sc.bin.capacity_kg
+    rows = []
+    for seed in seeds:
+        ch = Simulator(sc, seed=seed).run(sc.duration_s)
+        lc = sum(ch.measured[f"LC{i}"].samples for i in range(1, 5))
+        tr = {k: v.samples for k, v in ch.truth.items()}
+        c0 = time.process_time()
+        est = mass.estimate_mass(lc, RATE_HZ, cfg)
+        cost = time.process_time() - c0
+        t = est.time_s
+        tt = np.arange(lc.size) / RATE_HZ
+        feed_rate = np.gradient(tr["fed_mass"], 1 / RATE_HZ)
+        ore, flow = np.interp(t, tt, tr["ore_mass"]), np.interp(t, tt, tr["flow"])
+        feed = np.interp(t, tt, feed_rate)
+        g = np.interp(t, tt, tr["gate"]) > 0.999
+        err = est.ore_mass_kg - ore
+        ferr = est.flow_kg_s - (flow - feed)
+        events = np.flatnonzero(np.diff((tr["gate"] > 0).astype(int))).size
+        events += np.flatnonzero(np.diff((feed_rate > 1).astype(int))).size
+        changes = np.flatnonzero(np.diff(est.state.astype(int))).size
+        idle = np.sum((est.state == mass.STATE_IDLE) & ((flow > 1) | (feed > 1))) * (t[1] - t[0])
+        rows.append([
+            100 * np.max(np.abs(err)) / cap, 100 * np.sqrt(np.mean(err**2)) / cap,
+            100 * np.sqrt(np.mean(ferr[g] ** 2)) / np.mean(flow[g]),
+            np.mean(np.abs(err / est.ore_mass_sigma_kg) < 2),
+            np.mean(np.abs(ferr / est.flow_sigma_kg_s)[g] < 2), changes / events, idle,
+            cost / sc.duration_s,
+        ])  # fmt: skip
+        r = rows[-1]
+        print(
+            f"fullscale-loadout seed {seed}: mass max {r[0]:.3f} % RMS {r[1]:.3f} % of "
+            f"capacity; net flow RMS {r[2]:.1f} % of mean outflow; 2-sigma coverage mass "
+            f"{r[3]:.3f} flow {r[4]:.3f}; {changes} state changes for {events} events; idle "
+            f"while ore moves {r[6]:.2f} s; mass estimator {100 * r[7]:.3f} % of one core"
+        )
+    a = np.array(rows)
+    return {
+        "fullscale_mass_max_pct": round(float(a[:, 0].max()), 3),
+        "fullscale_mass_rms_pct": round(float(a[:, 1].max()), 3),
+        "fullscale_flow_rms_pct": round(float(a[:, 2].max()), 2),
+        "fullscale_mass_coverage_min": round(float(a[:, 3].min()), 3),
+        "fullscale_flow_coverage_min": round(float(a[:, 4].min()), 3),
+        "fullscale_state_changes_per_event": round(float(a[:, 5].max()), 3),
+        "fullscale_idle_while_moving_s": round(float(a[:, 6].max()), 2),
+        "fullscale_mass_core_fraction": round(float(a[:, 7].max()), 5),
+    }
+
+
+def _model_false_idle(seeds: list[int]) -> float:
+    from agent.monitor.config import AgentConfig, mass_config
+
+    cfg = mass_config(AgentConfig().bin)
+    worst = 0.0
+    for mm in (200, 250, 300, 350, 400):
+        sc = get_scenario(f"model-{mm}")
+        for seed in seeds:
+            ch = Simulator(sc, seed=seed).run(sc.duration_s)
+            lc = sum(ch.measured[f"LC{i}"].samples for i in range(1, 5))
+            est = mass.estimate_mass(lc, RATE_HZ, cfg, tray_kg=ch.measured["TRAY"].samples)
+            f = ch.truth["flow"].samples
+            on = np.flatnonzero(f > 1.0) / RATE_HZ
+            t = est.time_s
+            flow = np.interp(t, np.arange(f.size) / RATE_HZ, f)
+            inner = (t > on[0] + 1.0) & (t < on[-1] - 1.0) & (flow > 1.0)
+            s = float(np.sum(inner & (est.state == mass.STATE_IDLE)) * (t[1] - t[0]))
+            print(f"model-{mm} seed {seed}: idle while ore flows {s:.2f} s")
+            worst = max(worst, s)
+    return worst
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=30.0, help="seconds of data (default 30)")
     ap.add_argument("--scenario", default="model-400-stiffness-loss", help="simulator scenario")
     ap.add_argument("--repeat", type=int, default=3, help="timed repetitions, best kept (3)")
     ap.add_argument("--steps", type=int, default=2_000_000, help="integrator steps (2e6)")
+    ap.add_argument("--fullscale-seeds", default="100,101,102,103,104", help="load-out seeds")
+    ap.add_argument("--model-seeds", default="100,101,102", help="model-bin seeds")
     args = ap.parse_args()
+    seeds = [int(x) for x in args.fullscale_seeds.split(",") if x]
+    full = _fullscale(seeds)
+    false_idle = _model_false_idle([int(x) for x in args.model_seeds.split(",") if x])
 
     sc, blocks, beside, corners = _blocks(args.scenario, args.duration)
     n_samples = sum(b[1].shape[0] for b in blocks)
@@ -136,6 +228,8 @@ def main() -> None:
         "reference_core_fraction": round(ref_frac, 6),
         "estimator_vs_reference": round(est / ref, 2),
         "generalized_alpha_steps_per_s": round(ga),
+        **full,
+        "model_false_idle_s": round(false_idle, 3),
     }))  # fmt: skip
 
 
