@@ -197,7 +197,7 @@ _MESSAGES: dict[str, list[tuple[str, int, str, bool]]] = {
         ("bin_id", 2, "string", False),
         ("t_ns", 3, "int64", False),  # acquisition time of the newest data processed (0: none)
         ("wall_ns", 4, "int64", False),  # agent's wall clock when the status was made
-        ("state", 5, "string", False),  # waiting | idle | filling | discharging | unknown
+        ("state", 5, "string", False),  # waiting|idle|filling|discharging[_filling]|unknown
         ("ore_mass_kg", 6, "double", False),  # NaN: not estimated (yet)
         ("ore_mass_sigma_kg", 7, "double", False),
         ("flow_kg_s", 8, "double", False),  # outflow, kg/s (negative while filling)

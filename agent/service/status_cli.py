@@ -44,7 +44,7 @@ class BinRow:
     bin_id: str
     agent: str  # "alive" | "down"
     drivers: bool  # the bin's drivers answered the run-context query
-    state: str = "unknown"  # waiting | idle | filling | discharging | unknown | no data
+    state: str = "unknown"  # waiting|idle|filling|discharging[_filling]|unknown|no data
     ore_mass_kg: float = math.nan
     ore_mass_sigma_kg: float = math.nan
     flow_kg_s: float = math.nan
