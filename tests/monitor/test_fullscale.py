@@ -54,7 +54,7 @@ def _score(sc, lc, tr):
     return out
 
 
-def _check_loadout(sc, r):
+def _check_loadout(sc, r, margin_s=12.0):
     est, cap = r["est"], sc.bin.capacity_kg
     err = est.ore_mass_kg - r["ore"]
     assert np.max(np.abs(err)) < 0.005 * cap, np.max(np.abs(err)) / cap
@@ -75,19 +75,19 @@ def _check_loadout(sc, r):
     assert np.sum((est.state == mass.STATE_IDLE) & moving) <= 2  # first fit, before the machine
     steady = np.ones_like(g)
     for i in np.flatnonzero(np.diff((_at(r["gate_raw"], r["t"]) > 0).astype(int))):
-        steady &= np.abs(r["t"] - r["t"][i]) > 12.0  # gate ramp 3 s, detection, placement
+        steady &= np.abs(r["t"] - r["t"][i]) > margin_s  # gate ramp 3 s, detection, placement
     want = np.where(g, mass.STATE_DISCHARGING_FILLING, mass.STATE_FILLING)
     assert np.mean(est.state[steady] == want[steady]) > 0.99
     # outflow and feed told apart: the feed measured while filling, held while the gate is
     # open, each sigma covering its error
     fill = steady & (est.state == mass.STATE_FILLING)
-    zfe = np.abs(est.feed_kg_s - r["feed"]) / est.feed_sigma_kg_s
-    assert np.mean(zfe[fill] < 2.0) > 0.9
+    cover = np.abs(est.feed_kg_s - r["feed"]) < 2.0 * est.feed_sigma_kg_s
+    assert fill.sum() > 100 and np.mean(cover[fill]) > 0.9
     df = steady & (est.state == mass.STATE_DISCHARGING_FILLING)
-    assert np.mean(zfe[df] < 2.0) > 0.9
+    assert np.mean(cover[df]) > 0.9
     assert np.max(np.abs(est.feed_kg_s[df] - r["feed"][df])) < 0.1 * sc.feed.rate_kg_s
-    zo = np.abs(est.outflow_kg_s - r["flow"]) / est.outflow_sigma_kg_s
-    assert np.mean(zo[df] < 2.0) > 0.9
+    cover = np.abs(est.outflow_kg_s - r["flow"]) < 2.0 * est.outflow_sigma_kg_s
+    assert np.mean(cover[df]) > 0.9
     np.testing.assert_allclose(est.outflow_kg_s[df] - est.feed_kg_s[df], est.flow_kg_s[df])
 
 
@@ -150,7 +150,7 @@ def test_third_size_needs_only_its_description():
     r["gate_raw"] = tr["gate"]
     cfg = mass_config(bin_config_from_scenario(sc))
     assert 2.0 < cfg.smooth_half_width_s < 7.6  # between the model bin and the 2000 t TLO
-    _check_loadout(sc, r)
+    _check_loadout(sc, r, margin_s=6.0)  # its transitions are placed within ~0.8 x 7.6 s
 
 
 @pytest.mark.parametrize("seed", [3, 4])
