@@ -294,6 +294,7 @@ def _smooth_kernel(
     j_end: int,
     half_n: int,
     dt: float,
+    soft_cut: bool,
     seg_pos: np.ndarray,
     seg_state: np.ndarray,
     st: np.ndarray,
@@ -326,12 +327,18 @@ def _smooth_kernel(
                 seg = s
         lo = j - half_n
         hi = j + half_n
+        # a fit does not straddle a change to or from idle (the start or end of a flow is a
+        # step of the rate); between filling and discharging-while-filling (the gate opening
+        # or closing under a running feed) the rate turns over the gate's ramp and the mass
+        # stays smooth, so a fit across it is closer than a one-sided one (soft_cut)
+        soft_lo = soft_cut and seg > 0 and seg_state[seg] != 0 and seg_state[seg - 1] != 0
         s_lo = int(np.ceil(seg_pos[seg]))
-        if s_lo > lo:
+        if s_lo > lo and not soft_lo:
             lo = s_lo
         if seg + 1 < n_seg:
+            soft_hi = soft_cut and seg_state[seg] != 0 and seg_state[seg + 1] != 0
             s_hi = int(np.ceil(seg_pos[seg + 1])) - 1
-            if s_hi < hi:
+            if s_hi < hi and not soft_hi:
                 hi = s_hi
         if lo < g0:
             lo = g0
@@ -873,6 +880,9 @@ class MassConfig:
         bin); leaving also happens below ``flow_off_relative`` of the segment's mean outflow.
     significance : the live rate must exceed this many of its sigmas to enter a state.
     hold_s : a new state must persist this long (s).
+    soft_cut : let the settled fits run across a change between filling and
+        discharging-while-filling (the mass stays smooth over the gate's ramp; the one-sided
+        fits next to a hard cut there were up to 0.5 % of capacity off on the 2000 t TLO).
     leave_hold_s : a discharge ends only after its outflow stayed below the off threshold this
         long (s): the mass-rate hysteresis that keeps a pulse-stalled rate from reading idle.
     rated_outflow_kg_s : the bin's flow scale (typical outflow with the gate fully open), kg/s;
@@ -920,6 +930,7 @@ class MassConfig:
     significance: float = 3.0
     hold_s: float = 0.3
     leave_hold_s: float = 0.9
+    soft_cut: bool = True
     rated_outflow_kg_s: float | None = None
     feed_sigma_relative: float = 0.03
     unresolved_flow_relative: float = 0.10
@@ -1414,7 +1425,8 @@ class MassEstimator:
         m, md, km2, kv2, st, idm, imd = (np.empty(n) for _ in range(7))
         if n:
             _smooth_kernel(
-                self._z, self._g0, j0, j_end, self.half_n, self.dt, self._seg_pos,
+                self._z, self._g0, j0, j_end, self.half_n, self.dt, self.cfg.soft_cut,
+                self._seg_pos,
                 self._seg_state, self._smooth_st, m, md, km2, kv2, st, idm, imd,
             )  # fmt: skip
             self._j_out = j_end
