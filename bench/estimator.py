@@ -130,8 +130,10 @@ def _fullscale(seeds: list[int]) -> dict[str, float]:
         g = np.interp(t, tt, tr["gate"]) > 0.999
         err = est.ore_mass_kg - ore
         ferr = est.flow_kg_s - (flow - feed)
-        events = np.flatnonzero(np.diff((tr["gate"] > 0).astype(int))).size
-        events += np.flatnonzero(np.diff((feed_rate > 1).astype(int))).size
+        # real gate / feed events within the settled outputs' span
+        edges = np.r_[np.flatnonzero(np.diff((tr["gate"] > 0).astype(int))),
+                      np.flatnonzero(np.diff((feed_rate > 1).astype(int)))] / RATE_HZ  # fmt: skip
+        events = int(np.sum(edges < t[-1]))
         changes = np.flatnonzero(np.diff(est.state.astype(int))).size
         idle = np.sum((est.state == mass.STATE_IDLE) & ((flow > 1) | (feed > 1))) * (t[1] - t[0])
         rows.append([

@@ -274,6 +274,7 @@ def mass_config(b: BinConfig) -> MassConfig:
         None if b.tare_from_data else b.stationary_mass_kg,
         rated_outflow_kg_s=b.rated_outflow_kg_s,
         expect_tray=b.has_tray,
+        has_feed=b.feed_rate_kg_s > 0,
     )
 
 

@@ -107,6 +107,7 @@ def _kf_kernel(
     hold_n: int,
     leave_n: int,
     seg_n_max: float,
+    has_feed: bool,
     x: np.ndarray,
     p: np.ndarray,
     st: np.ndarray,
@@ -196,9 +197,10 @@ def _kf_kernel(
             elif cur == 2.0 and rate > lim_on:
                 cand = 1.0
         elif cur == 1.0:
-            # the feed is known: a fall of the rate below half of it is a gate opening (a
-            # feed that stops reads the same; docs/estimator.md)
-            if outflow > min(lim_on, 0.5 * feed):
+            # a bin with a conveyor feed: a fall of the rate below half of the (known) feed
+            # is a gate opening (a feed that stops reads the same; docs/estimator.md); without
+            # one a filling ends when the rate does
+            if has_feed and outflow > min(lim_on, 0.5 * feed):
                 cand = 3.0
             elif rate < off:
                 cand = 0.0
@@ -880,6 +882,8 @@ class MassConfig:
         bin); leaving also happens below ``flow_off_relative`` of the segment's mean outflow.
     significance : the live rate must exceed this many of its sigmas to enter a state.
     hold_s : a new state must persist this long (s).
+    has_feed : the bin has a conveyor feed: a filling whose rate falls below half of its
+        feed is a gate opening (discharging while filling); without, a filling ends in idle.
     soft_cut : let the settled fits run across a change between filling and
         discharging-while-filling (the mass stays smooth over the gate's ramp; the one-sided
         fits next to a hard cut there were up to 0.5 % of capacity off on the 2000 t TLO).
@@ -930,6 +934,7 @@ class MassConfig:
     significance: float = 3.0
     hold_s: float = 0.3
     leave_hold_s: float = 0.9
+    has_feed: bool = False
     soft_cut: bool = True
     rated_outflow_kg_s: float | None = None
     feed_sigma_relative: float = 0.03
@@ -1003,8 +1008,9 @@ class MassConfig:
     @classmethod
     def full_scale(cls, capacity_kg: float, tare_kg: float | None, **kw: float) -> MassConfig:
         """A 2000 t-class TLO (thesis Table 6-5): :meth:`for_bin` with its flow scale, 2 t/s
-        (a 100 t wagon in the 50 s of Table 6-5). Keyword arguments override."""
+        (a 100 t wagon in the 50 s of Table 6-5), and a conveyor feed. Keywords override."""
         kw.setdefault("rated_outflow_kg_s", 2000.0 * capacity_kg / 2.0e6)
+        kw.setdefault("has_feed", True)
         return cls.for_bin(capacity_kg, tare_kg, **kw)
 
     @property
@@ -1158,6 +1164,7 @@ class MassEstimator:
         self._seg_feed_sig = np.zeros(1)
         self._j_out = 0
         self._smooth_st = np.array([0.0, np.nan])
+        self._smooth_st_hard = np.array([0.0, np.nan])
         # noise PSD around the smoother's cut-off: two octave band-passes of z, running
         # variances, power-law fit S(f) ~ f^alpha (0 <= alpha <= 2) extrapolated under the
         # interior kernels' responses (zero-mean pulses have S ~ f^2 near DC; white: alpha = 0)
@@ -1262,7 +1269,7 @@ class MassEstimator:
             z, self.dt, 2 * np.pi * c.live_bandwidth_hz, c.noise_floor**2,
             min(1.0, self.dt / c.noise_time_s), c.clip_sigma, c.flow_on, c.flow_off,
             c.flow_off_relative, c.significance, max(1, round(c.hold_s / self.dt)),
-            max(1, round(c.leave_hold_s / self.dt)), max(1.0, c.noise_time_s / self.dt),
+            max(1, round(c.leave_hold_s / self.dt)), max(1.0, c.noise_time_s / self.dt), c.has_feed,
             self._x, self._p, self._st, m_l, md_l, smd_l, st_l, sw, zw, feed_l,
         )  # fmt: skip
         # --- history and noise level
@@ -1286,6 +1293,10 @@ class MassEstimator:
             flat = -1 if old_state == STATE_IDLE else (1 if new_state == STATE_IDLE else 0)
             pos = _refine_transition(self._z, g_det, self._g0, self.search_n,
                                      float(self._seg_pos[-1]), flat)  # fmt: skip
+            if self._seg_pos.size == 1 and pos <= 3.0:
+                # a flow running from the first samples (the hinge cannot sit on the record's
+                # first samples): the bin was never seen idle
+                pos = 0.0
             pos = max(pos, float(self._seg_pos[-1]) + 1.0)
             self._seg_pos = np.append(self._seg_pos, pos)
             self._seg_state = np.append(self._seg_state, int(st_l[i]))
@@ -1423,16 +1434,23 @@ class MassEstimator:
         j0 = self._j_out
         n = max(0, j_end - j0)
         m, md, km2, kv2, st, idm, imd = (np.empty(n) for _ in range(7))
+        m_h, md_h = np.zeros(n), np.zeros(n)
         if n:
-            _smooth_kernel(
-                self._z, self._g0, j0, j_end, self.half_n, self.dt, self.cfg.soft_cut,
-                self._seg_pos,
-                self._seg_state, self._smooth_st, m, md, km2, kv2, st, idm, imd,
-            )  # fmt: skip
+            args = (self._z, self._g0, j0, j_end, self.half_n, self.dt)
+            _smooth_kernel(*args, self.cfg.soft_cut, self._seg_pos, self._seg_state,
+                           self._smooth_st, m, md, km2, kv2, st, idm, imd)  # fmt: skip
+            if self.cfg.soft_cut:
+                # the same fits cut at every change: where they differ from the fits across a
+                # soft change, either may be right (a kink smoothed, or one-sided noise)
+                scratch = [np.empty(n) for _ in range(5)]
+                _smooth_kernel(*args, False, self._seg_pos, self._seg_state, self._smooth_st_hard,
+                               m_h, md_h, *scratch)  # fmt: skip
+                m_h -= m
+                md_h -= md
             self._j_out = j_end
         var_m, var_v = self._interior_variances()
-        sig_m = np.sqrt(var_m * km2 / self._k2[0] + self.cfg.calibration_sigma**2)
-        sig_v = np.sqrt(var_v * kv2 / self._k2[1])
+        sig_m = np.sqrt(var_m * km2 / self._k2[0] + self.cfg.calibration_sigma**2 + m_h**2)
+        sig_v = np.sqrt(var_v * kv2 / self._k2[1] + md_h**2)
         # idle holds mass and flow constant: where a linear fit departs from that by more
         # than its noise, the sigmas grow to cover it (a state must not force a value its
         # sigma does not cover)

@@ -48,9 +48,10 @@ def _score(sc, lc, tr):
         feed=_at(feed_rate, t),
         gate_open=_at(tr["gate"], t) > 0.999,
     )
-    g = tr["gate"] > 0
-    out["events"] = np.flatnonzero(np.diff(g.astype(int))).size
-    out["events"] += np.flatnonzero(np.diff((feed_rate > 1).astype(int))).size
+    # real gate / feed events within the settled outputs' span
+    edges = np.r_[np.flatnonzero(np.diff((tr["gate"] > 0).astype(int))),
+                  np.flatnonzero(np.diff((feed_rate > 1).astype(int)))] / FS  # fmt: skip
+    out["events"] = int(np.sum(edges < t[-1]))
     return out
 
 
@@ -72,15 +73,15 @@ def _check_loadout(sc, r, margin_s=12.0):
     changes = np.flatnonzero(np.diff(est.state.astype(int)))
     assert r["events"] <= changes.size <= 2 * r["events"]
     moving = (r["flow"] > 1.0) | (r["feed"] > 1.0)
-    assert np.sum((est.state == mass.STATE_IDLE) & moving) <= 2  # first fit, before the machine
-    steady = np.ones_like(g)
-    for i in np.flatnonzero(np.diff((_at(r["gate_raw"], r["t"]) > 0).astype(int))):
-        steady &= np.abs(r["t"] - r["t"][i]) > margin_s  # gate ramp 3 s, detection, placement
+    assert not np.any((est.state == mass.STATE_IDLE) & moving)
+    edges = np.flatnonzero(np.diff((r["gate_raw"] > 0).astype(int))) / FS
+    to_edge = np.min(np.abs(r["t"][:, None] - edges[None, :]), axis=1)
+    steady = to_edge > margin_s  # gate ramp 3 s, detection, placement
     want = np.where(g, mass.STATE_DISCHARGING_FILLING, mass.STATE_FILLING)
     assert np.mean(est.state[steady] == want[steady]) > 0.99
     # outflow and feed told apart: the feed measured while filling, held while the gate is
     # open, each sigma covering its error
-    fill = steady & (est.state == mass.STATE_FILLING)
+    fill = (to_edge > 5.0) & (est.state == mass.STATE_FILLING)
     cover = np.abs(est.feed_kg_s - r["feed"]) < 2.0 * est.feed_sigma_kg_s
     assert fill.sum() > 100 and np.mean(cover[fill]) > 0.9
     df = steady & (est.state == mass.STATE_DISCHARGING_FILLING)
