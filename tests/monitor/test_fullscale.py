@@ -66,6 +66,9 @@ def _check_loadout(sc, r, margin_s=12.0):
     net_true = r["flow"] - r["feed"]
     zf = np.abs(est.flow_kg_s - net_true) / est.flow_sigma_kg_s
     assert np.mean(zf[g] < 2.0) > 0.9
+    # ... and not uselessly wide
+    assert np.median(est.ore_mass_sigma_kg) < 0.003 * cap
+    assert np.median(est.flow_sigma_kg_s[g]) < 0.3 * np.mean(r["flow"][g])
     # the net flow is limited by the flow's own 2 s fluctuation under the pulses (docs)
     rms = np.sqrt(np.mean((est.flow_kg_s - net_true)[g] ** 2)) / np.mean(r["flow"][g])
     assert rms < 0.25, rms
