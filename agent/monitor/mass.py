@@ -1439,7 +1439,8 @@ class MassEstimator:
             args = (self._z, self._g0, j0, j_end, self.half_n, self.dt)
             _smooth_kernel(*args, self.cfg.soft_cut, self._seg_pos, self._seg_state,
                            self._smooth_st, m, md, km2, kv2, st, idm, imd)  # fmt: skip
-            if self.cfg.soft_cut:
+            ss = self._seg_state
+            if self.cfg.soft_cut and np.any((ss[1:] != 0) & (ss[:-1] != 0)):
                 # the same fits cut at every change: where they differ from the fits across a
                 # soft change, either may be right (a kink smoothed, or one-sided noise)
                 scratch = [np.empty(n) for _ in range(5)]
