@@ -15,10 +15,12 @@ Pipeline per block of load-cell samples (all SI):
 2. Live (causal) estimate: Kalman filter with state (ore mass, dM/dt) and white flow-acceleration
    noise (constant-velocity model; Bar-Shalom, Li & Kirubarajan 2001, 6.3.2), process noise tied
    to the running noise estimate so that its bandwidth is ``live_bandwidth_hz`` on any bin,
-   innovations winsorised at ``clip_sigma``. Its signed rate drives the state machine idle /
-   filling / discharging (threshold, significance, hold); within a discharge the rate is projected
-   onto ``dM/dt <= 0`` (Simon & Chia 2002, active-set projection), within a filling onto
-   ``>= 0``. Transition times are refined by a least-squares hinge fit over the last seconds.
+   innovations winsorised at ``clip_sigma``. Its rate drives the state machine idle / filling /
+   discharging / discharging while filling, in outflow terms (``outflow = feed - dM/dt``, the
+   feed measured while filling and held while the gate is open; threshold, significance, hold,
+   and a longer hold to end a discharge); the rate is projected onto outflow >= 0 while the gate
+   is open (Simon & Chia 2002, active-set projection), onto ``dM/dt >= 0`` while filling.
+   Transition times are refined by a least-squares hinge fit over the last seconds.
 3. Settled estimate (fixed lag ``smooth_half_width_s + settle_margin_s``, 3.5 s by default):
    weighted local quadratic regression
    (Epanechnikov weights, Cleveland & Devlin 1988, J. Am. Stat. Assoc. 83, 596-610) centred on
@@ -88,8 +90,8 @@ class MassConfigError(ValueError):
 # Live Kalman filter + state machine (estimator rate)
 # --------------------------------------------------------------------------------------------
 
-_R_HAT, _NU2, _REP, _HOLD, _STATE, _CAND, _INIT, _SEG_FLOW, _SEG_N, _FEED, _FEED_SIG = range(11)
-_N_STATE = 11
+_R_HAT, _NU2, _REP, _HOLD, _STATE, _CAND, _INIT, _SEG_FLOW, _SEG_N, _FEED = range(10)
+_N_STATE = 10
 
 
 @njit(cache=True)
@@ -128,8 +130,10 @@ def _kf_kernel(
 
     States and their tests are in outflow terms, ``outflow = feed - dM/dt``: idle -> filling /
     discharging when the net rate exceeds ``max(thr_on, nsig sigma)``; filling ->
-    discharging_filling when the outflow does; a discharge ends when the outflow stays below
-    ``max(thr_off, rel_off x segment mean outflow)`` for ``leave_n`` samples; every other
+    discharging_filling (``has_feed``) when the outflow exceeds that or half the feed, else
+    filling -> idle when the rate falls below the off threshold; a discharge ends when the
+    outflow stays below ``max(thr_off, rel_off x segment mean outflow)`` for ``leave_n``
+    samples; every other
     change must hold for ``hold_n`` samples. ``seg_n_max``: memory of the segment means."""
     w4 = omega_b**4
     for n in range(z.shape[0]):
@@ -185,7 +189,6 @@ def _kf_kernel(
             # gate closed, conveyor on: the feed is the net rate (segment mean, kg/s), held
             # from the moment a change is pending (the gate may be opening)
             st[_FEED] = st[_SEG_FLOW] if st[_SEG_N] > 0.0 else rate
-            st[_FEED_SIG] = sig_md
         feed = st[_FEED] if (cur == 1.0 or cur == 3.0) else 0.0
         outflow = feed - rate
         off = max(thr_off, rel_off * st[_SEG_FLOW]) if cur != 0.0 else thr_off
