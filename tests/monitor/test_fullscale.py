@@ -99,8 +99,8 @@ def _check_loadout(sc, r, margin_s=12.0, flow_sigma_rel=0.3):
 def loadout():
     sc = get_scenario("fullscale-loadout")
     out = []
-    for seed, duration in ((0, 300.0), (1, 160.0)):  # CI time: the second seed two wagons
-        lc, tr = _sim(sc, seed, duration)
+    for seed in (0, 1):
+        lc, tr = _sim(sc, seed)
         r = _score(sc, lc, tr)
         r["gate_raw"] = tr["gate"]
         out.append(r)
@@ -189,7 +189,7 @@ def test_configs_are_instances_of_one_rule():
         parse_config({"bin": {"capacity_kg": 2.0e6}})  # 2000 t on four 5 t cells
 
 
-def _pipeline_advisories(config, seconds=10.0):
+def _pipeline_advisories(config, seconds=14.0):  # settled latency 10.7 s at full scale
     drivers = SimulatedDrivers("fullscale-loadout", seed=2, start_ns=10**18)
     infos = drivers.channel_infos()
     ignore = [c.channel_id for c in infos if c.quantity == "accel" and not c.beside_load_cell]
