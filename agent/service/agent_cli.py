@@ -10,10 +10,11 @@ import signal
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
-from agent.monitor.config import ConfigError, load_config
+from agent.monitor.config import BinConfig, ConfigError, load_config
 from agent.service.resume import JOURNAL_CONTENT
 from agent.service.warmup import Heartbeat, ensure_compiled
 from drivers import wire
@@ -300,6 +301,16 @@ def run_agent(args: argparse.Namespace) -> int:
         config = load_config(args.config)
         args.bin_id = wire.check_name("--bin-id", args.bin_id or config.bin.id)
         _positive_s(args, "duration", "idle_timeout")
+        if args.config is None:
+            b = config.bin
+            print(
+                f"siloquake agent: no --config: assuming the built-in 1:10 model bin "
+                f"({b.capacity_kg:g} kg capacity, {b.stationary_mass_kg:g} kg stationary); "
+                "for any other bin pass --config FILE (full scale: "
+                "docs/agent-config-fullscale.toml). A bin that does not fit raises the "
+                "bin_config advisory.",
+                file=sys.stderr,
+            )
         _check_rrd_rotation(args)
         _check_ports(args)
         _check_rrd_output(args)
@@ -430,6 +441,28 @@ def _run_folder(out: Path, scenario: str) -> Path:
     raise OutputError(f"cannot make a new run folder in {out}")
 
 
+def bin_config_from_scenario(scenario: Any, bin_id: str = "tlo1") -> BinConfig:
+    """The bin a simulator scenario (drivers.scenarios.Scenario) describes; the flow scale is
+    the simulator's Beverloo flow for its outlet under the surcharge of a full bin."""
+    from drivers.discharge import beverloo_flow_kg_s
+
+    st, geo, fl, ore = scenario.structure, scenario.bin, scenario.flow, scenario.ore
+    w_full = beverloo_flow_kg_s(ore.bulk_density_kg_m3, geo.outlet_diameter_m,
+                                ore.particle_diameter_m, fl.beverloo_c, fl.beverloo_k)  # fmt: skip
+    return BinConfig(
+        id=bin_id,
+        stationary_mass_kg=st.stationary_mass_kg,
+        stiffness_n_per_m=st.k_vertical_n_m,
+        damping_ratio=st.zeta,
+        capacity_kg=geo.capacity_kg,
+        lateral_stiffness_ratio=st.lateral_ratio_x,
+        rated_outflow_kg_s=fl.head_factor_min * w_full,
+        feed_rate_kg_s=scenario.feed.rate_kg_s if scenario.feed is not None else 0.0,
+        has_tray=geo.has_tray,
+        load_cell_rated_kg=scenario.instruments.lc_rated_kg,
+    )
+
+
 def run_demo(args: argparse.Namespace) -> int:
     print("demo: starting (loading the numerical libraries) ...", flush=True)
     t0 = time.monotonic()
@@ -464,6 +497,9 @@ def _run_demo(args: argparse.Namespace, beat: dict) -> int:
         if out.exists() and not out.is_dir():
             raise OutputError(f"--out {out} is a file, not a folder")
         drivers = SimulatedDrivers(scenario, seed=args.seed, start_ns=time.time_ns())
+        if args.config is None:
+            # the demo knows the bin it simulates: the agent is configured for that bin
+            config = replace(config, bin=bin_config_from_scenario(scenario, config.bin.id))
     except (ConfigError, ValueError) as exc:
         print(f"siloquake demo: {cli_message(exc)}", file=sys.stderr)
         return 2
