@@ -13,6 +13,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from drivers.constants import GRAVITY_M_S2 as G
 from drivers.discharge import (
     PULSE_HALF_WIDTH,
     discharge_duration_s,
@@ -20,7 +21,7 @@ from drivers.discharge import (
     pulse_velocity_bound_m_s,
     simulate_discharge,
 )
-from drivers.scenarios import G, get_scenario
+from drivers.scenarios import get_scenario
 from drivers.simulator import Simulator, fall_time_s
 
 FS = 2400.0
