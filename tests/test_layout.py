@@ -68,8 +68,10 @@ def test_monitor_core_never_reaches_transport_recording_or_viewer():
         banned = {d for d in reached if d.split(".")[0] in {"zenoh", "mcap", "rerun"}}
         banned |= {d for d in reached if d.startswith(("agent.service", "agent.view", "replay"))}
         allowed_drivers = {"drivers", "drivers.errors", "drivers.wire", "drivers.continuity"}
-        # the sensor layout (load-cell ids) is built from a scenario's plain dataclasses
+        # the sensor layout (load-cell ids) is built from a scenario's plain dataclasses, which
+        # a scenario file (TOML, standard library only) can also describe
         allowed_drivers |= {"drivers.layout", "drivers.scenarios", "drivers.constants"}
+        allowed_drivers |= {"drivers.scenario_file"}
         banned |= {d for d in reached if d.startswith("drivers") and d not in allowed_drivers}
         assert not banned, f"{mod} reaches {sorted(banned)}"
 
