@@ -271,6 +271,15 @@ class BinPipeline:
             if self.quality.state(a.info.key) not in BAD_STATES
         }
 
+    def channel_fault(self, key: str, detail: str) -> Step:
+        """A channel whose block could not be processed (an error contained by the caller):
+        state ``fault`` at the run's time, out of every vote until it delivers usable data."""
+        step = Step(quality=self.quality.mark(self.quality.latest_s, key, "fault", detail))
+        if step.quality:
+            self._update_live()
+            step.alerts += self._health(self.quality.latest_s)
+        return step
+
     def ingest_malformed(self, key: str, error: str) -> Step:
         step = Step(quality=self.quality.observe_malformed(self.quality.latest_s, key, error))
         if step.quality:

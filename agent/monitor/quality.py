@@ -298,6 +298,11 @@ class QualityMonitor:
         ch = self.channels.setdefault(key, _Channel())
         return self._set(t_s, key, ch, "malformed", error)
 
+    def mark(self, t_s: float, key: str, state: str, detail: str) -> list[QualityChange]:
+        """Set a known channel's state from outside the block checks (a processing error)."""
+        ch = self.channels.get(key)
+        return [] if ch is None else self._set(t_s, key, ch, state, detail)
+
     def tick(self) -> list[QualityChange]:
         """Mark channels that fell silent while the rest of the run went on."""
         out = []

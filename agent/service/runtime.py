@@ -23,9 +23,10 @@ from typing import Protocol
 import numpy as np
 import zenoh
 
+from agent.monitor.admission import Admission, Refusals, channel_problem
 from agent.monitor.alerts import AlertEvent, Severity
 from agent.monitor.config import AgentConfig
-from agent.monitor.pipeline import BinPipeline, Step
+from agent.monitor.pipeline import LEVEL_WINDOW_S, BinPipeline, Step
 from agent.service.resume import (
     MONITOR_RULES,
     MONITOR_WARMUP_S,
@@ -54,6 +55,9 @@ STATUS_EVERY_S = 0.5  # wall seconds between refreshes of the status answered to
 
 
 JOURNAL_KEPT = 10_000  # alert transitions kept in memory and answered by the history query
+MAX_CHANNELS = 512  # channels one bin's agent takes on; announcements beyond are refused
+QUARANTINE_S = 10.0  # wall seconds a channel whose block raised an error is not processed
+REPORT_EVERY_S = 10.0  # wall seconds between two console summaries of refused input
 
 
 class Viewer(Protocol):
@@ -76,6 +80,10 @@ class AgentSummary:
     latest: dict[str, float] = field(default_factory=dict)
     start_ns: int | None = None
     processing_s: float = 0.0
+    # Input the admission refused (unknown keys, blocks at odds with their metadata) and errors
+    # contained to one channel: counted per key and reason, in bounded state.
+    refused: Refusals = field(default_factory=Refusals)
+    channel_errors: int = 0
     # Errors of the viewer (an .rrd that could not be written, a lost viewer), first 20.
     viewer_errors: list[str] = field(default_factory=list)
 
@@ -137,9 +145,13 @@ class AgentRuntime:
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._seqs: dict[str, int] = {}
         self._first_data_t: float | None = None
-        self._unknown: dict[str, wire.Block] = {}  # key -> a block of a channel not yet known
+        self._unknown = False  # data came on a key whose channel is not known (yet)
+        self._refused_meta: set[str] = set()
+        self.admission = Admission()
+        self._by_key: dict[str, wire.ChannelInfo] = {}  # admitted channels by data key
+        self._quarantine: dict[str, float] = {}  # key -> monotonic time its processing resumes
+        self._reported = -math.inf  # the first refusal is reported at once, then rate-limited
         self._meta_asked = 0.0
-        self._meta_tries = 0
         self._meta = _MetadataWorker(session, bin_id, timeout_s=0.5)
         self._closed = False
         self._journal = None
@@ -347,14 +359,24 @@ class AgentRuntime:
             return
         if self._first_data_t is None:
             self._first_data_t = time.monotonic()
-        runs, channels, _ = fetch_metadata(self.session, self.bin_id, timeout_s=1.0)
-        if not channels and time.monotonic() - self._first_data_t < self.metadata_timeout_s:
-            return  # drivers usually answer within a second; keep the data meanwhile
+        runs, announced, _ = fetch_metadata(self.session, self.bin_id, timeout_s=1.0)
+        channels = self._admissible(announced, [])
         if not channels:
-            channels = _infos_from_blocks(data)
+            # Drivers usually answer within a second; keep the data meanwhile. A channel is
+            # never guessed from its blocks: without metadata nothing is processed.
+            if time.monotonic() - self._first_data_t >= self.metadata_timeout_s:
+                self._first_data_t = time.monotonic()
+                self.console(
+                    f"agent: no channel metadata for bin {self.bin_id} after "
+                    f"{self.metadata_timeout_s:g} s of data; waiting for the drivers' metadata"
+                )
+            return
+        keys = {c.key for c in channels}
+        data = [r for r in data if r.key in keys]
         start_ns = runs[0].start_ns if runs else _first_t0_ns(data)
         self.summary.start_ns = start_ns
-        self.pipeline = BinPipeline(self.config, channels, start_ns=start_ns, hht=self.hht)
+        self.pipeline = BinPipeline(self.config, [], start_ns=start_ns, hht=self.hht)
+        self._add_channels(channels)
         first_s = (_first_t0_ns(data) - start_ns) / 1e9
         newest_ns = max((wire.decode_alert(p).t_ns for p in self._history), default=0)
         if self.restored and start_ns > newest_ns:
@@ -379,54 +401,125 @@ class AgentRuntime:
             self.viewer = self.make_viewer(channels, start_ns)
 
     def _handle(self, key: str, payload: bytes, on_step) -> None:
+        """Admit one payload (see ``agent.monitor.admission``) and process it; whatever it
+        holds, an error stays with its channel (state ``fault``), never ends the agent."""
         if not _is_input(key):
             return
+        info = self._by_key.get(key)
         try:
             block = wire.decode_block(payload)
         except wire.WireError as exc:
             self.summary.bad_payloads += 1
-            step = self.pipeline.ingest_malformed(key, str(exc))
-        else:
-            self.summary.blocks += 1
-            if block.channel_id not in self.pipeline.infos:
-                self._unknown.setdefault(block.key, block)
+            if info is None:  # never enters the run's channels (nor its clock)
+                self._refuse(key, "malformed payload on a key without metadata")
+                return
+            self._emit(self.pipeline.ingest_malformed(key, str(exc)), on_step)
+            return
+        if info is None:
+            self._unknown = True
+            self._refuse(key, "no channel metadata announced")
+            return
+        if key in self._quarantine:
+            if time.monotonic() < self._quarantine[key]:
+                self._refuse(key, "quarantined after an error")
+                return
+            del self._quarantine[key]
+        reason = self.admission.check(key, block, info)
+        if reason is not None:
+            self._refuse(key, reason)
+            return
+        self.summary.blocks += 1
+        try:
             step = self.pipeline.ingest(block)
+        except Exception as exc:  # noqa: BLE001 - contained to the channel that caused it
+            self._channel_error(key, exc, on_step)
+            return
         self._emit(step, on_step)
+
+    def _refuse(self, key: str, reason: str) -> None:
+        refused = self.summary.refused
+        refused.add(key, reason)
+        now = time.monotonic()
+        if now - self._reported >= REPORT_EVERY_S and refused.total > refused.reported:
+            self._reported = now
+            refused.reported = refused.total
+            text = refused.summary()
+            self.summary.quality.append(f"{self._data_time_s():8.2f} s  {text}")
+            self.console(f"agent: {text}")
+
+    def _channel_error(self, key: str, exc: Exception, on_step) -> None:
+        self.summary.channel_errors += 1
+        self._quarantine[key] = time.monotonic() + QUARANTINE_S
+        detail = f"processing error {type(exc).__name__}: {exc}"[:300]
+        self.console(f"agent: {key}: {detail}; channel set aside for {QUARANTINE_S:g} s")
+        try:
+            self._emit(self.pipeline.channel_fault(key, detail), on_step)
+        except Exception as exc2:  # noqa: BLE001
+            self.console(f"agent: {key}: could not report the fault: {exc2}")
+
+    def _admissible(
+        self, announced: list[wire.ChannelInfo], known: list[wire.ChannelInfo]
+    ) -> list[wire.ChannelInfo]:
+        """The announced channels this agent can process (new ones only), the others
+        refused with the reason on the console once each."""
+        seen = {c.key for c in known}
+        out = []
+        for c in announced:
+            if c.key in seen or c.key in self._by_key:
+                continue
+            seen.add(c.key)
+            why = channel_problem(c, self.bin_id, self.config.hht.quake_band_hz, LEVEL_WINDOW_S)
+            if why is None and len(self._by_key) + len(out) >= MAX_CHANNELS:
+                why = f"more than {MAX_CHANNELS} channels announced"
+            if why is None:
+                out.append(c)
+            elif c.key not in self._refused_meta and len(self._refused_meta) < MAX_CHANNELS:
+                self._refused_meta.add(c.key)
+                self.console(f"agent: channel {c.key} not taken on: {why}")
+                self.summary.quality.append(f"channel {c.key} not taken on: {why}")
+        return out
+
+    def _add_channels(self, channels: list[wire.ChannelInfo]) -> list[str]:
+        added = []
+        for c in channels:
+            try:
+                added += self.pipeline.add_channels([c])
+            except Exception as exc:  # noqa: BLE001 - one channel's metadata, not the agent
+                self.pipeline.infos.pop(c.channel_id, None)
+                self.pipeline.accels.pop(c.channel_id, None)
+                self.console(f"agent: channel {c.key} not taken on: {exc}")
+                continue
+            self._by_key[c.key] = c
+        return added
 
     def _join_late_channels(self) -> None:
         """Channels of a driver that started after the agent: ask for their metadata (at most
-        every 2 s, on a worker thread so a slow query never stalls monitoring); after three
-        unanswered tries, take what the blocks themselves say."""
+        every 2 s, on a worker thread so a slow query never stalls monitoring) and take on
+        what it announces; blocks without metadata are never processed."""
         result = self._meta.result()
         if result is None:
             if self._unknown and not self._meta.busy and time.monotonic() - self._meta_asked > 2.0:
                 self._meta_asked = time.monotonic()
+                self._unknown = False
                 self._meta.request()  # answered on the worker thread, taken on a later pass
             return
-        if not self._unknown:
-            return
-        self._meta_tries += 1
-        channels = result
-        known = {c.key for c in channels}
-        if self._meta_tries >= 3:
-            channels += [_info_from_block(b) for k, b in self._unknown.items() if k not in known]
-        added = self.pipeline.add_channels(channels)
+        added = self._add_channels(self._admissible(result, []))
         if added:
             self.summary.quality.append(f"channels joined late: {', '.join(sorted(added))}")
-        self._unknown = {
-            k: b for k, b in self._unknown.items() if b.channel_id not in self.pipeline.infos
-        }
-        if not self._unknown:
-            self._meta_tries = 0
 
     def _handle_acks(self, on_step) -> None:
         while self._acks:
             alert_id, who = self._acks.popleft()
             t_s = self._data_time_s()
-            if self.guard is not None:
-                events = self.guard.acknowledge(t_s, alert_id or None, who, self.pipeline.alerts)
-            else:
-                events = self.pipeline.alerts.acknowledge(t_s, alert_id or None, who=who)
+            try:
+                if self.guard is not None:
+                    alerts = self.pipeline.alerts
+                    events = self.guard.acknowledge(t_s, alert_id or None, who, alerts)
+                else:
+                    events = self.pipeline.alerts.acknowledge(t_s, alert_id or None, who=who)
+            except Exception as exc:  # noqa: BLE001 - an ack from the network, not the agent
+                self.console(f"agent: ack of alert {alert_id} by {who!r} failed: {exc}")
+                continue
             self._emit(Step(alerts=events), on_step)
 
     def _emit(self, step: Step, on_step) -> None:
@@ -539,6 +632,10 @@ class AgentRuntime:
         if self._closed:
             return
         self._closed = True
+        refused = self.summary.refused
+        if refused.total > refused.reported:
+            refused.reported = refused.total
+            self.summary.quality.append(f"{self._data_time_s():8.2f} s  {refused.summary()}")
         ents = (self._sub, self._ack_sub, self._ack_q, self._hist_q, self._status_q)
         for ent in (*ents, *self._pubs.values()):
             (ent.close if hasattr(ent, "close") else ent.undeclare)()
@@ -642,23 +739,6 @@ def _first_t0_ns(received: list) -> int:
         except wire.WireError:
             continue
     return min(t0s) if t0s else time.time_ns()
-
-
-def _info_from_block(b: wire.Block) -> wire.ChannelInfo:
-    return wire.ChannelInfo(b.bin_id, b.source, b.device_id, b.channel_id, b.quantity,
-                            b.sample_rate_hz)  # fmt: skip
-
-
-def _infos_from_blocks(received: list) -> list[wire.ChannelInfo]:
-    """Minimal channel metadata from the blocks themselves, when no driver answers queries."""
-    infos: dict[str, wire.ChannelInfo] = {}
-    for rec in received:
-        try:
-            b = wire.decode_block(rec.payload)
-        except wire.WireError:
-            continue
-        infos.setdefault(b.key, _info_from_block(b))
-    return list(infos.values())
 
 
 class _MetadataWorker:

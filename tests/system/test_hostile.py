@@ -1,0 +1,160 @@
+"""Hostile publishers on loopback (issue 16): nothing a publisher sends blinds, silences or ends
+the agent. Real Zenoh sessions: the simulated drivers with their metadata queryables, the agent,
+and an attacker session putting garbage, unknown channels and lying blocks on the bin's keys."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from agent.monitor.admission import Admission
+from agent.monitor.config import AgentConfig
+from agent.service.runtime import AgentRuntime
+from drivers import wire
+from drivers.publisher import BlockPublisher
+from drivers.sim_drivers import SimulatedDrivers
+from drivers.transport import ZenohOptions, free_port, open_session
+from tests.service.test_agent import START_NS, offline_journal, quake_onset
+
+S = 10**9
+
+
+def _quake_alarm_t(events) -> float | None:
+    for e in events:
+        if e.rule == "quake_level" and e.kind == "raised":
+            return e.t_s
+    return None
+
+
+def _lie(b: wire.Block, **changes) -> wire.Block:
+    fields = {k: v for k, v in b.__dict__.items() if k != "key"}
+    return wire.Block(**{**fields, **changes})
+
+
+@pytest.mark.timeout(240)
+def test_garbage_unknown_channels_and_lying_blocks_neither_blind_nor_end_the_agent():
+    """Findings 1-3: 22 garbage keys froze the run clock (no alarm); a 5 S/s block on an unknown
+    channel crashed the agent (ValueError from the level tracker); a 4-sample block with a
+    far-future seq kept a real channel ``clock``. Here the alarm comes at the clean run's time."""
+    onset, _ = quake_onset()
+    clean = _quake_alarm_t(offline_journal("model-400-quake", 1, 14.0))
+    assert clean is not None and onset <= clean <= onset + 1.0
+    drivers = SimulatedDrivers("model-400-quake", seed=1, start_ns=START_NS)
+    run = drivers.run_info()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    errors: list[BaseException] = []
+    with (
+        open_session(ZenohOptions(listen=[endpoint])) as pub_s,
+        open_session(ZenohOptions(mode="client", connect=[endpoint]), wait_s=10) as bad_s,
+        open_session(ZenohOptions(mode="client", connect=[endpoint]), wait_s=10) as agent_s,
+    ):
+        runtime = AgentRuntime(agent_s, "tlo1", AgentConfig(), hht=False, resume=False)
+
+        def work():
+            try:
+                runtime.run(idle_timeout_s=60.0)
+            except BaseException as exc:  # noqa: BLE001 - the test reports it
+                errors.append(exc)
+
+        worker = threading.Thread(target=work)
+        worker.start()
+        pub = BlockPublisher(pub_s, run)
+        probe = pub_s.declare_publisher(run.channels[0].key)
+        deadline = time.monotonic() + 30
+        while not probe.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.02)
+        probe.undeclare()
+        junk = [f"silo/tlo1/ni/accel/JUNK{i}" for i in range(22)]
+        slow = wire.Block("tlo1", "ni", "evil", "SLOW", "accel", 5.0, START_NS, 0, np.ones(5))
+        lies = 0
+        try:
+            for batch in drivers.blocks(14.0):
+                t_s = (batch[0].t0_ns - START_NS) / S
+                for b in batch:
+                    pub.put(b)
+                    if b.channel_id == "SN44327" and 3.0 <= t_s <= 10.5:
+                        lies += 1  # a lie on a real key beside every real block
+                        lie = (
+                            _lie(b, seq=b.seq + 10**12, samples=b.samples[:4])
+                            if lies % 3 == 0
+                            else _lie(b, seq=b.seq + 5 * 10**6)
+                            if lies % 3 == 1
+                            else _lie(b, sample_rate_hz=100.0)
+                        )
+                        bad_s.put(b.key, wire.encode_block(lie))
+                if t_s >= 2.0:
+                    for k in junk:
+                        bad_s.put(k, b"\x08\x01garbage")
+                    slow.t0_ns = batch[0].t0_ns
+                    bad_s.put(slow.key, wire.encode_block(slow))
+                    slow.seq += 1
+                time.sleep(0.02)
+            deadline = time.monotonic() + 60
+            while _quake_alarm_t(runtime.summary.journal) is None and time.monotonic() < deadline:
+                if not worker.is_alive():
+                    break
+                time.sleep(0.1)
+            alive = worker.is_alive()
+        finally:
+            runtime.stop()
+            worker.join(timeout=60)
+            pub.close()
+    assert not errors and alive, errors
+    got = _quake_alarm_t(runtime.summary.journal)
+    assert got is not None, list(runtime.summary.quality)
+    assert abs(got - clean) <= 0.2, (got, clean)
+    # The junk never became a channel of the run (nor of its clock); the lying blocks were
+    # refused, never taken for a gap, and the real channel stayed usable.
+    pipe = runtime.pipeline
+    assert not any("JUNK" in k or "SLOW" in k for k in pipe.quality.channels)
+    refused = runtime.summary.refused
+    assert sum(refused.by_key[k]["malformed payload on a key without metadata"] for k in junk) > 0
+    lied = refused.by_key["silo/tlo1/ni/accel/SN44327"]
+    assert sum(lied.values()) == lies, lied
+    assert pipe.continuity.channels["silo/tlo1/ni/accel/SN44327"].missing_blocks == 0
+    assert not [q for q in runtime.summary.quality if "SN44327" in q and "-> clock" in q]
+    assert any("admission:" in q for q in runtime.summary.quality)
+    assert any("SLOW" in q and "not taken on" in q for q in runtime.summary.quality) or (
+        "silo/tlo1/ni/accel/SLOW" in refused.by_key
+    )
+
+
+def test_admission_judges_blocks_against_their_metadata_and_their_own_stream():
+    drivers = SimulatedDrivers("model-400", seed=1, start_ns=START_NS)
+    infos = {i.key: i for i in drivers.channel_infos()}
+    adm = Admission()
+    key = "silo/tlo1/ni/accel/SN44327"
+    seen = []
+    for batch in drivers.blocks(3.0):
+        for b in batch:
+            assert adm.check(b.key, b, infos[b.key]) is None
+            if b.key == key:
+                seen.append(b)
+    last = seen[-1]
+    nxt = _lie(last, seq=last.seq + 1, t0_ns=last.end_ns)
+    cases = {
+        "not the key it came on": (key.replace("SN44327", "SN44328"), nxt),
+        "announced 2048": (key, _lie(nxt, sample_rate_hz=5.0)),
+        "samples, the channel's blocks have": (key, _lie(nxt, samples=nxt.samples[:4])),
+        "seq jumps 999": (key, _lie(nxt, seq=last.seq + 1000)),
+        "from the run clock": (
+            key,
+            _lie(
+                nxt,
+                seq=last.seq + 10**6,
+                t0_ns=last.end_ns + (10**6 - 1) * (last.end_ns - last.t0_ns),
+            ),
+        ),
+    }
+    for words, (on, b) in cases.items():
+        reason = adm.check(on, b, infos[key])
+        assert reason is not None and words in reason, (words, reason)
+    # None of them moved the channel: its real next block, a real gap and a restart are admitted.
+    assert adm.check(key, nxt, infos[key]) is None
+    dur = nxt.end_ns - nxt.t0_ns
+    gap = _lie(nxt, seq=nxt.seq + 11, t0_ns=nxt.end_ns + 10 * dur)
+    assert adm.check(key, gap, infos[key]) is None
+    assert adm.check(key, _lie(gap, seq=0, t0_ns=gap.end_ns + 5 * S), infos[key]) is None
