@@ -68,6 +68,18 @@ class ZenohOptions:
                 ) from None
         else:
             cfg = zenoh.Config()
+        if not self.allow_network:
+            # Whatever a config file says (Zenoh's own default for an absent entry is on):
+            # multicast scouting joins 224.0.0.224 on every interface and gossip passes on the
+            # locators of peers met anywhere; both are for a plant network, explicitly.
+            cfg.insert_json5("scouting/multicast/enabled", "false")
+            cfg.insert_json5("scouting/gossip/enabled", "false")
+            if json.loads(cfg.get_json("plugins_loading/enabled")):
+                raise TransportError(
+                    f"refusing {self.config_file}: it loads Zenoh plugins (a REST or storage "
+                    "plugin listens on its own ports). Pass --allow-network to allow it."
+                )
+        elif not self.config_file:
             cfg.insert_json5("scouting/multicast/enabled", "false")
         cfg.insert_json5("mode", json.dumps(self.mode))
         if self.config_file and not self.listen and not self.allow_network:

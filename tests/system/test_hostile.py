@@ -4,8 +4,11 @@ and an attacker session putting garbage, unknown channels and lying blocks on th
 
 from __future__ import annotations
 
+import contextlib
+import os
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +21,9 @@ from drivers.publisher import BlockPublisher
 from drivers.sim_drivers import SimulatedDrivers
 from drivers.transport import ZenohOptions, free_port, open_session
 from tests.service.test_agent import START_NS, offline_journal, quake_onset
+from tests.system.test_faults import procs, wait_until  # noqa: F401 - procs: a fixture
+
+REPO = Path(__file__).resolve().parents[2]
 
 S = 10**9
 
@@ -158,3 +164,77 @@ def test_admission_judges_blocks_against_their_metadata_and_their_own_stream():
     gap = _lie(nxt, seq=nxt.seq + 11, t0_ns=nxt.end_ns + 10 * dur)
     assert adm.check(key, gap, infos[key]) is None
     assert adm.check(key, _lie(gap, seq=0, t0_ns=gap.end_ns + 5 * S), infos[key]) is None
+
+
+def _sockets(pid: int) -> tuple[set[int], list[str], int]:
+    """UDP ports bound by ``pid``, the local addresses of its listening TCP sockets, and how
+    many TCP sockets it has (a Zenoh session connected to the router has one at least)."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        with contextlib.suppress(OSError):
+            link = os.readlink(f"/proc/{pid}/fd/{fd}")
+            if link.startswith("socket:["):
+                inodes.add(link[8:-1])
+    udp, listening = set(), []
+    tcp = 0
+    for table in ("udp", "udp6", "tcp", "tcp6"):
+        with open(f"/proc/{pid}/net/{table}") as f:
+            for row in f.read().splitlines()[1:]:
+                cols = row.split()
+                if cols[9] not in inodes:
+                    continue
+                addr, port = cols[1].rsplit(":", 1)
+                tcp += table.startswith("tcp")
+                if table.startswith("udp"):
+                    udp.add(int(port, 16))
+                elif cols[3] == "0A":  # LISTEN
+                    listening.append(addr)
+    return udp, listening, tcp
+
+
+LOOPBACK_HEX = ("0100007F", "00000000000000000000000001000000")
+
+
+def test_no_command_scouts_or_listens_beyond_loopback_whatever_its_config_file_says(
+    procs,  # noqa: F811 - the fixture imported above
+    tmp_path,
+):
+    """Finding 5: a --zenoh-config with only a listen endpoint turned multicast scouting on
+    (UDP 224.0.0.224:7446 on every interface). Every command that takes a config file runs
+    here with such a file; none may bind the scouting port or listen beyond loopback."""
+    router = f"tcp/127.0.0.1:{free_port()}"
+    (tmp_path / "router.json5").write_text(f'{{ listen: {{ endpoints: ["{router}"] }} }}')
+    procs.start("router", "router", "--zenoh-config", tmp_path / "router.json5")
+    procs.wait_text("router", "listening on")
+    names = {}
+    for name, args in {
+        "sim": ["sim", "--duration", "60", "--mode", "peer"],
+        "replay": ["replay", REPO / "recordings/quiet_seed4.mcap", "--wait-subscriber", "60"],
+        "agent": ["agent", "--no-hht"],
+        "record": ["record", tmp_path / "x.mcap"],
+        "status": ["status", "--watch", "0.5", "--count", "60"],
+    }.items():
+        own = f"tcp/127.0.0.1:{free_port()}"
+        cfg = tmp_path / f"{name}.json5"
+        cfg.write_text(
+            f'{{ listen: {{ endpoints: ["{own}"] }}, connect: {{ endpoints: ["{router}"] }} }}'
+        )
+        names[name] = procs.start(name, *args, "--zenoh-config", cfg)
+    names["router"] = procs.procs["router"]
+    for name, p in names.items():  # every session open (scouting starts with the session)
+        wait_until(lambda p=p: p.poll() is not None or _sockets(p.pid)[2], 60, f"{name} up")
+    time.sleep(1.0)
+    for name, p in names.items():
+        assert p.poll() is None, (name, procs.text(name))
+        udp, listening, _ = _sockets(p.pid)
+        assert 7446 not in udp, (name, udp)
+        assert all(a in LOOPBACK_HEX for a in listening), (name, listening)
+    # And the options themselves, for each role: scouting off unless --allow-network.
+    cfg = tmp_path / "only-listen.json5"
+    cfg.write_text('{ listen: { endpoints: ["tcp/127.0.0.1:7999"] } }')
+    for mode in ("peer", "client", "router"):
+        c = ZenohOptions(mode=mode, config_file=str(cfg)).config()
+        assert c.get_json("scouting/multicast/enabled") == "false", mode
+        assert c.get_json("scouting/gossip/enabled") == "false", mode
+    opened = ZenohOptions(config_file=str(cfg), allow_network=True).config()
+    assert opened.get_json("scouting/multicast/enabled") == "null"  # the file's (Zenoh's) own
