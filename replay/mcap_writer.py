@@ -196,10 +196,20 @@ class RecordingWriter:
         self.last_log_time_ns = int(log_time_ns)
         if self._stream.tell() != before:  # the writer closed a chunk (size limit reached)
             self._chunk_done()
-        elif self.flush_every_s is not None and (
-            self._clock() - self._last_flush >= self.flush_every_s
+        else:
+            self.flush_due()
+
+    def flush_due(self) -> bool:
+        """Flush if records wait and ``flush_every_s`` has passed since the last flush; call it
+        while nothing arrives too (a stream gone idle), so the crash bound holds for the tail."""
+        if (
+            self._pending
+            and self.flush_every_s is not None
+            and self._clock() - self._last_flush >= self.flush_every_s
         ):
             self.flush()
+            return True
+        return False
 
     def write_record(
         self, key: str, payload: bytes, log_time_ns: int, type_name: str, durable: bool = True
@@ -229,6 +239,8 @@ class RecordingWriter:
         self.payload_bytes += len(payload)
         if durable:
             self.flush()
+        else:
+            self.flush_due()
 
     def _chunk_done(self, force_sync: bool = False) -> None:
         self.chunks_written += 1

@@ -276,6 +276,11 @@ class RecordingSink:
         self.stats.payload_bytes += len(payload)
         return note
 
+    def flush_due(self) -> None:
+        """Apply ``flush_every_s`` while no message arrives (raises like :meth:`receive`)."""
+        if not self.failed and self.writer is not None:
+            self._guarded(self.writer.flush_due)
+
     def close(self, reason: str) -> SinkStats:
         if self.failed:
             self._abandon()
@@ -417,6 +422,10 @@ class ZenohRecorder:
                 now = time.monotonic()
                 if batch:
                     t_last_data = now
+                try:
+                    self.sink.flush_due()  # the tail of a stream that went idle too
+                except RecordingWriteError as exc:
+                    self._write_failed(exc)
                 self._metadata(fetcher, now)
                 if status_every_s and now - t_status >= status_every_s:
                     t_status = now

@@ -20,6 +20,7 @@ from drivers import wire
 from drivers.publisher import BlockPublisher
 from drivers.sim_drivers import SimulatedDrivers
 from drivers.transport import ZenohOptions, free_port, open_session
+from replay.mcap_reader import Recording
 from tests.service.test_agent import START_NS, offline_journal, quake_onset
 from tests.system.test_faults import procs, wait_until  # noqa: F401 - procs: a fixture
 
@@ -238,3 +239,43 @@ def test_no_command_scouts_or_listens_beyond_loopback_whatever_its_config_file_s
         assert c.get_json("scouting/gossip/enabled") == "false", mode
     opened = ZenohOptions(config_file=str(cfg), allow_network=True).config()
     assert opened.get_json("scouting/multicast/enabled") == "null"  # the file's (Zenoh's) own
+
+
+def test_recorder_flushes_every_record_on_time_also_when_streams_go_idle(procs, tmp_path):  # noqa: F811
+    """Finding 4: agent records were never time-flushed and the tail of the blocks waited for
+    the next message: SIGKILL 5 s after 36 alert records recovered none of them. Here every
+    record and block put is in the file of a recorder killed 2.5 s (> --flush-every 1) after."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "killed.mcap"
+    drivers = SimulatedDrivers("model-400", seed=1, start_ns=START_NS)
+    with open_session(ZenohOptions(listen=[endpoint])) as s:
+        rec = procs.start(
+            "record", "record", out, "--mode", "client", "--connect", endpoint,
+            "--flush-every", "1", "--status-every", "0",
+        )  # fmt: skip
+        procs.wait_text("record", "recording silo/**")
+        alerts = s.declare_publisher(wire.alert_key("tlo1"))
+        blocks = {}
+        probe = s.declare_publisher("silo/tlo1/ni/accel/SN44327")
+        wait_until(lambda: probe.matching_status.matching, 30, "the recorder's subscriber")
+        probe.undeclare()
+        n_blocks = 0
+        for batch in drivers.blocks(0.5):
+            for b in batch:
+                if b.key not in blocks:
+                    blocks[b.key] = s.declare_publisher(b.key)
+                blocks[b.key].put(wire.encode_block(b))
+                n_blocks += 1
+        for i in range(36):
+            msg = wire.AlertRecordMsg(
+                bin_id="tlo1", t_ns=START_NS + i, kind="raised", rule="quake_level", alert_id=i + 1
+            )
+            alerts.put(wire.encode_record(msg))
+        time.sleep(2.5)  # streams idle: only the time-triggered flush can save the tail
+        procs.kill("record")
+        assert rec.returncode == -9
+    with Recording(str(out)) as r:
+        msgs = list(r.messages())
+    got_alerts = [m for m in msgs if m.key == wire.alert_key("tlo1")]
+    assert len(got_alerts) == 36
+    assert len([m for m in msgs if "/ni/" in m.key or "/hbm/" in m.key]) == n_blocks
