@@ -11,6 +11,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -279,6 +281,25 @@ def open_journal(path: Path, previous: list[bytes]):
     """
     from replay.mcap_writer import RecordingWriter
 
+    if path.exists() and path.stat().st_size > 0:
+        try:
+            kept, how = read_journal(path)
+        except Exception as exc:  # noqa: BLE001 - not an MCAP at all: still never destroyed
+            kept, how = [], f"unreadable: {exc}"
+        missing = set(kept) - set(previous)
+        if not kept or missing:
+            # A corrupt or foreign file, or records this life does not carry over: the user's
+            # bytes are kept under a new name, never replaced by an empty journal.
+            stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+            aside = path.with_name(f"{path.stem}.{stamp}.{os.getpid()}.aside{path.suffix}")
+            os.replace(path, aside)
+            print(
+                f"agent: the journal {path} was not taken over ({how}; "
+                f"{len(missing)} of its records not carried over): moved aside to {aside}; "
+                "a new journal is started",
+                file=sys.stderr,
+                flush=True,
+            )
     target = path if not previous else path.with_name(path.name + ".new")
     writer = RecordingWriter(
         str(target), flush_every_s=None, recording={"content": "siloquake agent alert journal"}

@@ -344,7 +344,10 @@ class AgentRuntime:
 
     def _previous_history(self, journal_path, timeout_s: float) -> tuple[list[bytes], str]:
         if journal_path is not None and Path(journal_path).exists():
-            payloads, how = read_journal(journal_path)
+            try:
+                payloads, how = read_journal(journal_path)
+            except Exception as exc:  # noqa: BLE001 - not an MCAP: open_journal moves it aside
+                payloads, how = [], f"unreadable journal: {exc}"
             if payloads:
                 return payloads, how
         try:

@@ -279,3 +279,25 @@ def test_recorder_flushes_every_record_on_time_also_when_streams_go_idle(procs, 
     got_alerts = [m for m in msgs if m.key == wire.alert_key("tlo1")]
     assert len(got_alerts) == 36
     assert len([m for m in msgs if "/ni/" in m.key or "/hbm/" in m.key]) == n_blocks
+
+
+def test_a_corrupt_or_foreign_journal_is_moved_aside_never_replaced(procs, tmp_path):  # noqa: F811
+    """Finding 6: the agent silently replaced a corrupt journal with an empty one."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    corrupt = tmp_path / "corrupt.mcap"
+    corrupt.write_bytes(b"\x89MCAP0\r\n" + bytes(range(256)) * 8)  # a torn header, then junk
+    foreign = tmp_path / "foreign.mcap"
+    foreign.write_bytes((REPO / "recordings/quiet_seed4.mcap").read_bytes())
+    originals = {p.name: p.read_bytes() for p in (corrupt, foreign)}
+    with open_session(ZenohOptions(listen=[endpoint])):
+        for name, path in (("a1", corrupt), ("a2", foreign)):
+            args = ["--mode", "client", "--connect", endpoint, "--no-hht", "--journal", path]
+            procs.start(name, "agent", *args, split_stderr=True)
+        for name in ("a1", "a2"):
+            procs.wait_text(name, "waiting for silo/")
+            assert procs.stop(name) == 0, procs.text(name)
+    for path in (corrupt, foreign):
+        aside = sorted(tmp_path.glob(f"{path.stem}.*.aside.mcap"))
+        assert len(aside) == 1 and aside[0].read_bytes() == originals[path.name], aside
+        err = procs.text("a1" if path is corrupt else "a2", "err")
+        assert "moved aside" in err and str(aside[0]) in err, err
