@@ -69,6 +69,7 @@ def repair(
     if os.path.exists(dst) and not (in_place or overwrite):
         raise RepairError(f"{dst} exists; choose another output or allow overwriting")
     tmp = f"{dst}.tmp-{os.getpid()}"
+    stale = remove_stale_temporaries(dst)
     with Recording(src) as rec:
         if rec.recovery.status == "not-mcap":
             raise RepairError(f"{src} is not an MCAP file: nothing to repair")
@@ -131,4 +132,29 @@ def repair(
             raise
         recovery = rec.recovery
     os.replace(tmp, dst)
-    return RepairResult(src, dst, recovery, n, n_meta, tracker.summary_lines())
+    lines = tracker.summary_lines()
+    lines += [f"removed {t}, left by a repair that was killed" for t in stale]
+    return RepairResult(src, dst, recovery, n, n_meta, lines)
+
+
+def remove_stale_temporaries(dst: str) -> list[str]:
+    """Remove ``<dst>.tmp-<pid>`` files whose repair process no longer runs (it was killed:
+    SIGKILL leaves no chance to clean up). Our own partial output, never the user's data."""
+    folder = os.path.dirname(os.path.abspath(dst))
+    prefix = os.path.basename(dst) + ".tmp-"
+    removed = []
+    for name in os.listdir(folder):
+        pid = name[len(prefix) :]
+        if not name.startswith(prefix) or not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+            continue  # that repair is still running
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue  # a live process of another user
+        path = os.path.join(folder, name)
+        os.remove(path)
+        removed.append(path)
+    return removed

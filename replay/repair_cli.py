@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 
 from replay.mcap_reader import RecordingReadError
@@ -54,6 +55,9 @@ def run(args: argparse.Namespace) -> int:
         print("siloquake repair: --in-place and --output exclude each other", file=sys.stderr)
         return 2
     dst = args.input if args.in_place else (args.output or default_output(args.input))
+    # SIGTERM unwinds like Ctrl-C, so the temporary file is removed (a SIGKILL's is removed by
+    # the next repair of the same output).
+    previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
         result = repair(
             args.input, dst, compression=args.compression, force=args.force, overwrite=args.force
@@ -61,6 +65,8 @@ def run(args: argparse.Namespace) -> int:
     except (RepairError, RecordingReadError) as exc:
         print(f"siloquake repair: {exc}", file=sys.stderr)
         return 2
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     print(result.recovery.summary_line())
     print(
         f"wrote {result.output}: {result.messages} messages, {result.metadata_records} "

@@ -301,3 +301,37 @@ def test_a_corrupt_or_foreign_journal_is_moved_aside_never_replaced(procs, tmp_p
         assert len(aside) == 1 and aside[0].read_bytes() == originals[path.name], aside
         err = procs.text("a1" if path is corrupt else "a2", "err")
         assert "moved aside" in err and str(aside[0]) in err, err
+
+
+def test_repair_leaves_no_temporary_file_after_a_kill(tmp_path):
+    """Finding 8: ``repair`` left ``*.mcap.tmp-PID`` behind when killed. SIGTERM: removed at
+    once; SIGKILL: removed (and said) by the next repair of the same output."""
+    import signal
+    import subprocess
+    import sys
+
+    src = tmp_path / "cut.mcap"
+    data = (REPO / "recordings/fullscale-loadout_seed3_wagon1.mcap").read_bytes()
+    src.write_bytes(data[: len(data) * 3 // 4])  # a killed recorder's file
+    out = tmp_path / "cut.repaired.mcap"
+    cmd = [sys.executable, "-m", "agent.cli", "repair", str(src)]
+    killed = 0
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        wait_until(
+            lambda p=p: p.poll() is not None or list(tmp_path.glob("*.tmp-*")), 120, "the temp"
+        )
+        if p.poll() is None:
+            p.send_signal(sig)
+            killed += 1
+        p.wait(60)
+        if sig == signal.SIGTERM:
+            assert p.returncode == 143 and not list(tmp_path.glob("*.tmp-*"))
+        out.unlink(missing_ok=True)
+    assert killed == 2, "the repair finished before it could be killed"
+    left = list(tmp_path.glob("*.tmp-*"))
+    assert len(left) == 1  # the SIGKILLed one's
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert f"removed {left[0]}" in done.stdout
+    assert not list(tmp_path.glob("*.tmp-*")) and out.exists()
