@@ -10,13 +10,20 @@ import time
 from drivers import wire
 from drivers.transport import TransportError, add_zenoh_arguments, open_session, options_from_args
 from replay.keys import KeyExprError, KeyFilter
+from replay.mcap_reader import RecordingReadError
 from replay.mcap_writer import (
     COMPRESSIONS,
     DEFAULT_CHUNK_BYTES,
     DEFAULT_FLUSH_EVERY_S,
     RecordingError,
 )
-from replay.recorder import SAMPLE_START_NS, RecordingSink, ZenohRecorder, record_from_sim
+from replay.recorder import (
+    SAMPLE_START_NS,
+    RecordingSink,
+    ZenohRecorder,
+    read_alert_history,
+    record_from_sim,
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -108,6 +115,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "recorded, so a restarted agent (or an operator) gets the history while the agent "
         "is down",
     )
+    p.add_argument(
+        "--history-from",
+        action="append",
+        default=[],
+        metavar="FILE.mcap",
+        help="with the alert records of this earlier recording too (a restarted recorder's "
+        "previous file; repeatable); implies --serve-history",
+    )
     g = p.add_argument_group("offline recording of a simulated run (no Zenoh)")
     g.add_argument(
         "--from-sim",
@@ -164,6 +179,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     say = (lambda line: None) if args.quiet else (lambda line: print(line, flush=True))
     try:
+        history = read_alert_history(args.history_from)
         sink = RecordingSink(
             args.out,
             split_every_s=args.split_every,
@@ -174,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
             flush_every_s=args.flush_every,
             fsync=not args.no_fsync,
         )
-    except RecordingError as exc:
+    except (RecordingError, RecordingReadError, OSError) as exc:
         print(f"siloquake record: {exc}", file=sys.stderr)
         return 2
     with open_session(options) as session:
@@ -184,9 +200,12 @@ def run(args: argparse.Namespace) -> int:
             selector=args.keys,
             metadata_timeout_s=args.metadata_timeout,
             console=say,
-            serve_history=args.serve_history,
+            serve_history=args.serve_history or bool(history),
             on_error=lambda line: print(f"siloquake record: {line}", file=sys.stderr, flush=True),
+            history=history,
         )
+        if args.history_from:
+            say(f"serving {len(history)} alert records of {', '.join(args.history_from)}")
         previous = _install_signals(recorder)
         ready = (
             f"recording {args.keys} from {options.listen + options.connect} into {args.out} "

@@ -33,6 +33,7 @@ from drivers.transport import PayloadSubscription
 from replay import metadata as md
 from replay.blocks import peek_block
 from replay.keys import KeyFilter
+from replay.mcap_reader import Recording
 from replay.mcap_writer import (
     DEFAULT_CHUNK_BYTES,
     DEFAULT_FLUSH_EVERY_S,
@@ -344,6 +345,19 @@ class _MetadataFetcher:
         self._thread.join(wait_s)
 
 
+def read_alert_history(paths: list[str]) -> list[tuple[str, bytes]]:
+    """(key, payload) of the alert records in earlier recordings, in file order (a killed
+    recorder's file too), for a restarted ``--serve-history`` recorder."""
+    out = []
+    for path in paths:
+        with Recording(path) as rec:
+            if rec.recovery.status == "not-mcap":
+                raise RecordingError(f"{path} is not an MCAP file: no alert history in it")
+            for m in rec.messages(keys=["silo/*/agent/alert/event"], include_raw=False):
+                out.append((m.key, bytes(m.payload)))
+    return out
+
+
 class ZenohRecorder:
     """Subscribe to ``selector`` and write everything into ``sink`` until stopped.
 
@@ -364,11 +378,14 @@ class ZenohRecorder:
         max_notes: int = 50,
         serve_history: bool = False,
         on_error: Callable[[str], None] | None = None,
+        history: list[tuple[str, bytes]] = (),
     ) -> None:
         self.session = session
         self.serve_history = serve_history
         self._alerts: dict[str, deque[bytes]] = {}  # bin -> alert records seen (serve_history)
         self._alerts_lock = threading.Lock()
+        for key, payload in history:  # of earlier recordings (read_alert_history)
+            self._retain_alert(key, payload)
         self.sink = sink
         self.selector = selector
         self.console = console or (lambda line: None)

@@ -335,3 +335,32 @@ def test_repair_leaves_no_temporary_file_after_a_kill(tmp_path):
     assert done.returncode == 0, done.stderr
     assert f"removed {left[0]}" in done.stdout
     assert not list(tmp_path.glob("*.tmp-*")) and out.exists()
+
+
+def test_served_history_survives_a_recorder_restart(procs, tmp_path):  # noqa: F811
+    """``record --serve-history`` kept the alert history only in memory: a restarted recorder
+    answered nothing while the agent was down. ``--history-from`` reads it back from the
+    killed recorder's file."""
+    from agent.service.runtime import fetch_alert_history
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    first, second = tmp_path / "r1.mcap", tmp_path / "r2.mcap"
+    client = ["--mode", "client", "--connect", endpoint, "--flush-every", "0.5"]
+    with open_session(ZenohOptions(listen=[endpoint])) as s:
+        procs.start("r1", "record", first, *client, "--serve-history")
+        procs.wait_text("r1", "recording silo/**")
+        pub = s.declare_publisher(wire.alert_key("tlo1"))
+        wait_until(lambda: pub.matching_status.matching, 30, "the recorder's subscriber")
+        for i in range(5):
+            msg = wire.AlertRecordMsg(bin_id="tlo1", t_ns=START_NS + i, kind="raised",
+                                      rule="quake_level", alert_id=i + 1)  # fmt: skip
+            pub.put(wire.encode_record(msg))
+        wait_until(lambda: len(fetch_alert_history(s, "tlo1", 1.0)) == 5, 30, "5 records served")
+        time.sleep(1.5)  # > --flush-every: in the file
+        procs.kill("r1")
+        procs.start("r2", "record", second, *client, "--history-from", first)
+        procs.wait_text("r2", "recording silo/**")
+        wait_until(lambda: fetch_alert_history(s, "tlo1", 1.0), 30, "history served again")
+        history = fetch_alert_history(s, "tlo1", 2.0)
+    assert [h.alert_id for h in history] == [1, 2, 3, 4, 5]
+    assert "serving 5 alert records" in procs.text("r2")
