@@ -26,6 +26,7 @@ without us.
 from __future__ import annotations
 
 import functools
+import hashlib
 import math
 import re
 from dataclasses import dataclass, field
@@ -84,6 +85,7 @@ _TYPES = {
     "float": _F.TYPE_FLOAT,
     "string": _F.TYPE_STRING,
     "bool": _F.TYPE_BOOL,
+    "bytes": _F.TYPE_BYTES,
 }
 
 # (name, number, type, repeated) per message; a message-typed field names its message.
@@ -163,6 +165,9 @@ _MESSAGES: dict[str, list[tuple[str, int, str, bool]]] = {
         ("values", 10, "double", True),
         ("channels", 11, "string", True),
         ("message", 12, "string", False),
+        # SHA-256 of the previous record of the journal as stored (empty for the first): a
+        # removed or altered record breaks the chain at the next one (verify_chain).
+        ("prev_sha256", 13, "bytes", False),
     ],
     "QualityRecord": [
         ("schema_version", 1, "uint32", False),
@@ -805,3 +810,42 @@ def proto_text() -> str:
             lines.append(f"  {label}{type_name} {f.name} = {f.number};")
         lines += ["}", ""]
     return "\n".join(lines)
+
+
+JOURNAL_END = "siloquake.journal_end"  # metadata record closing a journal: records, head hash
+
+
+def chain_hash(payload: bytes) -> bytes:
+    """What the next journal record's ``prev_sha256`` holds: SHA-256 of this record's bytes."""
+    return hashlib.sha256(payload).digest()
+
+
+def verify_chain(payloads: list[bytes]) -> tuple[int, list[str]]:
+    """Check a journal's hash chain (``AlertRecord`` payloads in journal order).
+
+    Returns (records checked, problems); each problem names the first record after a removed,
+    inserted or altered one. A journal whose records carry no hash at all was written before
+    the chain existed: one problem says it cannot be verified.
+    """
+    problems: list[str] = []
+    prev: bytes | None = None
+    legacy = 0  # records so far without any hash
+    for i, p in enumerate(payloads):
+        try:
+            rec = decode_alert(p)
+        except WireError as exc:
+            problems.append(f"record {i}: not an AlertRecord ({exc})")
+            prev = p
+            continue
+        expected = b"" if prev is None else chain_hash(prev)
+        if not rec.prev_sha256 and legacy == i:
+            legacy += 1
+        elif rec.prev_sha256 != expected:
+            problems.append(
+                f"record {i} (alert {rec.alert_id} {rec.kind} {rec.rule}, t_ns {rec.t_ns}) does "
+                "not follow the record before it: a record was removed, inserted or altered"
+            )
+        prev = p
+    if legacy > 1 and legacy == len(payloads):
+        problems.append("no hash chain (written by an older agent): cannot be verified")
+    return len(payloads), problems

@@ -30,7 +30,31 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="KEYEXPR",
         help="only channels matching this key expression (repeatable; None: all)",
     )
+    p.add_argument(
+        "--verify",
+        action="store_true",
+        help="check the hash chain of the alert records (an agent journal): exit status 1 if "
+        "a record was removed, inserted or altered",
+    )
     p.set_defaults(func=run)
+
+
+def _verify(files: list[str]) -> int:
+    from replay.verify import verify_journal
+
+    code = 0
+    for path in files:
+        try:
+            problems, notes = verify_journal(path)
+        except (RecordingReadError, OSError) as exc:
+            print(f"siloquake info: {exc}", file=sys.stderr)
+            code = 2
+            continue
+        print(f"{path}: {'JOURNAL BROKEN' if problems else 'journal chain intact'}")
+        for line in [*problems, *notes]:
+            print(f"  {line}")
+        code = max(code, 1 if problems else 0)
+    return code
 
 
 def run(args: argparse.Namespace) -> int:
@@ -39,6 +63,8 @@ def run(args: argparse.Namespace) -> int:
     except KeyExprError as exc:
         print(f"siloquake info: {exc}", file=sys.stderr)
         return 2
+    if args.verify:
+        return _verify(args.files)
     reports, code = [], 0
     for path in args.files:
         try:

@@ -91,7 +91,9 @@ class AgentSummary:
         return [e for e in self.journal if e.kind == "raised" and e.severity == Severity.ALARM]
 
 
-def alert_record(bin_id: str, start_ns: int, e: AlertEvent) -> bytes:
+def alert_record(bin_id: str, start_ns: int, e: AlertEvent, prev_sha256: bytes = b"") -> bytes:
+    """An alert transition as an ``AlertRecord``, chained to the journal's previous record by
+    ``prev_sha256`` (``wire.chain_hash`` of it; empty for the first)."""
     names = sorted(e.values)
     return wire.encode_record(
         wire.AlertRecordMsg(
@@ -106,6 +108,7 @@ def alert_record(bin_id: str, start_ns: int, e: AlertEvent) -> bytes:
             values=[float(e.values[n]) for n in names],
             channels=list(e.channels),
             message=e.message,
+            prev_sha256=prev_sha256,
         )
     )
 
@@ -551,7 +554,8 @@ class AgentRuntime:
             s.quality.append(f"{q.t_s:8.2f} s  {q.key}: {q.previous} -> {q.state} {q.detail}")
         for e in step.alerts:
             s.journal.append(e)
-            rec = alert_record(self.bin_id, start_ns, e)
+            prev = wire.chain_hash(self._history[-1]) if self._history else b""
+            rec = alert_record(self.bin_id, start_ns, e, prev)
             with self._history_lock:
                 self._history.append(rec)
             if self._journal is not None:
@@ -644,7 +648,10 @@ class AgentRuntime:
             (ent.close if hasattr(ent, "close") else ent.undeclare)()
         self._meta.stop()
         if self._journal is not None:
-            self._journal.close()
+            # The chain's head, so that a verifier also sees records removed at the end.
+            head = wire.chain_hash(self._history[-1]).hex() if self._history else ""
+            end = {"records": str(self._journal.messages), "head_sha256": head}
+            self._journal.close([(wire.JOURNAL_END, end)])
         if self.viewer is not None:
             self.viewer.close()
             self._take_viewer_errors()

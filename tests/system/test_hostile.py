@@ -9,6 +9,7 @@ import os
 import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -41,11 +42,11 @@ def _lie(b: wire.Block, **changes) -> wire.Block:
     return wire.Block(**{**fields, **changes})
 
 
-@pytest.mark.timeout(240)
-def test_garbage_unknown_channels_and_lying_blocks_neither_blind_nor_end_the_agent():
-    """Findings 1-3: 22 garbage keys froze the run clock (no alarm); a 5 S/s block on an unknown
-    channel crashed the agent (ValueError from the level tracker); a 4-sample block with a
-    far-future seq kept a real channel ``clock``. Here the alarm comes at the clean run's time."""
+@pytest.fixture(scope="module")
+def attacked(tmp_path_factory):
+    """A quake run through a live agent (with a journal) while an attacker session puts
+    garbage on 22 keys, a 5 S/s unknown channel and lying blocks on a real key."""
+    journal = tmp_path_factory.mktemp("attacked") / "journal.mcap"
     onset, _ = quake_onset()
     clean = _quake_alarm_t(offline_journal("model-400-quake", 1, 14.0))
     assert clean is not None and onset <= clean <= onset + 1.0
@@ -58,7 +59,9 @@ def test_garbage_unknown_channels_and_lying_blocks_neither_blind_nor_end_the_age
         open_session(ZenohOptions(mode="client", connect=[endpoint]), wait_s=10) as bad_s,
         open_session(ZenohOptions(mode="client", connect=[endpoint]), wait_s=10) as agent_s,
     ):
-        runtime = AgentRuntime(agent_s, "tlo1", AgentConfig(), hht=False, resume=False)
+        runtime = AgentRuntime(
+            agent_s, "tlo1", AgentConfig(), hht=False, resume=False, journal_path=journal
+        )
 
         def work():
             try:
@@ -109,6 +112,25 @@ def test_garbage_unknown_channels_and_lying_blocks_neither_blind_nor_end_the_age
             runtime.stop()
             worker.join(timeout=60)
             pub.close()
+    return SimpleNamespace(
+        runtime=runtime,
+        errors=errors,
+        alive=alive,
+        clean=clean,
+        lies=lies,
+        junk=junk,
+        journal=journal,
+    )
+
+
+@pytest.mark.timeout(240)
+def test_garbage_unknown_channels_and_lying_blocks_neither_blind_nor_end_the_agent(attacked):
+    """Findings 1-3: 22 garbage keys froze the run clock (no alarm); a 5 S/s block on an unknown
+    channel crashed the agent (ValueError from the level tracker); a 4-sample block with a
+    far-future seq kept a real channel ``clock``. Here the alarm comes at the clean run's time."""
+    a = attacked
+    runtime, clean, lies, junk = a.runtime, a.clean, a.lies, a.junk
+    errors, alive = a.errors, a.alive
     assert not errors and alive, errors
     got = _quake_alarm_t(runtime.summary.journal)
     assert got is not None, list(runtime.summary.quality)
@@ -364,3 +386,49 @@ def test_served_history_survives_a_recorder_restart(procs, tmp_path):  # noqa: F
         history = fetch_alert_history(s, "tlo1", 2.0)
     assert [h.alert_id for h in history] == [1, 2, 3, 4, 5]
     assert "serving 5 alert records" in procs.text("r2")
+
+
+def test_journal_records_are_hash_chained_and_info_verify_finds_a_removed_or_altered_one(
+    attacked, tmp_path
+):
+    """Finding 6 (second half): each journal record carries the SHA-256 of the one before;
+    ``siloquake info --verify`` says intact for the agent's journal and names the record
+    after one that was removed or altered (exit status 1)."""
+    import subprocess
+    import sys
+
+    from replay.mcap_writer import RecordingWriter
+
+    with Recording(str(attacked.journal)) as r:
+        msgs = [m for m in r.messages() if m.key.endswith("/agent/alert/event")]
+        end = r.metadata_named(wire.JOURNAL_END)
+    assert len(msgs) >= 3 and len(msgs) == len(attacked.runtime.summary.journal)
+    assert wire.verify_chain([m.payload for m in msgs]) == (len(msgs), [])
+    assert end and end[-1]["records"] == str(len(msgs))
+
+    def rewrite(name, payloads):
+        w = RecordingWriter(str(tmp_path / name), flush_every_s=None)
+        for m, p in zip(msgs, payloads, strict=False):
+            w.write_record(m.key, p, m.log_time_ns, wire.ALERT_RECORD_TYPE, durable=False)
+        w.close([(wire.JOURNAL_END, end[-1])])
+        return tmp_path / name
+
+    payloads = [m.payload for m in msgs]
+    altered = wire.AlertRecordMsg()
+    altered.ParseFromString(payloads[1])
+    altered.values[:] = [v / 2 for v in altered.values]  # an alarm made to look smaller
+    cases = {
+        rewrite("removed.mcap", payloads[:1] + payloads[2:]): "record 1 ",
+        rewrite("altered.mcap", [payloads[0], altered.SerializeToString(), *payloads[2:]]): (
+            "record 2 "
+        ),
+        rewrite("cut.mcap", payloads[:-1]): "removed or altered at the end",
+    }
+    cmd = [sys.executable, "-m", "agent.cli", "info", "--verify"]
+    ok = subprocess.run([*cmd, attacked.journal], capture_output=True, text=True, timeout=120)
+    assert ok.returncode == 0 and "journal chain intact" in ok.stdout, ok.stdout + ok.stderr
+    bad = subprocess.run([*cmd, *cases], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 1, bad.stdout + bad.stderr
+    for path, words in cases.items():
+        part = bad.stdout.split(f"{path}:")[1].split(".mcap:")[0]
+        assert "JOURNAL BROKEN" in part and words in part, bad.stdout
