@@ -26,6 +26,9 @@ SUBCOMMANDS: list[tuple[str, str]] = [
     ("agent", "agent.service.agent_cli:register_agent"),
     ("demo", "agent.service.agent_cli:register_demo"),
     ("status", "agent.service.status_cli"),
+    ("alerts", "agent.service.operator_cli:register_alerts"),
+    ("ack", "agent.service.operator_cli:register_ack"),
+    ("shelve", "agent.service.operator_cli:register_shelve"),
 ]
 
 
@@ -61,6 +64,9 @@ _HELP = {
     "demo": "simulated drivers + agent + recorder in one command, with a summary",
     "status": "fleet view: every bin's state, mass, flow and active alerts",
     "analyze": "thesis chapter 5 pipeline on recordings: marginal spectra, Eq 5-1 fits",
+    "alerts": "a bin's active alerts and alert history; --watch for live transitions",
+    "ack": "acknowledge an alert and wait for the agent's confirmation",
+    "shelve": "shelve an alert's rule for a limited time (ISA-18.2), journaled",
 }
 
 

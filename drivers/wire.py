@@ -195,6 +195,9 @@ _MESSAGES: dict[str, list[tuple[str, int, str, bool]]] = {
         ("alert_id", 2, "uint64", False),  # 0 acknowledges every alert on the list
         ("who", 3, "string", False),
         ("t_ns", 4, "int64", False),
+        ("note", 5, "string", False),  # the operator's words, journaled with the transition
+        ("action", 6, "string", False),  # "" or "ack": acknowledge; "shelve": see duration_s
+        ("duration_s", 7, "double", False),  # shelve: how long (ISA-18.2 shelving), s
     ],
     # A bin's state as its agent sees it, answered by the agent's queryable (fleet view).
     "BinStatus": [
@@ -771,8 +774,19 @@ def decode_spectrum(payload: bytes | bytearray | memoryview):
     return msg
 
 
+ACK_ACTIONS = ("", "ack", "shelve")
+MAX_SHELVE_S = 7 * 86400.0  # a shelf longer than a week is a mistake (ISA-18.2: time-limited)
+
+
 def decode_ack(payload: bytes | bytearray | memoryview):
-    return _parse(AckMsg, payload, "Ack")
+    msg = _parse(AckMsg, payload, "Ack")
+    if msg.action not in ACK_ACTIONS:
+        raise WireError(f"Ack action {msg.action!r} is not one of {ACK_ACTIONS[1:]}")
+    if msg.action == "shelve" and not (0 < msg.duration_s <= MAX_SHELVE_S):
+        raise WireError(f"shelve duration_s must be in (0, {MAX_SHELVE_S:g}], got {msg.duration_s}")
+    if len(msg.who) > 200 or len(msg.note) > 2000:
+        raise WireError("Ack who or note too long (200 / 2000 characters at most)")
+    return msg
 
 
 def decode_bin_status(payload: bytes | bytearray | memoryview):

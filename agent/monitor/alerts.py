@@ -71,7 +71,8 @@ class RuleConfig:
 
 @dataclass(frozen=True)
 class AlertEvent:
-    """A transition of an alert: ``raised``, ``updated``, ``cleared``, ``acknowledged``."""
+    """A transition of an alert: ``raised``, ``updated``, ``cleared``, ``acknowledged``,
+    ``shelved``, ``unshelved``."""
 
     t_s: float
     kind: str
@@ -199,13 +200,19 @@ class AlertManager:
         self.flood_count = flood_count
         self.flood_window_s = flood_window_s
         self._flood_id: int | None = None
+        # ISA-18.2 shelving: rule -> (until, the alert shelved); a raise of a shelved rule is
+        # held back until the shelf expires, and raised then if its condition still holds.
+        self._shelved: dict[str, tuple[float, Alert]] = {}
+        self._recent: dict[int, Alert] = {}  # the last alerts raised, also once off the list
 
     def update(self, t_s: float, rule: str, values: Mapping[str, float]) -> list[AlertEvent]:
         """Feed one rule's current values at time ``t_s`` (s); returns the transitions."""
         r = self.rules[rule]
         change = r.update(t_s, values)
         events: list[AlertEvent] = []
-        if change == "raise":
+        if change == "raise" and rule in self._shelved:
+            pass  # not annunciated while shelved: raised at expiry if it still holds
+        elif change == "raise":
             events.append(self._raise(t_s, r))
         elif change == "clear":
             events += self._clear(t_s, rule)
@@ -231,6 +238,9 @@ class AlertManager:
         )
         self._next_id += 1
         self.alerts[alert.alert_id] = alert
+        self._recent[alert.alert_id] = alert
+        if len(self._recent) > 1000:
+            del self._recent[next(iter(self._recent))]
         self._by_rule[c.name] = alert.alert_id
         event = self._event(t_s, "raised", alert, c.description)
         if c.severity == Severity.ALARM:
@@ -265,6 +275,39 @@ class AlertManager:
         self._record(events, t_s)
         return events
 
+    def shelve(
+        self, t_s: float, alert_id: int, duration_s: float, who: str = ""
+    ) -> list[AlertEvent]:
+        """Shelve an alert's rule for ``duration_s`` (ISA-18.2: an operator suppresses a
+        nuisance alarm for a limited time; it unshelves by itself at expiry, and is raised then
+        if its condition still holds). Returns the ``shelved`` transition, or nothing for an
+        unknown alert, a non-positive duration or the flood alert. A recent alert that is
+        off the list already (cleared and acknowledged) can be shelved: its rule chatters."""
+        alert = self.alerts.get(alert_id) or self._recent.get(alert_id)
+        if alert is None or not duration_s > 0 or alert.rule == FLOOD_RULE:
+            return []
+        until = t_s + duration_s
+        self._shelved[alert.rule] = (until, alert)
+        events = [self._event(t_s, "shelved", alert, f"{who} until {until:.1f} s".strip())]
+        self._record(events, t_s)
+        return events
+
+    def shelved(self) -> dict[str, float]:
+        """Shelved rules and when their shelf expires (s)."""
+        return {rule: until for rule, (until, _) in self._shelved.items()}
+
+    def _unshelve_due(self, t_s: float) -> list[AlertEvent]:
+        events: list[AlertEvent] = []
+        for rule, (until, alert) in list(self._shelved.items()):
+            if t_s < until:
+                continue
+            del self._shelved[rule]
+            events.append(self._event(t_s, "unshelved", alert, "shelf expired"))
+            r = self.rules.get(rule)
+            if r is not None and r.active and rule not in self._by_rule:
+                events.append(self._raise(t_s, r))
+        return events
+
     def _count_alarm(self, t_s: float) -> None:
         self._alarm_times.append(t_s)
 
@@ -296,6 +339,8 @@ class AlertManager:
         return []
 
     def _record(self, events: list[AlertEvent], t_s: float) -> None:
+        if self._shelved:
+            events += self._unshelve_due(t_s)
         events += self._flood_check(t_s)  # every update, so a flood also clears on time
         self.journal.extend(events)
 

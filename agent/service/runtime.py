@@ -142,7 +142,7 @@ class AgentRuntime:
         self.summary = AgentSummary()
         self.pipeline: BinPipeline | None = None
         self._stop = threading.Event()
-        self._acks: deque[tuple[int, str]] = deque()
+        self._acks: deque[tuple[int, str, str, str, float]] = deque(maxlen=1000)
         self._history: deque[bytes] = deque(maxlen=JOURNAL_KEPT)
         self._history_lock = threading.Lock()
         self._pubs: dict[str, zenoh.Publisher] = {}
@@ -150,12 +150,13 @@ class AgentRuntime:
         self._first_data_t: float | None = None
         self._unknown = False  # data came on a key whose channel is not known (yet)
         self._refused_meta: set[str] = set()
+        self._start_tries = 0
         self.admission = Admission()
         self._by_key: dict[str, wire.ChannelInfo] = {}  # admitted channels by data key
         self._quarantine: dict[str, float] = {}  # key -> monotonic time its processing resumes
         self._reported = -math.inf  # the first refusal is reported at once, then rate-limited
         self._meta_asked = 0.0
-        self._meta = _MetadataWorker(session, bin_id, timeout_s=0.5)
+        self._meta = _MetadataWorker(session, bin_id, timeout_s=2.0)
         self._closed = False
         self._journal = None
         self.guard: ResumeGuard | None = None
@@ -191,7 +192,8 @@ class AgentRuntime:
             ack = wire.decode_ack(payload)
         except wire.WireError as exc:
             return f"refused: {exc}"
-        self._acks.append((int(ack.alert_id), ack.who or "operator"))
+        who = ack.who or "operator"
+        self._acks.append((int(ack.alert_id), who, ack.note, ack.action, float(ack.duration_s)))
         return "queued"
 
     def _on_ack_put(self, sample: zenoh.Sample) -> None:
@@ -365,7 +367,11 @@ class AgentRuntime:
             return
         if self._first_data_t is None:
             self._first_data_t = time.monotonic()
-        runs, announced, _ = fetch_metadata(self.session, self.bin_id, timeout_s=1.0)
+        # Without metadata nothing is processed, so a slow answer (a loaded machine, a busy
+        # router) must not be missed: each try waits longer, up to 4 s.
+        self._start_tries += 1
+        timeout_s = min(4.0, 0.5 * 2**self._start_tries)
+        runs, announced, _ = fetch_metadata(self.session, self.bin_id, timeout_s=timeout_s)
         channels = self._admissible(announced, [])
         if not channels:
             # Drivers usually answer within a second; keep the data meanwhile. A channel is
@@ -515,10 +521,13 @@ class AgentRuntime:
 
     def _handle_acks(self, on_step) -> None:
         while self._acks:
-            alert_id, who = self._acks.popleft()
+            alert_id, who, note, action, duration_s = self._acks.popleft()
             t_s = self._data_time_s()
+            who = f"{who}: {note}" if note else who
             try:
-                if self.guard is not None:
+                if action == "shelve":
+                    events = self._shelve(t_s, alert_id, duration_s, who)
+                elif self.guard is not None:
                     alerts = self.pipeline.alerts
                     events = self.guard.acknowledge(t_s, alert_id or None, who, alerts)
                 else:
@@ -527,6 +536,16 @@ class AgentRuntime:
                 self.console(f"agent: ack of alert {alert_id} by {who!r} failed: {exc}")
                 continue
             self._emit(Step(alerts=events), on_step)
+
+    def _shelve(self, t_s: float, alert_id: int, duration_s: float, who: str) -> list:
+        alerts = self.pipeline.alerts
+        if self.guard is not None:  # an id of the previous life goes on under a new one
+            inverse = {old: new for new, old in self.guard.map.items()}
+            return [
+                self.guard._translate(e)
+                for e in alerts.shelve(t_s, inverse.get(alert_id, alert_id), duration_s, who)
+            ]
+        return alerts.shelve(t_s, alert_id, duration_s, who)
 
     def _emit(self, step: Step, on_step) -> None:
         pipe = self.pipeline

@@ -165,3 +165,25 @@ def test_flood_clears_without_further_alarms():
     assert any(a.rule == FLOOD_RULE for a in mgr.active_alerts())
     events = mgr.update(30.0, "b", {"c": 0.0})  # any later update, no new alarm
     assert [(e.rule, e.kind) for e in events] == [(FLOOD_RULE, "cleared")]
+
+
+def test_shelving_holds_a_rule_back_until_expiry_and_raises_it_then_if_it_still_holds():
+    """ISA-18.2 shelving: shelved for 5 s, the rule's re-raise at 3 s is not annunciated; at
+    expiry (6 s) it unshelves by itself and, its condition still holding, is raised then."""
+    rule = RuleConfig("a", 1.0, 0.5, Severity.ALARM, clear_duration_s=0.0)
+    mgr = AlertManager([rule])
+    first = mgr.update(0.0, "a", {"c": 2.0})[0]
+    shelved = mgr.shelve(1.0, first.alert_id, 5.0, who="op")
+    assert [(e.kind, e.alert_id) for e in shelved] == [("shelved", first.alert_id)]
+    assert mgr.shelved() == {"a": 6.0}
+    events = feed(mgr, "a", [2.0, 3.0, 4.0, 5.9], [{"c": 0.0}, {"c": 2.0}, {"c": 2.0}, {"c": 2.0}])
+    assert [e.kind for e in events] == ["cleared"]  # the re-raise at 3 s is held back
+    events = mgr.update(6.0, "a", {"c": 2.0})
+    assert [e.kind for e in events] == ["unshelved", "raised"]
+    assert events[1].alert_id != first.alert_id and events[1].onset_s == pytest.approx(3.0)
+    assert mgr.shelved() == {}
+    # Expired while the condition had gone: unshelved, nothing raised.
+    mgr.shelve(7.0, events[1].alert_id, 1.0)
+    events = feed(mgr, "a", [7.5, 8.5], [{"c": 0.0}, {"c": 0.0}])
+    assert [e.kind for e in events] == ["cleared", "unshelved"]
+    assert mgr.shelve(9.0, 12345, 1.0) == [] and mgr.shelve(9.0, first.alert_id, 0.0) == []
