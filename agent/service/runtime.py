@@ -415,21 +415,19 @@ class AgentRuntime:
     def _handle(self, key: str, payload: bytes, on_step) -> None:
         """Admit one payload (see ``agent.monitor.admission``) and process it; whatever it
         holds, an error stays with its channel (state ``fault``), never ends the agent."""
-        if not _is_input(key):
-            return
         info = self._by_key.get(key)
+        if info is None:
+            # Never decoded (a flood of junk costs a dictionary look-up each), never a channel
+            # of the run nor of its clock.
+            if _is_input(key):
+                self._unknown = True
+                self._refuse(key, "no channel metadata announced")
+            return
         try:
             block = wire.decode_block(payload)
         except wire.WireError as exc:
             self.summary.bad_payloads += 1
-            if info is None:  # never enters the run's channels (nor its clock)
-                self._refuse(key, "malformed payload on a key without metadata")
-                return
             self._emit(self.pipeline.ingest_malformed(key, str(exc)), on_step)
-            return
-        if info is None:
-            self._unknown = True
-            self._refuse(key, "no channel metadata announced")
             return
         if key in self._quarantine:
             if time.monotonic() < self._quarantine[key]:

@@ -140,7 +140,7 @@ def test_garbage_unknown_channels_and_lying_blocks_neither_blind_nor_end_the_age
     pipe = runtime.pipeline
     assert not any("JUNK" in k or "SLOW" in k for k in pipe.quality.channels)
     refused = runtime.summary.refused
-    assert sum(refused.by_key[k]["malformed payload on a key without metadata"] for k in junk) > 0
+    assert sum(refused.by_key[k]["no channel metadata announced"] for k in junk) > 0
     lied = refused.by_key["silo/tlo1/ni/accel/SN44327"]
     assert sum(lied.values()) == lies, lied
     assert pipe.continuity.channels["silo/tlo1/ni/accel/SN44327"].missing_blocks == 0
