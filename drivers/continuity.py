@@ -138,6 +138,12 @@ class ContinuityTracker:
             # (possibly losing its first blocks), not a late block.
             ch.restarts += 1
             note = Note(RESTARTED, f"{key}: stream restarted (seq back to {block.seq})")
+            # The acquisition went on while the driver was down: the blocks of that time are
+            # lost although no sequence number says so (counted from the time gap).
+            dur_ns = block.n * 1e9 / block.sample_rate_hz
+            missing = round((block.t0_ns - ch.end_ns) / dur_ns) if dur_ns > 0 else 0
+            if missing > 0:
+                ch.gaps.append(Gap(key, ch.last_seq, block.seq, block.t0_ns, missing))
         else:
             # A late block is not a lost one: take it off the gap it had opened.
             ch.out_of_order += 1

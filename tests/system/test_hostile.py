@@ -5,6 +5,7 @@ and an attacker session putting garbage, unknown channels and lying blocks on th
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import threading
 import time
@@ -432,3 +433,37 @@ def test_journal_records_are_hash_chained_and_info_verify_finds_a_removed_or_alt
     for path, words in cases.items():
         part = bad.stdout.split(f"{path}:")[1].split(".mcap:")[0]
         assert "JOURNAL BROKEN" in part and words in part, bad.stdout
+
+
+def test_info_counts_the_blocks_lost_across_a_driver_restart(tmp_path):
+    """Finding 8: ``info`` said "lost 0" across a driver restart gap (seq back to 0 after 3 s
+    of acquisition the driver missed). The time gap is now counted as lost blocks."""
+    import subprocess
+    import sys
+
+    from replay.blocks import peek_block
+    from replay.mcap_writer import RecordingWriter
+
+    drivers = SimulatedDrivers("model-400", seed=1, start_ns=START_NS)
+    path = tmp_path / "restart.mcap"
+    w = RecordingWriter(str(path), flush_every_s=None)
+    for batch in drivers.blocks(6.0):
+        for b in batch:
+            t_s = (b.t0_ns - START_NS) / S
+            if b.source != "hbm" or t_s < 2.0 - 1e-9:
+                pass
+            elif t_s < 5.0 - 1e-9:
+                continue  # the amplifier's driver is down from 2 s to 5 s
+            else:
+                b = _lie(b, seq=b.seq - 50, first_sample_index=0)  # restarted: seq from 0
+            p = wire.encode_block(b)
+            w.write(b.key, p, b.t0_ns, b.t0_ns, b.seq, peek_block(p))
+    w.close()
+    out = subprocess.run([sys.executable, "-m", "agent.cli", "info", "--json", str(path)],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    doc = json.loads(out.stdout)
+    doc = doc[0] if isinstance(doc, list) else doc
+    lost = {k: c["missing_blocks"] for k, c in doc["channels"].items()}
+    assert lost["silo/tlo1/hbm/force/LC1"] == 30, lost  # 3 s of 0.1 s reads
+    assert lost["silo/tlo1/ni/accel/SN44327"] == 0
