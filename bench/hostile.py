@@ -173,8 +173,14 @@ def run(tmp: Path, attack: bool, outage: bool, rate_hz: float, attack_s: float) 
     rss_before = rss_max = 0.0
     try:
         options = ZenohOptions(mode="client", connect=[d.endpoint])
-        with open_session(options, wait_s=30) as s, open_session(options, wait_s=30) as evil:
-            sub = s.declare_subscriber(f"silo/{BIN}/**", d.on_sample)
+        with open_session(options, wait_s=30) as s:
+            # Only what is measured: a watcher that took every junk message would itself slow
+            # the router's reliable forwarding of the drivers' data to everyone.
+            subs = [
+                s.declare_subscriber(k, d.on_sample)
+                for k in (f"silo/{BIN}/ni/accel/SN44327", wire.alert_key(BIN),
+                          f"silo/{BIN}/agent/mass/total_mass")
+            ]  # fmt: skip
             d.start("sim", "sim", *d.client, "--scenario", "model-400-quake", "--seed", 1,
                     "--speed", 1, "--duration", duration_s, "--start-ns", START_NS,
                     "--wait-subscriber", 60)  # fmt: skip
@@ -195,10 +201,12 @@ def run(tmp: Path, attack: bool, outage: bool, rate_hz: float, attack_s: float) 
                     rss_before = rss
                 rss_max = max(rss_max, rss)
                 if attack and hostile is None and t_data >= 2.0:
-                    hostile = threading.Thread(
-                        target=attacker, args=(evil, stop, rate_hz, attack_s, stats), daemon=True
-                    )
-                    hostile.start()
+                    # A process of its own, as an attacker elsewhere on the network would be.
+                    hostile = subprocess.Popen(
+                        [sys.executable, __file__, "--attacker", d.endpoint, "--rate",
+                         str(rate_hz), "--attack-s", str(attack_s)],
+                        stdout=subprocess.PIPE, text=True,
+                    )  # fmt: skip
                 if outage and killed_at is None and t_data >= 6.0:
                     d.procs["agent"].send_signal(signal.SIGKILL)
                     killed_at = t_data
@@ -212,7 +220,10 @@ def run(tmp: Path, attack: bool, outage: bool, rate_hz: float, attack_s: float) 
             time.sleep(3.0)  # the agent's last results and alerts
             if d.procs["agent"].poll() not in (None, -signal.SIGKILL):
                 exits += 1
-            sub.undeclare()
+            for sub in subs:
+                sub.undeclare()
+            if hostile is not None:
+                stats["sent"] = int(hostile.communicate(timeout=120)[0].split()[-1])
     finally:
         d.stop()
     out = {"latency_s": d.alarm_latency_s(), "agent_exits": exits, "sent": stats["sent"],
@@ -231,7 +242,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rate", type=float, default=10_000.0, help="garbage messages per second")
     ap.add_argument("--attack-s", type=float, default=10.0, help="seconds of garbage")
+    ap.add_argument("--attacker", metavar="ENDPOINT", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.attacker:  # the attacker process: prints how many messages it sent
+        stats = {"sent": 0}
+        with open_session(ZenohOptions(mode="client", connect=[args.attacker]), wait_s=30) as s:
+            attacker(s, threading.Event(), args.rate, args.attack_s, stats)
+        print(stats["sent"])
+        return
     with tempfile.TemporaryDirectory(prefix="siloquake-hostile-") as tmp:
         runs = {}
         for name, attack, outage in (("clean", False, False), ("attack", True, False),
