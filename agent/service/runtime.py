@@ -142,6 +142,7 @@ class AgentRuntime:
         self.summary = AgentSummary()
         self.pipeline: BinPipeline | None = None
         self._stop = threading.Event()
+        # (alert id, who, note, action, duration): bounded against a flood of acks
         self._acks: deque[tuple[int, str, str, str, float]] = deque(maxlen=1000)
         self._history: deque[bytes] = deque(maxlen=JOURNAL_KEPT)
         self._history_lock = threading.Lock()
@@ -372,7 +373,7 @@ class AgentRuntime:
         self._start_tries += 1
         timeout_s = min(4.0, 0.5 * 2**self._start_tries)
         runs, announced, _ = fetch_metadata(self.session, self.bin_id, timeout_s=timeout_s)
-        channels = self._admissible(announced, [])
+        channels = self._admissible(announced)
         if not channels:
             # Drivers usually answer within a second; keep the data meanwhile. A channel is
             # never guessed from its blocks: without metadata nothing is processed.
@@ -467,12 +468,10 @@ class AgentRuntime:
         except Exception as exc2:  # noqa: BLE001
             self.console(f"agent: {key}: could not report the fault: {exc2}")
 
-    def _admissible(
-        self, announced: list[wire.ChannelInfo], known: list[wire.ChannelInfo]
-    ) -> list[wire.ChannelInfo]:
+    def _admissible(self, announced: list[wire.ChannelInfo]) -> list[wire.ChannelInfo]:
         """The announced channels this agent can process (new ones only), the others
         refused with the reason on the console once each."""
-        seen = {c.key for c in known}
+        seen: set[str] = set()
         out = []
         for c in announced:
             if c.key in seen or c.key in self._by_key:
@@ -513,7 +512,7 @@ class AgentRuntime:
                 self._unknown = False
                 self._meta.request()  # answered on the worker thread, taken on a later pass
             return
-        added = self._add_channels(self._admissible(result, []))
+        added = self._add_channels(self._admissible(result))
         if added:
             self.summary.quality.append(f"channels joined late: {', '.join(sorted(added))}")
 
