@@ -233,7 +233,7 @@ def test_no_command_scouts_or_listens_beyond_loopback_whatever_its_config_file_s
     names = {}
     for name, args in {
         "sim": ["sim", "--duration", "60", "--mode", "peer"],
-        "replay": ["replay", REPO / "recordings/quiet_seed4.mcap", "--wait-subscriber", "60"],
+        "replay": ["replay", REPO / "recordings/quiet_seed4.mcap", "--loop"],
         "agent": ["agent", "--no-hht"],
         "record": ["record", tmp_path / "x.mcap"],
         "status": ["status", "--watch", "0.5", "--count", "60"],
