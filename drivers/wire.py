@@ -704,6 +704,12 @@ def ack_key(bin_id: str) -> str:
     return f"{KEY_ROOT}/{check_name('bin_id', bin_id)}/agent/alert/ack"
 
 
+def user_ack_key(bin_id: str, user: str) -> str:
+    """An operator's own ack key: the access control lets only that user write it, so the agent
+    journals the user from the key, not the ``who`` of the payload (docs/security.md)."""
+    return f"{ack_key(bin_id)}/{check_name('user', user)}"
+
+
 def health_key(bin_id: str, channel_key: str) -> str:
     """Data-quality state of one input channel (``QualityRecord``)."""
     parts = parse_data_key(channel_key)

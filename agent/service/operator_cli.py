@@ -47,6 +47,21 @@ def _common(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p, role="subscriber")
 
 
+def _request_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--who", default="", help="operator name (default: the login name)")
+    p.add_argument(
+        "--user",
+        default="",
+        metavar="NAME",
+        help="send on this operator's own ack key silo/<bin>/agent/alert/ack/NAME (secured "
+        "deployment: the access control lets only NAME write it, and the agent journals NAME)",
+    )
+    p.add_argument(
+        "--timeout", type=float, default=30.0, metavar="S", help="give up after S seconds"
+    )
+    _common(p)
+
+
 def register_alerts(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "alerts",
@@ -72,11 +87,7 @@ def register_ack(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("alert_id", type=int, metavar="ID")
     p.add_argument("--note", default="", help="words journaled with the acknowledgement")
-    p.add_argument("--who", default="", help="operator name (default: the login name)")
-    p.add_argument(
-        "--timeout", type=float, default=30.0, metavar="S", help="give up after S seconds"
-    )
-    _common(p)
+    _request_args(p)
     p.set_defaults(func=run_request, action="ack")
 
 
@@ -93,11 +104,7 @@ def register_shelve(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--for", dest="duration", required=True, metavar="DURATION",
                    help="how long, e.g. 30min, 2h (at most 7 d)")  # fmt: skip
     p.add_argument("--note", default="", help="why (journaled)")
-    p.add_argument("--who", default="", help="operator name (default: the login name)")
-    p.add_argument(
-        "--timeout", type=float, default=30.0, metavar="S", help="give up after S seconds"
-    )
-    _common(p)
+    _request_args(p)
     p.set_defaults(func=run_request, action="shelve")
 
 
@@ -194,6 +201,7 @@ def run_request(args: argparse.Namespace) -> int:
     try:
         options = _options(args)
         duration_s = parse_duration(args.duration) if args.action == "shelve" else 0.0
+        key = wire.user_ack_key(args.bin, args.user) if args.user else wire.ack_key(args.bin)
         if args.alert_id < 0 or (args.action == "shelve" and args.alert_id == 0):
             raise ValueError(f"alert ID must be {'>= 1' if args.action == 'shelve' else '>= 0'}")
     except (ValueError, TransportError, wire.WireError) as exc:
@@ -201,7 +209,7 @@ def run_request(args: argparse.Namespace) -> int:
         return 2
     import getpass
 
-    who = args.who or getpass.getuser()
+    who = args.user or args.who or getpass.getuser()
     want = "acknowledged" if args.action == "ack" else "shelved"
     payload = wire.encode_record(
         wire.AckMsg(alert_id=args.alert_id, who=who, t_ns=time.time_ns(), note=args.note,
@@ -225,7 +233,7 @@ def run_request(args: argparse.Namespace) -> int:
             tries = 0
             while answer is None and time.monotonic() < deadline:
                 tries += 1
-                for r in session.get(wire.ack_key(args.bin), payload=payload, timeout=2.0):
+                for r in session.get(key, payload=payload, timeout=2.0):
                     if r.ok is not None:
                         answer = r.ok.payload.to_bytes().decode(errors="replace")
                 if answer is None:
@@ -234,7 +242,6 @@ def run_request(args: argparse.Namespace) -> int:
                               f"{args.timeout:g} s", file=sys.stderr, flush=True)  # fmt: skip
                     time.sleep(min(1.0, max(0.0, deadline - time.monotonic())))
             if answer is None:
-                key = wire.ack_key(args.bin)
                 print(
                     f"{cmd}: NOT DELIVERED: no agent of bin {args.bin} answered on {key} "
                     f"within {args.timeout:g} s",

@@ -175,6 +175,9 @@ class AgentRuntime:
         self._sub = PayloadSubscription(session, f"silo/{self.bin_id}/**", remote_only=True)
         self._ack_sub = session.declare_subscriber(wire.ack_key(self.bin_id), self._on_ack_put)
         self._ack_q = session.declare_queryable(wire.ack_key(self.bin_id), self._on_ack_query)
+        users = wire.ack_key(self.bin_id) + "/*"  # operators' own keys (wire.user_ack_key)
+        self._user_ack_sub = session.declare_subscriber(users, self._on_ack_put)
+        self._user_ack_q = session.declare_queryable(users, self._on_ack_query)
         self._hist_q = session.declare_queryable(
             wire.alert_history_key(self.bin_id), self._on_history
         )
@@ -188,21 +191,30 @@ class AgentRuntime:
         self._status_q = session.declare_queryable(wire.status_key(self.bin_id), self._on_status)
 
     # ------------------------------------------------------------ Zenoh callbacks (cheap only)
-    def _queue_ack(self, payload: bytes) -> str:
+    def _queue_ack(self, payload: bytes, key: str = "") -> str:
+        # On an operator's own key (silo/<bin>/agent/alert/ack/<user>, writable by that user
+        # alone under the access control) the user is the key's, whatever the payload says.
+        user = key.rsplit("/", 1)[-1] if key.count("/") == 5 else ""
         try:
             ack = wire.decode_ack(payload)
+            if user:
+                wire.check_name("user", user)
         except wire.WireError as exc:
             return f"refused: {exc}"
         who = ack.who or "operator"
-        self._acks.append((int(ack.alert_id), who, ack.note, ack.action, float(ack.duration_s)))
+        note = ack.note
+        if user:
+            note = note if ack.who in ("", user) else f"{note} (payload said {ack.who!r})".strip()
+            who = user
+        self._acks.append((int(ack.alert_id), who, note, ack.action, float(ack.duration_s)))
         return "queued"
 
     def _on_ack_put(self, sample: zenoh.Sample) -> None:
-        self._queue_ack(sample.payload.to_bytes())
+        self._queue_ack(sample.payload.to_bytes(), str(sample.key_expr))
 
     def _on_ack_query(self, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
-        query.reply(query.key_expr, self._queue_ack(payload).encode())
+        query.reply(query.key_expr, self._queue_ack(payload, str(query.key_expr)).encode())
 
     def _on_history(self, query: zenoh.Query) -> None:
         with self._history_lock:
@@ -659,7 +671,8 @@ class AgentRuntime:
         if refused.total > refused.reported:
             refused.reported = refused.total
             self.summary.quality.append(f"{self._data_time_s():8.2f} s  {refused.summary()}")
-        ents = (self._sub, self._ack_sub, self._ack_q, self._hist_q, self._status_q)
+        ents = (self._sub, self._ack_sub, self._ack_q, self._hist_q, self._status_q,
+                self._user_ack_sub, self._user_ack_q)  # fmt: skip
         for ent in (*ents, *self._pubs.values()):
             (ent.close if hasattr(ent, "close") else ent.undeclare)()
         self._meta.stop()

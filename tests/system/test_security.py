@@ -356,6 +356,24 @@ def test_secured_deployment_refuses_and_logs_unauthorised_acknowledgements(secur
         assert acked() == [], "the agent acted on an unauthorised acknowledgement"
         assert not any(e.rule == "forged" for e in events), "a forged alert was delivered"
 
+        # Identity from the network (issue 16): on the operator's own key the agent journals
+        # the user the ACL let write it, not the payload's "who"; nobody else may write it.
+        own = wire.user_ack_key(BIN, "siloquake-operator")
+        alarm = next(e for e in events if e.kind == "raised")
+        with open_session(client("driver")) as intruder:
+            time.sleep(0.2)
+            forged = wire.encode_record(wire.AckMsg(alert_id=alarm.alert_id, who="x"))
+            assert not [r for r in intruder.get(own, payload=forged, timeout=1.0) if r.ok]
+        n_acked = len(acked())
+        with open_session(client("operator")) as operator:
+            time.sleep(0.2)
+            ack = wire.AckMsg(alert_id=alarm.alert_id, who="the boss", note="checked")
+            replies = list(operator.get(own, payload=wire.encode_record(ack), timeout=5.0))
+            assert [r.ok.payload.to_bytes() for r in replies if r.ok] == [b"queued"]
+        wait(lambda: len(acked()) > n_acked, 10, "the own-key acknowledgement was not acted on")
+        mine = acked()[n_acked:]
+        assert [e.alert_id for e in mine] == [alarm.alert_id], mine
+        assert mine[0].message == "siloquake-operator: checked (payload said 'the boss')", mine
         # ... while the operator's acknowledgement (a query, answered by the agent alone: an
         # admitted client's queryable on the ack key is not declared to the router) is acted on.
         with (
@@ -366,9 +384,9 @@ def test_secured_deployment_refuses_and_logs_unauthorised_acknowledgements(secur
             time.sleep(0.3)
             replies = list(operator.get(wire.ack_key(BIN), payload=_ack("op-test"), timeout=5.0))
             assert [r.ok.payload.to_bytes() for r in replies if r.ok] == [b"queued"]
-            wait(lambda: acked(), 10, "the operator's acknowledgement was not acted on")
+            wait(lambda: len(acked()) > n_acked + 1, 10, "the operator's ack was not acted on")
             fake.undeclare()
-        assert "op-test" in acked()[0].message or "op-test" in agent.text()
+        assert "op-test" in acked()[n_acked + 1].message or "op-test" in agent.text()
         sub.undeclare()
         # The recorder (viewer identity) got the samples and the channel metadata.
         assert record.popen.wait(30) == 0, record.text()
