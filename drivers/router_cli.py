@@ -51,6 +51,12 @@ _DECISION = re.compile(
     r"(?P<action>[A-Za-z/ ]+?) \((?P<flow>ingress|egress)\) on (?P<key>\S+)"
 )
 _CACHING = re.compile(r"ACL \(ingress\): caching permissions for `(?P<key>[^`]*)`")
+# zenoh 1.10, debug: "New transport link accepted from <zid> to <own zid>: ... src: <endpoint>"
+_ACCEPTED = re.compile(
+    r"New transport link accepted from (?P<zid>[0-9a-f]+).*?src: (?P<src>[^,\s]+), "
+    r"dst: (?P<dst>[^,\s]+)"
+)
+MAX_SESSIONS_SAID = 10_000  # sessions whose admission and identity are printed (bounded state)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -97,13 +103,21 @@ class RefusalLog:
         self._last: dict[tuple[str, str, str], tuple[float, int]] = {}
         self._lock = threading.Lock()
         self.refused = 0
+        self._said: set[str] = set()  # zids whose identity was printed
 
     def feed(self, line: str) -> bool:
         """Handle one log line; True if it belonged to the access-control module."""
         if LOGIN_TARGET in line:
-            m = _LOGIN.search(_ANSI.sub("", line))
+            clean = _ANSI.sub("", line)
+            m = _LOGIN.search(clean)
             if m:
                 self._out(f"siloquake router: LOGIN REFUSED: {m.group(1)}")
+            elif (a := _ACCEPTED.search(clean)) is not None:
+                # Past TLS and user/password; its identity is printed with its first message.
+                self._out(
+                    f"siloquake router: ADMITTED session zenoh id {a.group('zid')} (link "
+                    f"{a.group('src')} - {a.group('dst')})"
+                )
             return True
         if ACL_TARGET not in line:
             return False
@@ -123,7 +137,12 @@ class RefusalLog:
             if d is None:
                 return True
             if d.group("subject"):
-                self._subjects.setdefault(d.group("zid"), d.group("subject"))
+                zid = d.group("zid")
+                self._subjects.setdefault(zid, d.group("subject"))
+                if zid not in self._said and len(self._said) < MAX_SESSIONS_SAID:
+                    self._said.add(zid)
+                    who = _describe(self._subjects[zid])
+                    self._out(f"siloquake router: session zenoh id {zid} is {who or 'anonymous'}")
             if not d.group("cached") and self._caching.get(tid) == d.group("key"):
                 return True  # evaluated while caching a key, not a message
             self._caching.pop(tid, None)

@@ -407,6 +407,12 @@ def test_secured_deployment_refuses_and_logs_unauthorised_acknowledgements(secur
     assert any("Declare Queryable on silo/tlo1/agent/alert/ack" in ln for ln in refused), log
     assert all("siloquake-viewer" in ln or "siloquake-driver" in ln for ln in refused), refused
     assert not any("cert CN siloquake-agent" in ln for ln in refused), refused
+    # Admitted sessions are logged, each once with the identity the router authenticated.
+    assert "ADMITTED session zenoh id" in log, log
+    for role in ("agent", "driver", "operator"):
+        who = f"cert CN siloquake-{role}, user siloquake-{role}"
+        said = [ln for ln in log.splitlines() if "session zenoh id" in ln and who in ln]
+        assert said, (role, log)
 
 
 @pytest.mark.timeout(90)
@@ -503,6 +509,8 @@ def test_refusal_log_skips_permitted_and_cache_evaluations():
     assert log.refused == 3
     who = "from zenoh id c5b3 (interface lo, cert CN eve, user eve)"
     assert out == [
+        # each session's identity once, with its first decision (issue 16)
+        "siloquake router: session zenoh id c5b3 is interface lo, cert CN eve, user eve",
         f"siloquake router: ACL REFUSED Put on silo/b/agent/alert/ack {who}",
         f"siloquake router: ACL REFUSED Query on silo/b/agent/alert/ack {who}",
     ]
