@@ -43,6 +43,12 @@ SUBCOMMANDS: list[tuple[str, str, str]] = [
      "simulated drivers + agent + recorder in one command, with a summary"),
     ("status", "agent.service.status_cli",
      "fleet view: every bin's state, mass, flow and active alerts"),
+    ("alerts", "agent.service.operator_cli:register_alerts",
+     "a bin's active alerts and alert history; --watch for live transitions"),
+    ("ack", "agent.service.operator_cli:register_ack",
+     "acknowledge an alert and wait for the agent's confirmation"),
+    ("shelve", "agent.service.operator_cli:register_shelve",
+     "shelve an alert's rule for a limited time (ISA-18.2), journaled"),
 ]  # fmt: skip
 
 

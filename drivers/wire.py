@@ -26,6 +26,7 @@ without us.
 from __future__ import annotations
 
 import functools
+import hashlib
 import math
 import re
 from dataclasses import dataclass, field
@@ -89,6 +90,7 @@ _TYPES = {
     "float": _F.TYPE_FLOAT,
     "string": _F.TYPE_STRING,
     "bool": _F.TYPE_BOOL,
+    "bytes": _F.TYPE_BYTES,
 }
 
 # (name, number, type, repeated) per message; a message-typed field names its message.
@@ -168,6 +170,9 @@ _MESSAGES: dict[str, list[tuple[str, int, str, bool]]] = {
         ("values", 10, "double", True),
         ("channels", 11, "string", True),
         ("message", 12, "string", False),
+        # SHA-256 of the previous record of the journal as stored (empty for the first): a
+        # removed or altered record breaks the chain at the next one (verify_chain).
+        ("prev_sha256", 13, "bytes", False),
     ],
     "QualityRecord": [
         ("schema_version", 1, "uint32", False),
@@ -195,6 +200,9 @@ _MESSAGES: dict[str, list[tuple[str, int, str, bool]]] = {
         ("alert_id", 2, "uint64", False),  # 0 acknowledges every alert on the list
         ("who", 3, "string", False),
         ("t_ns", 4, "int64", False),
+        ("note", 5, "string", False),  # the operator's words, journaled with the transition
+        ("action", 6, "string", False),  # "" or "ack": acknowledge; "shelve": see duration_s
+        ("duration_s", 7, "double", False),  # shelve: how long (ISA-18.2 shelving), s
     ],
     # A bin's state as its agent sees it, answered by the agent's queryable (fleet view).
     "BinStatus": [
@@ -717,6 +725,12 @@ def ack_key(bin_id: str) -> str:
     return f"{KEY_ROOT}/{check_name('bin_id', bin_id)}/agent/alert/ack"
 
 
+def user_ack_key(bin_id: str, user: str) -> str:
+    """An operator's own ack key: the access control lets only that user write it, so the agent
+    journals the user from the key, not the ``who`` of the payload (docs/security.md)."""
+    return f"{ack_key(bin_id)}/{check_name('user', user)}"
+
+
 def health_key(bin_id: str, channel_key: str) -> str:
     """Data-quality state of one input channel (``QualityRecord``)."""
     parts = parse_data_key(channel_key)
@@ -787,8 +801,19 @@ def decode_spectrum(payload: bytes | bytearray | memoryview):
     return msg
 
 
+ACK_ACTIONS = ("", "ack", "shelve")
+MAX_SHELVE_S = 7 * 86400.0  # a shelf longer than a week is a mistake (ISA-18.2: time-limited)
+
+
 def decode_ack(payload: bytes | bytearray | memoryview):
-    return _parse(AckMsg, payload, "Ack")
+    msg = _parse(AckMsg, payload, "Ack")
+    if msg.action not in ACK_ACTIONS:
+        raise WireError(f"Ack action {msg.action!r} is not one of {ACK_ACTIONS[1:]}")
+    if msg.action == "shelve" and not (0 < msg.duration_s <= MAX_SHELVE_S):
+        raise WireError(f"shelve duration_s must be in (0, {MAX_SHELVE_S:g}], got {msg.duration_s}")
+    if len(msg.who) > 200 or len(msg.note) > 2000:
+        raise WireError("Ack who or note too long (200 / 2000 characters at most)")
+    return msg
 
 
 def decode_bin_status(payload: bytes | bytearray | memoryview):
@@ -826,3 +851,42 @@ def proto_text() -> str:
             lines.append(f"  {label}{type_name} {f.name} = {f.number};")
         lines += ["}", ""]
     return "\n".join(lines)
+
+
+JOURNAL_END = "siloquake.journal_end"  # metadata record closing a journal: records, head hash
+
+
+def chain_hash(payload: bytes) -> bytes:
+    """What the next journal record's ``prev_sha256`` holds: SHA-256 of this record's bytes."""
+    return hashlib.sha256(payload).digest()
+
+
+def verify_chain(payloads: list[bytes]) -> tuple[int, list[str]]:
+    """Check a journal's hash chain (``AlertRecord`` payloads in journal order).
+
+    Returns (records checked, problems); each problem names the first record after a removed,
+    inserted or altered one. A journal whose records carry no hash at all was written before
+    the chain existed: one problem says it cannot be verified.
+    """
+    problems: list[str] = []
+    prev: bytes | None = None
+    legacy = 0  # records so far without any hash
+    for i, p in enumerate(payloads):
+        try:
+            rec = decode_alert(p)
+        except WireError as exc:
+            problems.append(f"record {i}: not an AlertRecord ({exc})")
+            prev = p
+            continue
+        expected = b"" if prev is None else chain_hash(prev)
+        if not rec.prev_sha256 and legacy == i:
+            legacy += 1
+        elif rec.prev_sha256 != expected:
+            problems.append(
+                f"record {i} (alert {rec.alert_id} {rec.kind} {rec.rule}, t_ns {rec.t_ns}) does "
+                "not follow the record before it: a record was removed, inserted or altered"
+            )
+        prev = p
+    if legacy > 1 and legacy == len(payloads):
+        problems.append("no hash chain (written by an older agent): cannot be verified")
+    return len(payloads), problems

@@ -17,6 +17,7 @@ from drivers.outputs import OutputError, check_output, partial_path
 from drivers.sim_drivers import cli_message
 from drivers.transport import TransportError, add_zenoh_arguments, open_session, options_from_args
 from replay.keys import KeyExprError, KeyFilter
+from replay.mcap_reader import RecordingReadError
 from replay.mcap_writer import (
     COMPRESSIONS,
     DEFAULT_CHUNK_BYTES,
@@ -28,6 +29,7 @@ from replay.recorder import (
     RecordingSink,
     ZenohRecorder,
     part_path,
+    read_alert_history,
     record_from_sim,
 )
 
@@ -128,6 +130,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "recorded, so a restarted agent (or an operator) gets the history while the agent "
         "is down",
     )
+    p.add_argument(
+        "--history-from",
+        action="append",
+        default=[],
+        metavar="FILE.mcap",
+        help="with the alert records of this earlier recording too (a restarted recorder's "
+        "previous file; repeatable); implies --serve-history",
+    )
     g = p.add_argument_group("offline recording of a simulated run (no Zenoh)")
     g.add_argument(
         "--from-sim",
@@ -215,6 +225,11 @@ def run(args: argparse.Namespace) -> int:
     say = (
         (lambda line: None) if args.quiet else (lambda line: print(line, file=console, flush=True))
     )
+    try:  # an unreadable history file is an error before anything is created
+        history = read_alert_history(args.history_from)
+    except (RecordingReadError, OSError) as exc:
+        print(f"siloquake record: {exc}", file=sys.stderr)
+        return 2
     t0 = time.monotonic()
     # As the agent does: wait (until Ctrl-C) for the publisher or router to listen; the file
     # is created only once the session is open, so a recorder that never joins writes nothing.
@@ -247,9 +262,12 @@ def run(args: argparse.Namespace) -> int:
             selector=args.keys,
             metadata_timeout_s=args.metadata_timeout,
             console=say,
-            serve_history=args.serve_history,
+            serve_history=args.serve_history or bool(history),
             on_error=lambda line: print(f"siloquake record: {line}", file=sys.stderr, flush=True),
+            history=history,
         )
+        if args.history_from:
+            say(f"serving {len(history)} alert records of {', '.join(args.history_from)}")
         previous = _install_signals(recorder)
         out = sink.stats.paths[-1]
         ready = (

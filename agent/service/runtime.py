@@ -23,9 +23,10 @@ from typing import Protocol
 import numpy as np
 import zenoh
 
+from agent.monitor.admission import Admission, Refusals, channel_problem
 from agent.monitor.alerts import AlertEvent, Severity
 from agent.monitor.config import AgentConfig
-from agent.monitor.pipeline import BinPipeline, Step
+from agent.monitor.pipeline import LEVEL_WINDOW_S, BinPipeline, Step
 from agent.service.resume import (
     MONITOR_RULES,
     MONITOR_WARMUP_S,
@@ -44,6 +45,9 @@ STATUS_EVERY_S = 0.5  # wall seconds between refreshes of the status answered to
 
 
 JOURNAL_KEPT = 10_000  # alert transitions kept in memory and answered by the history query
+MAX_CHANNELS = 512  # channels one bin's agent takes on; announcements beyond are refused
+QUARANTINE_S = 10.0  # wall seconds a channel whose block raised an error is not processed
+REPORT_EVERY_S = 10.0  # wall seconds between two console summaries of refused input
 
 
 class Viewer(Protocol):
@@ -66,6 +70,10 @@ class AgentSummary:
     latest: dict[str, float] = field(default_factory=dict)
     start_ns: int | None = None
     processing_s: float = 0.0
+    # Input the admission refused (unknown keys, blocks at odds with their metadata) and errors
+    # contained to one channel: counted per key and reason, in bounded state.
+    refused: Refusals = field(default_factory=Refusals)
+    channel_errors: int = 0
     # Errors of the viewer (an .rrd that could not be written, a lost viewer), first 20.
     viewer_errors: list[str] = field(default_factory=list)
 
@@ -73,7 +81,9 @@ class AgentSummary:
         return [e for e in self.journal if e.kind == "raised" and e.severity == Severity.ALARM]
 
 
-def alert_record(bin_id: str, start_ns: int, e: AlertEvent) -> bytes:
+def alert_record(bin_id: str, start_ns: int, e: AlertEvent, prev_sha256: bytes = b"") -> bytes:
+    """An alert transition as an ``AlertRecord``, chained to the journal's previous record by
+    ``prev_sha256`` (``wire.chain_hash`` of it; empty for the first)."""
     names = sorted(e.values)
     return wire.encode_record(
         wire.AlertRecordMsg(
@@ -88,6 +98,7 @@ def alert_record(bin_id: str, start_ns: int, e: AlertEvent) -> bytes:
             values=[float(e.values[n]) for n in names],
             channels=list(e.channels),
             message=e.message,
+            prev_sha256=prev_sha256,
         )
     )
 
@@ -121,16 +132,22 @@ class AgentRuntime:
         self.summary = AgentSummary()
         self.pipeline: BinPipeline | None = None
         self._stop = threading.Event()
-        self._acks: deque[tuple[int, str]] = deque()
+        # (alert id, who, note, action, duration): bounded against a flood of acks
+        self._acks: deque[tuple[int, str, str, str, float]] = deque(maxlen=1000)
         self._history: deque[bytes] = deque(maxlen=JOURNAL_KEPT)
         self._history_lock = threading.Lock()
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._seqs: dict[str, int] = {}
         self._first_data_t: float | None = None
-        self._unknown: dict[str, wire.Block] = {}  # key -> a block of a channel not yet known
+        self._unknown = False  # data came on a key whose channel is not known (yet)
+        self._refused_meta: set[str] = set()
+        self._start_tries = 0
+        self.admission = Admission()
+        self._by_key: dict[str, wire.ChannelInfo] = {}  # admitted channels by data key
+        self._quarantine: dict[str, float] = {}  # key -> monotonic time its processing resumes
+        self._reported = -math.inf  # the first refusal is reported at once, then rate-limited
         self._meta_asked = 0.0
-        self._meta_tries = 0
-        self._meta = _MetadataWorker(session, bin_id, timeout_s=0.5)
+        self._meta = _MetadataWorker(session, bin_id, timeout_s=2.0)
         self._closed = False
         self._journal = None
         self.guard: ResumeGuard | None = None
@@ -148,6 +165,9 @@ class AgentRuntime:
         self._sub = PayloadSubscription(session, f"silo/{self.bin_id}/**", remote_only=True)
         self._ack_sub = session.declare_subscriber(wire.ack_key(self.bin_id), self._on_ack_put)
         self._ack_q = session.declare_queryable(wire.ack_key(self.bin_id), self._on_ack_query)
+        users = wire.ack_key(self.bin_id) + "/*"  # operators' own keys (wire.user_ack_key)
+        self._user_ack_sub = session.declare_subscriber(users, self._on_ack_put)
+        self._user_ack_q = session.declare_queryable(users, self._on_ack_query)
         self._hist_q = session.declare_queryable(
             wire.alert_history_key(self.bin_id), self._on_history
         )
@@ -161,20 +181,30 @@ class AgentRuntime:
         self._status_q = session.declare_queryable(wire.status_key(self.bin_id), self._on_status)
 
     # ------------------------------------------------------------ Zenoh callbacks (cheap only)
-    def _queue_ack(self, payload: bytes) -> str:
+    def _queue_ack(self, payload: bytes, key: str = "") -> str:
+        # On an operator's own key (silo/<bin>/agent/alert/ack/<user>, writable by that user
+        # alone under the access control) the user is the key's, whatever the payload says.
+        user = key.rsplit("/", 1)[-1] if key.count("/") == 5 else ""
         try:
             ack = wire.decode_ack(payload)
+            if user:
+                wire.check_name("user", user)
         except wire.WireError as exc:
             return f"refused: {exc}"
-        self._acks.append((int(ack.alert_id), ack.who or "operator"))
+        who = ack.who or "operator"
+        note = ack.note
+        if user:
+            note = note if ack.who in ("", user) else f"{note} (payload said {ack.who!r})".strip()
+            who = user
+        self._acks.append((int(ack.alert_id), who, note, ack.action, float(ack.duration_s)))
         return "queued"
 
     def _on_ack_put(self, sample: zenoh.Sample) -> None:
-        self._queue_ack(sample.payload.to_bytes())
+        self._queue_ack(sample.payload.to_bytes(), str(sample.key_expr))
 
     def _on_ack_query(self, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
-        query.reply(query.key_expr, self._queue_ack(payload).encode())
+        query.reply(query.key_expr, self._queue_ack(payload, str(query.key_expr)).encode())
 
     def _on_history(self, query: zenoh.Query) -> None:
         with self._history_lock:
@@ -322,7 +352,10 @@ class AgentRuntime:
 
     def _previous_history(self, journal_path, timeout_s: float) -> tuple[list[bytes], str]:
         if journal_path is not None and Path(journal_path).exists():
-            payloads, how = read_journal(journal_path)
+            try:
+                payloads, how = read_journal(journal_path)
+            except Exception as exc:  # noqa: BLE001 - not an MCAP: open_journal moves it aside
+                payloads, how = [], f"unreadable journal: {exc}"
             if payloads:
                 return payloads, how
         try:
@@ -337,14 +370,28 @@ class AgentRuntime:
             return
         if self._first_data_t is None:
             self._first_data_t = time.monotonic()
-        runs, channels, _ = fetch_metadata(self.session, self.bin_id, timeout_s=1.0)
-        if not channels and time.monotonic() - self._first_data_t < self.metadata_timeout_s:
-            return  # drivers usually answer within a second; keep the data meanwhile
+        # Without metadata nothing is processed, so a slow answer (a loaded machine, a busy
+        # router) must not be missed: each try waits longer, up to 4 s.
+        self._start_tries += 1
+        timeout_s = min(4.0, 0.5 * 2**self._start_tries)
+        runs, announced, _ = fetch_metadata(self.session, self.bin_id, timeout_s=timeout_s)
+        channels = self._admissible(announced)
         if not channels:
-            channels = _infos_from_blocks(data)
+            # Drivers usually answer within a second; keep the data meanwhile. A channel is
+            # never guessed from its blocks: without metadata nothing is processed.
+            if time.monotonic() - self._first_data_t >= self.metadata_timeout_s:
+                self._first_data_t = time.monotonic()
+                self.console(
+                    f"agent: no channel metadata for bin {self.bin_id} after "
+                    f"{self.metadata_timeout_s:g} s of data; waiting for the drivers' metadata"
+                )
+            return
+        keys = {c.key for c in channels}
+        data = [r for r in data if r.key in keys]
         start_ns = runs[0].start_ns if runs else _first_t0_ns(data)
         self.summary.start_ns = start_ns
-        self.pipeline = BinPipeline(self.config, channels, start_ns=start_ns, hht=self.hht)
+        self.pipeline = BinPipeline(self.config, [], start_ns=start_ns, hht=self.hht)
+        self._add_channels(channels)
         first_s = (_first_t0_ns(data) - start_ns) / 1e9
         newest_ns = max((wire.decode_alert(p).t_ns for p in self._history), default=0)
         if self.restored and start_ns > newest_ns:
@@ -369,55 +416,135 @@ class AgentRuntime:
             self.viewer = self.make_viewer(channels, start_ns)
 
     def _handle(self, key: str, payload: bytes, on_step) -> None:
-        if not _is_input(key):
+        """Admit one payload (see ``agent.monitor.admission``) and process it; whatever it
+        holds, an error stays with its channel (state ``fault``), never ends the agent."""
+        info = self._by_key.get(key)
+        if info is None:
+            # Never decoded (a flood of junk costs a dictionary look-up each), never a channel
+            # of the run nor of its clock.
+            if _is_input(key):
+                self._unknown = True
+                self._refuse(key, "no channel metadata announced")
             return
         try:
             block = wire.decode_block(payload)
         except wire.WireError as exc:
             self.summary.bad_payloads += 1
-            step = self.pipeline.ingest_malformed(key, str(exc))
-        else:
-            self.summary.blocks += 1
-            if block.channel_id not in self.pipeline.infos:
-                self._unknown.setdefault(block.key, block)
+            self._emit(self.pipeline.ingest_malformed(key, str(exc)), on_step)
+            return
+        if key in self._quarantine:
+            if time.monotonic() < self._quarantine[key]:
+                self._refuse(key, "quarantined after an error")
+                return
+            del self._quarantine[key]
+        reason = self.admission.check(key, block, info)
+        if reason is not None:
+            self._refuse(key, reason)
+            return
+        self.summary.blocks += 1
+        try:
             step = self.pipeline.ingest(block)
+        except Exception as exc:  # noqa: BLE001 - contained to the channel that caused it
+            self._channel_error(key, exc, on_step)
+            return
         self._emit(step, on_step)
+
+    def _refuse(self, key: str, reason: str) -> None:
+        refused = self.summary.refused
+        refused.add(key, reason)
+        now = time.monotonic()
+        if now - self._reported >= REPORT_EVERY_S and refused.total > refused.reported:
+            self._reported = now
+            refused.reported = refused.total
+            text = refused.summary()
+            self.summary.quality.append(f"{self._data_time_s():8.2f} s  {text}")
+            self.console(f"agent: {text}")
+
+    def _channel_error(self, key: str, exc: Exception, on_step) -> None:
+        self.summary.channel_errors += 1
+        self._quarantine[key] = time.monotonic() + QUARANTINE_S
+        detail = f"processing error {type(exc).__name__}: {exc}"[:300]
+        self.console(f"agent: {key}: {detail}; channel set aside for {QUARANTINE_S:g} s")
+        try:
+            self._emit(self.pipeline.channel_fault(key, detail), on_step)
+        except Exception as exc2:  # noqa: BLE001
+            self.console(f"agent: {key}: could not report the fault: {exc2}")
+
+    def _admissible(self, announced: list[wire.ChannelInfo]) -> list[wire.ChannelInfo]:
+        """The announced channels this agent can process (new ones only), the others
+        refused with the reason on the console once each."""
+        seen: set[str] = set()
+        out = []
+        for c in announced:
+            if c.key in seen or c.key in self._by_key:
+                continue
+            seen.add(c.key)
+            why = channel_problem(c, self.bin_id, self.config.hht.quake_band_hz, LEVEL_WINDOW_S)
+            if why is None and len(self._by_key) + len(out) >= MAX_CHANNELS:
+                why = f"more than {MAX_CHANNELS} channels announced"
+            if why is None:
+                out.append(c)
+            elif c.key not in self._refused_meta and len(self._refused_meta) < MAX_CHANNELS:
+                self._refused_meta.add(c.key)
+                self.console(f"agent: channel {c.key} not taken on: {why}")
+                self.summary.quality.append(f"channel {c.key} not taken on: {why}")
+        return out
+
+    def _add_channels(self, channels: list[wire.ChannelInfo]) -> list[str]:
+        added = []
+        for c in channels:
+            try:
+                added += self.pipeline.add_channels([c])
+            except Exception as exc:  # noqa: BLE001 - one channel's metadata, not the agent
+                self.pipeline.infos.pop(c.channel_id, None)
+                self.pipeline.accels.pop(c.channel_id, None)
+                self.console(f"agent: channel {c.key} not taken on: {exc}")
+                continue
+            self._by_key[c.key] = c
+        return added
 
     def _join_late_channels(self) -> None:
         """Channels of a driver that started after the agent: ask for their metadata (at most
-        every 2 s, on a worker thread so a slow query never stalls monitoring); after three
-        unanswered tries, take what the blocks themselves say."""
+        every 2 s, on a worker thread so a slow query never stalls monitoring) and take on
+        what it announces; blocks without metadata are never processed."""
         result = self._meta.result()
         if result is None:
             if self._unknown and not self._meta.busy and time.monotonic() - self._meta_asked > 2.0:
                 self._meta_asked = time.monotonic()
+                self._unknown = False
                 self._meta.request()  # answered on the worker thread, taken on a later pass
             return
-        if not self._unknown:
-            return
-        self._meta_tries += 1
-        channels = result
-        known = {c.key for c in channels}
-        if self._meta_tries >= 3:
-            channels += [_info_from_block(b) for k, b in self._unknown.items() if k not in known]
-        added = self.pipeline.add_channels(channels)
+        added = self._add_channels(self._admissible(result))
         if added:
             self.summary.quality.append(f"channels joined late: {', '.join(sorted(added))}")
-        self._unknown = {
-            k: b for k, b in self._unknown.items() if b.channel_id not in self.pipeline.infos
-        }
-        if not self._unknown:
-            self._meta_tries = 0
 
     def _handle_acks(self, on_step) -> None:
         while self._acks:
-            alert_id, who = self._acks.popleft()
+            alert_id, who, note, action, duration_s = self._acks.popleft()
             t_s = self._data_time_s()
-            if self.guard is not None:
-                events = self.guard.acknowledge(t_s, alert_id or None, who, self.pipeline.alerts)
-            else:
-                events = self.pipeline.alerts.acknowledge(t_s, alert_id or None, who=who)
+            who = f"{who}: {note}" if note else who
+            try:
+                if action == "shelve":
+                    events = self._shelve(t_s, alert_id, duration_s, who)
+                elif self.guard is not None:
+                    alerts = self.pipeline.alerts
+                    events = self.guard.acknowledge(t_s, alert_id or None, who, alerts)
+                else:
+                    events = self.pipeline.alerts.acknowledge(t_s, alert_id or None, who=who)
+            except Exception as exc:  # noqa: BLE001 - an ack from the network, not the agent
+                self.console(f"agent: ack of alert {alert_id} by {who!r} failed: {exc}")
+                continue
             self._emit(Step(alerts=events), on_step)
+
+    def _shelve(self, t_s: float, alert_id: int, duration_s: float, who: str) -> list:
+        alerts = self.pipeline.alerts
+        if self.guard is not None:  # an id of the previous life goes on under a new one
+            inverse = {old: new for new, old in self.guard.map.items()}
+            return [
+                self.guard._translate(e)
+                for e in alerts.shelve(t_s, inverse.get(alert_id, alert_id), duration_s, who)
+            ]
+        return alerts.shelve(t_s, alert_id, duration_s, who)
 
     def _emit(self, step: Step, on_step) -> None:
         pipe = self.pipeline
@@ -445,7 +572,8 @@ class AgentRuntime:
             s.quality.append(f"{q.t_s:8.2f} s  {q.key}: {q.previous} -> {q.state} {q.detail}")
         for e in step.alerts:
             s.journal.append(e)
-            rec = alert_record(self.bin_id, start_ns, e)
+            prev = wire.chain_hash(self._history[-1]) if self._history else b""
+            rec = alert_record(self.bin_id, start_ns, e, prev)
             with self._history_lock:
                 self._history.append(rec)
             if self._journal is not None:
@@ -523,12 +651,20 @@ class AgentRuntime:
         if self._closed:
             return
         self._closed = True
-        ents = (self._sub, self._ack_sub, self._ack_q, self._hist_q, self._status_q)
+        refused = self.summary.refused
+        if refused.total > refused.reported:
+            refused.reported = refused.total
+            self.summary.quality.append(f"{self._data_time_s():8.2f} s  {refused.summary()}")
+        ents = (self._sub, self._ack_sub, self._ack_q, self._hist_q, self._status_q,
+                self._user_ack_sub, self._user_ack_q)  # fmt: skip
         for ent in (*ents, *self._pubs.values()):
             (ent.close if hasattr(ent, "close") else ent.undeclare)()
         self._meta.stop()
         if self._journal is not None:
-            self._journal.close()
+            # The chain's head, so that a verifier also sees records removed at the end.
+            head = wire.chain_hash(self._history[-1]).hex() if self._history else ""
+            end = {"records": str(self._journal.messages), "head_sha256": head}
+            self._journal.close([(wire.JOURNAL_END, end)])
         if self.viewer is not None:
             self.viewer.close()
             self._take_viewer_errors()
@@ -626,23 +762,6 @@ def _first_t0_ns(received: list) -> int:
         except wire.WireError:
             continue
     return min(t0s) if t0s else time.time_ns()
-
-
-def _info_from_block(b: wire.Block) -> wire.ChannelInfo:
-    return wire.ChannelInfo(b.bin_id, b.source, b.device_id, b.channel_id, b.quantity,
-                            b.sample_rate_hz)  # fmt: skip
-
-
-def _infos_from_blocks(received: list) -> list[wire.ChannelInfo]:
-    """Minimal channel metadata from the blocks themselves, when no driver answers queries."""
-    infos: dict[str, wire.ChannelInfo] = {}
-    for rec in received:
-        try:
-            b = wire.decode_block(rec.payload)
-        except wire.WireError:
-            continue
-        infos.setdefault(b.key, _info_from_block(b))
-    return list(infos.values())
 
 
 class _MetadataWorker:
