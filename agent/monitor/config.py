@@ -21,6 +21,12 @@ from drivers.layout import LOAD_CELL_IDS
 MAX_HHT_WINDOW_S = 600.0
 MAX_HHT_CHANNELS = 256
 MAX_QUAKE_BAND_HZ = 50.0
+# Mounting places of accelerometers as the drivers' channel metadata names them (ChannelInfo
+# .location; drivers/layout.py: "hopper" on the bin, "frame" on the support frame; a plant may
+# also have sensors on the "foundation").
+ACCEL_LOCATIONS = ("hopper", "frame", "foundation")
+# DIN 4150-3 judges vibration of structures and their foundations, not the shell of a bin.
+DIN4150_DEFAULT_LOCATIONS = ("frame", "foundation")
 
 
 class ConfigError(SiloquakeError, ValueError):
@@ -48,6 +54,16 @@ class ChannelConfig:
     eom: dict[str, str] = field(default_factory=dict)  # load cell -> accelerometer beside it
     structure: dict[str, float] = field(default_factory=dict)  # accelerometer -> vote weight
     ignore: tuple[str, ...] = ()
+    # The accelerometers the din4150 rule judges: these ids when given, else every accelerometer
+    # whose metadata location is one of ``din4150_locations``.
+    din4150: tuple[str, ...] = ()
+    din4150_locations: tuple[str, ...] = DIN4150_DEFAULT_LOCATIONS
+
+    def applies_din4150(self, info: wire.ChannelInfo) -> bool:
+        """Whether the din4150 rule judges this accelerometer (by id, else by location)."""
+        if self.din4150:
+            return info.channel_id in self.din4150
+        return info.location in self.din4150_locations
 
 
 @dataclass(frozen=True)
@@ -216,7 +232,7 @@ def _typed(value: Any, kind: type, where: str) -> Any:
 
 
 def _channels(table: Any) -> ChannelConfig:
-    _only(table, {"eom", "structure", "ignore"}, "channels")
+    _only(table, {"eom", "structure", "ignore", "din4150", "din4150_locations"}, "channels")
     eom = table.get("eom", {})
     _only(eom, set(LOAD_CELL_IDS), "channels.eom")
     eom = {k: _id(f"channels.eom.{k}", _typed(v, str, f"channels.eom.{k}")) for k, v in eom.items()}
@@ -234,7 +250,38 @@ def _channels(table: Any) -> ChannelConfig:
     if not isinstance(ignore, list):
         raise ConfigError("channels.ignore must be a list of channel ids")
     ignore = tuple(_id("channels.ignore[]", _typed(v, str, "channels.ignore[]")) for v in ignore)
-    return ChannelConfig(eom=eom, structure=structure, ignore=ignore)
+    din = table.get("din4150", [])
+    if not isinstance(din, list):
+        raise ConfigError("channels.din4150 must be a list of accelerometer ids")
+    din = tuple(_id("channels.din4150[]", _typed(v, str, "channels.din4150[]")) for v in din)
+    for cid in din:
+        if cid in ignore:
+            raise ConfigError(f"channels.din4150 names {cid}, which channels.ignore excludes")
+    locations = table.get("din4150_locations", list(DIN4150_DEFAULT_LOCATIONS))
+    if not isinstance(locations, list):
+        raise ConfigError(
+            "channels.din4150_locations must be a list of mounting places "
+            f"({', '.join(ACCEL_LOCATIONS)})"
+        )
+    for v in locations:
+        if v not in ACCEL_LOCATIONS:
+            raise ConfigError(
+                f"channels.din4150_locations: unknown mounting place {v!r} (known: "
+                f"{', '.join(ACCEL_LOCATIONS)})"
+            )
+    if not din and not locations:
+        raise ConfigError(
+            "channels.din4150 and channels.din4150_locations are both empty: the din4150 rule "
+            "would judge no sensor; name the frame or foundation accelerometers, or keep the "
+            "default locations"
+        )
+    return ChannelConfig(
+        eom=eom,
+        structure=structure,
+        ignore=ignore,
+        din4150=din,
+        din4150_locations=tuple(locations),
+    )
 
 
 def _rules(table: Any) -> tuple[RuleConfig, ...]:

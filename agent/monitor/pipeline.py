@@ -89,6 +89,7 @@ class _Accel:
     hht: HHTStream | None
     decimator: Decimator | None
     eom: bool
+    din4150: bool = False  # judged by the din4150 rule (ChannelConfig.applies_din4150)
     last_seq: int = -1
     next_ns: int | None = None  # where the channel's last used block ended (ns)
 
@@ -182,6 +183,7 @@ class BinPipeline:
                 decimator=Decimator(max(1, round(c.sample_rate_hz / HHT_RATE_HZ)),
                                     c.sample_rate_hz) if use_hht else None,
                 eom=c.channel_id in eom_ids,
+                din4150=cmap.applies_din4150(c),
             )  # fmt: skip
         self.eom_ids = sorted(a for a in self.accels if self.accels[a].eom)
         if self.monitor is None:
@@ -335,7 +337,7 @@ class BinPipeline:
                   and got[cid].valid}  # fmt: skip
             rms = {cid: ok[cid].quake_rms_m_s2 if cid in ok else nan for cid in self.accels}
             din = {cid: ok[cid].ppv_m_s / ok[cid].din_limit_m_s if cid in ok else nan
-                   for cid in self.accels}  # fmt: skip
+                   for cid in self.accels if self.accels[cid].din4150}  # fmt: skip
             for rule in ("quake_level", "quake_level_warning"):
                 events += self.alerts.update(t_s, rule, rms)
             events += self.alerts.update(t_s, "din4150", din)
