@@ -140,6 +140,22 @@ def register_agent(subparsers: argparse._SubParsersAction) -> None:
         "restarted agent reads them back from --journal, else asks silo/<bin>/agent/alert/"
         "history, e.g. a `siloquake record --serve-history`)",
     )
+    g = p.add_argument_group("offline run on recorded files (no Zenoh)")
+    g.add_argument(
+        "--from-recording",
+        nargs="+",
+        metavar="FILE.mcap",
+        help="run the live pipeline on these recordings at full speed, without Zenoh: no "
+        "socket is opened, nothing is published; the alert journal (--journal) is the one a "
+        "live agent writes when they are replayed into it. Parts of one run (same run "
+        "context) are one run; other files are separate runs. Exit 1 if a file lost data",
+    )
+    g.add_argument(
+        "--json",
+        action="store_true",
+        help="with --from-recording: one JSON line per alert transition on stdout (rule, "
+        "severity, state, time, value, id) and a final summary line; other text to stderr",
+    )
     _viewer_options(p)
     add_zenoh_arguments(p, role="subscriber")
     p.set_defaults(func=run_agent)
@@ -295,6 +311,11 @@ def _is_journal(path: str) -> bool:
 
 
 def run_agent(args: argparse.Namespace) -> int:
+    if args.from_recording:
+        return run_offline(args)
+    if args.json:
+        print("siloquake agent: --json needs --from-recording", file=sys.stderr)
+        return 2
     _split_connect(args)
     try:
         config = load_config(args.config)
@@ -334,6 +355,143 @@ def run_agent(args: argparse.Namespace) -> int:
         summary = runtime.run(args.duration, args.idle_timeout, on_step=_print_step)
     print(format_summary(summary))
     return _exit_status(summary, args.rrd)
+
+
+OFFLINE_REFUSED = (
+    ("rrd", "--rrd"), ("spawn", "--spawn"), ("connect_viewer", "--connect-viewer"),
+    ("web", "--web"), ("duration", "--duration"), ("idle_timeout", "--idle-timeout"),
+    ("connect", "--connect"), ("listen", "--listen"), ("zenoh_config", "--zenoh-config"),
+)  # fmt: skip
+
+
+def run_offline(args: argparse.Namespace) -> int:
+    """``siloquake agent --from-recording FILE... --journal J.mcap [--json]``: 0 done, 1 an
+    input had lost data (what was readable was processed), 2 bad arguments or input, 130
+    interrupted."""
+    import contextlib
+    import json
+
+    from replay.mcap_reader import Recording, RecordingReadError
+
+    say = (lambda t: print(t, file=sys.stderr, flush=True)) if args.json else print
+    try:
+        for name, flag in OFFLINE_REFUSED:
+            if getattr(args, name, None):
+                raise ConfigError(f"{flag} does not apply to --from-recording (no Zenoh, no view)")
+        config = load_config(args.config)
+        args.bin_id = wire.check_name("--bin-id", args.bin_id or config.bin.id)
+        paths = [os.path.abspath(p) for p in args.from_recording]
+        if len(set(paths)) != len(paths):
+            raise ConfigError("--from-recording names the same file twice")
+        if args.journal:
+            check_output(args.journal, force=args.force, inputs=paths, option="--journal")
+    except (ConfigError, OutputError, wire.WireError) as exc:
+        print(f"siloquake agent: {exc}", file=sys.stderr)
+        return 2
+    from agent.service.offline import alert_json, run_recordings
+    from replay.recovery import format_report
+
+    with contextlib.redirect_stdout(sys.stderr if args.json else sys.stdout):  # its heartbeat
+        ensure_compiled(hht=not args.no_hht, say=lambda line: say(f"agent: {line}"))
+    stopped = threading.Event()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        previous = {
+            sig: signal.signal(sig, lambda *_: stopped.set())
+            for sig in (signal.SIGINT, signal.SIGTERM)
+        }
+
+    def on_step(run, step) -> None:
+        if not args.json:
+            _print_step(step)
+            return
+        for e in step.alerts:
+            print(json.dumps(alert_json(run.index, run.start_ns, e, config)), flush=True)
+
+    with contextlib.ExitStack() as stack:
+        recordings = []
+        for path in args.from_recording:
+            try:
+                rec = stack.enter_context(Recording(path))
+            except RecordingReadError as exc:
+                print(f"siloquake agent: {exc}", file=sys.stderr)
+                return 2
+            if not rec.recovery.has_magic:
+                print(f"siloquake agent: {path}: not an MCAP file", file=sys.stderr)
+                return 2
+            recordings.append(rec)
+        say(f"agent on bin {args.bin_id}: {len(recordings)} recording(s), no Zenoh")
+        try:
+            result = run_recordings(
+                recordings,
+                args.bin_id,
+                config,
+                args.journal,
+                force=args.force,
+                hht=not args.no_hht,
+                on_step=on_step,
+                console=say,
+                stop=stopped.is_set,
+            )
+        finally:
+            _restore(previous)
+    if stopped.is_set():
+        print("siloquake agent: interrupted; no journal written", file=sys.stderr)
+        return 130
+    for report in result.reports:
+        if not report.intact:
+            say(f"agent: warning: {format_report(report)}")
+    lost = result.data_lost
+    status = 1 if lost else 0
+    if not result.blocks:
+        say(f"siloquake agent: no block of bin {args.bin_id} in the recording(s)")
+        status = 2
+    for i, run in enumerate(result.runs):
+        if not args.json:
+            say(f"run {i} ({', '.join(os.path.basename(f) for f in run.files)}):")
+            say(format_summary(run.summary))
+    if lost:
+        say(
+            f"siloquake agent: {len(lost)} input(s) lost data: "
+            + "; ".join(
+                f"{os.path.basename(r.source)} ({r.blocks_lost} blocks"
+                + (f", {r.messages_lost} messages" if r.messages_lost is not None else "")
+                + " lost)"
+                for r in lost
+            )
+            + "; what was readable was processed"
+        )
+    if args.json:
+        summaries = [r.summary for r in result.runs]
+        raised = [e for s in summaries for e in s.journal if e.kind == "raised"]
+        by_rule: dict[str, int] = {}
+        for e in raised:
+            by_rule[e.rule] = by_rule.get(e.rule, 0) + 1
+        doc = {
+            "type": "summary",
+            "exit_status": status,
+            "bin_id": args.bin_id,
+            "inputs": list(args.from_recording),
+            "journal": args.journal,
+            "runs": [
+                {"files": r.files, "start_ns": r.start_ns, "blocks": r.summary.blocks}
+                for r in result.runs
+            ],
+            "blocks": result.blocks,
+            "bad_payloads": sum(s.bad_payloads for s in summaries),
+            "transitions": sum(len(s.journal) for s in summaries),
+            "raised": len(raised),
+            "raised_by_rule": by_rule,
+            "processing_s": round(sum(s.processing_s for s in summaries), 3),
+            "inputs_with_lost_data": [
+                {"file": r.source, "blocks_lost": r.blocks_lost, "messages_lost": r.messages_lost}
+                for r in lost
+            ],
+        }
+        print(json.dumps(doc), flush=True)
+    elif args.journal:
+        say(f"journal written: {args.journal}")
+    return status
 
 
 def _stop_on_signals(runtime: AgentRuntime) -> None:

@@ -93,11 +93,16 @@ def alert_record(bin_id: str, start_ns: int, e: AlertEvent) -> bytes:
 
 
 class AgentRuntime:
-    """Run one bin's agent on a Zenoh session until stopped, idle, or a duration has passed."""
+    """Run one bin's agent on a Zenoh session until stopped, idle, or a duration has passed.
+
+    With ``session=None`` nothing of Zenoh is declared and nothing is published: the caller
+    feeds the recorded payloads (:mod:`agent.service.offline`), and the same code builds and
+    journals the alert records as live.
+    """
 
     def __init__(
         self,
-        session: zenoh.Session,
+        session: zenoh.Session | None,
         bin_id: str,
         config: AgentConfig,
         make_viewer: Callable[[list[wire.ChannelInfo], int], Viewer] | None = None,
@@ -145,12 +150,14 @@ class AgentRuntime:
         self._history.extend(previous)
         if journal_path is not None:
             self._journal = open_journal(Path(journal_path), previous)
-        self._sub = PayloadSubscription(session, f"silo/{self.bin_id}/**", remote_only=True)
-        self._ack_sub = session.declare_subscriber(wire.ack_key(self.bin_id), self._on_ack_put)
-        self._ack_q = session.declare_queryable(wire.ack_key(self.bin_id), self._on_ack_query)
-        self._hist_q = session.declare_queryable(
-            wire.alert_history_key(self.bin_id), self._on_history
-        )
+        self._sub = self._ack_sub = self._ack_q = self._hist_q = self._status_q = None
+        if session is not None:
+            self._sub = PayloadSubscription(session, f"silo/{self.bin_id}/**", remote_only=True)
+            self._ack_sub = session.declare_subscriber(wire.ack_key(self.bin_id), self._on_ack_put)
+            self._ack_q = session.declare_queryable(wire.ack_key(self.bin_id), self._on_ack_query)
+            self._hist_q = session.declare_queryable(
+                wire.alert_history_key(self.bin_id), self._on_history
+            )
         # Fleet view (siloquake status): a snapshot made on the loop, answered from a copy.
         self._started_ns = time.time_ns()
         self._status_blocks = -1
@@ -158,7 +165,10 @@ class AgentRuntime:
         self._status_made = -math.inf
         self._mass_t_s = math.nan
         self._status = self.status_record()
-        self._status_q = session.declare_queryable(wire.status_key(self.bin_id), self._on_status)
+        if session is not None:
+            self._status_q = session.declare_queryable(
+                wire.status_key(self.bin_id), self._on_status
+            )
 
     # ------------------------------------------------------------ Zenoh callbacks (cheap only)
     def _queue_ack(self, payload: bytes) -> str:
@@ -342,7 +352,11 @@ class AgentRuntime:
             return  # drivers usually answer within a second; keep the data meanwhile
         if not channels:
             channels = _infos_from_blocks(data)
-        start_ns = runs[0].start_ns if runs else _first_t0_ns(data)
+        self._begin(channels, runs[0].start_ns if runs else _first_t0_ns(data), data)
+
+    def _begin(self, channels: list[wire.ChannelInfo], start_ns: int, data: list) -> None:
+        """Make the pipeline for ``channels`` on the run clock ``start_ns``; ``data`` are the
+        first input records received (``.key``, ``.payload``), which tell a mid-run start."""
         self.summary.start_ns = start_ns
         self.pipeline = BinPipeline(self.config, channels, start_ns=start_ns, hht=self.hht)
         first_s = (_first_t0_ns(data) - start_ns) / 1e9
@@ -511,6 +525,8 @@ class AgentRuntime:
         return self._seqs[name]
 
     def _put(self, key: str, payload: bytes, type_name: str | None) -> None:
+        if self.session is None:
+            return
         pub = self._pubs.get(key)
         if pub is None:
             # Reliable and blocking like the drivers': results and alerts wait, never dropped.
@@ -525,7 +541,8 @@ class AgentRuntime:
         self._closed = True
         ents = (self._sub, self._ack_sub, self._ack_q, self._hist_q, self._status_q)
         for ent in (*ents, *self._pubs.values()):
-            (ent.close if hasattr(ent, "close") else ent.undeclare)()
+            if ent is not None:
+                (ent.close if hasattr(ent, "close") else ent.undeclare)()
         self._meta.stop()
         if self._journal is not None:
             self._journal.close()
