@@ -46,7 +46,10 @@ from replay.mcap_reader import RecordedMessage, Recording
 from replay.player import replay_run_info
 from replay.recovery import RecoveryReport, build_report
 
-NO_METADATA_SCAN_S = 2.0  # blocks read for the channel list of a file without channel metadata
+# Log time read before the pipeline starts, as the live agent's first batch (what arrived before
+# the metadata answered): tells a run joined mid-way, and gives the channel list of files
+# without channel metadata.
+HEAD_S = 2.0
 
 
 @dataclass
@@ -150,7 +153,10 @@ def run_recordings(
         raise
     if writer is not None:
         writer.close()
-        commit(tmp, journal, force=force)
+        if stop():
+            os.unlink(tmp)  # interrupted: a journal of part of the files would mislead
+        else:
+            commit(tmp, journal, force=force)
     return result
 
 
@@ -180,13 +186,11 @@ def _head(messages: Iterator[RecordedMessage], run: wire.RunInfo, runtime: Agent
     first: list[RecordedMessage] = []
     for m in messages:
         first.append(m)
-        if run.channels or m.log_time_ns - first[0].log_time_ns > NO_METADATA_SCAN_S * 1e9:
+        if m.log_time_ns - first[0].log_time_ns > HEAD_S * 1e9:
             break
     if not first:
         return None
     channels = list(run.channels) or _infos_from_blocks(first)
-    # The live agent's first batch: what arrived before the metadata answered (the first
-    # messages); enough to tell a file that starts mid-run.
     t0s = []
     for m in first:
         try:

@@ -27,9 +27,10 @@ from tests.replay.test_recovery import _chunk_contents
 QUAKE_S = 14.0  # the built-in quake locks in at 10 s
 
 
-def _record(out, scenario: str, duration_s: float, split_s: float | None = None) -> None:
+def _record(out, scenario: str, duration_s: float, split_s: float | None = None, start_ns=None):
     args = ["record", "--from-sim", scenario, "--seed", "3", "--duration", str(duration_s)]
     args += ["--split-every", str(split_s)] if split_s else []
+    args += ["--start-ns", str(start_ns)] if start_ns else []
     assert main([*args, "--quiet", str(out)]) == 0
 
 
@@ -119,8 +120,10 @@ def test_parts_of_a_split_recording_are_one_run_with_the_same_journal(quake, tmp
     assert split.read_bytes() != before and not list(tmp_path.glob("*.partial"))
 
 
-def test_a_quiet_recording_raises_nothing(tmp_path, capsys):
-    _record(tmp_path / "quiet.mcap", "quiet", 12.0)
+def test_a_quiet_recording_raises_nothing_and_other_runs_are_separate(quake, tmp_path, capsys):
+    with Recording(str(quake / "quake.mcap")) as rec:
+        quake_start_ns = rec.runs()[0].start_ns
+    _record(tmp_path / "quiet.mcap", "quiet", 12.0, start_ns=quake_start_ns - 3600 * 10**9)
     capsys.readouterr()
     journal = tmp_path / "j.mcap"
     code = main(["agent", "--from-recording", str(tmp_path / "quiet.mcap"), "--journal",
@@ -130,6 +133,15 @@ def test_a_quiet_recording_raises_nothing(tmp_path, capsys):
     summary = json.loads(lines[-1])
     assert len(lines) == 1 and summary["raised"] == 0 and summary["blocks"] > 1000
     assert _journal(journal) == []
+    # The quiet run of an hour before and the quake: two runs, two pipelines, one journal
+    # that is the quake's alone (the quiet run's pipeline leaves nothing behind).
+    both, alone = tmp_path / "both.mcap", tmp_path / "alone.mcap"
+    files = [str(quake / "quake.mcap"), str(tmp_path / "quiet.mcap")]
+    assert main(["agent", "--from-recording", *files, "--journal", str(both), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.splitlines()[-1])
+    assert [r["files"] for r in summary["runs"]] == [[f] for f in files[::-1]]
+    assert main(["agent", "--from-recording", files[0], "--journal", str(alone)]) == 0
+    assert _journal(both) == _journal(alone) != []
 
 
 def test_a_damaged_recording_says_what_was_lost_and_exits_1(quake, tmp_path, capsys):
@@ -150,7 +162,9 @@ def test_a_damaged_recording_says_what_was_lost_and_exits_1(quake, tmp_path, cap
     assert summary["exit_status"] == 1
     (lost,) = summary["inputs_with_lost_data"]
     assert lost["messages_lost"] == sum(per.values())
-    assert _journal(tmp_path / "j.mcap") is not None  # what was readable was processed
+    # What was readable was processed: the quake (after the lost chunk) is in the journal.
+    records = [wire.decode_alert(p) for _, p in _journal(tmp_path / "j.mcap")]
+    assert any(r.rule == "quake_level" and r.kind == "raised" for r in records)
 
 
 def test_offline_options_are_checked(tmp_path, capsys):
