@@ -420,6 +420,15 @@ def run_offline(args: argparse.Namespace) -> int:
                 print(f"siloquake agent: {path}: not an MCAP file", file=sys.stderr)
                 return 2
             recordings.append(rec)
+        bins = {r.bin_id for rec in recordings for r in rec.runs()}
+        bins |= {i.bin_id for rec in recordings for i in rec.channel_infos().values()}
+        if bins and args.bin_id not in bins:
+            print(
+                f"siloquake agent: the recording(s) hold no data of bin {args.bin_id} (bins: "
+                f"{', '.join(sorted(bins))}); choose one with --bin-id",
+                file=sys.stderr,
+            )
+            return 2
         say(f"agent on bin {args.bin_id}: {len(recordings)} recording(s), no Zenoh")
         try:
             result = run_recordings(
@@ -447,7 +456,7 @@ def run_offline(args: argparse.Namespace) -> int:
         say(f"siloquake agent: no block of bin {args.bin_id} in the recording(s)")
         status = 2
     for i, run in enumerate(result.runs):
-        if not args.json:
+        if not args.json and run.summary.blocks:
             say(f"run {i} ({', '.join(os.path.basename(f) for f in run.files)}):")
             say(format_summary(run.summary))
     if lost:

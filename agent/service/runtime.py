@@ -331,6 +331,8 @@ class AgentRuntime:
         return self.pipeline.quality.latest_s if self.pipeline is not None else 0.0
 
     def _previous_history(self, journal_path, timeout_s: float) -> tuple[list[bytes], str]:
+        if self.session is None:
+            return [], "no Zenoh session"
         if journal_path is not None and Path(journal_path).exists():
             payloads, how = read_journal(journal_path)
             if payloads:

@@ -173,3 +173,11 @@ def test_offline_options_are_checked(tmp_path, capsys):
     assert main(["agent", "--from-recording", str(tmp_path / "none.mcap")]) == 2
     assert main(["agent", "--from-recording", "x.mcap", "--rrd", str(tmp_path / "v.rrd")]) == 2
     assert "--rrd does not apply" in capsys.readouterr().err
+
+
+def test_a_bin_the_recording_does_not_hold_is_refused_before_anything_is_written(quake, capsys):
+    journal = quake / "tlo9.mcap"
+    args = ["agent", "--from-recording", str(quake / "quake.mcap"), "--bin-id", "tlo9"]
+    assert main([*args, "--journal", str(journal)]) == 2
+    assert "no data of bin tlo9 (bins: tlo1)" in capsys.readouterr().err
+    assert not journal.exists()
