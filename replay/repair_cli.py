@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     if args.in_place and args.output:
         print("siloquake repair: --in-place and --output exclude each other", file=sys.stderr)
         return 2
-    dst = args.input if args.in_place else (args.output or default_output(args.input))
+    dst = args.input if args.in_place else (args.output or _default_output(args.input))
     # SIGTERM unwinds like Ctrl-C, so the temporary file is removed (a SIGKILL's is removed by
     # the next repair of the same output).
     previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))

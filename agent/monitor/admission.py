@@ -163,6 +163,11 @@ class Admission:
                 tr.new_length, tr.new_count = n, 1
             tr.new_next_seq = block.seq + 1
             if tr.new_count < ADOPT_AFTER:
+                if contiguous and n < tr.length:
+                    # a driver's last, partial read at a stop looks like this, and so does a
+                    # short block put ahead of the real one to push it out as a duplicate:
+                    # refused either way (the last 0.1 s of a run is not worth that risk)
+                    return f"{n} samples, the channel's blocks have {tr.length} (a partial read)"
                 return f"{n} samples, the channel's blocks have {tr.length}"
             tr.length = n
             tr.last_seq = -1  # the new stream's position is taken from this block

@@ -65,10 +65,8 @@ def _request_args(p: argparse.ArgumentParser) -> None:
 def register_alerts(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "alerts",
-        help="a bin's active alerts and alert history; --watch for live transitions",
         description="List what a bin's agent lists now (active and latched alerts), then its "
         "journal (oldest first). Exit status 1 if nobody answered.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--last", type=int, default=20, metavar="N", help="history records shown")
     p.add_argument("--watch", action="store_true", help="then print transitions until Ctrl-C")
@@ -80,10 +78,8 @@ def register_alerts(subparsers: argparse._SubParsersAction) -> None:
 def register_ack(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "ack",
-        help="acknowledge an alert and wait for the agent's confirmation",
         description="Acknowledge alert ID (0: every listed alert). Waits for the agent to "
         "publish the acknowledgement; exit status 1 if it was not delivered or not confirmed.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("alert_id", type=int, metavar="ID")
     p.add_argument("--note", default="", help="words journaled with the acknowledgement")
@@ -94,11 +90,9 @@ def register_ack(subparsers: argparse._SubParsersAction) -> None:
 def register_shelve(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "shelve",
-        help="shelve an alert's rule for a limited time (ISA-18.2), journaled",
         description="Shelve alert ID: its rule is not annunciated for DURATION; at expiry it "
         "unshelves by itself and is raised then if its condition still holds. Exit status 1 "
         "if the agent did not confirm.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("alert_id", type=int, metavar="ID")
     p.add_argument("--for", dest="duration", required=True, metavar="DURATION",

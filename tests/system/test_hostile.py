@@ -142,8 +142,12 @@ def test_garbage_unknown_channels_and_lying_blocks_neither_blind_nor_end_the_age
     assert not any("JUNK" in k or "SLOW" in k for k in pipe.quality.channels)
     refused = runtime.summary.refused
     assert sum(refused.by_key[k]["no channel metadata announced"] for k in junk) > 0
-    lied = refused.by_key["silo/tlo1/ni/accel/SN44327"]
-    assert sum(lied.values()) == lies, lied
+    lied = dict(refused.by_key["silo/tlo1/ni/accel/SN44327"])
+    # the drivers end the run with one shorter block per channel (whole seconds of samples),
+    # which admission refuses as a partial read (a short block could push a real one out)
+    tail = {r: n for r, n in lied.items() if r.endswith("(a partial read)")}
+    assert sum(tail.values()) == 1, lied
+    assert sum(lied.values()) - 1 == lies, lied
     assert pipe.continuity.channels["silo/tlo1/ni/accel/SN44327"].missing_blocks == 0
     assert not [q for q in runtime.summary.quality if "SN44327" in q and "-> clock" in q]
     assert any("admission:" in q for q in runtime.summary.quality)
@@ -158,9 +162,15 @@ def test_admission_judges_blocks_against_their_metadata_and_their_own_stream():
     adm = Admission()
     key = "silo/tlo1/ni/accel/SN44327"
     seen = []
-    for batch in drivers.blocks(3.0):
+    batches = list(drivers.blocks(3.0))
+    for i, batch in enumerate(batches):
         for b in batch:
-            assert adm.check(b.key, b, infos[b.key]) is None
+            reason = adm.check(b.key, b, infos[b.key])
+            if i == len(batches) - 1 and b.n < b.sample_rate_hz * 0.1 - 1:
+                # the run's last, partial read (drivers/sim_drivers.py) is refused as such
+                assert reason is not None and reason.endswith("(a partial read)"), reason
+                continue
+            assert reason is None, reason
             if b.key == key:
                 seen.append(b)
     last = seen[-1]
@@ -297,7 +307,8 @@ def test_recorder_flushes_every_record_on_time_also_when_streams_go_idle(procs, 
         time.sleep(2.5)  # streams idle: only the time-triggered flush can save the tail
         procs.kill("record")
         assert rec.returncode == -9
-    with Recording(str(out)) as r:
+    # a killed recorder never renamed its file: it is the .partial (docs/recording.md)
+    with Recording(str(out) + ".partial") as r:
         msgs = list(r.messages())
     got_alerts = [m for m in msgs if m.key == wire.alert_key("tlo1")]
     assert len(got_alerts) == 36
@@ -314,7 +325,10 @@ def test_a_corrupt_or_foreign_journal_is_moved_aside_never_replaced(procs, tmp_p
     originals = {p.name: p.read_bytes() for p in (corrupt, foreign)}
     with open_session(ZenohOptions(listen=[endpoint])):
         for name, path in (("a1", corrupt), ("a2", foreign)):
+            # --force: a journal that is not taken over is refused without it (and then moved
+            # aside, never replaced)
             args = ["--mode", "client", "--connect", endpoint, "--no-hht", "--journal", path]
+            args.append("--force")
             procs.start(name, "agent", *args, split_stderr=True)
         for name in ("a1", "a2"):
             procs.wait_text(name, "waiting for silo/")
@@ -381,7 +395,8 @@ def test_served_history_survives_a_recorder_restart(procs, tmp_path):  # noqa: F
         wait_until(lambda: len(fetch_alert_history(s, "tlo1", 1.0)) == 5, 30, "5 records served")
         time.sleep(1.5)  # > --flush-every: in the file
         procs.kill("r1")
-        procs.start("r2", "record", second, *client, "--history-from", first)
+        # the killed recorder's file is its .partial
+        procs.start("r2", "record", second, *client, "--history-from", f"{first}.partial")
         procs.wait_text("r2", "recording silo/**")
         wait_until(lambda: fetch_alert_history(s, "tlo1", 1.0), 30, "history served again")
         history = fetch_alert_history(s, "tlo1", 2.0)
