@@ -46,6 +46,11 @@ class BinConfig:
     feed_rate_kg_s: float = 0.0  # nominal conveyor feed onto the bin, 0: no feed
     has_tray: bool = True  # discharged ore lands on weighed tray beams (model bin, App. A)
     load_cell_rated_kg: float = 5000.0  # rated capacity of each of the 4 load cells (RSCC3/5T)
+    # The stream's exit speed v_out = W / (rho_b A_out): jet thrust W v_out on the load cells
+    # (thesis 6.2, Sommerfeld term), impact W (t_f + v_out / g) on the tray (docs/estimator.md)
+    bulk_density_kg_m3: float = 2480.0  # ore at 0-2 % moisture (thesis ch. 7; DEM used 2334)
+    outlet_diameter_m: float = 0.4  # model bin: 0.2-0.4 m openings; full scale 1.5 m
+    fall_height_m: float = 0.6  # outlet to the tray (or wagon) surface
 
 
 @dataclass(frozen=True)
@@ -149,7 +154,8 @@ def parse_config(raw: dict[str, Any]) -> AgentConfig:
     b = cfg.bin
     _id("bin.id", b.id)
     for name in ("stationary_mass_kg", "stiffness_n_per_m", "capacity_kg", "rated_outflow_kg_s",
-                 "load_cell_rated_kg"):  # fmt: skip
+                 "load_cell_rated_kg", "bulk_density_kg_m3", "outlet_diameter_m",
+                 "fall_height_m"):  # fmt: skip
         if not getattr(b, name) > 0:
             raise ConfigError(f"bin.{name} must be positive, got {getattr(b, name)}")
     if not 0 < b.lateral_stiffness_ratio <= 10:
@@ -203,6 +209,9 @@ def mass_config(b: BinConfig) -> MassConfig:
         rated_outflow_kg_s=b.rated_outflow_kg_s,
         expect_tray=b.has_tray,
         has_feed=b.feed_rate_kg_s > 0,
+        bulk_density_kg_m3=b.bulk_density_kg_m3,
+        outlet_diameter_m=b.outlet_diameter_m,
+        fall_height_m=b.fall_height_m,
     )
 
 

@@ -111,6 +111,7 @@ def _kf_kernel(
     leave_n: int,
     seg_n_max: float,
     has_feed: bool,
+    c_thr: float,
     x: np.ndarray,
     p: np.ndarray,
     st: np.ndarray,
@@ -128,6 +129,13 @@ def _kf_kernel(
     at ``clip_sigma`` innovation sigmas about the prediction (input of the settled fits);
     ``out_feed`` the feed (kg/s) the state machine assumes (measured while filling, held while
     the gate is open, 0 otherwise).
+
+    Measurement (thesis 6.2, variable-mass mechanics): while the gate is open the load cells
+    read the weight less the jet thrust of the outflow ``W v_out = c_thr g W^2`` (Sommerfeld
+    term, ``v_out = W / (rho_b A_out)``, ``c_thr = 1 / (rho_b A_out g)``, s^2/kg), so ``z =
+    M - c_thr W^2`` with ``W = feed - dM/dt`` the predicted outflow (>= 0); the sample is
+    corrected by the predicted thrust before the update (its Jacobian ``2 c_thr W``, ~0.14 s
+    at 200 kg/s, is left out of the gain).
 
     States and their tests are in outflow terms, ``outflow = feed - dM/dt``: idle -> filling /
     discharging when the net rate exceeds ``max(thr_on, nsig sigma)``; filling ->
@@ -163,6 +171,10 @@ def _kf_kernel(
         p01 = p[0, 1] + dt * p[1, 1] + qc * dt * dt / 2.0
         p11 = p[1, 1] + qc * dt
         if np.isfinite(zn):
+            if st[_STATE] == 2.0 or st[_STATE] == 3.0:
+                w_pred = (st[_FEED] if st[_STATE] == 3.0 else 0.0) - x[1]
+                if w_pred > 0.0:
+                    zn += c_thr * w_pred * w_pred
             nu = zn - x[0]
             s = p00 + r
             st[_R_HAT] = max((1.0 - a_r) * r + a_r * (nu * nu - p00), r_floor)
@@ -492,6 +504,7 @@ def _tray_kernel(
     flow: np.ndarray,
     state: np.ndarray,
     fall_time_s: float,
+    c_thr: float,
     tol_kg: float,
     reset_drop_kg: float,
     hold_n: int,
@@ -501,9 +514,12 @@ def _tray_kernel(
 ) -> None:
     """Mass balance ``bin + tray`` against its reference, per tray sample.
 
-    The tray reading includes the impact of the falling stream (W t_f), which equals the mass in
-    flight, so the balance needs no in-flight term; the tolerance still grows by ``W t_f`` to
-    cover flow changes during the fall and 3 sigma of the bin estimate."""
+    The tray reading includes the impact of the falling stream, ``W (t_f + v_out / g)``: ``W t_f``
+    equals the mass in flight, the rest ``c_thr W^2`` (``c_thr = 1 / (rho_b A_out g)``, the
+    stream's momentum at the outlet) is the counterpart of the jet thrust the bin estimate has
+    already added back, so it is taken off here (``flow``: the load-cell-only outflow); the
+    tolerance still grows by ``W t_f`` to cover flow changes during the fall and 3 sigma of the
+    bin estimate."""
     for j in range(tray.shape[0]):
         tj = tray[j]
         if not (np.isfinite(tj) and np.isfinite(bin_m[j])):
@@ -511,7 +527,8 @@ def _tray_kernel(
             out_flag[j] = st[_T_FLAG]
             continue
         in_flight = abs(flow[j]) * fall_time_s
-        b = bin_m[j] + tj
+        w_out = max(flow[j], 0.0)
+        b = bin_m[j] + tj - c_thr * w_out * w_out
         out_balance[j] = b
         emptied = st[_T_HAVE_REF] > 0.0 and tj < st[_T_PREV_TRAY] - reset_drop_kg
         st[_T_PREV_TRAY] = tj
@@ -542,11 +559,10 @@ def _tray_kernel(
 # forward state: init, D, W, P00, P01, P11, t_prev, q scale, previous reading, epoch
 _F_INIT, _F_D, _F_W, _F_P00, _F_P01, _F_P11, _F_T, _F_SCALE, _F_RPREV, _F_EPOCH = range(10)
 _N_FUSE = 10
-# parameters: fall time, R, relative diffusion, diffusion floor, reset drop, clip, adapt gain,
-# scale min, scale max, initial flow variance
-_FP_TF, _FP_R, _FP_QREL, _FP_QFLOOR, _FP_DROP, _FP_CLIP, _FP_GAIN, _FP_SMIN, _FP_SMAX, _FP_PW0 = (
-    range(10)
-)
+# parameters: fall time at rest, R, relative diffusion, diffusion floor, reset drop, clip, adapt
+# gain, scale min, scale max, initial flow variance, thrust coefficient 1 / (rho_b A_out g)
+(_FP_TF, _FP_R, _FP_QREL, _FP_QFLOOR, _FP_DROP, _FP_CLIP, _FP_GAIN, _FP_SMIN, _FP_SMAX, _FP_PW0,
+ _FP_CQ) = range(11)  # fmt: skip
 
 
 @njit(cache=True)
@@ -568,13 +584,19 @@ def _fuse_forward(
     Model: ``D' = W``, ``W' = `` white noise of intensity ``q = s (q_rel W^2 + q_floor)``
     (kg^2/s^3; integrated random walk, Bar-Shalom et al. 2001, 6.2.2), ``s`` adapted by
     covariance matching of the normalised innovations (Mehra 1972) within [s_min, s_max].
-    Measurement (tray reading at ``t``, ``t_f`` = fall time): ``r = D(t - t_f) + t_f W(t - t_f)``
-    (landed ore plus the impact of the stream, momentum flux ``W g t_f`` / g), noise ``R``.
+    Measurement (tray reading at ``t``; ``t_0 = sqrt(2 h / g)``, the fall time from rest, places
+    the node): ``r = D(t - t_0) + t_0 W + c W^2`` with ``W = W(t - t_0)``, ``c = 1 / (rho_b A_out
+    g)``, noise ``R``. The stream leaves the outlet at ``v_out = W / (rho_b A_out)``, so it lands
+    after ``t_f = (sqrt(v_out^2 + 2 g h) - v_out) / g`` and hits at ``v_out + g t_f``: landed
+    ore ``D(t - t_f) = D(t - t_0) + W (t_0 - t_f)`` plus impact ``W (t_f + v_out / g)`` is the
+    expression above to first order in the flow's change over the fall (docs/estimator.md
+    section 3); linearised (extended Kalman filter) as ``H = [1, t_0 + 2 c W]``.
     A drop of the reading by more than ``reset_drop`` (tray emptied) restarts the filter and
     the epoch. Outputs per node: filtered and predicted state (n, 2) and covariance (n, 3) as
     (P00, P01, P11); ``out_epoch`` -1 before the first tray sample."""
     tf = prm[_FP_TF]
     rr = prm[_FP_R]
+    cq = prm[_FP_CQ]
     for i in range(tn.shape[0]):
         r = meas[i]
         is_m = np.isfinite(r)
@@ -618,17 +640,20 @@ def _fuse_forward(
         p01 = a01 + q * dt * dt / 2.0
         p11 = a11 + q * dt
         e2 = 0.0
+        wp = max(w, 0.0)
+        hk = tf + 2.0 * cq * wp  # dr/dW
+        r_pred = d + tf * w + cq * wp * wp
         if is_m:
-            nu = r - (d + tf * w)
-            s = p00 + 2.0 * tf * p01 + tf * tf * p11 + rr
+            nu = r - r_pred
+            s = p00 + 2.0 * hk * p01 + hk * hk * p11 + rr
             e2 = nu * nu / s
             thr = prm[_FP_CLIP] ** 2
             if e2 > thr and dt > 0.0:
                 # manoeuvre (gate opening, bin running empty, surge): the flow changed more
                 # than the random walk allows; raise this step's process noise so that the
                 # innovation is plausible at the threshold (fading-memory reset)
-                hq = dt**3 / 3.0 + tf * dt * dt + tf * tf * dt
-                q_need = (nu * nu / thr - (a00 + 2.0 * tf * a01 + tf * tf * a11 + rr)) / hq
+                hq = dt**3 / 3.0 + hk * dt * dt + hk * hk * dt
+                q_need = (nu * nu / thr - (a00 + 2.0 * hk * a01 + hk * hk * a11 + rr)) / hq
                 if q_need > q:
                     q = q_need
                     p00 = a00 + q * dt**3 / 3.0
@@ -640,11 +665,11 @@ def _fuse_forward(
         out_pp[i, 1] = p01
         out_pp[i, 2] = p11
         if is_m:
-            # H = [1, tf]
-            hp0 = p00 + tf * p01
-            hp1 = p01 + tf * p11
-            s = hp0 + tf * hp1 + rr
-            nu = r - (d + tf * w)
+            # H = [1, hk]
+            hp0 = p00 + hk * p01
+            hp1 = p01 + hk * p11
+            s = hp0 + hk * hp1 + rr
+            nu = r - r_pred
             g = prm[_FP_GAIN]
             sc = fs[_F_SCALE] * (1.0 + g * (min(e2, 25.0) - 1.0))
             fs[_F_SCALE] = min(max(sc, prm[_FP_SMIN]), prm[_FP_SMAX])
@@ -771,6 +796,7 @@ def _fuse_output_kernel(
     lam: float,
     var_floor: float,
     calib2: float,
+    c_thr: float,
     cst: np.ndarray,
     out_m: np.ndarray,
     out_sm: np.ndarray,
@@ -782,16 +808,17 @@ def _fuse_output_kernel(
     samples ``off + j`` of ``z`` (load-cell mass, kg) and of the smoothed tray states ``xs``
     (D, W), ``ps`` (P00, P01, P11), ``epoch`` (-1: no tray yet).
 
-    ``b = z + D`` is the constant ``bin + tray`` content ``C``; its running inverse-variance
-    weighted mean (weights ``1 / var`` from the centred local variance of ``b`` over +-hw
-    samples: quiet idle periods dominate, pulse-laden discharge samples count little;
+    ``b = z + c_thr W^2 + D`` is the constant ``bin + tray`` content ``C`` (``c_thr W^2``: the
+    jet thrust the load cells miss, with the smoothed tray outflow ``W``); its running
+    inverse-variance weighted mean (weights ``1 / var`` from the centred local variance of ``b``
+    over +-hw samples: quiet idle periods dominate, pulse-laden discharge samples count little;
     exponential forgetting ``lam`` per sample; restarted while filling and when the tray epoch
     changes) gives the mass ``C - D``, its variance ``hw / sum(w)`` (pulse noise correlated over
-    ~hw samples) + ``P_DD`` + ``calib2`` + the excess of ``(mean_local(b) - C)^2`` over twice the
-    local variance (a departure from conservation in a quiet period). Mass >= 0, non-increasing
-    within a discharge and non-decreasing within a filling (thesis 6.3 step 2, per segment);
-    flow 0 in idle and >= 0 in a discharge. ``cst`` = (sum w, sum w b, epoch, previous mass,
-    previous state)."""
+    ~hw samples) + ``P_DD`` + ``calib2`` + the excess of ``(mean_local(b) - C)^2`` over twice
+    the local variance (a departure from conservation in a quiet period). Mass >= 0,
+    non-increasing within a discharge and non-decreasing within a filling (thesis 6.3 step 2,
+    per segment); flow 0 in idle and >= 0 in a discharge. ``cst`` = (sum w, sum w b, epoch,
+    previous mass, previous state)."""
     nb = z.shape[0]
     for j in range(state.shape[0]):
         i = off + j
@@ -809,7 +836,8 @@ def _fuse_output_kernel(
         s2 = 0.0
         for k in range(max(0, i - hw), min(nb, i + hw + 1)):
             if epoch[k] >= 0.0 and np.isfinite(z[k]):
-                bk = z[k] + xs[k, 0]
+                wk = max(xs[k, 1], 0.0)
+                bk = z[k] + c_thr * wk * wk + xs[k, 0]
                 cnt += 1
                 s1 += bk
                 s2 += bk * bk
@@ -824,7 +852,8 @@ def _fuse_output_kernel(
             cst[0] = 0.0
             cst[1] = 0.0
             cst[2] = ep
-        b = z[i] + xs[i, 0]
+        wk = max(xs[i, 1], 0.0)
+        b = z[i] + c_thr * wk * wk + xs[i, 0]
         if st != 1 and ep >= 0.0 and np.isfinite(b) and np.isfinite(var):
             w = 1.0 / var
             cst[0] = lam * cst[0] + w
@@ -903,10 +932,19 @@ class MassConfig:
     feed_sigma_relative : assumed steadiness of the conveyor feed while the gate is open (the
         feed is measured while the gate is closed and held): 1-sigma fraction of the feed.
     transition_search_s : how far back a detected transition is looked for (s).
-    calibration_sigma_kg : systematic 1-sigma of the mass (load-cell zero and gain, jet thrust
-        of the outflow), added to the noise term; default 1e-3 of capacity.
+    calibration_sigma_kg : systematic 1-sigma of the mass (load-cell zero and gain), added to
+        the noise term; default 1e-3 of capacity.
+    bulk_density_kg_m3 : bulk density of the ore at the outlet, kg/m^3 (default 2480, thesis
+        ch. 7 for 0-2 % moisture and the simulator's ore; the DEM of ch. 8 used 2334).
+    outlet_diameter_m : diameter of the outlet opening, m (default 0.4, the model bin's
+        fastest opening; 0.2-0.4 on the model, 1.5 on the full-scale TLO). With the density it
+        gives the stream's exit speed ``v_out = W / (rho_b A_out)``: the load cells read the
+        weight less the jet thrust ``W v_out`` (thesis 6.2, Sommerfeld term), and the tray the
+        impact ``W (t_f + v_out / g)`` (docs/estimator.md, section 3).
     tray_tolerance_kg : allowed mass-balance departure (default 2 % of capacity), kg.
-    fall_time_s : outlet-to-tray fall time (s), widens the tolerance by ``flow * fall_time``.
+    fall_height_m : outlet to the tray's surface, m (default 0.6, the model bin); its fall time
+        from rest ``sqrt(2 h / g)`` places the tray samples and widens the tolerance by
+        ``flow * fall_time``.
     tray_hold_s : a departure must persist this long to be flagged (s).
     fuse_tray : use the tray beams, where present, for the reported mass and flow (tray-aided
         Kalman/RTS smoother, mass conservation with the fall delay); the tray cross-check
@@ -947,8 +985,9 @@ class MassConfig:
     transition_search_s: float = 4.0
     calibration_sigma_kg: float | None = None
     tray_tolerance_kg: float | None = None
-    # stream leaving at v_out ~0.15-0.5 m/s over 0.6 m: (sqrt(v^2 + 2 g h) - v) / g = 0.30-0.34 s
-    fall_time_s: float = 0.32
+    bulk_density_kg_m3: float = 2480.0
+    outlet_diameter_m: float = 0.4
+    fall_height_m: float = 0.6
     tray_hold_s: float = 1.0
     gravity_m_s2: float = GRAVITY_M_S2
     fuse_tray: bool = True
@@ -966,8 +1005,8 @@ class MassConfig:
         for name in ("est_rate_hz", "smooth_half_width_s", "live_bandwidth_hz", "noise_time_s",
                      "clip_sigma", "hold_s", "tare_calibration_s", "gravity_m_s2",
                      "transition_search_s", "tray_hold_s", "tray_noise_kg", "leave_hold_s",
-                     "flow_diffusion_per_s", "offset_memory_s", "fall_time_s",
-                     "tray_smoother_lag_s"):  # fmt: skip
+                     "flow_diffusion_per_s", "offset_memory_s", "fall_height_m",
+                     "tray_smoother_lag_s", "bulk_density_kg_m3", "outlet_diameter_m"):  # fmt: skip
             val = getattr(self, name)
             if not (np.isfinite(val) and val > 0):
                 raise MassConfigError(f"{name} must be positive, got {val}")
@@ -1016,7 +1055,21 @@ class MassConfig:
         (a 100 t wagon in the 50 s of Table 6-5), and a conveyor feed. Keywords override."""
         kw.setdefault("rated_outflow_kg_s", 2000.0 * capacity_kg / 2.0e6)
         kw.setdefault("has_feed", True)
+        kw.setdefault("outlet_diameter_m", 1.5)
+        kw.setdefault("fall_height_m", 2.5)
         return cls.for_bin(capacity_kg, tare_kg, **kw)
+
+    @property
+    def fall_time_s(self) -> float:
+        """Fall time (s) of ore leaving the outlet at rest: ``sqrt(2 h / g)``."""
+        return float(np.sqrt(2.0 * self.fall_height_m / self.gravity_m_s2))
+
+    @property
+    def thrust_coefficient_s2_per_kg(self) -> float:
+        """``1 / (rho_b A_out g)`` (s^2/kg): the jet thrust of an outflow ``W`` (kg/s) is
+        ``W v_out = c g W^2`` (N), i.e. ``c W^2`` kg on the load cells."""
+        area = np.pi * self.outlet_diameter_m**2 / 4.0
+        return float(1.0 / (self.bulk_density_kg_m3 * area * self.gravity_m_s2))
 
     @property
     def flow_scale(self) -> float:
@@ -1197,6 +1250,7 @@ class MassEstimator:
         self._fus_prm = np.array([
             c.fall_time_s, c.tray_noise_kg**2, c.flow_diffusion_per_s, c.diffusion_floor,
             c.tray_tolerance, 5.0, 0.02, 0.1, 100.0, (0.1 * c.capacity_kg) ** 2,
+            c.thrust_coefficient_s2_per_kg,
         ])  # fmt: skip
         self._fus_st = np.zeros(_N_FUSE)
         self._fus_q: list[tuple[float, np.ndarray]] = []
@@ -1275,6 +1329,7 @@ class MassEstimator:
             min(1.0, self.dt / c.noise_time_s), c.clip_sigma, c.flow_on, c.flow_off,
             c.flow_off_relative, c.significance, max(1, round(c.hold_s / self.dt)),
             max(1, round(c.leave_hold_s / self.dt)), max(1.0, c.noise_time_s / self.dt), c.has_feed,
+            c.thrust_coefficient_s2_per_kg,
             self._x, self._p, self._st, m_l, md_l, smd_l, st_l, sw, zw, feed_l,
         )  # fmt: skip
         # --- history and noise level
@@ -1425,7 +1480,7 @@ class MassEstimator:
         _fuse_output_kernel(
             self._z[lo - self._g0 : hi - self._g0], xs, ps, self._fus_ep[nodes], hw, j0 - lo,
             state.astype(np.int64), lam, self.cfg.noise_floor**2, self.cfg.calibration_sigma**2,
-            self._off_st, m_f, sm_f, f_f, sf_f, ok,
+            self.cfg.thrust_coefficient_s2_per_kg, self._off_st, m_f, sm_f, f_f, sf_f, ok,
         )  # fmt: skip
         # trim the node history: keep from the first node still needed next time
         need = j0 + n - hw - 2
@@ -1471,6 +1526,11 @@ class MassEstimator:
             sig_v = np.where(open_, np.hypot(sig_v, extra), sig_v)
             f, sf, o, so = self._last_feed
             self._last_feed = (f, sf, o, np.where(open_, np.hypot(so, extra), so))
+            # the load cells read M - c W^2 while the gate is open (jet thrust, thesis 6.2):
+            # the fits see z, so the thrust of the settled outflow is added back; the flow's
+            # own bias 2 c W W' (~1 % where the flow speeds up) is left
+            w_out = np.where(open_, np.maximum(o, 0.0), 0.0)
+            m = m + self.cfg.thrust_coefficient_s2_per_kg * w_out**2
         times = self._time(np.arange(j0, j0 + n))
         g_rel = np.arange(j0, j0 + n) - self._g0
         zz = self._z[np.clip(g_rel, 0, max(self._z.size - 1, 0))] if self._z.size else m
@@ -1564,7 +1624,8 @@ class MassEstimator:
         flag = np.empty(n)
         c = self.cfg
         _tray_kernel(
-            tray, cols[0], cols[1], cols[2], state, c.fall_time_s, c.tray_tolerance,
+            tray, cols[0], cols[1], cols[2], state, c.fall_time_s,
+            c.thrust_coefficient_s2_per_kg, c.tray_tolerance,
             c.tray_tolerance, max(1, round(c.tray_hold_s * self.tray_rate_hz)),
             self._tray_st, bal, flag,
         )  # fmt: skip

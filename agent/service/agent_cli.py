@@ -460,6 +460,9 @@ def bin_config_from_scenario(scenario: Any, bin_id: str = "tlo1") -> BinConfig:
         feed_rate_kg_s=scenario.feed.rate_kg_s if scenario.feed is not None else 0.0,
         has_tray=geo.has_tray,
         load_cell_rated_kg=scenario.instruments.lc_rated_kg,
+        bulk_density_kg_m3=ore.bulk_density_kg_m3,
+        outlet_diameter_m=geo.outlet_diameter_m,
+        fall_height_m=geo.fall_height_m,
     )
 
 

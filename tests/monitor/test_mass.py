@@ -35,6 +35,9 @@ def _run(name, seed=0, duration=None, scenario=None):
 
 
 def _model_config(sc, **kw):
+    kw.setdefault("outlet_diameter_m", sc.bin.outlet_diameter_m)
+    kw.setdefault("bulk_density_kg_m3", sc.ore.bulk_density_kg_m3)
+    kw.setdefault("fall_height_m", sc.bin.fall_height_m)
     return mass.MassConfig(
         capacity_kg=sc.bin.capacity_kg, tare_kg=sc.structure.stationary_mass_kg, **kw
     )
