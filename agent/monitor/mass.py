@@ -559,9 +559,9 @@ def _tray_kernel(
 # forward state: init, D, W, P00, P01, P11, t_prev, q scale, previous reading, epoch
 _F_INIT, _F_D, _F_W, _F_P00, _F_P01, _F_P11, _F_T, _F_SCALE, _F_RPREV, _F_EPOCH = range(10)
 _N_FUSE = 10
-# parameters: fall time at rest, R, relative diffusion, diffusion floor, reset drop, clip, adapt
+# parameters: fall height (m), R, relative diffusion, diffusion floor, reset drop, clip, adapt
 # gain, scale min, scale max, initial flow variance, thrust coefficient 1 / (rho_b A_out g)
-(_FP_TF, _FP_R, _FP_QREL, _FP_QFLOOR, _FP_DROP, _FP_CLIP, _FP_GAIN, _FP_SMIN, _FP_SMAX, _FP_PW0,
+(_FP_H, _FP_R, _FP_QREL, _FP_QFLOOR, _FP_DROP, _FP_CLIP, _FP_GAIN, _FP_SMIN, _FP_SMAX, _FP_PW0,
  _FP_CQ) = range(11)  # fmt: skip
 
 
@@ -569,6 +569,7 @@ _N_FUSE = 10
 def _fuse_forward(
     tn: np.ndarray,
     meas: np.ndarray,
+    tfn: np.ndarray,
     prm: np.ndarray,
     fs: np.ndarray,
     out_x: np.ndarray,
@@ -584,21 +585,21 @@ def _fuse_forward(
     Model: ``D' = W``, ``W' = `` white noise of intensity ``q = s (q_rel W^2 + q_floor)``
     (kg^2/s^3; integrated random walk, Bar-Shalom et al. 2001, 6.2.2), ``s`` adapted by
     covariance matching of the normalised innovations (Mehra 1972) within [s_min, s_max].
-    Measurement (tray reading at ``t``; ``t_0 = sqrt(2 h / g)``, the fall time from rest, places
-    the node): ``r = D(t - t_0) + t_0 W + c W^2`` with ``W = W(t - t_0)``, ``c = 1 / (rho_b A_out
-    g)``, noise ``R``. The stream leaves the outlet at ``v_out = W / (rho_b A_out)``, so it lands
-    after ``t_f = (sqrt(v_out^2 + 2 g h) - v_out) / g`` and hits at ``v_out + g t_f``: landed
-    ore ``D(t - t_f) = D(t - t_0) + W (t_0 - t_f)`` plus impact ``W (t_f + v_out / g)`` is the
-    expression above to first order in the flow's change over the fall (docs/estimator.md
-    section 3); linearised (extended Kalman filter) as ``H = [1, t_0 + 2 c W]``.
+    Measurement (tray reading at ``t``, placed at its source time ``t - t_f``, ``t_f = tfn[i]``):
+    ``r = D + t_f W + c W^2`` (``c = 1 / (rho_b A_out g)``, noise ``R``): the stream leaves the
+    outlet at ``v_out = W / (rho_b A_out)``, lands after ``t_f = (sqrt(v_out^2 + 2 g h) -
+    v_out) / g`` and hits at ``v_out + g t_f``, so the beams read the landed ore plus the
+    impact ``W (t_f + v_out / g)`` (docs/estimator.md section 3). ``t_f`` comes from the
+    filter's outflow before the sample (it sets where the node sits); the rest is linearised
+    (extended Kalman filter) as ``H = [1, t_f + 2 c W]``. ``tfn`` is ignored at output nodes.
     A drop of the reading by more than ``reset_drop`` (tray emptied) restarts the filter and
     the epoch. Outputs per node: filtered and predicted state (n, 2) and covariance (n, 3) as
     (P00, P01, P11); ``out_epoch`` -1 before the first tray sample."""
-    tf = prm[_FP_TF]
     rr = prm[_FP_R]
     cq = prm[_FP_CQ]
     for i in range(tn.shape[0]):
         r = meas[i]
+        tf = tfn[i]
         is_m = np.isfinite(r)
         if is_m and fs[_F_INIT] > 0.0 and r < fs[_F_RPREV] - prm[_FP_DROP]:
             fs[_F_INIT] = 0.0
@@ -1064,6 +1065,13 @@ class MassConfig:
         """Fall time (s) of ore leaving the outlet at rest: ``sqrt(2 h / g)``."""
         return float(np.sqrt(2.0 * self.fall_height_m / self.gravity_m_s2))
 
+    def fall_time_at_s(self, outflow_kg_s: float) -> float:
+        """Fall time (s) to the tray of a stream leaving the outlet at ``v_out = W / (rho_b
+        A_out)``: ``(sqrt(v_out^2 + 2 g h) - v_out) / g``."""
+        g = self.gravity_m_s2
+        v = outflow_kg_s * self.thrust_coefficient_s2_per_kg * g
+        return float((np.sqrt(v * v + 2.0 * g * self.fall_height_m) - v) / g)
+
     @property
     def thrust_coefficient_s2_per_kg(self) -> float:
         """``1 / (rho_b A_out g)`` (s^2/kg): the jet thrust of an outflow ``W`` (kg/s) is
@@ -1248,7 +1256,7 @@ class MassEstimator:
         # tray-aided mass and flow (Kalman filter + fixed-lag RTS smoother on tray nodes)
         c = config
         self._fus_prm = np.array([
-            c.fall_time_s, c.tray_noise_kg**2, c.flow_diffusion_per_s, c.diffusion_floor,
+            c.fall_height_m, c.tray_noise_kg**2, c.flow_diffusion_per_s, c.diffusion_floor,
             c.tray_tolerance, 5.0, 0.02, 0.1, 100.0, (0.1 * c.capacity_kg) ** 2,
             c.thrust_coefficient_s2_per_kg,
         ])  # fmt: skip
@@ -1413,7 +1421,8 @@ class MassEstimator:
     # ---------------------------------------------------------------------------------------
     def _fuse_advance(self) -> None:
         """Run the tray Kalman filter over the queued tray samples and the estimator-grid output
-        nodes up to the newest tray sample's source time (``t - fall_time``)."""
+        nodes up to the newest tray sample's source time (``t - t_f``, with the fall time of a
+        stream leaving at the filter's current outflow)."""
         if not self.cfg.fuse_tray:
             self._fus_q = []
             return
@@ -1421,7 +1430,9 @@ class MassEstimator:
             return
         t_parts = [t0 + np.arange(a.size) / self.tray_rate_hz for t0, a in self._fus_q]
         r = np.concatenate([a for _, a in self._fus_q])
-        s_t = np.concatenate(t_parts) - self.cfg.fall_time_s
+        w_now = max(self._fus_st[_F_W], 0.0) if self._fus_st[_F_INIT] > 0.0 else 0.0
+        tf = self.cfg.fall_time_at_s(w_now)
+        s_t = np.concatenate(t_parts) - tf
         self._fus_q = []
         keep = s_t > self._fus_s_last
         r, s_t = r[keep], s_t[keep]
@@ -1433,9 +1444,10 @@ class MassEstimator:
         self._fus_g_next = max(g1, self._fus_g_next)
         tn = np.concatenate([s_t, self._time(g_new)])
         meas = np.concatenate([r, np.full(g_new.size, np.nan)])
+        tfn = np.concatenate([np.full(s_t.size, tf), np.zeros(g_new.size)])
         gi = np.concatenate([np.full(s_t.size, -1, dtype=np.int64), g_new])
         o = np.argsort(tn, kind="stable")
-        tn, meas, gi = tn[o], meas[o], gi[o]
+        tn, meas, tfn, gi = tn[o], meas[o], tfn[o], gi[o]
         n = tn.size
         x, p, xp, pp, ep = (
             np.empty((n, 2)),
@@ -1444,7 +1456,7 @@ class MassEstimator:
             np.empty((n, 3)),
             np.empty(n),
         )
-        _fuse_forward(tn, meas, self._fus_prm, self._fus_st, x, p, xp, pp, ep)
+        _fuse_forward(tn, meas, tfn, self._fus_prm, self._fus_st, x, p, xp, pp, ep)
         self._fus_tn = np.concatenate([self._fus_tn, tn])
         self._fus_g = np.concatenate([self._fus_g, gi])
         self._fus_x = np.concatenate([self._fus_x, x])
