@@ -590,7 +590,7 @@ def _fuse_forward(
     outlet at ``v_out = W / (rho_b A_out)``, lands after ``t_f = (sqrt(v_out^2 + 2 g h) -
     v_out) / g`` and hits at ``v_out + g t_f``, so the beams read the landed ore plus the
     impact ``W (t_f + v_out / g)`` (docs/estimator.md section 3). ``t_f`` comes from the
-    filter's outflow before the sample (it sets where the node sits); the rest is linearised
+    outflow the tray showed before the sample (it sets where the node sits); the rest is linearised
     (extended Kalman filter) as ``H = [1, t_f + 2 c W]``. ``tfn`` is ignored at output nodes.
     A drop of the reading by more than ``reset_drop`` (tray emptied) restarts the filter and
     the epoch. Outputs per node: filtered and predicted state (n, 2) and covariance (n, 3) as
@@ -1065,12 +1065,12 @@ class MassConfig:
         """Fall time (s) of ore leaving the outlet at rest: ``sqrt(2 h / g)``."""
         return float(np.sqrt(2.0 * self.fall_height_m / self.gravity_m_s2))
 
-    def fall_time_at_s(self, outflow_kg_s: float) -> float:
+    def fall_time_at_s(self, outflow_kg_s: np.ndarray) -> np.ndarray:
         """Fall time (s) to the tray of a stream leaving the outlet at ``v_out = W / (rho_b
-        A_out)``: ``(sqrt(v_out^2 + 2 g h) - v_out) / g``."""
+        A_out)`` (``outflow_kg_s`` W, any shape): ``(sqrt(v_out^2 + 2 g h) - v_out) / g``."""
         g = self.gravity_m_s2
-        v = outflow_kg_s * self.thrust_coefficient_s2_per_kg * g
-        return float((np.sqrt(v * v + 2.0 * g * self.fall_height_m) - v) / g)
+        v = np.asarray(outflow_kg_s, dtype=np.float64) * self.thrust_coefficient_s2_per_kg * g
+        return (np.sqrt(v * v + 2.0 * g * self.fall_height_m) - v) / g
 
     @property
     def thrust_coefficient_s2_per_kg(self) -> float:
@@ -1270,6 +1270,8 @@ class MassEstimator:
         self._fus_pp = np.empty((0, 3))
         self._fus_ep = np.empty(0)
         self._fus_s_last = -np.inf
+        self._fus_hist_t = np.empty(0)  # recent finite tray readings (s, kg): their outflow
+        self._fus_hist_r = np.empty(0)
         self._fus_g_next = 0
         self._fus_hw = max(2, round(0.5 / self.dt))  # half window of the local variance of b
         self._off_st = np.array([0.0, 0.0, -2.0, 0.0, -1.0])
@@ -1421,8 +1423,8 @@ class MassEstimator:
     # ---------------------------------------------------------------------------------------
     def _fuse_advance(self) -> None:
         """Run the tray Kalman filter over the queued tray samples and the estimator-grid output
-        nodes up to the newest tray sample's source time (``t - t_f``, with the fall time of a
-        stream leaving at the filter's current outflow)."""
+        nodes up to the newest tray sample's source time (``t - t_f``, with the fall time of the
+        stream at the outflow the tray showed just before, :meth:`_tray_outflow_before`)."""
         if not self.cfg.fuse_tray:
             self._fus_q = []
             return
@@ -1430,12 +1432,12 @@ class MassEstimator:
             return
         t_parts = [t0 + np.arange(a.size) / self.tray_rate_hz for t0, a in self._fus_q]
         r = np.concatenate([a for _, a in self._fus_q])
-        w_now = max(self._fus_st[_F_W], 0.0) if self._fus_st[_F_INIT] > 0.0 else 0.0
-        tf = self.cfg.fall_time_at_s(w_now)
-        s_t = np.concatenate(t_parts) - tf
+        t_tr = np.concatenate(t_parts)
+        tf = self.cfg.fall_time_at_s(self._tray_outflow_before(t_tr, r))
+        s_t = t_tr - tf
         self._fus_q = []
         keep = s_t > self._fus_s_last
-        r, s_t = r[keep], s_t[keep]
+        r, s_t, tf = r[keep], s_t[keep], tf[keep]
         if not s_t.size:
             return
         self._fus_s_last = float(s_t[-1])
@@ -1444,7 +1446,7 @@ class MassEstimator:
         self._fus_g_next = max(g1, self._fus_g_next)
         tn = np.concatenate([s_t, self._time(g_new)])
         meas = np.concatenate([r, np.full(g_new.size, np.nan)])
-        tfn = np.concatenate([np.full(s_t.size, tf), np.zeros(g_new.size)])
+        tfn = np.concatenate([tf, np.zeros(g_new.size)])
         gi = np.concatenate([np.full(s_t.size, -1, dtype=np.int64), g_new])
         o = np.argsort(tn, kind="stable")
         tn, meas, tfn, gi = tn[o], meas[o], tfn[o], gi[o]
@@ -1464,6 +1466,29 @@ class MassEstimator:
         self._fus_xp = np.concatenate([self._fus_xp, xp])
         self._fus_pp = np.concatenate([self._fus_pp, pp])
         self._fus_ep = np.concatenate([self._fus_ep, ep])
+
+    def _tray_outflow_before(self, t: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """Outflow (kg/s, >= 0) the tray readings ``r`` at ``t`` (s) show over the 0.5 s before
+        each sample: the slope between the last finite reading before it and the first one at
+        most 0.5 s earlier (0 without two). It only sets where a sample sits (``t_f`` changes by
+        ``c`` ~3e-4 s per kg/s), so this coarse value suffices, and it depends on the readings
+        alone, not on how they were cut into blocks."""
+        fin = np.isfinite(r)
+        ht = np.concatenate([self._fus_hist_t, t[fin]])
+        hr = np.concatenate([self._fus_hist_r, r[fin]])
+        w = np.zeros(t.size)
+        if ht.size:
+            ia = np.searchsorted(ht, t, side="left") - 1
+            ok = ia >= 0
+            ia = np.maximum(ia, 0)
+            ib = np.searchsorted(ht, ht[ia] - 0.5 - 1e-9, side="left")
+            ok &= ib < ia
+            with np.errstate(invalid="ignore", divide="ignore"):
+                slope = (hr[ia] - hr[ib]) / (ht[ia] - ht[ib])
+            w = np.where(ok, np.maximum(slope, 0.0), 0.0)
+            keep = ht > ht[-1] - 1.0
+            self._fus_hist_t, self._fus_hist_r = ht[keep], hr[keep]
+        return w
 
     def _fuse_settled(self, j0: int, settled: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
         """Tray-aided mass ``C - D`` and flow ``W`` at the settled estimator indices j0 .. ;
