@@ -12,9 +12,11 @@ through any band filter ``B`` just low-passes the sum with ``1 - B``.
 Pipeline per block of load-cell samples (all SI):
 
 1. Block means to ``est_rate_hz`` (50 Hz) of ``z = sum / g - tare`` (kg).
-2. Live (causal) estimate: Kalman filter with state (ore mass, dM/dt) and white flow-acceleration
-   noise (constant-velocity model; Bar-Shalom, Li & Kirubarajan 2001, 6.3.2), process noise tied
-   to the running noise estimate so that its bandwidth is ``live_bandwidth_hz`` on any bin,
+2. Live (causal) estimate: Kalman filter with state (ore mass, dM/dt) and white
+   flow-acceleration noise (constant-velocity model; Bar-Shalom, Li & Kirubarajan 2001, 6.3.2),
+   process noise tied to the running noise estimate so that its bandwidth is
+   ``live_bandwidth_hz`` on any bin, samples taken while the gate is open corrected by the jet
+   thrust ``c W^2`` of the predicted outflow (thesis 6.2, docs/estimator.md section 3),
    innovations winsorised at ``clip_sigma``. Its rate drives the state machine idle / filling /
    discharging / discharging while filling, in outflow terms (``outflow = feed - dM/dt``, the
    feed measured while filling and held while the gate is open; threshold, significance, hold,
@@ -34,15 +36,17 @@ Pipeline per block of load-cell samples (all SI):
    kernel (the simulator's ~0.6 s flow noise) are not resolvable, because the pulse force occupies
    the same band; see docs/estimator.md.
 5. Mass conservation against the tray weighing beams (App. A): ``bin + tray`` must stay constant
-   while not filling (a falling stream's impact on the tray, W t_f, equals the mass in flight);
+   while not filling (the falling stream's impact on the tray, ``W (t_f + v_out / g)``, is the
+   mass in flight plus the jet thrust ``W v_out`` the load cells miss, thesis 6.2);
    a departure of the *load-cell-only* estimate beyond the tolerance for ``tray_hold_s`` sets
    ``QUALITY_TRAY_MISMATCH``, which also catches a drifting load cell.
 6. Tray-aided headline (where a tray is present, ``fuse_tray``): Kalman filter of the
    discharged mass ``D`` and the outflow ``W = D'`` (integrated random walk, diffusion adapted
    by covariance matching, fading-memory reset at a flow step) from the tray readings
-   ``r(t) = D(t - t_f) + t_f W(t - t_f)`` (landed ore + impact of the stream), fixed-lag
+   ``r(t) = D(t - t_f) + t_f W + c W^2`` (landed ore + impact of the stream leaving at
+   ``v_out = W / (rho_b A_out)``, ``c = 1 / (rho_b A_out g)``), fixed-lag
    Rauch-Tung-Striebel smoother (lag ``tray_smoother_lag_s``, fixed in time); the bin mass is
-   ``C - D`` with ``C = z + D`` (the conserved ``bin + tray`` content) weighed as an
+   ``C - D`` with ``C = z + c W^2 + D`` (the conserved ``bin + tray`` content) weighed as an
    inverse-variance running mean, so quiet periods dominate. Outputs ``fused`` True; the
    load-cell-only values stay available as ``lc_*`` (docs/estimator.md, section 3).
 
