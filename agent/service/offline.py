@@ -13,9 +13,9 @@ continue each other and are one run (one pipeline); any other file starts a new 
 pipeline, as an agent started afresh for it would. All runs write into the one journal, in time
 order; as in a live journal kept across runs, alert ids start again at 1 in each run.
 
-Differences from live, both deterministic where live is not: a channel missing from the files'
-metadata is taken on at its first block (live asks the drivers three times first), and a file
-with no channel metadata at all gets its channels from its first 2 s of blocks.
+As live, blocks on keys the files' metadata does not announce are refused by admission. One
+difference: a file with no channel metadata at all gets its channels from its first 2 s of
+blocks (a live agent would wait for drivers that a file cannot give).
 """
 
 from __future__ import annotations
@@ -31,13 +31,7 @@ from agent.monitor.alerts import AlertEvent
 from agent.monitor.config import AgentConfig
 from agent.monitor.pipeline import Step
 from agent.service.resume import open_journal
-from agent.service.runtime import (
-    AgentRuntime,
-    AgentSummary,
-    _info_from_block,
-    _infos_from_blocks,
-    _is_input,
-)
+from agent.service.runtime import AgentRuntime, AgentSummary, _is_input
 from drivers import wire
 from drivers.continuity import ContinuityTracker
 from drivers.outputs import commit, partial_path
@@ -198,18 +192,32 @@ def _head(messages: Iterator[RecordedMessage], run: wire.RunInfo, runtime: Agent
         except wire.WireError:
             continue
     start_ns = run.start_ns or (min(t0s) if t0s else first[0].log_time_ns)
-    runtime._begin(channels, start_ns, first)
+    # the live agent's admission of the announced channels (agent.monitor.admission)
+    runtime._begin(runtime._admissible(channels), start_ns, first)
     return first
 
 
+def _infos_from_blocks(received: list[RecordedMessage]) -> list[wire.ChannelInfo]:
+    """Minimal channel metadata from the first blocks, for a file that holds none (a live agent
+    would wait for the drivers' metadata, which a file without it can never give)."""
+    infos: dict[str, wire.ChannelInfo] = {}
+    for m in received:
+        if not _is_input(m.key):
+            continue
+        try:
+            b = wire.decode_block(m.payload)
+        except wire.WireError:
+            continue
+        infos.setdefault(b.key, wire.ChannelInfo(b.bin_id, b.source, b.device_id, b.channel_id,
+                                                 b.quantity, b.sample_rate_hz))  # fmt: skip
+    return list(infos.values())
+
+
 def _feed(runtime: AgentRuntime, m: RecordedMessage, on_step) -> None:
+    # as live: a block on a key the file's metadata does not announce is refused (counted in
+    # the summary's admission report), never guessed into a channel
     runtime._handle(m.key, m.payload, on_step)
-    if runtime._unknown:
-        infos = [_info_from_block(b) for b in runtime._unknown.values()]
-        added = runtime.pipeline.add_channels(infos)
-        if added:
-            runtime.summary.quality.append(f"channels joined late: {', '.join(sorted(added))}")
-        runtime._unknown = {}
+    runtime._unknown = False
 
 
 def alert_json(run: int, start_ns: int, e: AlertEvent, config: AgentConfig) -> dict:
