@@ -237,7 +237,7 @@ def test_a_simulated_discharge_exported_and_imported_raises_the_same_alarm(tmp_p
              "quantity": c.quantity, "position_m": list(c.position_m), "direction": c.direction,
              "range": [c.range_min, c.range_max], "noise_rms": c.noise_rms,
              "highpass_corners_hz": list(c.highpass_corners_hz), "sensor_model": c.sensor_model,
-             "expected_rate_hz": c.sample_rate_hz}  # fmt: skip
+             "expected_rate_hz": c.sample_rate_hz, "location": c.location}  # fmt: skip
         if c.beside_load_cell:
             e["beside_load_cell"] = c.beside_load_cell
         if c.quantity == "accel":
