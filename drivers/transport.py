@@ -196,11 +196,15 @@ def options_from_args(args: argparse.Namespace) -> ZenohOptions:
 
 
 @contextlib.contextmanager
-def open_session(options: ZenohOptions, wait_s: float = 0.0) -> Iterator[zenoh.Session]:
+def open_session(
+    options: ZenohOptions, wait_s: float = 0.0, retry_refused: bool = True
+) -> Iterator[zenoh.Session]:
     """Open a session and always close it (an unclosed session can hang interpreter exit).
 
     A client cannot open before what it connects to listens; with ``wait_s`` > 0 the open is
-    retried for that long (``math.inf``: until interrupted), saying once that it waits.
+    retried for that long (``math.inf``: until interrupted), saying once that it waits. A
+    session that something listening refuses (credentials, certificates) is retried too unless
+    ``retry_refused`` is False: then it is a :class:`TransportError` at once.
     """
     config = options.config()
     deadline = time.monotonic() + wait_s
@@ -216,6 +220,8 @@ def open_session(options: ZenohOptions, wait_s: float = 0.0) -> Iterator[zenoh.S
                 where = ", ".join(_config_endpoints(options.config(), "connect"))
                 print(f"waiting for {where} ...", flush=True)
                 refused = _refusal(options)
+                if refused and not retry_refused:
+                    raise TransportError(join_failure(options, exc)) from None
                 if refused:
                     print(f"  {refused}; retrying", file=sys.stderr, flush=True)
                 told = True

@@ -236,7 +236,10 @@ def run(args: argparse.Namespace) -> int:
     with contextlib.ExitStack() as stack:
         try:
             with contextlib.redirect_stdout(console):  # its "waiting for ..." line
-                session = stack.enter_context(open_session(options, wait_s=math.inf))
+                # a refused login is not a publisher that is not up yet: said at once
+                session = stack.enter_context(
+                    open_session(options, wait_s=math.inf, retry_refused=False)
+                )
         except KeyboardInterrupt:
             print("siloquake record: interrupted before anything was recorded", file=sys.stderr)
             return 130

@@ -359,7 +359,10 @@ def test_secured_deployment_refuses_and_logs_unauthorised_acknowledgements(secur
         # Identity from the network (issue 16): on the operator's own key the agent journals
         # the user the ACL let write it, not the payload's "who"; nobody else may write it.
         own = wire.user_ack_key(BIN, "siloquake-operator")
-        alarm = next(e for e in events if e.kind == "raised")
+        # the quake alarm (latched until acknowledged), not a warning that may have cleared
+        wait(lambda: any(e.kind == "raised" and e.rule == "quake_level" for e in events), 60,
+             "no quake alarm raised")  # fmt: skip
+        alarm = next(e for e in events if e.kind == "raised" and e.rule == "quake_level")
         with open_session(client("driver")) as intruder:
             time.sleep(0.2)
             forged = wire.encode_record(wire.AckMsg(alert_id=alarm.alert_id, who="x"))
