@@ -9,6 +9,7 @@ import math
 import os
 import signal
 import sys
+import time
 
 from drivers.cli_help import allow_negative_numbers
 from drivers.publisher import parse_speed, wait_for_subscriber
@@ -69,6 +70,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="wait up to S seconds for a subscriber before playing (0: don't wait)",
     )
     p.add_argument(
+        "--linger",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="keep answering metadata queries this long after the last block (late subscribers)",
+    )
+    p.add_argument(
         "--no-progress",
         action="store_true",
         help="no progress bar (it is shown only on a terminal anyway)",
@@ -91,6 +99,8 @@ def run(args: argparse.Namespace) -> int:
         options.config()  # checks the options and reads --zenoh-config, with a clear error
         if not (math.isfinite(args.wait_subscriber) and args.wait_subscriber >= 0):
             raise ValueError(f"--wait-subscriber must not be negative, got {args.wait_subscriber}")
+        if not (math.isfinite(args.linger) and args.linger >= 0):
+            raise ValueError(f"--linger must not be negative, got {args.linger}")
         for name in ("start", "end"):
             v = getattr(args, name)
             if v is not None and not (math.isfinite(v) and v >= 0):
@@ -166,6 +176,8 @@ def run(args: argparse.Namespace) -> int:
         previous = signal.signal(signal.SIGTERM, lambda *_: player.stop())
         try:
             stats = player.run()
+            if args.linger > 0:  # the metadata queryables stay up meanwhile
+                time.sleep(args.linger)
         except KeyboardInterrupt:
             player.stop()
             print("\ninterrupted", file=sys.stderr)

@@ -716,7 +716,7 @@ def replay_into_agent(
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     player = subprocess.Popen(
         [sys.executable, "-m", "agent.cli", "replay", str(recording), "--speed", "max",
-         "--listen", endpoint, "--wait-subscriber", str(wait_s)],
+         "--listen", endpoint, "--wait-subscriber", str(wait_s), "--linger", "5"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     try:
