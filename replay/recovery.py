@@ -255,19 +255,25 @@ def build_report(
     )
 
 
-def scan(rec: Recording) -> RecoveryReport:
-    """A full pass over every message of ``rec`` (nothing kept): its final report."""
+def note_message(rec: Recording, m, counts: dict[str, int], tracker: ContinuityTracker) -> None:
+    """Count one message of ``rec`` for its report and, for a sample block, follow its
+    channel's continuity (what :func:`build_report` needs from a pass over the messages)."""
     from replay.blocks import peek_block
 
+    counts[m.key] = counts.get(m.key, 0) + 1
+    if not m.raw and rec.record_type(m.channel_id) is None:
+        try:
+            tracker.observe(peek_block(m.payload))
+        except wire.WireError:
+            pass
+
+
+def scan(rec: Recording) -> RecoveryReport:
+    """A full pass over every message of ``rec`` (nothing kept): its final report."""
     counts: dict[str, int] = {}
     tracker = ContinuityTracker()
     for m in rec.messages():
-        counts[m.key] = counts.get(m.key, 0) + 1
-        if not m.raw and rec.record_type(m.channel_id) is None:
-            try:
-                tracker.observe(peek_block(m.payload))
-            except wire.WireError:
-                pass
+        note_message(rec, m, counts, tracker)
     return build_report(rec, counts, tracker)
 
 

@@ -38,7 +38,7 @@ from drivers.outputs import commit, partial_path
 from replay.blocks import peek_block
 from replay.mcap_reader import RecordedMessage, Recording
 from replay.player import replay_run_info
-from replay.recovery import RecoveryReport, build_report
+from replay.recovery import RecoveryReport, build_report, note_message
 
 # Log time read before the pipeline starts, as the live agent's first batch (what arrived before
 # the metadata answered): tells a run joined mid-way, and gives the channel list of files
@@ -163,12 +163,7 @@ def _messages(
         counts: dict[str, int] = {}
         tracker = ContinuityTracker()
         for m in rec.messages():
-            counts[m.key] = counts.get(m.key, 0) + 1
-            if not m.raw and rec.record_type(m.channel_id) is None:
-                try:
-                    tracker.observe(peek_block(m.payload))
-                except wire.WireError:
-                    pass
+            note_message(rec, m, counts, tracker)
             if accept(m.key):
                 yield m
         reports.append(build_report(rec, counts, tracker))
