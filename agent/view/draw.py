@@ -316,12 +316,7 @@ class Drawer:
     def flush_pending(self) -> None:
         """Send everything buffered (images, colours, series, texts): at close."""
         try:
-            for key, sp in self._spectro.items():
-                if sp.newest > -(2**61):
-                    self._spectro_emit(key, sp, sp.col_s, force=True)
-            self._send_levels(force=True)
-            self._send_columns()
-            self._send_texts()
+            self._send_buffered(force=True)
         except Exception as exc:
             self._error(f"{type(exc).__name__}: {exc}")
 
@@ -364,23 +359,27 @@ class Drawer:
             for ev in [*step.alerts, *step.quality]:
                 self._event(ev)
             if cut is not None and cut.due(self.data_t_s, check_size=i % 50 == 49):
-                self._send_columns()  # cut the file here
-                self._send_texts()
+                self._send_buffered(force=False)  # cut the file here
                 cut.rotate(self)
         self._send_levels()
         now = time.monotonic()
         rotate = cut is not None and self.data_t_s > cut.next_rotate_t_s  # cut at the boundary
         if force or rotate or stopping or now - self._last_send >= self._send_interval_s:
             self._last_send = now
-            if force:
-                for key, sp in self._spectro.items():
-                    if sp.newest > -(2**61):
-                        self._spectro_emit(key, sp, sp.col_s, force=True)
-                self._send_levels(force=True)
-            self._send_columns()
-            self._send_texts()
+            self._send_buffered(force)
             if cut is not None:
                 cut.rotate(self)
+
+    def _send_buffered(self, force: bool) -> None:
+        """Send the buffered series columns and texts; with ``force`` first every spectrogram
+        column and level still held back."""
+        if force:
+            for key, sp in self._spectro.items():
+                if sp.newest > -(2**61):
+                    self._spectro_emit(key, sp, sp.col_s, force=True)
+            self._send_levels(force=True)
+        self._send_columns()
+        self._send_texts()
 
     # ---- per item
     def _run_s(self, t_ns: int) -> float:
