@@ -132,11 +132,11 @@ def run_recordings(
                 continue  # nothing of this bin in these files
             off.start_ns = runtime.summary.start_ns
             for m in first:
-                _feed(runtime, m, step_cb)
+                runtime._handle(m.key, m.payload, step_cb)
             for m in messages:
                 if stop():
                     break
-                _feed(runtime, m, step_cb)
+                runtime._handle(m.key, m.payload, step_cb)
             runtime.summary.processing_s += time.process_time() - t
             runtime._journal = None
             runtime.close()
@@ -206,13 +206,6 @@ def _infos_from_blocks(received: list[RecordedMessage]) -> list[wire.ChannelInfo
         infos.setdefault(b.key, wire.ChannelInfo(b.bin_id, b.source, b.device_id, b.channel_id,
                                                  b.quantity, b.sample_rate_hz))  # fmt: skip
     return list(infos.values())
-
-
-def _feed(runtime: AgentRuntime, m: RecordedMessage, on_step) -> None:
-    # as live: a block on a key the file's metadata does not announce is refused (counted in
-    # the summary's admission report), never guessed into a channel
-    runtime._handle(m.key, m.payload, on_step)
-    runtime._unknown = False
 
 
 def alert_json(run: int, start_ns: int, e: AlertEvent, config: AgentConfig) -> dict:
