@@ -5,6 +5,7 @@ reported, the view comes back and both .rrd files read with Rerun's own API."""
 from __future__ import annotations
 
 import os
+import time
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ import rerun as rr
 from agent.monitor.config import AgentConfig
 from agent.monitor.pipeline import BinPipeline
 from agent.service.runtime import replay_into_agent
-from agent.view.process import AGENT_QUEUE_STEPS, ViewProcess
+from agent.view.process import AGENT_QUEUE_STEPS, SEND_EVERY_S, ViewProcess
 from drivers import wire
 from replay.mcap_reader import Recording
 from replay.recorder import record_from_sim
@@ -120,16 +121,27 @@ def test_a_stopped_view_process_never_blocks_the_agent_and_close_ends_it(tmp_pat
     os.kill(pid, signal.SIGSTOP)  # hung: alive, reads nothing
     done = threading.Event()
 
+    waves = []
+
     def agent():
-        for s in steps * 4:
-            view.submit(s)
+        # Waves with pauses longer than the sender's period, until the sender stays blocked on
+        # the full socket: one burst could all be taken in the sender's first batch, leaving
+        # the queue empty although nothing reaches the child.
+        for _ in range(40):
+            for s in steps:
+                view.submit(s)
+            waves.append(1)
+            time.sleep(4 * SEND_EVERY_S)
+            if len(view.queue.steps) == AGENT_QUEUE_STEPS:
+                break
         done.set()
 
     threading.Thread(target=agent, daemon=True).start()
     assert done.wait(60.0), "submit blocked on a stopped view process"  # liveness, not timing
     drawable = sum(1 for s in steps if s.accel or s.series or s.levels or s.alerts or s.quality)
     stats = view.stats()
-    assert stats["submitted"] == 4 * drawable
+    assert drawable > AGENT_QUEUE_STEPS  # one wave can fill the queue
+    assert stats["submitted"] == len(waves) * drawable
     assert stats["queued"] == AGENT_QUEUE_STEPS and stats["dropped_in_agent"] > 0  # bounded
     assert view.close(timeout_s=3.0) is False  # could not be drawn: reported, not hidden
     assert any("did not end after closing: killed" in e for e in view.errors)
