@@ -30,10 +30,7 @@ from numba import njit
 from drivers.constants import GRAVITY_M_S2 as G
 from drivers.discharge import stream_rng
 from drivers.scenarios import Instruments, SensorFault
-
-SATURATED = 1
-OVER_RANGE = 2
-SENSOR_FAULT = 4
+from drivers.wire import OVER_RANGE, SATURATED, SENSOR_FAULT
 
 
 def highpass_coefficients(corner_hz: float, rate_hz: float) -> tuple[float, float]:

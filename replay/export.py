@@ -6,6 +6,11 @@ have at a grid time (a lost block, a gap, before its first or after its last blo
 gaps stay visible and rows stay aligned. Channels of different rates are never resampled: each
 rate is its own table (one CSV file per rate, one MATLAB struct per rate).
 
+Quality: each sample carries the quality mask of the block it came in (``wire.QUALITY_BITS``:
+1 saturated, 2 over range, 4 sensor fault; 0 clean or missing), a ``quality`` array beside
+``data``. The drivers flag whole reads, so a flagged sample means "in a read with a flagged
+sample": mask the read, not one sample.
+
 Time origin (``time_s`` = 0): the run start of the recording's run context when there is one,
 else the first exported sample; the absolute origin is given as ``t0_unix_ns``. Channels of one
 rate share a row when their sample times are within half a sample period of the same grid point
@@ -39,7 +44,8 @@ class ExportError(SiloquakeError, ValueError):
 
 @dataclass
 class RateTable:
-    """One sample rate's table: ``time_s`` (n,), ``data`` (n, channels), NaN where missing."""
+    """One sample rate's table: ``time_s`` (n,), ``data`` (n, channels), NaN where missing,
+    ``quality`` (n, channels) uint32, the mask of each sample's block (module notes)."""
 
     rate_hz: float
     keys: list[str]
@@ -47,7 +53,9 @@ class RateTable:
     quantities: list[str]
     time_s: np.ndarray
     data: np.ndarray
+    quality: np.ndarray | None = None
     missing: list[int] = field(default_factory=list)  # NaN samples per channel
+    flagged: list[int] = field(default_factory=list)  # samples with a quality flag per channel
 
     @property
     def names(self) -> list[str]:
@@ -128,7 +136,7 @@ def collect(
                 if b.sample_rate_hz != fs:
                     continue  # a rate change mid-channel: only the channel's first rate
                 k0 = round((b.t0_ns - origin) / period_ns)
-                items.append((k0, np.asarray(b.samples, dtype=np.float64)))
+                items.append((k0, np.asarray(b.samples, dtype=np.float64), int(b.quality)))
                 k_lo, k_hi = min(k_lo, k0), max(k_hi, k0 + b.n)
             placed.append(items)
         span = (min(span[0], k_lo / fs), max(span[1], k_hi / fs))
@@ -140,11 +148,13 @@ def collect(
             continue
         n = int(k_hi - k_lo)
         data = np.full((n, len(keys)), np.nan)
+        quality = np.zeros((n, len(keys)), np.uint32)
         for c, items in enumerate(placed):
-            for k0, x in items:
+            for k0, x, q in items:
                 a, z = max(k0, k_lo), min(k0 + x.size, k_hi)
                 if z > a:
                     data[a - k_lo : z - k_lo, c] = x[a - k0 : z - k0]
+                    quality[a - k_lo : z - k_lo, c] = q
         b0 = [per_key[k][0] for k in keys]
         tables.append(
             RateTable(
@@ -154,7 +164,9 @@ def collect(
                 quantities=[b.quantity for b in b0],
                 time_s=(np.arange(n) + k_lo) / fs,
                 data=data,
+                quality=quality,
                 missing=[int(v) for v in np.isnan(data).sum(axis=0)],
+                flagged=[int(v) for v in np.count_nonzero(quality, axis=0)],
             )
         )
     if not tables:
@@ -168,13 +180,20 @@ def collect(
 def write_csv(path: str, table: RateTable) -> None:
     """One header row (``time_s`` then ``<key> [<unit>]``), one row per grid time, ``NaN``
     where a channel has no sample; times with 9 decimals (ns), samples with 9 significant
-    digits (float32 samples round-trip exactly)."""
-    header = ["time_s"] + [f"{k} [{u}]" for k, u in zip(table.keys, table.units, strict=True)]
-    block = np.column_stack([table.time_s, table.data])
-    fmt = ["%.9f"] + ["%.9g"] * len(table.keys)
+    digits (float32 samples round-trip exactly). A channel with flagged samples gets a
+    ``<key> quality`` column (the integer mask) right after its own; clean channels none."""
+    header, columns, fmt = ["time_s"], [table.time_s], ["%.9f"]
+    for c, (key, unit) in enumerate(zip(table.keys, table.units, strict=True)):
+        header.append(f"{key} [{unit}]")
+        columns.append(table.data[:, c])
+        fmt.append("%.9g")
+        if table.flagged and table.flagged[c]:
+            header.append(f"{key} quality")
+            columns.append(table.quality[:, c])
+            fmt.append("%d")
     with open(path, "w", newline="") as f:
         f.write(",".join(header) + "\n")
-        np.savetxt(f, block, fmt=fmt, delimiter=",")
+        np.savetxt(f, np.column_stack(columns), fmt=fmt, delimiter=",")
 
 
 def mat_struct(export: Export, table: RateTable) -> dict:
@@ -189,6 +208,8 @@ def mat_struct(export: Export, table: RateTable) -> dict:
         "quantities": np.array(table.quantities, dtype=object).reshape(-1, 1),
         "names": np.array(table.names, dtype=object).reshape(-1, 1),
         "data": table.data,
+        "quality": table.quality,
+        "quality_bits": dict(wire.QUALITY_BITS),
     }
     for c, name in enumerate(table.names):
         out[name] = table.data[:, c].reshape(-1, 1)

@@ -14,10 +14,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=(
             "Write the sample channels of a recording as a table per sample rate: a time "
             "column in s and one column per channel with its unit; samples a channel lacks "
-            "(lost blocks, gaps) are NaN. CSV: one file per rate (OUT itself when there is one "
-            "rate, else OUT_<rate>Hz.csv). MAT (scipy.io.savemat, MATLAB 5 format): one file, "
-            "one struct per rate (fs2048, fs2400, ...). Damaged or truncated recordings are "
-            "exported as far as they are readable, with the recovery report on stderr."
+            "(lost blocks, gaps) are NaN; samples in a read the driver flagged (saturated, over "
+            "range, sensor fault) carry its quality mask. CSV: one file per rate (OUT itself "
+            "when there is one rate, else OUT_<rate>Hz.csv). MAT (scipy.io.savemat, MATLAB 5 "
+            "format): one file, one struct per rate (fs2048, fs2400, ...). Damaged or "
+            "truncated recordings are exported as far as they are readable, with the recovery "
+            "report on stderr."
         ),
     )
     p.add_argument("input", metavar="FILE.mcap", help="recording")
@@ -117,6 +119,7 @@ def run(args: argparse.Namespace) -> int:
                 "t0_unix_ns": float(export.origin_ns),
                 "time_origin": export.origin,
                 "gaps": "NaN where a channel has no sample",
+                "quality": "mask of each sample's block, bits in quality_bits; 0 clean",
                 "recovery": account,
                 "rates_hz": [t.rate_hz for t in export.tables],
             }
@@ -148,6 +151,7 @@ def run(args: argparse.Namespace) -> int:
                 "channels": t.keys,
                 "units": t.units,
                 "nan_samples": t.missing,
+                "flagged_samples": t.flagged,
                 **({"struct": rate_name(t.rate_hz)} if args.format == "mat" else {}),
             }
             for path, t in zip(
@@ -173,12 +177,13 @@ def _print_summary(summary: dict, as_json: bool) -> None:
         print(json.dumps(summary, indent=2))
     else:
         for o in summary["outputs"]:
-            gaps = sum(o["nan_samples"])
+            gaps, flagged = sum(o["nan_samples"]), sum(o["flagged_samples"])
             print(
                 f"wrote {o['path']}" + (f" ({o['struct']})" if "struct" in o else "")
                 + f": {len(o['channels'])} channel(s) at {o['rate_hz']:g} S/s, {o['rows']} rows "
                 f"({o['start_s']:.3f}-{o['end_s']:.3f} s)"
                 + (f", {gaps} missing sample(s) as NaN" if gaps else "")
+                + (f", {flagged} flagged sample(s) (quality column)" if flagged else "")
             )  # fmt: skip
 
 

@@ -145,3 +145,48 @@ def test_export_never_overwrites_without_force_and_never_the_input(tmp_path, cap
     assert main(base + ["-o", str(tmp_path / "b.csv"), "--start", "100"]) == 2
     assert "span 0.000-32.000 s from the run start" in capsys.readouterr().err
     assert not (tmp_path / "b.csv").exists()
+
+
+def test_quality_flags_of_the_drivers_reach_csv_and_mat_sample_by_sample(tmp_path, capsys) -> None:
+    # the simulator's dropout (NaN + sensor_fault, 8-10 s) and saturation (20-21 s) faults
+    src = tmp_path / "faults.mcap"
+    assert main(["record", str(src), "--from-sim", "model-400-sensor-faults", "--seed", "2",
+                 "--duration", "22"]) == 0  # fmt: skip
+    capsys.readouterr()
+    keys = ["silo/tlo1/ni/accel/SN44329", "silo/tlo1/ni/accel/SN44345",
+            "silo/tlo1/ni/accel/SN44328"]  # fmt: skip
+    sel = sum((["--keys", k] for k in keys), [])
+    out = tmp_path / "q.csv"
+    assert main(["export", str(src), "--format", "csv", "-o", str(out), "--json", *sel]) == 0
+    (o,) = json.loads(capsys.readouterr().out)["outputs"]
+    blocks, start = _official_blocks(src)
+    with open(out, newline="") as f:
+        rows = list(csv.reader(f))
+    header, table = rows[0], np.array(rows[1:], dtype=float)
+    t = table[:, 0]
+    expected_flags = {}
+    for key in keys:
+        te = np.concatenate([(b.t0_ns - start) / 1e9 + np.arange(b.n) / b.sample_rate_hz
+                             for b in blocks[key]])  # fmt: skip
+        qe = np.concatenate([np.full(b.n, b.quality) for b in blocks[key]])
+        assert np.max(np.abs(t - te)) <= 1.01e-9
+        expected_flags[key] = qe
+    assert expected_flags[keys[0]].any() and expected_flags[keys[1]].any()
+    assert not expected_flags[keys[2]].any()
+    # columns in key order, a quality column right after each flagged channel, none for the clean
+    assert header == ["time_s", f"{keys[2]} [m/s^2]", f"{keys[0]} [m/s^2]", f"{keys[0]} quality",
+                      f"{keys[1]} [m/s^2]", f"{keys[1]} quality"]  # fmt: skip
+    for col, key in ((3, keys[0]), (5, keys[1])):
+        assert np.array_equal(table[:, col].astype(np.uint32), expected_flags[key])
+    assert np.isnan(table[:, 2]).sum() > 0  # the dropout's NaN samples, each flagged
+    assert np.all(expected_flags[keys[0]][np.isnan(table[:, 2])] & wire.SENSOR_FAULT)
+    assert np.any(expected_flags[keys[1]] & wire.SATURATED)
+    assert o["flagged_samples"] == [int(np.count_nonzero(expected_flags[k])) for k in
+                                    sorted(keys)]  # fmt: skip
+
+    mat = tmp_path / "q.mat"
+    assert main(["export", str(src), "--format", "mat", "-o", str(mat), *sel]) == 0
+    s = scipy.io.loadmat(str(mat), simplify_cells=True)["fs2048"]
+    assert s["quality_bits"] == dict(wire.QUALITY_BITS)
+    for c, key in enumerate(s["keys"]):
+        assert np.array_equal(np.asarray(s["quality"])[:, c], expected_flags[key])
