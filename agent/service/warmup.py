@@ -10,7 +10,6 @@ starts with every kernel loaded. With a warm cache it returns at once.
 
 from __future__ import annotations
 
-import os
 import sys
 import threading
 import time
@@ -23,17 +22,43 @@ WARMUP_SIM_S = 12.0  # simulated seconds: the HHT window (10 s) fills and one ho
 
 
 def kernels_cached() -> bool:
-    """Whether numba's cache holds the HHT core kernels (the largest set, compiled last)."""
-    from numba.core import config as numba_config
+    """Whether numba's cache holds the HHT core kernels (the largest set, compiled last) for
+    the source as it is now.
 
+    numba keeps a cache index per kernel that it ignores when the source file's stamp (mtime,
+    size) or numba's version differ: an index left by an older checkout counts as cold here
+    too, so the compile message is not skipped before a minute of silent compiling. The index
+    is read with numba's own reader (a private API: a numba without it falls back to "an index
+    file exists")."""
     from agent.monitor.hht import core
 
-    src = Path(core.__file__).resolve()
+    kernels = [
+        obj
+        for obj in vars(core).values()
+        if getattr(getattr(obj, "py_func", None), "__module__", None) == core.__name__
+    ]
+    try:
+        indexes = [k._cache._cache_file for k in kernels if getattr(k, "_cache", None)]
+        return any(_fresh(index) for index in indexes)
+    except AttributeError:
+        return _index_file_exists(core.__file__)
+
+
+def _fresh(index) -> bool:
+    try:
+        return bool(index._load_index())
+    except Exception:  # an unreadable index: numba would recompile as well
+        return False
+
+
+def _index_file_exists(core_file: str) -> bool:
+    from numba.core import config as numba_config
+
+    src = Path(core_file).resolve()
     pattern = f"{src.stem}.*.nbi"
-    if numba_config.CACHE_DIR:
-        where = Path(numba_config.CACHE_DIR) / str(src.parent).lstrip(os.sep)
-    else:
-        where = src.parent / "__pycache__"
+    if numba_config.CACHE_DIR:  # numba names the folder after the source's, plus a hash
+        return any(Path(numba_config.CACHE_DIR).glob(f"**/{pattern}"))
+    where = src.parent / "__pycache__"
     return where.is_dir() and any(where.glob(pattern))
 
 

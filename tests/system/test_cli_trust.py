@@ -300,6 +300,48 @@ def test_a_cold_numba_cache_is_detected():
     assert cold.stdout.strip() == "False", cold.stderr
 
 
+def test_a_stale_numba_cache_index_counts_as_cold(tmp_path):
+    """An index numba would ignore (the source changed since: another stamp) is cold, its
+    unchanged copy warm: the check reads the index as numba does, not only its name."""
+    import pickle
+    import shutil
+
+    from agent.monitor.hht import core
+
+    src = Path(core.__file__).resolve()
+    cached = src.parent / "__pycache__"
+    indexes = sorted(cached.glob(f"{src.stem}.*.nbi"))
+    assert indexes  # the suite compiled them
+    code = "from agent.service.warmup import kernels_cached; print(kernels_cached())"
+    where_code = (  # the folder numba's own locator picks under NUMBA_CACHE_DIR
+        "from agent.monitor.hht import core; print(next(o._cache._cache_path for o in "
+        "vars(core).values() if getattr(o, '_cache', None)))"
+    )
+    seen = {}
+    for label in ("copy", "stale"):
+        env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / label))
+        where = Path(subprocess.run([sys.executable, "-c", where_code], capture_output=True,
+                                    text=True, cwd=REPO, timeout=120, env=env,
+                                    check=True).stdout.strip())  # fmt: skip
+        assert where.is_relative_to(tmp_path / label)
+        where.mkdir(parents=True, exist_ok=True)
+        for path in cached.glob(f"{src.stem}.*.nbc"):
+            shutil.copy(path, where / path.name)
+        for path in indexes:
+            with open(path, "rb") as f:
+                version = pickle.load(f)
+                stamp, overloads = pickle.loads(f.read())
+            if label == "stale":
+                stamp = (stamp[0] - 60.0, stamp[1])  # as left by an older checkout
+            with open(where / path.name, "wb") as f:
+                pickle.dump(version, f, protocol=-1)
+                f.write(pickle.dumps((stamp, overloads), protocol=-1))
+        seen[label] = subprocess.run([sys.executable, "-c", code], capture_output=True,
+                                     text=True, cwd=REPO, timeout=120, env=env)  # fmt: skip
+    assert seen["copy"].stdout.strip() == "True", seen["copy"].stderr
+    assert seen["stale"].stdout.strip() == "False", seen["stale"].stderr
+
+
 def test_status_waits_and_fails_without_library_source_paths(capsys):
     assert run_main(["status", "--connect", nowhere(), "--wait", "0.5"]) == 2
     captured = capsys.readouterr()
