@@ -141,6 +141,7 @@ class RecordingSink:
         self.stats = SinkStats()
         self.runs: dict[str, wire.RunInfo] = {}
         self.infos: dict[str, wire.ChannelInfo] = {}
+        self._stale: dict[str, float] = {}  # key -> its blocks' rate, not the metadata's
         self._part_index = -1
         self._part_start_ns: int | None = None
         self.writer: RecordingWriter | None = None
@@ -219,6 +220,8 @@ class RecordingSink:
 
     def add_channel_info(self, info: wire.ChannelInfo) -> None:
         self.infos[info.key] = info
+        if self._stale.get(info.key) == info.sample_rate_hz:
+            del self._stale[info.key]
         if not self.failed:
             self._guarded(self.writer.add_channel_info, info)
 
@@ -238,7 +241,9 @@ class RecordingSink:
             raise RecordingWriteError(self.stats.write_error) from None
 
     def has_channel_info(self, key: str) -> bool:
-        return key in self.infos
+        """Whether ``key``'s metadata is known and agrees with its blocks' rate (a re-rated
+        channel's driver serves new metadata: the recorder asks for it again)."""
+        return key in self.infos and key not in self._stale
 
     # ------------------------------------------------------------------ data
     def receive(self, key: str, payload: bytes, log_time_ns: int) -> str | None:
@@ -286,6 +291,9 @@ class RecordingSink:
             self.writer.write(key, payload, log_time_ns, log_time_ns, 0, None)
         else:
             self.writer.write(key, payload, log_time_ns, block.t0_ns, block.seq, block)
+            info = self.infos.get(key)
+            if info is not None and block.sample_rate_hz != info.sample_rate_hz:
+                self._stale[key] = block.sample_rate_hz
             note = self.series.observe(block)
             if self.part is not self.series:
                 self.part.observe(block)

@@ -18,6 +18,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -438,3 +439,52 @@ def test_recorder_fetches_metadata_of_a_driver_that_starts_later(tmp_path):
         assert infos[late_block.key].sensor_serial == "LATE-9"
         assert {r.bin_id for r in rec.runs()} == {"tlo1", "tlo2"}
         assert all(k in infos for k in {m.key for m in rec.messages()})
+
+
+def test_a_re_rated_channel_gets_its_new_metadata_recorded(tmp_path):
+    """A live device re-rated one signal: its driver serves the new ChannelInfo (announce) and
+    the channel restarts at the new rate; the recording's metadata follows (latest wins)."""
+    info = wire.ChannelInfo("tlo3", "hbm", "MX840A-3", "LC3", "force", 2400.0,
+                            sensor_serial="RR-3")  # fmt: skip
+    run = wire.RunInfo("tlo3", scenario="re-rated", channels=[info])
+    rerated = wire.RunInfo("tlo3", scenario="re-rated",
+                           channels=[replace(info, sample_rate_hz=1200.0)])  # fmt: skip
+
+    def block(rate: float, seq: int, t0_ns: int) -> wire.Block:
+        return wire.Block("tlo3", "hbm", "MX840A-3", "LC3", "force", rate, t0_ns, seq,
+                          np.zeros(int(rate / 10), np.float32))  # fmt: skip
+
+    out = str(tmp_path / "rerated.mcap")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with (
+        open_session(ZenohOptions(listen=[ep])) as pub_s,
+        open_session(ZenohOptions(connect=[ep])) as rec_s,
+    ):
+        pub = BlockPublisher(pub_s, run)
+        recorder = ZenohRecorder(rec_s, RecordingSink(out), metadata_timeout_s=0.5, retry_s=0.3)
+        ready = threading.Event()
+        th = threading.Thread(target=recorder.run, kwargs={"on_ready": ready.set})
+        th.start()
+        assert ready.wait(10)
+        wait_matching(pub_s, info.key)
+        for i in range(5):
+            pub.put(block(2400.0, i, START_NS + i * 100_000_000))
+        deadline = time.monotonic() + 10
+        while not recorder.sink.has_channel_info(info.key):
+            assert time.monotonic() < deadline, "metadata never fetched"
+            time.sleep(0.05)
+        pub.announce(rerated)
+        for i in range(5):
+            pub.put(block(1200.0, i, START_NS + (6 + i) * 100_000_000))
+        deadline = time.monotonic() + 10
+        while recorder.sink.infos[info.key].sample_rate_hz != 1200.0:
+            assert time.monotonic() < deadline, "the re-rated channel's metadata never fetched"
+            time.sleep(0.05)
+        assert recorder.sink.has_channel_info(info.key)
+        recorder.stop("test done")
+        th.join(30)
+        pub.close()
+    with Recording(out) as rec:
+        assert rec.channel_infos()[info.key].sample_rate_hz == 1200.0
+        rates = {md.channel_from_metadata(d).sample_rate_hz for d in rec.metadata_named(md.CHANNEL)}
+        assert rates == {2400.0, 1200.0}  # both kept, in order
