@@ -27,7 +27,7 @@ from agent.offline.sqrs_pipeline import POOR_FIT_RSQUARE, SQRSResult
 SIZE_IN = (7.2, 4.8)
 WIDE_IN = (9.6, 4.8)
 DPI = 100
-_ACC = r"m/s$^2$"
+_ACC = "m/s\u00b2"  # Unicode, not mathtext: parsing mathtext cost ~20 % of a figure
 
 
 def _safe(s: str) -> str:
@@ -50,7 +50,8 @@ def _pyplot():
 def _figure(plt, size_in: tuple[float, float], right: float = 0.97):
     """Figure with fixed margins (matplotlib's constrained layout doubles the drawing time)."""
     fig, ax = plt.subplots(figsize=size_in)
-    fig.subplots_adjust(left=0.1 * SIZE_IN[0] / size_in[0], right=right, bottom=0.11, top=0.92)
+    # 0.9 in on the left: five-digit tick labels ("0.0200") and the axis label both fit
+    fig.subplots_adjust(left=0.125 * SIZE_IN[0] / size_in[0], right=right, bottom=0.11, top=0.92)
     return fig, ax
 
 
@@ -133,14 +134,15 @@ def write_plots(
             poor = r.fit_quality == "poor"
             if r.fit is not None:
                 ff = np.linspace(r.freq_hz[0], r.freq_hz[-1], 400)
+                eq = "Eq 5-1: k\u2081 exp(k\u2082 f) + k\u2083 exp(k\u2084 f)"
                 ax.plot(ff, r.fit(ff), "-", lw=2, color="tab:red" if poor else "tab:orange",
-                        label=r"Eq 5-1: $k_1 e^{k_2 f} + k_3 e^{k_4 f}$")  # fmt: skip
+                        label=eq)  # fmt: skip
                 box = (
-                    f"$R^2$ = {r.fit.rsquare:.3f}\nadj. $R^2$ = {r.fit.adjrsquare:.3f}\n"
+                    f"R\u00b2 = {r.fit.rsquare:.3f}\nadj. R\u00b2 = {r.fit.adjrsquare:.3f}\n"
                     f"RMSE = {r.fit.rmse:.3g} {_ACC}\nDFE = {r.fit.dfe}"
                 )
                 if poor:
-                    box = f"POOR FIT ($R^2$ < {POOR_FIT_RSQUARE:g})\n" + box
+                    box = f"POOR FIT (R\u00b2 < {POOR_FIT_RSQUARE:g})\n" + box
             else:
                 box = f"fit failed: {r.fit_error}"
             ax.text(
@@ -161,11 +163,17 @@ def write_plots(
             ax.set_xlabel("frequency (Hz)")
             ax.set_ylabel(f"amplitude ({_ACC})")
             ax.set_xlim(*_freq_xlim(r.freq_hz))
-            ax.set_ylim(bottom=0.0)
+            top = np.nanmax(r.marginal_m_s2)
+            if r.fit is not None:
+                top = max(top, float(np.nanmax(r.fit(r.freq_hz))))
+            if np.isfinite(top) and top > 0:  # headroom: legend and box above the data
+                ax.set_ylim(0.0, 1.35 * top)
+            else:
+                ax.set_ylim(bottom=0.0)
             ax.xaxis.set_minor_locator(AutoMinorLocator())
             ax.yaxis.set_minor_locator(AutoMinorLocator())
             ax.grid(True, which="major", alpha=0.4)
-            ax.legend(loc="upper center", fontsize=9)
+            ax.legend(loc="upper left", fontsize=9)
             save(fig, plot_dir / f"sqrs_{tag}.png")
 
             fig, ax = _figure(plt, SIZE_IN)
@@ -174,7 +182,7 @@ def write_plots(
                 for sa in r.sa_runs_m_s2[z]:
                     ax.plot(r.sdof_freq_hz, sa, "--", lw=0.8, color=colour, alpha=0.6)
                 ax.plot(r.sdof_freq_hz, r.sa_mean_m_s2[z], "-", lw=2.2, color=colour,
-                        label=rf"$\zeta$ = {z:g}: mean of {len(r.runs)} run(s)")  # fmt: skip
+                        label=f"\u03b6 = {z:g}: mean of {len(r.runs)} run(s)")  # fmt: skip
             ax.plot([], [], "--", lw=0.8, color="0.4", label="single runs")
             ax.set_xscale("log")
             ax.xaxis.set_minor_locator(LogLocator(subs=np.arange(2, 10)))
@@ -183,7 +191,7 @@ def write_plots(
             ax.grid(True, which="major", alpha=0.5)
             ax.grid(True, which="minor", alpha=0.2)
             ax.set_xlabel("natural frequency of the oscillator (Hz)")
-            ax.set_ylabel(f"peak absolute acceleration $S_a$ ({_ACC})")
+            ax.set_ylabel(f"peak absolute acceleration S\u2090 ({_ACC})")
             ax.set_title(
                 f"SDOF response spectrum, {_mm(r.opening_mm)} mm opening, {r.accelerometer}"
             )
