@@ -37,6 +37,35 @@ TRUTH_QUANTITIES = {
     "stiffness": "stiffness",
 }
 TRUTH_DEVICE = "simulator"
+
+
+def bin_description(scenario: Scenario) -> wire.BinDescription:
+    """The bin a scenario simulates, as its drivers serve it in ``RunInfo.bin``: structure
+    (Table 6-2 / 6-5), geometry, instruments; the flow scale is the simulator's Beverloo flow for
+    its outlet under the surcharge of a full bin (``head_factor_min`` of the free flow)."""
+    from drivers.discharge import beverloo_flow_kg_s
+
+    st, geo, fl, ore = scenario.structure, scenario.bin, scenario.flow, scenario.ore
+    w_full = beverloo_flow_kg_s(ore.bulk_density_kg_m3, geo.outlet_diameter_m,
+                                ore.particle_diameter_m, fl.beverloo_c, fl.beverloo_k,
+                                fl.beverloo_exponent)  # fmt: skip
+    return wire.BinDescription(
+        label=geo.label,
+        capacity_kg=geo.capacity_kg,
+        stationary_mass_kg=st.stationary_mass_kg,
+        stiffness_n_per_m=st.k_vertical_n_m,
+        damping_ratio=st.zeta,
+        lateral_stiffness_ratio=st.lateral_ratio_x,
+        rated_outflow_kg_s=fl.head_factor_min * w_full,
+        feed_rate_kg_s=scenario.feed.rate_kg_s if scenario.feed is not None else 0.0,
+        has_tray=geo.has_tray,
+        load_cell_rated_kg=scenario.instruments.lc_rated_kg,
+        bulk_density_kg_m3=ore.bulk_density_kg_m3,
+        outlet_diameter_m=geo.outlet_diameter_m,
+        fall_height_m=geo.fall_height_m,
+    )
+
+
 MAX_BLOCK_S = 10.0  # a choice: longest device read accepted (alert latency grows with it)
 
 
@@ -175,6 +204,7 @@ class SimulatedDrivers:
                 for e in scenario_events(self.scenario)
             ],
             channels=self.channel_infos(),
+            bin=bin_description(self.scenario),
         )
 
     # ---------------------------------------------------------------- blocks

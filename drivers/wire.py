@@ -20,7 +20,8 @@ without us.
 * ``SampleBlock``: one block of samples of one channel, as one device read produces it.
 * ``ChannelInfo``: what a channel is (sensor, location, direction, sensitivity, range, DAQ slot,
   instrument response). Served to late joiners by a queryable on ``silo/<bin>/meta/...``.
-* ``RunInfo``: run context (scenario, seed, software version, replay marker, injected events).
+* ``RunInfo``: run context (scenario, seed, software version, replay marker, injected events,
+  the bin described as the agent's ``[bin]``: ``BinDescription``).
 """
 
 from __future__ import annotations
@@ -143,6 +144,23 @@ _MESSAGES: dict[str, list[tuple[str, int, str, bool]]] = {
         ("has_end", 4, "bool", False),
         ("detail", 5, "string", False),
     ],
+    # The bin the drivers serve (RunInfo.bin): what an agent without its own configuration
+    # takes its [bin] from. SI units; field names as the agent's [bin] section.
+    "BinDescription": [
+        ("label", 1, "string", False),
+        ("capacity_kg", 2, "double", False),
+        ("stationary_mass_kg", 3, "double", False),
+        ("stiffness_n_per_m", 4, "double", False),
+        ("damping_ratio", 5, "double", False),
+        ("lateral_stiffness_ratio", 6, "double", False),
+        ("rated_outflow_kg_s", 7, "double", False),
+        ("feed_rate_kg_s", 8, "double", False),
+        ("has_tray", 9, "bool", False),
+        ("load_cell_rated_kg", 10, "double", False),
+        ("bulk_density_kg_m3", 11, "double", False),
+        ("outlet_diameter_m", 12, "double", False),
+        ("fall_height_m", 13, "double", False),
+    ],
     "RunInfo": [
         ("schema_version", 1, "uint32", False),
         ("bin_id", 2, "string", False),
@@ -155,6 +173,8 @@ _MESSAGES: dict[str, list[tuple[str, int, str, bool]]] = {
         ("events", 9, "Event", True),
         ("channels", 10, "ChannelInfo", True),
         ("description", 11, "string", False),
+        # added after the first recordings: absent (None) in files and from drivers without it
+        ("bin", 12, "BinDescription", False),
     ],
     # Agent results that are not sample series (see "Agent records" below).
     "AlertRecord": [
@@ -257,6 +277,7 @@ def _message_class(name: str):
 SampleBlockMsg = _message_class("SampleBlock")
 ChannelInfoMsg = _message_class("ChannelInfo")
 RunInfoMsg = _message_class("RunInfo")
+BinDescriptionMsg = _message_class("BinDescription")
 AlertRecordMsg = _message_class("AlertRecord")
 QualityRecordMsg = _message_class("QualityRecord")
 SpectrumRecordMsg = _message_class("SpectrumRecord")
@@ -637,8 +658,32 @@ class Event:
 
 
 @dataclass
+class BinDescription:
+    """The bin as its drivers know it (fields and units as the agent's ``[bin]`` section,
+    ``agent.monitor.config.BinConfig``): capacity, stationary mass, vertical support stiffness,
+    damping ratio, lateral / vertical stiffness, rated outflow with the gate open, conveyor feed
+    (0: none), tray beams or not, rating of each load cell, ore bulk density, outlet diameter,
+    outlet-to-receiver fall height. Not validated here: the agent checks it as a config."""
+
+    capacity_kg: float
+    stationary_mass_kg: float
+    stiffness_n_per_m: float
+    damping_ratio: float = 0.02
+    lateral_stiffness_ratio: float = 0.1
+    rated_outflow_kg_s: float = 0.0
+    feed_rate_kg_s: float = 0.0
+    has_tray: bool = False
+    load_cell_rated_kg: float = 0.0
+    bulk_density_kg_m3: float = 0.0
+    outlet_diameter_m: float = 0.0
+    fall_height_m: float = 0.0
+    label: str = ""
+
+
+@dataclass
 class RunInfo:
-    """Context of one run: where the data come from and what was injected into it."""
+    """Context of one run: where the data come from and what was injected into it; ``bin``
+    the bin the drivers serve (None: they do not say, as in recordings made before it)."""
 
     bin_id: str
     scenario: str = ""
@@ -650,6 +695,7 @@ class RunInfo:
     description: str = ""
     events: list[Event] = field(default_factory=list)
     channels: list[ChannelInfo] = field(default_factory=list)
+    bin: BinDescription | None = None
 
 
 def encode_run_info(run: RunInfo) -> bytes:
@@ -674,6 +720,8 @@ def encode_run_info(run: RunInfo) -> bytes:
             detail=ev.detail,
         )
     msg.channels.extend(ch.to_msg() for ch in run.channels)
+    if run.bin is not None:
+        msg.bin.CopyFrom(BinDescriptionMsg(**vars(run.bin)))
     return msg.SerializeToString()
 
 
@@ -699,6 +747,11 @@ def decode_run_info(payload: bytes | bytearray | memoryview) -> RunInfo:
             for e in msg.events
         ],
         channels=[ChannelInfo.from_msg(c) for c in msg.channels],
+        bin=(
+            BinDescription(**{f[0]: getattr(msg.bin, f[0]) for f in _MESSAGES["BinDescription"]})
+            if msg.HasField("bin")
+            else None
+        ),
     )
 
 

@@ -117,6 +117,10 @@ DEFAULT_RULES: tuple[RuleConfig, ...] = (
                description="load cells weigh outside [bin.stationary_mass_kg, "
                            "bin.stationary_mass_kg + bin.capacity_kg]: excess as a fraction of "
                            "bin.capacity_kg (the configuration does not describe this bin)"),
+    RuleConfig("bin_description", raise_level=1.0, clear_level=1.0, severity=Severity.ADVISORY,
+               description="the [bin] of the configuration differs from the bin the drivers "
+                           "describe (RunInfo.bin): per field, relative difference over its "
+                           "tolerance (5 %; rated outflow 25 %, feed 10 %)"),
     RuleConfig("mass_degraded", raise_level=0.5, clear_level=0.5, clear_duration_s=2.0,
                description="mass from a sum reconstructed without a bad load cell (1) or "
                            "unavailable (2)"),
@@ -167,28 +171,7 @@ def parse_config(raw: dict[str, Any]) -> AgentConfig:
         hht=_dataclass(HhtConfig, raw.get("hht", {}), "hht"),
         rules=_rules(raw.get("alerts", {})),
     )
-    b = cfg.bin
-    _id("bin.id", b.id)
-    for name in ("stationary_mass_kg", "stiffness_n_per_m", "capacity_kg", "rated_outflow_kg_s",
-                 "load_cell_rated_kg", "bulk_density_kg_m3", "outlet_diameter_m",
-                 "fall_height_m"):  # fmt: skip
-        if not getattr(b, name) > 0:
-            raise ConfigError(f"bin.{name} must be positive, got {getattr(b, name)}")
-    if not 0 < b.lateral_stiffness_ratio <= 10:
-        raise ConfigError(
-            f"bin.lateral_stiffness_ratio must be in (0, 10], got {b.lateral_stiffness_ratio}"
-        )
-    if not b.feed_rate_kg_s >= 0:
-        raise ConfigError(f"bin.feed_rate_kg_s must not be negative, got {b.feed_rate_kg_s}")
-    if 4 * 1.5 * b.load_cell_rated_kg < b.stationary_mass_kg + b.capacity_kg:
-        # a full bin beyond the cells' safe overload (150 % of rated) cannot be weighed
-        raise ConfigError(
-            f"bin.capacity_kg + bin.stationary_mass_kg ({b.capacity_kg + b.stationary_mass_kg:g}"
-            f" kg) exceed the safe load of the four load cells (4 x 1.5 x "
-            f"bin.load_cell_rated_kg = {6 * b.load_cell_rated_kg:g} kg)"
-        )
-    if not 0 <= b.damping_ratio < 1:
-        raise ConfigError(f"bin.damping_ratio must be in [0, 1), got {b.damping_ratio}")
+    check_bin(cfg.bin)
     h = cfg.hht
     if not (h.window_s > 0 and 0 < h.hop_s <= h.window_s):
         raise ConfigError("hht.hop_s must be positive and at most hht.window_s")
@@ -207,6 +190,69 @@ def parse_config(raw: dict[str, Any]) -> AgentConfig:
             f"sampled at 128 S/s), got {h.quake_band_hz}"
         )
     return cfg
+
+
+def check_bin(b: BinConfig, where: str = "bin") -> BinConfig:
+    """``b`` if it describes a bin the agent can monitor, else ConfigError naming the field
+    (``where.field``: ``bin`` for the config file, ``RunInfo.bin`` for the drivers')."""
+    _id(f"{where}.id", b.id)
+    for name in ("stationary_mass_kg", "stiffness_n_per_m", "capacity_kg", "rated_outflow_kg_s",
+                 "load_cell_rated_kg", "bulk_density_kg_m3", "outlet_diameter_m",
+                 "fall_height_m"):  # fmt: skip
+        if not getattr(b, name) > 0:
+            raise ConfigError(f"{where}.{name} must be positive, got {getattr(b, name)}")
+    if not 0 < b.lateral_stiffness_ratio <= 10:
+        raise ConfigError(f"{where}.lateral_stiffness_ratio must be in (0, 10], got "
+                          f"{b.lateral_stiffness_ratio}")  # fmt: skip
+    if not b.feed_rate_kg_s >= 0:
+        raise ConfigError(f"{where}.feed_rate_kg_s must not be negative, got {b.feed_rate_kg_s}")
+    if 4 * 1.5 * b.load_cell_rated_kg < b.stationary_mass_kg + b.capacity_kg:
+        # a full bin beyond the cells' safe overload (150 % of rated) cannot be weighed
+        raise ConfigError(
+            f"{where}.capacity_kg + {where}.stationary_mass_kg "
+            f"({b.capacity_kg + b.stationary_mass_kg:g} kg) exceed the safe load of the four "
+            "load cells (4 x 1.5 x "
+            f"{where}.load_cell_rated_kg = {6 * b.load_cell_rated_kg:g} kg)"
+        )
+    if not 0 <= b.damping_ratio < 1:
+        raise ConfigError(f"{where}.damping_ratio must be in [0, 1), got {b.damping_ratio}")
+    return b
+
+
+# The [bin] fields a drivers' BinDescription carries (wire.BinDescription, less its label).
+DESCRIBED_BIN_FIELDS = tuple(f.name for f in fields(wire.BinDescription) if f.name != "label")
+
+
+def bin_from_description(desc: wire.BinDescription, bin_id: str) -> BinConfig:
+    """The ``[bin]`` the drivers describe (``RunInfo.bin``), checked as a config section would
+    be: from the network, so a ConfigError names the offending ``RunInfo.bin`` field."""
+    values = {}
+    for name in DESCRIBED_BIN_FIELDS:
+        default = getattr(BinConfig(), name)
+        values[name] = _typed(getattr(desc, name), type(default), f"RunInfo.bin.{name}")
+    return check_bin(BinConfig(id=bin_id, **values), "RunInfo.bin")
+
+
+# Relative difference tolerated between a configured and a described field (else 5 %): the
+# rated outflow is an operating figure (Beverloo's law is good to ~20 %), the feed a setting.
+BIN_FIELD_TOLERANCE = {"rated_outflow_kg_s": 0.25, "feed_rate_kg_s": 0.1}
+
+
+def bin_differences(configured: BinConfig, described: BinConfig) -> dict[str, float]:
+    """Per field ``bin.<name>``: the relative difference (to the larger value) between the
+    configured bin and the one the drivers describe, over its tolerance
+    (``BIN_FIELD_TOLERANCE``, else 0.05); 2 for a flag such as ``has_tray`` that differs. Above
+    1 they disagree (the values of rule ``bin_description``)."""
+    out = {}
+    for name in DESCRIBED_BIN_FIELDS:
+        a, b = getattr(configured, name), getattr(described, name)
+        if isinstance(a, bool):
+            d = 0.0 if a == b else 1.0
+        else:
+            d = abs(a - b) / max(abs(a), abs(b)) if max(abs(a), abs(b)) > 0 else 0.0
+        tol = 0.5 if isinstance(a, bool) else BIN_FIELD_TOLERANCE.get(name, 0.05)
+        out[f"bin.{name}"] = d / tol
+    return out
 
 
 def _id(where: str, value: str) -> str:

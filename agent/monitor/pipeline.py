@@ -149,6 +149,8 @@ class BinPipeline:
         self._mass_rel_sigma = 0.0
         self._high_water_ns: dict[str, int] = {}  # per key: end of the newest block used
         self._health_t_s = -math.inf
+        # rule bin_description: the configured [bin] against the drivers' RunInfo.bin
+        self.bin_differences: dict[str, float] = {}
         self.dropped_blocks = 0  # duplicated, out-of-order or back-in-time blocks not used
 
     # ---------------------------------------------------------------- setup
@@ -622,4 +624,7 @@ class BinPipeline:
 
     def _health(self, t_s: float) -> list[AlertEvent]:
         bad = self.quality.bad_channels()
-        return self.alerts.update(t_s, "sensor_health", {"channels": float(len(bad))})
+        events = self.alerts.update(t_s, "sensor_health", {"channels": float(len(bad))})
+        if self.bin_differences and "bin_description" in self.alerts.rules:
+            events += self.alerts.update(t_s, "bin_description", self.bin_differences)
+        return events

@@ -14,7 +14,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from agent.monitor.config import BinConfig, ConfigError, load_config
+from agent.monitor.config import BinConfig, ConfigError, bin_from_description, load_config
 from agent.service.resume import JOURNAL_CONTENT
 from agent.service.warmup import Heartbeat, ensure_compiled
 from drivers import wire
@@ -323,13 +323,11 @@ def run_agent(args: argparse.Namespace) -> int:
         args.bin_id = wire.check_name("--bin-id", args.bin_id or config.bin.id)
         _positive_s(args, "duration", "idle_timeout")
         if args.config is None:
-            b = config.bin
             print(
-                f"siloquake agent: no --config: assuming the built-in 1:10 model bin "
-                f"({b.capacity_kg:g} kg capacity, {b.stationary_mass_kg:g} kg stationary); "
-                "for any other bin pass --config FILE (full scale: "
-                "docs/agent-config-fullscale.toml). A bin that does not fit raises the "
-                "bin_config advisory.",
+                "siloquake agent: no --config: the bin is the one the drivers describe "
+                "(RunInfo.bin), else the built-in 1:10 model bin; for another bin pass --config "
+                "FILE (full scale: docs/agent-config-fullscale.toml). A bin that does not fit "
+                "the load cells raises the bin_config advisory.",
                 file=sys.stderr,
             )
         _check_rrd_rotation(args)
@@ -354,6 +352,7 @@ def run_agent(args: argparse.Namespace) -> int:
             journal_path=args.journal,
             hht=not args.no_hht,
             resume=not args.fresh,
+            bin_source="config" if args.config else "drivers",
         )
         for note in runtime.summary.quality:
             print(f"agent: {note}", flush=True)  # what was taken over from a previous run
@@ -452,6 +451,7 @@ def run_offline(args: argparse.Namespace) -> int:
                 on_step=on_step,
                 console=say,
                 stop=stopped.is_set,
+                bin_source="config" if args.config else "drivers",
             )
         finally:
             _restore(previous)
@@ -609,28 +609,11 @@ def _run_folder(out: Path, scenario: str) -> Path:
 
 
 def bin_config_from_scenario(scenario: Any, bin_id: str = "tlo1") -> BinConfig:
-    """The bin a simulator scenario (drivers.scenarios.Scenario) describes; the flow scale is
-    the simulator's Beverloo flow for its outlet under the surcharge of a full bin."""
-    from drivers.discharge import beverloo_flow_kg_s
+    """The bin a simulator scenario (drivers.scenarios.Scenario) describes: the one its
+    simulated drivers serve in ``RunInfo.bin`` (drivers.sim_drivers.bin_description)."""
+    from drivers.sim_drivers import bin_description
 
-    st, geo, fl, ore = scenario.structure, scenario.bin, scenario.flow, scenario.ore
-    w_full = beverloo_flow_kg_s(ore.bulk_density_kg_m3, geo.outlet_diameter_m,
-                                ore.particle_diameter_m, fl.beverloo_c, fl.beverloo_k)  # fmt: skip
-    return BinConfig(
-        id=bin_id,
-        stationary_mass_kg=st.stationary_mass_kg,
-        stiffness_n_per_m=st.k_vertical_n_m,
-        damping_ratio=st.zeta,
-        capacity_kg=geo.capacity_kg,
-        lateral_stiffness_ratio=st.lateral_ratio_x,
-        rated_outflow_kg_s=fl.head_factor_min * w_full,
-        feed_rate_kg_s=scenario.feed.rate_kg_s if scenario.feed is not None else 0.0,
-        has_tray=geo.has_tray,
-        load_cell_rated_kg=scenario.instruments.lc_rated_kg,
-        bulk_density_kg_m3=ore.bulk_density_kg_m3,
-        outlet_diameter_m=geo.outlet_diameter_m,
-        fall_height_m=geo.fall_height_m,
-    )
+    return bin_from_description(bin_description(scenario), bin_id)
 
 
 def run_demo(args: argparse.Namespace) -> int:

@@ -102,10 +102,12 @@ def run_recordings(
     on_step: Callable[[OfflineRun, Step], None] | None = None,
     console: Callable[[str], None] | None = None,
     stop: Callable[[], bool] = lambda: False,
+    bin_source: str | None = None,
 ) -> OfflineResult:
     """Run the agent over ``recordings`` (opened) for ``bin_id``; the journal is written as
     ``journal.partial`` and renamed to ``journal`` when complete (replacing one only with
-    ``force``). ``on_step(run, step)`` sees every step, with the alerts as journaled."""
+    ``force``). ``on_step(run, step)`` sees every step, with the alerts as journaled;
+    ``bin_source`` as :class:`AgentRuntime` (the recorded ``RunInfo.bin``)."""
     result = OfflineResult()
     writer = None
     tmp = None
@@ -118,9 +120,8 @@ def run_recordings(
             if stop():
                 break
             run = replay_run_info(group, bin_id)
-            runtime = AgentRuntime(
-                None, bin_id, config, hht=hht, publish=False, resume=False, console=console
-            )
+            runtime = AgentRuntime(None, bin_id, config, hht=hht, publish=False, resume=False,
+                                   console=console, bin_source=bin_source)  # fmt: skip
             runtime._journal = writer  # every run into the one journal; closed here, not there
             off = OfflineRun(index, [r.source for r in group], run.start_ns, runtime.summary)
             result.runs.append(off)
@@ -188,7 +189,7 @@ def _head(messages: Iterator[RecordedMessage], run: wire.RunInfo, runtime: Agent
             continue
     start_ns = run.start_ns or (min(t0s) if t0s else first[0].log_time_ns)
     # the live agent's admission of the announced channels (agent.monitor.admission)
-    runtime._begin(runtime._admissible(channels), start_ns, first)
+    runtime._begin(runtime._admissible(channels), start_ns, first, run)
     return first
 
 

@@ -16,7 +16,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -25,7 +25,13 @@ import zenoh
 
 from agent.monitor.admission import Admission, Refusals, channel_problem
 from agent.monitor.alerts import AlertEvent, Severity
-from agent.monitor.config import AgentConfig
+from agent.monitor.config import (
+    DESCRIBED_BIN_FIELDS,
+    AgentConfig,
+    ConfigError,
+    bin_differences,
+    bin_from_description,
+)
 from agent.monitor.pipeline import LEVEL_WINDOW_S, BinPipeline, Step
 from agent.service.resume import (
     MONITOR_RULES,
@@ -124,8 +130,15 @@ class AgentRuntime:
         resume: bool = True,
         history_timeout_s: float = 2.0,
         console: Callable[[str], None] | None = None,
+        bin_source: str | None = None,
     ) -> None:
         self.session = session
+        # Where the [bin] comes from: "drivers" (no --config: the drivers' RunInfo.bin where
+        # they describe it, else the configured default), "config" (--config: it wins, a
+        # drivers' description that differs raises rule bin_description), None: as given.
+        if bin_source not in (None, "drivers", "config"):
+            raise ValueError(f"bin_source must be None, 'drivers' or 'config', got {bin_source!r}")
+        self.bin_source = bin_source
         self.console = console or _to_stderr  # operator messages that are not alerts
         self.bin_id = wire.check_name("bin_id", bin_id)
         self.config = config
@@ -401,14 +414,23 @@ class AgentRuntime:
             return
         keys = {c.key for c in channels}
         data = [r for r in data if r.key in keys]
-        self._begin(channels, runs[0].start_ns if runs else _first_t0_ns(data), data)
+        run = runs[0] if runs else None
+        self._begin(channels, run.start_ns if run else _first_t0_ns(data), data, run)
 
-    def _begin(self, channels: list[wire.ChannelInfo], start_ns: int, data: list) -> None:
+    def _begin(
+        self,
+        channels: list[wire.ChannelInfo],
+        start_ns: int,
+        data: list,
+        run: wire.RunInfo | None = None,
+    ) -> None:
         """Make the pipeline for the admitted ``channels`` on the run clock ``start_ns``;
         ``data`` are the first input records received (``.key``, ``.payload``), which tell a
-        mid-run start."""
+        mid-run start; ``run`` the drivers' run context (its ``bin``: see ``bin_source``)."""
         self.summary.start_ns = start_ns
+        differences = self._bin_from_run(run)
         self.pipeline = BinPipeline(self.config, [], start_ns=start_ns, hht=self.hht)
+        self.pipeline.bin_differences = differences
         self._add_channels(channels)
         first_s = (_first_t0_ns(data) - start_ns) / 1e9
         newest_ns = max((wire.decode_alert(p).t_ns for p in self._history), default=0)
@@ -432,6 +454,53 @@ class AgentRuntime:
             )
         if self.make_viewer is not None:
             self.viewer = self.make_viewer(channels, start_ns)
+
+    def _note(self, text: str) -> None:
+        self.console(f"agent: {text}")
+        self.summary.quality.append(text)
+
+    def _bin_from_run(self, run: wire.RunInfo | None) -> dict[str, float]:
+        """Apply ``bin_source`` to the drivers' bin description (``RunInfo.bin``), saying where
+        the bin came from; returns the values of rule ``bin_description`` (empty: no check)."""
+        if self.bin_source is None:
+            return {}
+        b = self.config.bin
+        desc = run.bin if run is not None else None
+        if desc is None:
+            if self.bin_source == "drivers":
+                self._note(
+                    f"bin {self.bin_id}: the drivers do not describe the bin (RunInfo.bin); "
+                    f"assuming the built-in 1:10 model bin ({b.capacity_kg:g} kg capacity, "
+                    f"{b.stationary_mass_kg:g} kg stationary); for another bin pass --config"
+                )
+            return {}
+        try:
+            # fields the drivers do not describe (tare_from_data, ...) stay as configured
+            described = bin_from_description(desc, b.id)
+            described = replace(b, **{f: getattr(described, f) for f in DESCRIBED_BIN_FIELDS})
+        except ConfigError as exc:
+            self._note(f"bin {self.bin_id}: the drivers' bin description is refused ({exc}); "
+                       f"using the {'configured' if self.bin_source == 'config' else 'default'} "
+                       "bin")  # fmt: skip
+            return {}
+        where = f"the drivers' RunInfo.bin ({desc.label or run.scenario or 'no label'})"
+        if self.bin_source == "drivers":
+            self.config = replace(self.config, bin=described)
+            self._note(
+                f"bin {self.bin_id} from {where}: {described.capacity_kg:g} kg capacity, "
+                f"{described.stationary_mass_kg:g} kg stationary, "
+                f"{described.stiffness_n_per_m:g} N/m, rated outflow "
+                f"{described.rated_outflow_kg_s:g} kg/s, feed {described.feed_rate_kg_s:g} kg/s, "
+                f"{'a' if described.has_tray else 'no'} tray"
+            )
+            return {}
+        diff = bin_differences(b, described)
+        off = [f"{k} {getattr(b, k[4:])!r:.10} vs {getattr(described, k[4:])!r:.10}"
+               for k, v in diff.items() if v > 1.0]  # fmt: skip
+        if off:
+            self._note(f"bin {self.bin_id}: the configured [bin] (it is used) differs from "
+                       f"{where}: {'; '.join(off)} (advisory bin_description)")  # fmt: skip
+        return diff
 
     def _handle(self, key: str, payload: bytes, on_step) -> None:
         """Admit one payload (see ``agent.monitor.admission``) and process it; whatever it
