@@ -223,13 +223,29 @@ def check_bin(b: BinConfig, where: str = "bin") -> BinConfig:
 DESCRIBED_BIN_FIELDS = tuple(f.name for f in fields(wire.BinDescription) if f.name != "label")
 
 
+# What a drivers' description may claim (SI): generous for any bin on earth, but bounded, as
+# everything from the network: the estimator's time constants and buffers scale with them.
+DESCRIBED_BIN_BOUNDS = {
+    "capacity_kg": (1.0, 1e8), "stationary_mass_kg": (0.0, 1e8),
+    "stiffness_n_per_m": (0.0, 1e13), "rated_outflow_kg_s": (0.0, 1e5),
+    "feed_rate_kg_s": (0.0, 1e5), "load_cell_rated_kg": (0.0, 1e8),
+    "bulk_density_kg_m3": (100.0, 1e4), "outlet_diameter_m": (0.0, 20.0),
+    "fall_height_m": (0.0, 100.0),
+}  # fmt: skip
+
+
 def bin_from_description(desc: wire.BinDescription, bin_id: str) -> BinConfig:
     """The ``[bin]`` the drivers describe (``RunInfo.bin``), checked as a config section would
-    be: from the network, so a ConfigError names the offending ``RunInfo.bin`` field."""
+    be and within ``DESCRIBED_BIN_BOUNDS``: from the network, so a ConfigError names the
+    offending ``RunInfo.bin`` field."""
     values = {}
     for name in DESCRIBED_BIN_FIELDS:
         default = getattr(BinConfig(), name)
         values[name] = _typed(getattr(desc, name), type(default), f"RunInfo.bin.{name}")
+        lo, hi = DESCRIBED_BIN_BOUNDS.get(name, (-math.inf, math.inf))
+        if not lo <= values[name] <= hi:
+            raise ConfigError(f"RunInfo.bin.{name} must be in [{lo:g}, {hi:g}], got "
+                              f"{values[name]!r}")  # fmt: skip
     return check_bin(BinConfig(id=bin_id, **values), "RunInfo.bin")
 
 

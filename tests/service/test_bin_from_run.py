@@ -12,8 +12,9 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pytest
 
-from agent.monitor.config import AgentConfig, BinConfig, bin_from_description
+from agent.monitor.config import AgentConfig, BinConfig, ConfigError, bin_from_description
 from agent.service.offline import run_recordings
 from drivers import wire
 from drivers.discharge import simulate_discharge
@@ -45,13 +46,15 @@ def _run(path, config, bin_source):
     return result, notes, out, alerts
 
 
-def _copy(src, dst, until_s: float = np.inf, bin_absent: bool = False):
+def _copy(src, dst, until_s: float = np.inf, bin_absent: bool = False, bin=None):
     """``src`` rewritten with the real writer: its first ``until_s`` of messages, optionally
-    with a RunInfo as recorded before ``RunInfo.bin`` existed."""
+    with a RunInfo as recorded before ``RunInfo.bin`` existed, or with another ``bin``."""
     with Recording(str(src)) as rec:
         runs, infos, msgs = rec.runs(), rec.channel_infos(), list(rec.messages())
     w = RecordingWriter(str(dst))
-    w.add_run(replace(runs[0], bin=None) if bin_absent else runs[0])
+    w.add_run(
+        replace(runs[0], bin=None) if bin_absent else replace(runs[0], bin=bin or runs[0].bin)
+    )
     for info in infos.values():
         w.add_channel_info(info)
     for m in msgs:
@@ -119,3 +122,16 @@ def test_recording_without_bin_description_keeps_the_default_and_says_so(tmp_pat
     _, notes, series, _ = _run(old, AgentConfig(), "drivers")
     assert any("do not describe the bin" in n and "1:10 model bin" in n for n in notes), notes
     assert np.isfinite(series["ore_mass"][1]).any()
+
+
+def test_a_hostile_bin_description_is_refused_naming_the_field(tmp_path):
+    """From the network: a description no bin has (here 1e300 kg, which would stretch the
+    estimator's time constants to 1e49 s) is refused with its field named; the default stays."""
+    sc = get_scenario("quiet")
+    bad = replace(bin_description(sc), capacity_kg=1e300, load_cell_rated_kg=1e300)
+    path = _copy(QUIET, tmp_path / "bad.mcap", bin=bad)
+    _, notes, series, _ = _run(path, AgentConfig(), "drivers")
+    assert any("refused" in n and "RunInfo.bin.capacity_kg" in n for n in notes), notes
+    assert np.isfinite(series["ore_mass"][1]).any()
+    with pytest.raises(ConfigError, match="RunInfo.bin.stiffness_n_per_m"):
+        bin_from_description(replace(bin_description(sc), stiffness_n_per_m=float("nan")), "t")
