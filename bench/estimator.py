@@ -21,7 +21,9 @@ Figures:
   them), the mass estimator configured from the bin's description alone
   (``docs/agent-config-fullscale.toml``): mass max / RMS error (% of capacity), net flow RMS
   error while the gate is open (% of the mean outflow), 2-sigma coverage of mass and net flow,
-  state changes per real gate/feed event; model bin (every opening, seeds 100-102): seconds
+  state changes per real gate/feed event, and the linear floor of the net flow (the Wiener
+  filter from the truth's own spectra: what no smoother of the load cells can beat, see
+  docs/estimator.md); model bin (every opening, seeds 100-102): seconds
   of idle while ore flows, away from the first and last second of the flow.
 
 Last line: JSON with ``estimator_core_fraction``, ``integrator_steps_per_s`` and the
@@ -40,6 +42,7 @@ import time
 import numpy as np
 
 from agent.monitor import eom, mass, residual
+from drivers.constants import GRAVITY_M_S2
 from drivers.scenarios import get_scenario
 from drivers.simulator import Simulator
 
@@ -105,6 +108,45 @@ def _integrator_rate(n_steps: int, scheme: str) -> float:
     return n_steps / best
 
 
+def _linear_flow_floor_pct(lc: np.ndarray, tr: dict, stationary_kg: float) -> float:
+    """Net-flow error floor of *any* linear smoother of the load-cell sum, % of the mean outflow
+    while the gate is fully open: the non-causal Wiener filter built from the simulator's own
+    truth (spectra known exactly). On the estimator's 50 Hz block means ``z = sum / g - tare``:
+    disturbance ``z - M`` (pulse force, thrust, structure), flow fluctuation about a cubic trend
+    per gate-open window (Welch, 2048 samples); a mass smoother's flow error spectrum is
+    ``S_W S_d / (S_M + S_d)`` with ``S_M = S_W / (2 pi f)^2``. Gate ramps and surges left out."""
+    from scipy import signal
+
+    d = round(RATE_HZ / 50.0)
+    n = lc.size // d * d
+
+    def blk(x: np.ndarray) -> np.ndarray:
+        return x[:n].reshape(-1, d).mean(axis=1)
+
+    z = blk(lc) / GRAVITY_M_S2 - stationary_kg
+    ore, flow, gate = blk(tr["ore_mass"]), blk(tr["flow"]), blk(tr["gate"])
+    g = gate > 0.999
+    edges = np.flatnonzero(np.diff(g.astype(int))) + 1
+    bounds = np.r_[0, edges, g.size]
+    nps = 2048
+    s_d, s_w = [], []
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        if not g[a] or b - a < nps:
+            continue
+        x = np.arange(b - a, dtype=float)
+        w = flow[a:b] - np.polyval(np.polyfit(x, flow[a:b], 3), x)
+        f, p_d = signal.welch(z[a:b] - ore[a:b], fs=50.0, nperseg=nps)
+        s_d.append(p_d)
+        s_w.append(signal.welch(w, fs=50.0, nperseg=nps)[1])
+    if not s_d:
+        return float("nan")
+    sd, sw = np.mean(s_d, axis=0), np.mean(s_w, axis=0)
+    sm = np.zeros_like(sw)
+    sm[1:] = sw[1:] / (2 * np.pi * f[1:]) ** 2
+    err = np.sum(sw * sd / np.maximum(sm + sd, 1e-300)) * (f[1] - f[0])
+    return float(100 * np.sqrt(err) / np.mean(flow[g]))
+
+
 def _fullscale(seeds: list[int]) -> dict[str, float]:
     from pathlib import Path
 
@@ -141,14 +183,15 @@ def _fullscale(seeds: list[int]) -> dict[str, float]:
             100 * np.sqrt(np.mean(ferr[g] ** 2)) / np.mean(flow[g]),
             np.mean(np.abs(err / est.ore_mass_sigma_kg) < 2),
             np.mean(np.abs(ferr / est.flow_sigma_kg_s)[g] < 2), changes / events, idle,
-            cost / sc.duration_s,
+            cost / sc.duration_s, _linear_flow_floor_pct(lc, tr, sc.structure.stationary_mass_kg),
         ])  # fmt: skip
         r = rows[-1]
         print(
             f"fullscale-loadout seed {seed}: mass max {r[0]:.3f} % RMS {r[1]:.3f} % of "
             f"capacity; net flow RMS {r[2]:.1f} % of mean outflow; 2-sigma coverage mass "
             f"{r[3]:.3f} flow {r[4]:.3f}; {changes} state changes for {events} events; idle "
-            f"while ore moves {r[6]:.2f} s; mass estimator {100 * r[7]:.3f} % of one core"
+            f"while ore moves {r[6]:.2f} s; mass estimator {100 * r[7]:.3f} % of one core; "
+            f"linear floor of the net flow {r[8]:.1f} %"
         )
     a = np.array(rows)
     return {
@@ -160,6 +203,8 @@ def _fullscale(seeds: list[int]) -> dict[str, float]:
         "fullscale_state_changes_per_event": round(float(a[:, 5].max()), 3),
         "fullscale_idle_while_moving_s": round(float(a[:, 6].max()), 2),
         "fullscale_mass_core_fraction": round(float(a[:, 7].max()), 5),
+        # what no linear smoother of the load cells can beat (seed with the highest floor)
+        "fullscale_flow_floor_pct": round(float(a[:, 8].max()), 2),
     }
 
 
