@@ -483,7 +483,8 @@ class AgentRuntime:
                        f"using the {'configured' if self.bin_source == 'config' else 'default'} "
                        "bin")  # fmt: skip
             return {}
-        where = f"the drivers' RunInfo.bin ({desc.label or run.scenario or 'no label'})"
+        label = "".join(c for c in (desc.label or run.scenario)[:100] if c.isprintable())
+        where = f"the drivers' RunInfo.bin ({label or 'no label'})"  # network text: bounded
         if self.bin_source == "drivers":
             self.config = replace(self.config, bin=described)
             self._note(
