@@ -689,6 +689,9 @@ def _run_demo(args: argparse.Namespace, beat: dict) -> int:
             journal_path=journal_path,
             hht=not args.no_hht,
             resume=False,  # a demo is a new run, in a new folder
+            # without --config the demo's bin is its scenario's (above); a --config that
+            # differs from the simulated bin raises the bin_description advisory
+            bin_source="config" if args.config else None,
         )
         recorder = ZenohRecorder(
             rec_session,
