@@ -56,6 +56,7 @@ VALID = {
             start_ns=5,
             channels=[INFO],
             events=[wire.Event("quake", 1.0, 2.0, "x"), wire.Event("gate_open", 3.0)],
+            bin=wire.BinDescription(2500.0, 175.0, 4.55e6, has_tray=True, label="model"),
         )  # fmt: skip
     ),
     "alert": wire.encode_record(
