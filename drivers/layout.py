@@ -1,4 +1,15 @@
-"""Sensor table: 16 PCB 393B04 accelerometers, 4 load cells and the tray, with placement.
+"""Sensor tables of the three set-ups: accelerometers, load cells and the tray, with placement.
+
+Three layouts (``Scenario.layout``; docs/simulator.md "Set-ups" says which serial is where and
+why):
+
+- ``monitoring`` (default, every scenario before issue 14 item 6): a bin in service, 16 PCB
+  393B04 on four NI-9234, 4 load cells on an MX840A and the tray; described below.
+- ``spectrum`` (thesis 4.4, Table 4-2): the 16 accelerometers, 8 on the hopper and 8 on the
+  frame, no load cells (the silo was welded to its frame; the legs, brackets and cells came with
+  4.5), 2048 S/s; the tray on its own AJIK6 logger at 10 S/s.
+- ``eom`` (thesis 4.5, Table 4-3): 4 load cells, 4 accelerometers under the brackets beside them,
+  4 on the frame (lateral), 2 on the hopper, every logger at 2400 S/s.
 
 Placement follows thesis 4.4/4.5 in words (the figures are not in the text): 8 accelerometers on
 the bin (lower hopper near the outlet, the lower/upper hopper intersection, the cylinder) and 8 on
@@ -61,7 +72,7 @@ class SensorSpec:
 class _Mount:
     serial: str
     location: str  # "hopper" or "frame"
-    where: str  # "lower_hopper", "intersection", "cylinder", "bracket", "column"
+    where: str  # "lower_hopper", "intersection", "cylinder", "bracket", "platform", "column"
     direction: str
     quadrant: str  # "+x", "-x", "+y", "-y" (bin points) or "+x+y", ... (frame)
     beside: str | None = None
@@ -88,6 +99,41 @@ _MOUNTS: tuple[_Mount, ...] = (
 
 ACCEL_SERIALS: tuple[str, ...] = tuple(m.serial for m in _MOUNTS)
 LOAD_CELL_IDS: tuple[str, ...] = ("LC1", "LC2", "LC3", "LC4")
+
+# Spectrum tests (4.4): the same 16 serials; with no legs, brackets or load cells yet (4.5 added
+# them) the four vertical frame channels sit on the platform beams where the bin is welded on:
+# they move with the support deflection as the brackets do, beside no load cell.
+_SPECTRUM_MOUNTS: tuple[_Mount, ...] = tuple(
+    _Mount(m.serial, m.location, "platform", m.direction, m.quadrant) if m.where == "bracket" else m
+    for m in _MOUNTS
+)
+# EOM tests (4.5): the four under the brackets beside LC1..LC4 (Figure 4-21), the four lateral
+# frame channels (Figures 4-22/4-23: "to measure the lateral movements") and two vertical hopper
+# channels, lower hopper and lower/upper hopper intersection (Figure 4-24: "the difference in
+# amplitudes"; vertical like the EOM, so the difference is the local wall mode's).
+_EOM_SERIALS = ("SN44341", "SN44342", "SN44343", "SN44344",
+                "SN44345", "SN44346", "SN44437", "SN44438", "SN44327", "SN44330")  # fmt: skip
+_EOM_MOUNTS: tuple[_Mount, ...] = tuple(
+    next(m for m in _MOUNTS if m.serial == sn) for sn in _EOM_SERIALS
+)
+LAYOUTS: dict[str, tuple[_Mount, ...]] = {
+    "monitoring": _MOUNTS,
+    "spectrum": _SPECTRUM_MOUNTS,
+    "eom": _EOM_MOUNTS,
+}
+# layouts whose bin stands on the four load cells
+_WITH_LOAD_CELLS = ("monitoring", "eom")
+
+
+def _mounts(s: Scenario) -> tuple[_Mount, ...]:
+    return LAYOUTS[s.layout]
+
+
+def load_cell_ids(s: Scenario) -> tuple[str, ...]:
+    """LC1..LC4 when the scenario's layout has load cells, else ()."""
+    return LOAD_CELL_IDS if s.layout in _WITH_LOAD_CELLS else ()
+
+
 _LC_SIGNS = ((1, 1), (-1, 1), (-1, -1), (1, -1))  # LC1..LC4 quadrants (x, y)
 
 # local lower-hopper wall participation (vertical, radial) by mounting place
@@ -112,7 +158,7 @@ def _position(m: _Mount, s: Scenario) -> tuple[float, float, float]:
     if m.where == "cylinder":
         z = b.support_z_m + 0.25 * b.cylinder_height_m
         return (sx * r_cyl, sy * r_cyl, z)
-    if m.where == "bracket":
+    if m.where in ("bracket", "platform"):
         a = b.leg_half_spacing_m
         return (sx * a, sy * a, b.support_z_m - 0.1 * b.scale)
     # column, at 60 % of the column height
@@ -137,16 +183,17 @@ def rocking_coefficients(s: Scenario) -> tuple[float, float]:
 
 
 def accel_participation(s: Scenario) -> np.ndarray:
-    """(16, 5) participation of each accelerometer in the relative DOF accelerations
+    """(n_accel, 5) participation of each accelerometer in the relative DOF accelerations
     [vertical u'', lateral x'', lateral y'', torsion th'' (rad/s^2), local hopper q'']."""
     rho_x, rho_y = rocking_coefficients(s)
     b = s.bin
-    out = np.zeros((len(_MOUNTS), 5))
-    for i, m in enumerate(_MOUNTS):
+    mounts = _mounts(s)
+    out = np.zeros((len(mounts), 5))
+    for i, m in enumerate(mounts):
         px, py, pz = _position(m, s)
         lz, lr = _LOCAL.get(m.where, (0.0, 0.0))
         az = math.atan2(py, px)
-        if m.location == "hopper" or m.where == "bracket":
+        if m.location == "hopper" or m.where in ("bracket", "platform"):
             if m.direction == "z":
                 out[i] = (1.0, rho_x * px, rho_y * py, 0.0, lz)
             elif m.direction == "x":
@@ -164,21 +211,23 @@ def accel_participation(s: Scenario) -> np.ndarray:
     return out
 
 
-def accel_ground_projection() -> np.ndarray:
-    """(16, 3) projection of the ground acceleration [z, x, y] on each accelerometer axis."""
-    out = np.zeros((len(_MOUNTS), 3))
-    for i, m in enumerate(_MOUNTS):
+def accel_ground_projection(s: Scenario) -> np.ndarray:
+    """(n_accel, 3) projection of the ground acceleration [z, x, y] on each accelerometer axis."""
+    mounts = _mounts(s)
+    out = np.zeros((len(mounts), 3))
+    for i, m in enumerate(mounts):
         out[i, {"z": 0, "x": 1, "y": 2}[m.direction]] = 1.0
     return out
 
 
 def sensor_table(scenario: Scenario) -> list[SensorSpec]:
-    """16 accelerometers, LC1..LC4 and (when the bin has a weighed tray) TRAY, in that order."""
+    """The layout's accelerometers (four per NI-9234 module), its load cells (LC1..LC4, none in
+    the spectrum set-up) and, when the bin has a weighed tray, TRAY, in that order."""
     s = scenario
     ins = s.instruments
     corners = (ins.accel_sensor_highpass_hz, ins.daq_highpass_hz)
     out: list[SensorSpec] = []
-    for i, m in enumerate(_MOUNTS):
+    for i, m in enumerate(_mounts(s)):
         module = i // 4 + 1
         pos = tuple(round(v, 4) for v in _position(m, s))
         out.append(
@@ -206,7 +255,8 @@ def sensor_table(scenario: Scenario) -> list[SensorSpec]:
             )
         )
     rated_n = ins.lc_rated_kg * G
-    for j, (lc, p) in enumerate(zip(LOAD_CELL_IDS, load_cell_positions(s), strict=True)):
+    lcs = load_cell_ids(s)
+    for j, (lc, p) in enumerate(zip(lcs, load_cell_positions(s)[: len(lcs)], strict=True)):
         out.append(
             SensorSpec(
                 channel_id=lc,
@@ -233,13 +283,15 @@ def sensor_table(scenario: Scenario) -> list[SensorSpec]:
         )
     if s.bin.has_tray:
         z_tray = -s.bin.fall_height_m
+        # 4.4: the AGX-1 beams on AWE's AJIK6 logger; 4.5: on the second QuantumX
+        tray_daq = "AJIK6" if s.layout == "spectrum" else "MX840A-2"
         out.append(
             SensorSpec(
                 channel_id="TRAY",
                 source="hbm",
                 quantity="tray_mass",
                 unit="kg",
-                device_id="MX840A-2",
+                device_id=tray_daq,
                 sensor_model=ins.tray_model,
                 sensor_serial="TRAY-AGX1x4",
                 location="tray",
@@ -249,7 +301,7 @@ def sensor_table(scenario: Scenario) -> list[SensorSpec]:
                 sensitivity_unit="n/a",
                 range_min=0.0,
                 range_max=ins.tray_capacity_kg,
-                daq_module="MX840A-2",
+                daq_module=tray_daq,
                 daq_slot=2,
                 daq_channel=0,
                 highpass_corners_hz=(),

@@ -286,6 +286,12 @@ class Instruments:
     lc_offset_fraction: float = 1e-4  # std of the zero offset, fraction of rated force
     lc_gain_std: float = 2e-4  # std of the relative gain error
     lc_safe_fraction: float = 1.5  # readings clipped (SATURATED) beyond this x rated
+    # NI-9234 rate: 2048 S/s in the spectrum tests (4.4), 2400 in the EOM tests (4.5: "all data
+    # loggers were set to record at 2400 samples per second"); the load cells and the truth
+    # grid run at the simulator's force rate (2400)
+    accel_rate_hz: float = 2048.0
+    # 10 S/s on the AJIK6 logger (4.4); the EOM set-up's beams were on the QuantumX (4.5)
+    tray_rate_hz: float = 10.0
     tray_model: str = "HBM AGX-1 beams"
     tray_capacity_kg: float = 3000.0
     tray_noise_kg: float = 0.2
@@ -312,6 +318,9 @@ class Scenario:
     quakes: tuple[QuakeEpisode, ...] = ()
     stiffness_losses: tuple[StiffnessLoss, ...] = ()
     sensor_faults: tuple[SensorFault, ...] = ()
+    # sensor set-up (drivers/layout.py): "monitoring" (a bin in service), "spectrum" (thesis 4.4)
+    # or "eom" (thesis 4.5)
+    layout: str = "monitoring"
 
     def __post_init__(self) -> None:
         _validate(self)
@@ -324,6 +333,7 @@ class ScenarioError(InputError, ValueError):
 
 
 _QUAKE_MODES = ("x", "y", "z", "rz")
+_LAYOUTS = ("monitoring", "spectrum", "eom")
 _FAULT_KINDS = ("saturate", "dropout", "flat", "drift")
 
 
@@ -341,6 +351,8 @@ def _validate(s: Scenario) -> None:
     st = s.structure
     if st.stationary_mass_kg <= 0 or st.k_vertical_n_m <= 0 or not (0 <= st.zeta < 1):
         raise bad("structure needs stationary_mass_kg > 0, k_vertical_n_m > 0, 0 <= zeta < 1")
+    if s.layout not in _LAYOUTS:
+        raise bad(f"layout must be one of {_LAYOUTS}, got {s.layout!r}")
     if s.pulsation.mechanism not in ("slip-stick", "arching"):
         raise bad(
             f"pulsation.mechanism must be 'slip-stick' or 'arching', got {s.pulsation.mechanism!r}"
@@ -486,6 +498,31 @@ def _build() -> dict[str, Scenario]:
         s = _model(mm)
         sc[s.name] = s
     base = sc["model-400"]
+    # The thesis' two experimental set-ups (issue 14 item 6): the openings each was run with
+    for mm in (400, 300, 250, 200):  # Table 4-2 (350 mm was not used, 4.4)
+        m = sc[f"model-{mm}"]
+        sc[f"model-{mm}-spectrum"] = replace(
+            m,
+            name=f"model-{mm}-spectrum",
+            description=(
+                f"spectrum set-up (4.4, Table 4-2), {mm} mm: 16 accelerometers (8 hopper, 8 "
+                "frame) at 2048 S/s, no load cells, tray on its own 10 S/s logger"
+            ),
+            layout="spectrum",
+        )
+    for mm in (400, 350, 300):  # Table 4-3
+        m = sc[f"model-{mm}"]
+        sc[f"model-{mm}-eom"] = replace(
+            m,
+            name=f"model-{mm}-eom",
+            description=(
+                f"equation-of-motion set-up (4.5, Table 4-3), {mm} mm: 4 load cells, 4 "
+                "accelerometers under the brackets, 4 on the frame, 2 on the hopper, all at "
+                "2400 S/s"
+            ),
+            layout="eom",
+            instruments=replace(m.instruments, accel_rate_hz=2400.0, tray_rate_hz=2400.0),
+        )
     sc["model-400-quake"] = replace(
         base,
         name="model-400-quake",

@@ -60,9 +60,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--accel-rate",
         type=float,
-        default=2048.0,
+        default=None,
         metavar="HZ",
-        help="NI-9234 sample rate in S/s (e.g. 2400 for the EOM experiments)",
+        help="NI-9234 sample rate in S/s (default: the scenario's set-up, 2048; 2400 for the "
+        "model-*-eom set-ups of the EOM experiments)",
     )
     p.add_argument(
         "--block",

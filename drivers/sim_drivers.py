@@ -75,7 +75,7 @@ class SimulatedDrivers:
     scenario : scenario name or :class:`Scenario`
     seed : simulator seed (same seed, same bytes)
     bin_id : bin identifier used in keys and payloads
-    accel_rate_hz : NI-9234 sample rate (S/s)
+    accel_rate_hz : NI-9234 sample rate (S/s); None: the scenario's set-up (2048, EOM 2400)
     block_s : duration of one device read (s)
     start_ns : acquisition-clock time of sample 0 (ns)
     truth : also produce the ground-truth streams under source ``truth``
@@ -86,7 +86,7 @@ class SimulatedDrivers:
         scenario: str | Scenario = "model-400",
         seed: int = 0,
         bin_id: str = "tlo1",
-        accel_rate_hz: float = 2048.0,
+        accel_rate_hz: float | None = None,
         block_s: float = 0.1,
         start_ns: int = 0,
         truth: bool = False,

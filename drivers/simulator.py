@@ -1,10 +1,11 @@
 """Stateful streaming simulator: ore discharge + structure truth + NI/HBM measurement chains.
 
 ``Simulator(scenario, seed).advance(t_end_s)`` returns every sample of every stream whose sample
-time k / rate lies in [previous t_end, t_end_s): 16 accelerometers (m/s^2, default 2048 S/s),
-4 load cells (N, 2400 S/s), the tray (kg, 10 S/s, model bin only) and the ground truth (at the
-force rate) on one synchronised clock (sample k of a stream is at t = k / rate). Results depend
-only on (scenario, seed, rates): any chunking gives bit-identical streams.
+time k / rate lies in [previous t_end, t_end_s): the set-up's accelerometers (m/s^2, 16 at
+2048 S/s by default), 4 load cells (N, 2400 S/s; none in the spectrum set-up), the tray (kg,
+10 S/s, model bin only) and the ground truth (at the force rate) on one synchronised clock
+(sample k of a stream is at t = k / rate). Results depend only on (scenario, seed, rates): any
+chunking gives bit-identical streams.
 
 What the load cells measure: each cell sits between a bin leg and the frame bracket, so the four
 together carry the force that physically passes into the frame, i.e. the spring and damper force
@@ -39,10 +40,10 @@ from drivers.instruments import (
     TrayChain,
 )
 from drivers.layout import (
-    LOAD_CELL_IDS,
     SensorSpec,
     accel_ground_projection,
     accel_participation,
+    load_cell_ids,
     load_cell_positions,
     sensor_table,
 )
@@ -179,9 +180,9 @@ class Simulator:
         self,
         scenario: Scenario,
         seed: int = 0,
-        accel_rate_hz: float = 2048.0,
+        accel_rate_hz: float | None = None,
         force_rate_hz: float = 2400.0,
-        tray_rate_hz: float = 10.0,
+        tray_rate_hz: float | None = None,
     ) -> None:
         if not isinstance(scenario, Scenario):
             raise SimulatorError(
@@ -190,10 +191,15 @@ class Simulator:
             )
         if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
             raise SimulatorError(f"seed must be a non-negative integer, got {seed!r}")
+        # None: the set-up's own rates (Instruments: 2048 / 10 S/s; the EOM set-up 2400 / 2400)
+        if accel_rate_hz is None:
+            accel_rate_hz = scenario.instruments.accel_rate_hz
+        if tray_rate_hz is None:
+            tray_rate_hz = scenario.instruments.tray_rate_hz
         for name, val, lo, hi in (
             ("accel_rate_hz", accel_rate_hz, 100.0, 51200.0),
             ("force_rate_hz", force_rate_hz, 200.0, 19200.0),
-            ("tray_rate_hz", tray_rate_hz, 0.1, 1000.0),
+            ("tray_rate_hz", tray_rate_hz, 0.1, 19200.0),  # and <= the force rate (below)
         ):
             if (
                 isinstance(val, bool)
@@ -237,12 +243,15 @@ class Simulator:
         )
         self._n_sub = substeps_for(fs, f_max)
         self._part = accel_participation(s)
-        self._gproj = accel_ground_projection()
+        self._gproj = accel_ground_projection(s)
+        self._lc_ids = load_cell_ids(s)
         self._lc_pos = load_cell_positions(s)
         self._accel_chain = AccelChain(
             self._accel_ids, self.accel_rate_hz, s.instruments, self.seed
         )
-        self._lc_chain = LoadCellChain(list(LOAD_CELL_IDS), s.instruments, self.seed)
+        self._lc_chain = (
+            LoadCellChain(list(self._lc_ids), s.instruments, self.seed) if self._lc_ids else None
+        )
         self._tray_chain = TrayChain(s.instruments, self.seed) if self._has_tray else None
         ranges = {c.channel_id: c.range_max for c in self.sensors}
         self._faults = {
@@ -400,16 +409,9 @@ class Simulator:
                 self._faults[cid].apply(t_acc, smp, flg)
             measured[cid] = StreamChunk(k_first, smp, flg)
 
-        # ---- load cells (on the truth grid) ----
-        lc_true = self._lc_forces(truth)
-        lc_meas, lc_flags = self._lc_chain.process(lc_true)
-        t_grid = np.arange(n0, n1) / fs
-        for j, cid in enumerate(LOAD_CELL_IDS):
-            smp = np.ascontiguousarray(lc_meas[:, j])
-            flg = np.ascontiguousarray(lc_flags[:, j])
-            if cid in self._faults:
-                self._faults[cid].apply(t_grid, smp, flg)
-            measured[cid] = StreamChunk(n0, smp, flg)
+        # ---- load cells (on the truth grid; none in the spectrum set-up) ----
+        if self._lc_chain is not None:
+            self._emit_load_cells(measured, truth, n0, n1)
 
         # ---- tray ----
         self._emit_tray(measured, truth, n0, n1, d_all, t1)
@@ -420,6 +422,19 @@ class Simulator:
         self._n_done = n1
         self._t = t1
         return SimChunk(t0, t1, measured, truth)
+
+    def _emit_load_cells(
+        self, measured: dict[str, StreamChunk], truth: dict[str, StreamChunk], n0: int, n1: int
+    ) -> None:
+        lc_true = self._lc_forces(truth)
+        lc_meas, lc_flags = self._lc_chain.process(lc_true)
+        t_grid = np.arange(n0, n1) / self.truth_rate_hz
+        for j, cid in enumerate(self._lc_ids):
+            smp = np.ascontiguousarray(lc_meas[:, j])
+            flg = np.ascontiguousarray(lc_flags[:, j])
+            if cid in self._faults:
+                self._faults[cid].apply(t_grid, smp, flg)
+            measured[cid] = StreamChunk(n0, smp, flg)
 
     def _emit_truth(
         self,

@@ -156,7 +156,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     g.add_argument("--bin-id", default="tlo1", help="bin identifier")
     g.add_argument(
-        "--accel-rate", type=float, default=2048.0, metavar="HZ", help="NI-9234 sample rate, S/s"
+        "--accel-rate",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="NI-9234 sample rate, S/s (default: the scenario's set-up, 2048; EOM set-ups 2400)",
     )
     g.add_argument("--block", type=float, default=0.1, metavar="S", help="block duration, s")
     g.add_argument(

@@ -596,7 +596,7 @@ def record_from_sim(
     *,
     skip_s: float = 0.0,
     bin_id: str = "tlo1",
-    accel_rate_hz: float = 2048.0,
+    accel_rate_hz: float | None = None,
     block_s: float = 0.1,
     start_ns: int = SAMPLE_START_NS,
     truth: bool = False,

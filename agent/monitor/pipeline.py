@@ -41,6 +41,7 @@ from drivers.continuity import ContinuityTracker
 from drivers.layout import LOAD_CELL_IDS as LOAD_CELLS
 
 HHT_RATE_HZ = 128.0  # decimated rate of the HHT copy (quake band and global modes < 50 Hz)
+HHT_COLUMN_S = 0.125  # HHT time column (HHTStream's default)
 LEVEL_WINDOW_S = 0.2  # short, so a quake alarm can follow its onset within a second
 RULE_TICK_S = 0.1  # cadence of the rules fed from the support monitor
 STRAGGLER_BLOCKS = 20  # how long a group waits for a late channel (2 s of 0.1 s reads)
@@ -49,6 +50,19 @@ CLOCK_TOLERANCE_S = 1e-3  # a block starting this far from where its channel lef
 
 # Mass status (series ``mass_status`` and rule ``mass_degraded``).
 MASS_OK, MASS_RECONSTRUCTED, MASS_UNAVAILABLE = 0, 1, 2
+NO_LOAD_CELLS = f"no load cells ({', '.join(LOAD_CELLS)}) in the channel set: mass not estimated"
+
+
+def hht_decimation(rate_hz: float, column_s: float = HHT_COLUMN_S) -> int:
+    """Decimation factor q of the HHT copy: nearest to rate / HHT_RATE_HZ with a whole number of
+    decimated samples per HHT column (2048 S/s: 16 -> 128 Hz; 2400 S/s, the EOM tests' rate
+    (thesis 4.5): 20 -> 120 Hz, where 19 would give 126.3 Hz and a fractional column)."""
+    target = max(1, round(rate_hz / HHT_RATE_HZ))
+    for q in sorted(range(1, 2 * target + 1), key=lambda q: (abs(q - target), q)):
+        n = column_s * rate_hz / q
+        if abs(n - round(n)) < 1e-9:
+            return q
+    return target  # no whole column: HHTStream refuses the rate with its own message
 
 
 @dataclass
@@ -178,16 +192,20 @@ class BinPipeline:
                 levels=LevelTracker(c.sample_rate_hz, self.config.hht.quake_band_hz,
                                     LEVEL_WINDOW_S),
                 hht=HHTStream(window_s=self.config.hht.window_s, hop_s=self.config.hht.hop_s,
-                              quake_band_hz=(0.1, self.config.hht.quake_band_hz))
+                              quake_band_hz=(0.1, self.config.hht.quake_band_hz),
+                              column_s=HHT_COLUMN_S)
                 if use_hht else None,
-                decimator=Decimator(max(1, round(c.sample_rate_hz / HHT_RATE_HZ)),
-                                    c.sample_rate_hz) if use_hht else None,
+                decimator=Decimator(hht_decimation(c.sample_rate_hz), c.sample_rate_hz)
+                if use_hht else None,
                 eom=c.channel_id in eom_ids,
                 din4150=cmap.applies_din4150(c),
             )  # fmt: skip
         self.eom_ids = sorted(a for a in self.accels if self.accels[a].eom)
         if self.monitor is None:
             self.monitor = self._make_monitor(list(self.infos.values()))
+        # A set-up without load cells (the thesis' spectrum tests, 4.4) cannot weigh the bin:
+        # say so (mass_status 2 from the first block) rather than publish nothing unexplained.
+        self._no_load_cells = not any(lc in self.infos for lc in LOAD_CELLS)
         return [c.channel_id for c in new]
 
     def _make_monitor(self, channels: list[wire.ChannelInfo]) -> SupportMonitor | None:
@@ -261,6 +279,8 @@ class BinPipeline:
         return self._finish(step, t0_s)
 
     def _finish(self, step: Step, t0_s: float) -> Step:
+        if self._no_load_cells and self.mass_status != MASS_UNAVAILABLE:
+            self._set_mass_status(MASS_UNAVAILABLE, t0_s, step, NO_LOAD_CELLS)
         now = self.quality.latest_s
         if step.quality or now >= self._health_t_s + RULE_TICK_S:
             # On every change, and regularly (run clock) so that the advisory also clears.
