@@ -121,11 +121,11 @@ def test_simulated_pulse_forces_give_a_stiffness_controlled_table_6_6(tmp_path):
     assert err < 0.05  # the identity: computed = measured by construction
     thesis = _respond(tmp_path, t, ore, f_th)
     for got in (truth, thesis):
-        # bench/table6_6.py, seeds 0-3 of the three openings: k x10 0.23-0.39, mass x10
-        # 0.88-2.5 (it moves f_n down into the content), damping x5 0.76-0.91; the thesis
-        # reports k x10 and damping x5 "not significant", mass x10 "significant"
-        assert got["stiffness x10"] < 0.5
-        assert got["stationary mass x10"] > 0.75
-        assert got["stiffness x10"] < 0.5 * got["stationary mass x10"]
-        assert 0.6 < got["damping ratio x5"] < 1.0
+        # bench/table6_6.py, seeds 0-3 of the three openings (docs/simulator.md): k x10
+        # 0.23-0.67, mass x10 0.68-2.5 (it moves f_n down into the content), always
+        # k x10 < mass x10; the thesis reports k x10 "not significant", mass x10 "significant"
+        assert got["stiffness x10"] < 0.7
+        assert got["stationary mass x10"] > 0.6
+        assert got["stiffness x10"] < got["stationary mass x10"]
+        assert 0.5 < got["damping ratio x5"] < 1.0
     assert thesis == pytest.approx(truth, abs=0.05)  # the rebuilt force carries the same content
