@@ -197,6 +197,9 @@ class Structure:
     hopper_local_freq_hz: float = 35.0
     hopper_local_zeta: float = 0.05
     hopper_local_stiffness_ratio: float = 0.5  # k_local / k_vertical
+    # opt-in damping ratio of the lateral and torsion modes (None: zeta, as Table 6-2 gives only
+    # the vertical one); docs/simulator.md "Decay shape" shows what it does to the spectra
+    lateral_zeta: float | None = None
 
 
 @dataclass(frozen=True)
@@ -351,6 +354,8 @@ def _validate(s: Scenario) -> None:
     st = s.structure
     if st.stationary_mass_kg <= 0 or st.k_vertical_n_m <= 0 or not (0 <= st.zeta < 1):
         raise bad("structure needs stationary_mass_kg > 0, k_vertical_n_m > 0, 0 <= zeta < 1")
+    if st.lateral_zeta is not None and not (0 <= st.lateral_zeta < 1):
+        raise bad(f"structure.lateral_zeta must be in [0, 1), got {st.lateral_zeta}")
     if s.layout not in _LAYOUTS:
         raise bad(f"layout must be one of {_LAYOUTS}, got {s.layout!r}")
     if s.pulsation.mechanism not in ("slip-stick", "arching"):

@@ -496,8 +496,9 @@ class Simulator:
             "quake": col["quake"],
         }
         # lateral support forces for the rocking couple (kept for the load cells)
-        cx = 2.0 * st.zeta * np.sqrt(kx * m)
-        cy = 2.0 * st.zeta * np.sqrt(ky * m)
+        z_lat = st.zeta if st.lateral_zeta is None else st.lateral_zeta
+        cx = 2.0 * z_lat * np.sqrt(kx * m)
+        cy = 2.0 * z_lat * np.sqrt(ky * m)
         self._lat_force = (kx * grid[:, 3] + cx * grid[:, 4], ky * grid[:, 6] + cy * grid[:, 7])
         for name, arr in tr.items():
             truth[name] = StreamChunk(

@@ -172,10 +172,11 @@ def structure_params(s: Scenario) -> np.ndarray:
     """Packed parameter vector for :func:`integrate_kernel` from a scenario."""
     st = s.structure
     q = np.zeros(N_QPARAMS)
+    z_lat = st.zeta if st.lateral_zeta is None else st.lateral_zeta
     q[Q_ZETA_Z] = st.zeta
-    q[Q_ZETA_X] = st.zeta
-    q[Q_ZETA_Y] = st.zeta
-    q[Q_ZETA_RZ] = st.zeta
+    q[Q_ZETA_X] = z_lat
+    q[Q_ZETA_Y] = z_lat
+    q[Q_ZETA_RZ] = z_lat
     q[Q_RG2] = st.gyration_radius_m**2
     q[Q_WL] = 2.0 * math.pi * st.hopper_local_freq_hz
     q[Q_ZETA_L] = st.hopper_local_zeta
