@@ -160,6 +160,7 @@ class BinPipeline:
         )
         self.mass_status = MASS_OK
         self.mass_status_detail = ""
+        self._first_s: float | None = None  # run time of the first block
         self._mass_rel_sigma = 0.0
         self._high_water_ns: dict[str, int] = {}  # per key: end of the newest block used
         self._health_t_s = -math.inf
@@ -204,7 +205,8 @@ class BinPipeline:
         if self.monitor is None:
             self.monitor = self._make_monitor(list(self.infos.values()))
         # A set-up without load cells (the thesis' spectrum tests, 4.4) cannot weigh the bin:
-        # say so (mass_status 2 from the first block) rather than publish nothing unexplained.
+        # say so (mass_status 2 once LC_SILENCE_S of data came without any load cell announced)
+        # rather than publish nothing unexplained.
         self._no_load_cells = not any(lc in self.infos for lc in LOAD_CELLS)
         return [c.channel_id for c in new]
 
@@ -279,7 +281,13 @@ class BinPipeline:
         return self._finish(step, t0_s)
 
     def _finish(self, step: Step, t0_s: float) -> Step:
-        if self._no_load_cells and self.mass_status != MASS_UNAVAILABLE:
+        if self._first_s is None:
+            self._first_s = t0_s
+        if (
+            self._no_load_cells
+            and self.mass_status != MASS_UNAVAILABLE
+            and t0_s >= self._first_s + LC_SILENCE_S  # a load-cell driver may announce later
+        ):
             self._set_mass_status(MASS_UNAVAILABLE, t0_s, step, NO_LOAD_CELLS)
         now = self.quality.latest_s
         if step.quality or now >= self._health_t_s + RULE_TICK_S:

@@ -101,13 +101,14 @@ def _run_agent(name, duration_s, seed, hht_channels=0):
 
 
 def test_agent_on_the_spectrum_setup_says_it_cannot_weigh():
-    """No load cells: mass_status 2 with the reason from the first block, the mass_degraded
+    """No load cells: mass_status 2 with the reason after 2 s of data, the mass_degraded
     rule raised, no mass or flow published; the accelerometers are still judged."""
     pipe, series, alerts, _, _ = _run_agent("model-300-spectrum", 6.0, seed=21)
     assert pipe.mass_status == MASS_UNAVAILABLE
     assert "no load cells" in pipe.mass_status_detail
     assert [s.values[0] for s in series["mass_status"]] == [MASS_UNAVAILABLE]
-    assert series["mass_status"][0].t0_s < 0.2
+    # once 2 s of data came without a load cell announced (a driver may join late)
+    assert 2.0 <= series["mass_status"][0].t0_s < 2.2
     assert any(e.rule == "mass_degraded" and e.kind == "raised" for e in alerts)
     assert not {"ore_mass", "flow", "total_mass"} & set(series)
     assert pipe.monitor is None and len(pipe.accels) == 16
