@@ -20,12 +20,14 @@ separately.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import json
 import os
 import re
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -501,7 +503,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="emd",
         help="decomposition",
     )
-    p.add_argument("--trials", type=int, default=50, help="ensemble size for eemd / ceemdan")
+    p.add_argument(
+        "--trials",
+        type=int,
+        default=100,
+        help="ensemble size for eemd / ceemdan (default 100, Colominas et al. 2014's value; "
+        "the noise level is their epsilon_0 = 0.2)",
+    )
+    p.add_argument(
+        "--noise-cache",
+        metavar="DIR",
+        default=None,
+        help="ceemdan: keep the noise decompositions (one file per trial count and octave of "
+        "record length, up to ~2 GB each) in DIR for later runs (default: "
+        "$SILOQUAKE_NOISE_CACHE_DIR, else a temporary folder removed at the end; with "
+        "--engine dask give a folder the workers share)",
+    )
     p.add_argument(
         "--damping",
         type=float,
@@ -688,15 +705,21 @@ def run(args: argparse.Namespace) -> int:
             failures.append(err)
 
     t0 = time.monotonic()
-    if args.engine == "dask":
-        try:
-            channel_results = _analyze_on_dask(runs, read_kw, config, args.scheduler, done)
-        except EngineError as exc:
-            bar.close()
-            print(f"{prog}: {exc}", file=sys.stderr)
-            return 2
-    else:
-        channel_results = analyze_all(pieces, config, workers=int(args.workers), on_done=done)
+    noise_cache = args.noise_cache or os.environ.get("SILOQUAKE_NOISE_CACHE_DIR")
+    with contextlib.ExitStack() as stack:
+        if config.method == "ceemdan" and not noise_cache:
+            noise_cache = stack.enter_context(tempfile.TemporaryDirectory(prefix="sq-noise-"))
+        if noise_cache:
+            config = dataclasses.replace(config, noise_cache_dir=str(noise_cache))
+        if args.engine == "dask":
+            try:
+                channel_results = _analyze_on_dask(runs, read_kw, config, args.scheduler, done)
+            except EngineError as exc:
+                bar.close()
+                print(f"{prog}: {exc}", file=sys.stderr)
+                return 2
+        else:
+            channel_results = analyze_all(pieces, config, workers=int(args.workers), on_done=done)
     bar.close()
     for err in failures:
         print(f"{prog}: warning: {err}", file=sys.stderr)

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import signal
 
-from agent.monitor.hht import ceemdan, eemd, emd
+from agent.monitor.hht import ceemdan_modes, eemd, emd, noise_length
 from agent.monitor.hht.emd import HHTInputError
 from agent.monitor.spectra import (
     ResponseSpectrum,
@@ -122,6 +122,13 @@ class AnalysisConfig:
         forward and backward (no phase shift).
     method : "emd", "eemd" or "ceemdan"; ``trials`` and ``seed`` for the ensembles.
     noise_level : EEMD noise std / CEEMDAN epsilon (fraction of the signal std).
+        The thesis gives neither its CEEMDAN trial count nor its noise level; the defaults are
+        Colominas et al. (2014)'s improved CEEMDAN values, I = 100 realisations and
+        epsilon_0 = 0.2 (docs/analyze.md).
+    noise_cache_dir : folder of the CEEMDAN noise banks (``agent.monitor.hht.noise_bank``;
+        None: ``$SILOQUAKE_NOISE_CACHE_DIR`` or in memory). CEEMDAN here uses the shared
+        noise of ``agent.monitor.hht.noise_length(n)`` samples, so all records of one octave
+        of length share one noise decomposition.
     sdof_freqs_hz : natural frequencies of the SDOF oscillators, Hz (> 0).
     damping_ratios : damping ratios zeta of the SDOF oscillators (0 <= zeta < 1); the thesis
         uses 0.02 for the bin, 0.05 is the usual design value.
@@ -131,12 +138,13 @@ class AnalysisConfig:
     freq_edges_hz: tuple[float, ...] = field(default_factory=_default_edges)
     analysis_rate_hz: float | None = 128.0
     method: str = "emd"
-    trials: int = 50
+    trials: int = 100
     seed: int = 0
     noise_level: float = 0.2
     sdof_freqs_hz: tuple[float, ...] = field(default_factory=_default_sdof_freqs)
     damping_ratios: tuple[float, ...] = (0.02, 0.05)
     min_duration_s: float = 5.0
+    noise_cache_dir: str | None = None
 
     def __post_init__(self) -> None:
         e = np.asarray(self.freq_edges_hz, dtype=float)
@@ -274,9 +282,34 @@ def decimate(x: np.ndarray, sample_rate_hz: float, target_rate_hz: float | None)
 def _decompose(y: np.ndarray, config: AnalysisConfig) -> np.ndarray:
     if config.method == "emd":
         return emd(y)
-    if config.method == "eemd":
-        return eemd(y, trials=config.trials, noise_std=config.noise_level, seed=config.seed)
-    return ceemdan(y, trials=config.trials, epsilon=config.noise_level, seed=config.seed)
+    return eemd(y, trials=config.trials, noise_std=config.noise_level, seed=config.seed)
+
+
+def _ceemdan_marginal(
+    y: np.ndarray, fs: float, edges: np.ndarray, config: AnalysisConfig
+) -> tuple[np.ndarray, int]:
+    """Marginal spectrum of the CEEMDAN modes of y and their number, one mode at a time (the
+    spectrum is a sum over the IMFs): at most two modes of n samples are held, never the
+    (n_imfs + 1, n) decomposition (18 x n float64 for a whole full-rate record)."""
+    modes = ceemdan_modes(
+        y,
+        trials=config.trials,
+        epsilon=config.noise_level,
+        seed=config.seed,
+        noise_cache_dir=config.noise_cache_dir,
+        noise_length=noise_length(y.shape[0]),
+    )
+    marg = np.zeros(edges.size - 1)
+    n_imfs = 0
+    prev = None
+    for mode in modes:  # the last one is the residue: one behind
+        if prev is not None:
+            marg += marginal_spectrum(
+                prev[None, :], fs, freq_edges_hz=edges, normalize="mean", weight="amplitude"
+            ).h
+            n_imfs += 1
+        prev = mode
+    return marg, n_imfs
 
 
 def analyze_accelerogram(acc: Accelerogram, config: AnalysisConfig | None = None) -> ChannelResult:
@@ -305,14 +338,18 @@ def analyze_accelerogram(acc: Accelerogram, config: AnalysisConfig | None = None
         )
     y, fs_a = decimate(x - x.mean(), fs, cfg.analysis_rate_hz)
     try:
-        parts = _decompose(y, cfg)
-        imfs = parts[:-1]
-        if imfs.shape[0] == 0:
-            marg = np.zeros(edges.size - 1)
+        if cfg.method == "ceemdan":
+            marg, n_imfs = _ceemdan_marginal(y, fs_a, edges, cfg)
         else:
-            marg = marginal_spectrum(
-                imfs, fs_a, freq_edges_hz=edges, normalize="mean", weight="amplitude"
-            ).h
+            parts = _decompose(y, cfg)
+            imfs = parts[:-1]
+            n_imfs = imfs.shape[0]
+            if imfs.shape[0] == 0:
+                marg = np.zeros(edges.size - 1)
+            else:
+                marg = marginal_spectrum(
+                    imfs, fs_a, freq_edges_hz=edges, normalize="mean", weight="amplitude"
+                ).h
     except HHTInputError as exc:
         raise PipelineInputError(f"{acc.label}: {exc}") from None
     f_sdof = np.asarray(cfg.sdof_freqs_hz, dtype=float)
@@ -327,7 +364,7 @@ def analyze_accelerogram(acc: Accelerogram, config: AnalysisConfig | None = None
         accelerometer=acc.accelerometer,
         t0_s=float(acc.t0_s),
         duration_s=acc.duration_s,
-        n_imfs=int(parts.shape[0] - 1),
+        n_imfs=int(n_imfs),
         marginal_m_s2=np.asarray(marg, dtype=float),
         sa_m_s2=sa,
         pga_m_s2=float(np.max(np.abs(x))),

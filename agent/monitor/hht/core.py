@@ -1154,6 +1154,35 @@ def local_mean_block(r, modes, nmodes, k, beta, stop, params, max_sifts, out, wo
 
 
 @njit(cache=True, nogil=True)
+def row_inv_std(rows, n, out):
+    """out[t] = 1 / std(rows[t, :n]) (0 where that std is 0), accumulated in float64 whatever
+    the dtype of ``rows``: the unit-std scaling of a shared noise mode over a shorter record."""
+    for t in range(rows.shape[0]):
+        mean = 0.0
+        for i in range(n):
+            mean += rows[t, i]
+        mean /= n
+        ss = 0.0
+        for i in range(n):
+            d = rows[t, i] - mean
+            ss += d * d
+        sd = np.sqrt(ss / n)
+        out[t] = 1.0 / sd if sd > 0.0 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def local_mean_rows(r, rows, use, betas, stop, params, max_sifts, out, work, imax, imin, flags,
+                    ibuf, kt, ks, env):  # fmt: skip
+    """out[t] = M(r + betas[t] * rows[t, :n]) for each trial t of the block (M(r) where not
+    ``use[t]``), n = len(r): one CEEMDAN stage with noise modes taken from longer shared noise
+    realisations (``rows`` (T, L >= n), any float dtype; see ``ensemble.noise_bank``)."""
+    n = r.shape[0]
+    for t in range(rows.shape[0]):
+        local_mean_ws(r, rows[t, :n], use[t], betas[t], stop, params, max_sifts, out[t], work,
+                      imax, imin, flags, ibuf, kt, ks, env)  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
 def _vertex(x, i):
     """Position and |value| of the parabola through x[i-1], x[i], x[i+1] at its vertex."""
     a = 0.5 * (x[i - 1] + x[i + 1]) - x[i]

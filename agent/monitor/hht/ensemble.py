@@ -31,6 +31,7 @@ import os
 import tempfile
 import threading
 from collections import OrderedDict
+from collections.abc import Iterator
 from pathlib import Path
 
 import numba
@@ -280,11 +281,12 @@ def noise_modes(
     return modes, nmodes
 
 
-def _compute_noise_modes(seed, trials, n, max_imfs, sifting, workers):
+def _compute_noise_modes(seed, trials, n, max_imfs, sifting, workers, start=0):
+    """Unit-std modes of trials start..start + trials - 1, shape (trials, max_imfs, n)."""
     modes = np.zeros((trials, max_imfs, n))
     nmodes = np.zeros(trials, np.int64)
     params = sifting.params()
-    noise = trial_noise(seed, trials, n)  # drawn up front: the threads only run numba code
+    noise = trial_noise(seed, trials, n, start)  # drawn up front: the threads only run numba code
 
     def state():
         return (
@@ -302,12 +304,236 @@ def _compute_noise_modes(seed, trials, n, max_imfs, sifting, workers):
     return modes, nmodes
 
 
+# ---- shared noise realisations for whole records ----------------------------------------
+
+#: Shortest shared noise length, samples (finer classes would save nothing worth a file).
+_BANK_MIN_LENGTH = 4096
+
+_BANKS: OrderedDict = OrderedDict()
+_BANK_LOCKS: dict = {}
+_BANKS_SIZE = 2
+
+
+def noise_length(n: int) -> int:
+    """Length of the shared CEEMDAN noise realisations for an n-sample record: the next power
+    of two >= n (at least 4096). A choice: every record of 2^(j-1) < n <= 2^j samples uses the
+    same noise, so a whole archive needs one noise decomposition per octave of record length
+    (the thesis archive: three), and a record's result depends only on its own samples, the
+    seed and the trial count, never on which other records were analysed."""
+    return max(_BANK_MIN_LENGTH, 1 << max(0, int(n) - 1).bit_length())
+
+
+def _bank_files(cache_dir: Path, key: tuple) -> tuple[Path, Path]:
+    seed, trials, length, max_imfs, sifting = key
+    tag = repr((_NOISE_CACHE_VERSION, sifting.code, tuple(sifting.params()), sifting.max_sifts))
+    h = hashlib.sha256(tag.encode()).hexdigest()[:12]
+    stem = f"ceemdan_bank_L{length}_t{trials}_s{seed}_m{max_imfs}_{h}"
+    return cache_dir / f"{stem}.npy", cache_dir / f"{stem}.nmodes.npy"
+
+
+def _load_bank(paths: tuple[Path, Path], key: tuple):
+    _seed, trials, length, max_imfs, _s = key
+    try:
+        nmodes = np.load(paths[1])
+        bank = np.load(paths[0], mmap_mode="r")
+    except (OSError, ValueError):
+        return None
+    if bank.shape != (max_imfs, trials, length) or bank.dtype != np.float32:
+        return None
+    if nmodes.shape != (trials,):
+        return None
+    return bank, nmodes.astype(np.int64)
+
+
+def _compute_bank(key: tuple, workers: int | None, paths: tuple[Path, Path] | None):
+    """Noise modes of the bank, trials in blocks of a few (the float64 modes of one block are
+    the only full-precision copy), written as float32 into an array on disk (``paths``: a
+    temporary name, renamed when complete) or in memory."""
+    seed, trials, length, max_imfs, sifting = key
+    shape = (max_imfs, trials, length)
+    tmp = None
+    if paths is not None:
+        try:
+            paths[0].parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=paths[0].parent, suffix=".npy.tmp")
+            os.close(fd)
+            bank = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=shape)
+        except OSError:
+            tmp = None
+    if tmp is None:
+        bank = np.zeros(shape, np.float32)
+    nmodes = np.zeros(trials, np.int64)
+    w = _n_workers(workers)
+    step = 2 * w
+    for start in range(0, trials, step):
+        m = min(step, trials - start)
+        modes, nm = _compute_noise_modes(seed, m, length, max_imfs, sifting, w, start)
+        bank[:, start : start + m, :] = modes.transpose(1, 0, 2)
+        nmodes[start : start + m] = nm
+    if tmp is not None:
+        bank.flush()
+        del bank
+        try:
+            np.save(paths[1], nmodes)  # written first: the bank's rename commits the pair
+            os.replace(tmp, paths[0])
+        except OSError:  # cannot commit: keep the computed bank in memory for this process
+            bank = np.array(np.load(tmp, mmap_mode="r"))
+            os.remove(tmp)
+            return bank, nmodes
+        return _load_bank(paths, key) or (np.load(paths[0], mmap_mode="r"), nmodes)
+    return bank, nmodes
+
+
+def noise_bank(
+    seed: int,
+    trials: int,
+    length: int,
+    max_imfs: int,
+    sifting: Sifting,
+    workers: int | None = None,
+    noise_cache_dir: str | os.PathLike | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Unit-std EMD modes of ``trials`` noise realisations of ``length`` samples, as float32
+    of shape (max_imfs, trials, length) (stage-major: a CEEMDAN stage reads one contiguous
+    (trials, length) block), and the number of modes of each realisation (trials,).
+
+    Realisation i is trial i of ``seed`` (:func:`trial_noise`). With ``noise_cache_dir`` (or
+    ``$SILOQUAKE_NOISE_CACHE_DIR``) the bank is a ``.npy`` file there, memory-mapped read-only
+    (written under a temporary name and renamed when complete; processes on one machine share
+    it through the page cache), else an array in memory; the last two banks stay open. Memory
+    or disk: max_imfs * trials * length * 4 bytes (1.9 GB for 100 trials of 2^18 samples with
+    18 modes). Concurrent callers in one process wait for one computation.
+    """
+    key = (int(seed), int(trials), int(length), int(max_imfs), sifting)
+    with _NOISE_CACHE_LOCK:
+        lock = _BANK_LOCKS.setdefault(key, threading.Lock())
+    with lock:
+        with _NOISE_CACHE_LOCK:
+            hit = _BANKS.get(key)
+            if hit is not None:
+                _BANKS.move_to_end(key)
+                return hit
+        cache_dir = noise_cache_dir or os.environ.get("SILOQUAKE_NOISE_CACHE_DIR") or None
+        paths = _bank_files(Path(cache_dir), key) if cache_dir else None
+        got = _load_bank(paths, key) if paths is not None and paths[0].exists() else None
+        if got is None:
+            got = _compute_bank(key, workers, paths)
+        bank, nmodes = got
+        bank = np.asarray(bank)  # a plain ndarray view of the memory map, for numba
+        bank.setflags(write=False)
+        nmodes.setflags(write=False)
+        with _NOISE_CACHE_LOCK:
+            _BANKS[key] = (bank, nmodes)
+            while len(_BANKS) > _BANKS_SIZE:
+                _BANKS.popitem(last=False)
+        return bank, nmodes
+
+
 def _has_imf(r: np.ndarray) -> bool:
     """True when r has at least three extrema (so one more IMF can be sifted out of it)."""
     imax = np.empty(r.shape[0] // 2 + 2, np.int64)
     imin = np.empty(r.shape[0] // 2 + 2, np.int64)
     nmax, nmin, _ = core.find_extrema(r, imax, imin)
     return nmax + nmin >= 3 and nmax > 0 and nmin > 0
+
+
+# Trials whose stage outputs are held at once: about 64 MB of float64 (the trial means are
+# summed chunk by chunk in trial order, so the result does not depend on the chunk size).
+_STAGE_BYTES = 1 << 26
+
+
+def ceemdan_modes(
+    x: np.ndarray,
+    *,
+    trials: int = 100,
+    epsilon: float = 0.2,
+    max_imfs: int | None = None,
+    seed: int = 0,
+    workers: int | None = None,
+    sifting: Sifting | None = None,
+    noise_cache_dir: str | os.PathLike | None = None,
+    noise_length: int | None = None,
+    **sifting_kwargs,
+) -> Iterator[np.ndarray]:
+    """:func:`ceemdan` one mode at a time: yields d_1, d_2, ... and finally the residue, each
+    (n,) in the unit of x, so that a caller can reduce or store each mode and never hold the
+    (n_modes + 1, n) array. Arguments are validated before the first mode is computed."""
+    s = make_sifting(sifting, sifting_kwargs)
+    xa = as_signal(x)
+    _check_common(trials, seed)
+    if not epsilon > 0:
+        raise HHTInputError(f"epsilon must be > 0, got {epsilon}")
+    n = xa.shape[0]
+    k_max = default_max_imfs(n) if max_imfs is None else int(max_imfs)
+    if k_max < 1:
+        raise HHTInputError(f"max_imfs must be >= 1, got {max_imfs}")
+    if noise_length is not None and int(noise_length) < n:
+        raise HHTInputError(f"noise_length ({noise_length}) must be >= the signal length {n}")
+    return _ceemdan_stages(xa, trials, epsilon, k_max, max_imfs, seed, workers, s,
+                           noise_cache_dir, noise_length)  # fmt: skip
+
+
+def _ceemdan_stages(xa, trials, epsilon, k_max, max_imfs, seed, workers, s, cache_dir, length):
+    n = xa.shape[0]
+    sd_x = float(np.std(xa))
+    if sd_x == 0.0:
+        yield np.zeros(n)
+        yield xa.copy()
+        return
+    xs = xa / sd_x
+    if length is None:
+        modes, nmodes = noise_modes(seed, trials, n, k_max, s, workers, cache_dir)
+        bank = None
+    else:
+        k_bank = default_max_imfs(int(length)) if max_imfs is None else k_max
+        bank, nmodes = noise_bank(seed, trials, int(length), k_bank, s, workers, cache_dir)
+        k_max = min(k_max, k_bank)
+    params = s.params()
+    chunk = max(1, min(trials, _STAGE_BYTES // (8 * n)))
+    out = np.empty((chunk, n))
+    w = _n_workers(workers)
+    r = xs
+    any_mode = False
+
+    def state():
+        return np.empty(n), _workspace(n, s.nbsym)
+
+    for k in range(k_max):
+        if not _has_imf(r):
+            break
+        beta = epsilon if k == 0 else epsilon * float(np.std(r))
+        rows = use = betas = None
+        if bank is not None:
+            rows = bank[k]
+            inv = np.empty(trials)
+            core.row_inv_std(rows, n, inv)
+            use = (k < nmodes) & (inv > 0)
+            betas = beta * inv
+        r_next = np.zeros(n)
+        for c0 in range(0, trials, chunk):
+            m = min(chunk, trials - c0)
+
+            def block(a, b, st, k=k, beta=beta, r=r, c0=c0, rows=rows, use=use, betas=betas):
+                work, ws = st
+                if bank is None:
+                    core.local_mean_block(r, modes[c0 + a : c0 + b], nmodes[c0 + a : c0 + b], k,
+                                          beta, s.code, params, s.max_sifts, out[a:b], work,
+                                          *ws)  # fmt: skip
+                else:
+                    core.local_mean_rows(r, rows[c0 + a : c0 + b], use[c0 + a : c0 + b],
+                                         betas[c0 + a : c0 + b], s.code, params, s.max_sifts,
+                                         out[a:b], work, *ws)  # fmt: skip
+
+            _run_blocks(m, w, state, block)
+            for j in range(m):  # trial order: bit-identical for any thread count
+                r_next += out[j]
+        r_next /= trials
+        any_mode = True
+        yield (r - r_next) * sd_x
+        r = r_next
+    if not any_mode:
+        yield np.zeros(n)
+    yield r * sd_x
 
 
 def ceemdan(
@@ -320,6 +546,7 @@ def ceemdan(
     workers: int | None = None,
     sifting: Sifting | None = None,
     noise_cache_dir: str | os.PathLike | None = None,
+    noise_length: int | None = None,
     **sifting_kwargs,
 ) -> np.ndarray:
     """Improved CEEMDAN (Colominas, Schlotthauer & Torres 2014; thesis Eq 3-170 to 3-176).
@@ -331,56 +558,34 @@ def ceemdan(
     until r_k has fewer than three extrema or ``max_imfs`` modes are taken (<.> is the mean
     over the ``trials`` realisations; a realisation without mode k+1 contributes M(r_k)).
 
-    Parameters are as for :func:`eemd`; ``epsilon`` is the noise level epsilon_0 (Colominas et
-    al. use 0.2). The noise modes are computed once and cached in memory, and on disk in
-    ``noise_cache_dir`` if given (or ``$SILOQUAKE_NOISE_CACHE_DIR``; module notes).
+    Parameters are as for :func:`eemd`. ``trials`` (I = 100) and ``epsilon`` (the noise level
+    epsilon_0 = 0.2) default to the values of Colominas et al. 2014 and of their reference
+    code (``Nstd = 0.2``; docs/analyze.md). The noise modes are computed once and cached in
+    memory, and on disk in ``noise_cache_dir`` if given (or ``$SILOQUAKE_NOISE_CACHE_DIR``;
+    module notes). ``noise_length`` (>= n, e.g. :func:`noise_length`): E_k(w_i) are the first
+    n samples of the modes of noise realisations of that length (:func:`noise_bank`), each
+    scaled to unit std over those n samples, so records of different lengths share one noise
+    decomposition; None: realisations of exactly n samples.
 
     Returns
     -------
     (n_modes + 1, n) ndarray
         Modes d_1..d_K in the unit of x and the residue r_K last; rows sum to x (telescoping).
+        :func:`ceemdan_modes` yields them one at a time.
     """
-    s = make_sifting(sifting, sifting_kwargs)
-    xa = as_signal(x)
-    _check_common(trials, seed)
-    if not epsilon > 0:
-        raise HHTInputError(f"epsilon must be > 0, got {epsilon}")
-    n = xa.shape[0]
-    k_max = default_max_imfs(n) if max_imfs is None else int(max_imfs)
-    if k_max < 1:
-        raise HHTInputError(f"max_imfs must be >= 1, got {max_imfs}")
-    sd_x = float(np.std(xa))
-    if sd_x == 0.0:
-        return np.vstack([np.zeros((1, n)), xa[None, :]])
-    xs = xa / sd_x
-    modes, nmodes = noise_modes(seed, trials, n, k_max, s, workers, noise_cache_dir)
-    params = s.params()
-    out = np.empty((trials, n))
-    w = _n_workers(workers)
-    parts = []
-    r = xs
-
-    def state():
-        return np.empty(n), _workspace(n, s.nbsym)
-
-    for k in range(k_max):
-        if not _has_imf(r):
-            break
-        beta = epsilon if k == 0 else epsilon * float(np.std(r))
-
-        def block(a, b, st, k=k, beta=beta, r=r):
-            work, ws = st
-            core.local_mean_block(r, modes[a:b], nmodes[a:b], k, beta, s.code, params,
-                                  s.max_sifts, out[a:b], work, *ws)  # fmt: skip
-
-        _run_blocks(trials, w, state, block)
-        r_next = np.zeros(n)
-        for j in range(trials):  # trial order: bit-identical for any thread count
-            r_next += out[j]
-        r_next /= trials
-        parts.append(r - r_next)
-        r = r_next
-    if not parts:
-        parts.append(np.zeros(n))
-    res = np.vstack(parts + [r[None, :]]) if parts else r[None, :]
-    return res * sd_x
+    return np.vstack(
+        list(
+            ceemdan_modes(
+                x,
+                trials=trials,
+                epsilon=epsilon,
+                max_imfs=max_imfs,
+                seed=seed,
+                workers=workers,
+                sifting=sifting,
+                noise_cache_dir=noise_cache_dir,
+                noise_length=noise_length,
+                **sifting_kwargs,
+            )
+        )
+    )
