@@ -479,3 +479,48 @@ def test_decimated_marginal_spectrum_keeps_the_total_and_coarse_shape() -> None:
     dec = marginal_spectrum(imfs, 2048.0, freq_edges_hz=edges, normalize="mean", decimate=True)
     assert dec.h.sum() == pytest.approx(full.h.sum(), rel=1e-3)
     assert np.abs(dec.h - full.h).sum() < 0.02 * full.h.sum()
+
+
+def test_ceemdan_shared_noise_bank(tmp_path, monkeypatch) -> None:
+    # records of one octave of length share the noise of the next power of two samples:
+    # a bank row is the first samples of the unit-std EMD mode of that longer noise (checked
+    # against the public emd() of the same noise), the decomposition separates two tones
+    # (closed form) about as well as PyEMD's, does not depend on the threads, and a new
+    # process maps the bank from disk instead of recomputing it
+    from agent.monitor.hht import ceemdan_modes, ensemble, noise_length
+    from agent.monitor.hht.ensemble import trial_noise
+
+    assert [noise_length(n) for n in (100, 4096, 4097, 61440, 139264)] == [
+        4096, 4096, 8192, 65536, 262144,
+    ]  # fmt: skip
+    t = _t(3000)
+    a = np.sin(2 * np.pi * 4 * t)
+    b = 0.6 * np.sin(2 * np.pi * 50 * t)
+    x = a + b
+    length = noise_length(x.size)
+    ensemble._BANKS.clear()
+    kw = dict(trials=10, seed=3, epsilon=0.005, noise_length=length, noise_cache_dir=tmp_path)
+    ours = ceemdan(x, workers=2, **kw)
+    assert np.array_equal(ours, ceemdan(x, workers=1, **kw))
+    assert np.array_equal(ours, np.array(list(ceemdan_modes(x, **kw))))
+    assert np.linalg.norm(ours.sum(axis=0) - x) / np.linalg.norm(x) < 1e-12
+    ref = PyEMD.CEEMDAN(trials=10, seed=1, parallel=False, epsilon=0.005)(x)
+    for comp in (a, b):
+        e_ours = _separation_error(ours[:-1], comp, 200)
+        assert e_ours < 0.1
+        # noise of another length than the record's: same level of separation, not the
+        # same numbers (0.03-0.07 over seeds for the 4 Hz tone either way, PyEMD 0.04)
+        assert e_ours <= 1.5 * _separation_error(ref[:-1], comp, 200) + 0.02
+    (bank_file,) = tmp_path.glob("ceemdan_bank_L4096_t10_s3_*[0-9a-f].npy")  # + .nmodes.npy
+    bank = np.load(bank_file, mmap_mode="r")
+    assert bank.dtype == np.float32 and bank.shape == (12, 10, 4096)
+    w = trial_noise(3, 1, length, start=5)[0]
+    modes = emd(w, max_imfs=bank.shape[0])
+    for k in range(3):
+        expect = modes[k] / np.std(modes[k])
+        assert np.allclose(bank[k, 5], expect, rtol=0, atol=1e-6 * np.abs(expect).max())
+    ensemble._BANKS.clear()
+    monkeypatch.setattr(ensemble, "_compute_noise_modes", lambda *a, **k: pytest.fail("recomputed"))
+    assert np.array_equal(ours, ceemdan(x, workers=2, **kw))
+    with pytest.raises(HHTInputError, match="noise_length"):
+        ceemdan(x, trials=2, noise_length=x.size - 1)

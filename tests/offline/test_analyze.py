@@ -298,3 +298,41 @@ def test_fit_rows_keep_failed_fits_visible() -> None:
     assert res.fit is None and "zero" in res.fit_error
     (row,) = fit_rows([res])
     assert tuple(row) == CSV_COLUMNS and np.isnan(row["k1"]) and row["dfe"] == 77
+
+
+def test_ceemdan_full_rate_mode(recordings, tmp_path, monkeypatch) -> None:
+    # the thesis' analysis (--method ceemdan --rate-hz 0): the noise bank is kept in
+    # --noise-cache, or in a temporary folder that is removed; the marginal spectrum summed
+    # mode by mode equals the one of the whole decomposition
+    import tempfile
+
+    from agent.monitor.hht import ceemdan, noise_length
+    from agent.monitor.spectra import marginal_spectrum
+    from agent.offline.sqrs_pipeline import analyze_accelerogram
+
+    (p1, _p2), _bad, _cut = recordings
+    monkeypatch.delenv("SILOQUAKE_NOISE_CACHE_DIR", raising=False)
+    args = ["analyze", str(p1), "--method", "ceemdan", "--rate-hz", "0", "--trials", "4",
+            "--window-s", "2", "10", "--no-plots", "--keys", "silo/*/ni/accel/SN44327"]  # fmt: skip
+    cache = tmp_path / "noise"
+    assert main([*args, "-o", str(tmp_path / "a"), "--noise-cache", str(cache)]) == 0
+    assert len(list(cache.glob("ceemdan_bank_L16384_t4_s0_*[0-9a-f].npy"))) == 1
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+    assert main([*args, "-o", str(tmp_path / "b")]) == 0
+    assert list(tmp.iterdir()) == []
+    for name in ("marginal_spectra.csv", "sqrs_fits.csv"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+    rng = np.random.default_rng(4)
+    x = np.sin(2 * np.pi * 1.5 * np.arange(12000) / FS) + 0.3 * rng.standard_normal(12000)
+    cfg = AnalysisConfig(analysis_rate_hz=None, method="ceemdan", trials=4,
+                         noise_cache_dir=str(cache))  # fmt: skip
+    got = analyze_accelerogram(Accelerogram("r", 400.0, "s", x, FS), cfg)
+    parts = ceemdan(x - x.mean(), trials=4, noise_length=noise_length(x.size),
+                    noise_cache_dir=cache)  # fmt: skip
+    ref = marginal_spectrum(parts[:-1], FS, freq_edges_hz=np.asarray(cfg.freq_edges_hz),
+                            normalize="mean", weight="amplitude").h  # fmt: skip
+    assert got.n_imfs == parts.shape[0] - 1
+    assert np.allclose(got.marginal_m_s2, ref, rtol=1e-9, atol=1e-12 * ref.max())
+    assert got.marginal_m_s2[1:24].sum() > 0.5 * got.marginal_m_s2.sum()  # the 1.5 Hz tone
