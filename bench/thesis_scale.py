@@ -15,9 +15,13 @@ command (``read_recording``, ``analyze_all`` with 2 threads, the Dask engine's
 ``analyze_channel_task``). ``--fraction F`` analyses that share of the archive's records
 (stratified: the same share of every opening, at least one record each, channels and runs
 interleaved) and projects the whole archive opening by opening from the measured time per
-sample, plus the reading of all 32 files (measured time per file scaled by its length) and the
-CEEMDAN noise banks the archive needs (one per octave of record length, measured when computed,
-kept in the cache with their cost). Also measured:
+sample, plus the reading of all 32 files (measured per file, scaled by length) and the CEEMDAN
+noise banks the archive needs (one per octave of record length; their cost from 4 of their
+100 trials computed again, trials being independent). Wall and CPU time (this process, all
+threads) are both measured: ``thesis_scale_hours_2cores`` is the CPU time over 2 cores (what
+this machine gives when no other job shares it, the analysis keeping both cores busy), and
+``thesis_scale_hours_wall_at_this_load`` the wall time projected at the load of the run (the
+load average is printed). Also measured:
 
 * ``dask_vs_local_speedup_2workers``: the same 4 records (one run, 4 channels) on a
   ``LocalCluster`` of 2 worker processes (loopback, the workers reading the file themselves)
@@ -57,7 +61,7 @@ import numpy as np
 
 from agent.monitor.hht import ceemdan_modes, emd, noise_length
 from agent.monitor.hht.emd import default_max_imfs, make_sifting
-from agent.monitor.hht.ensemble import _bank_files, noise_bank
+from agent.monitor.hht.ensemble import _bank_files, _compute_noise_modes, noise_bank
 from agent.offline.analyze_cli import ChannelTask, analyze_channel_task, read_recording
 from agent.offline.sqrs_pipeline import AnalysisConfig, analyze_all
 from drivers.scenarios import SCENARIOS
@@ -141,20 +145,26 @@ def imf_condition(parts: np.ndarray) -> int:
     return worst
 
 
-def bank_cost(length: int, cache: Path, noise_dir: Path) -> tuple[float, bool]:
-    """Seconds the noise bank of ``length`` samples took to compute (now if it is not on disk;
-    the cost is kept in the cache beside it) and whether it was computed in this run."""
-    costs_file = cache / "bank_costs.json"
-    costs = json.loads(costs_file.read_text()) if costs_file.exists() else {}
-    key = (0, TRIALS, length, default_max_imfs(length), make_sifting(None, {}))
+def clock() -> np.ndarray:
+    """(wall s, CPU s of this process, all threads)."""
+    return np.array([time.perf_counter(), time.process_time()])
+
+
+BANK_PROBE_TRIALS = 4
+
+
+def bank_cost(length: int, noise_dir: Path) -> tuple[np.ndarray, bool]:
+    """(wall, CPU) seconds of computing the 100-trial noise bank of ``length`` samples, from
+    the noise modes of 4 of its trials computed in memory (trials are independent: the cost is
+    linear in their number), and whether the bank itself had to be computed now (else it is
+    mapped from the cache)."""
+    s = make_sifting(None, {})
+    key = (0, TRIALS, length, default_max_imfs(length), s)
     on_disk = _bank_files(noise_dir, key)[0].exists()
-    t0 = time.perf_counter()
     noise_bank(*key, None, noise_dir)
-    el = time.perf_counter() - t0
-    if not on_disk or str(length) not in costs:
-        costs[str(length)] = el
-        costs_file.write_text(json.dumps(costs))
-    return costs[str(length)], not on_disk
+    c0 = clock()
+    _compute_noise_modes(0, BANK_PROBE_TRIALS, length, key[3], s, None, TRIALS - BANK_PROBE_TRIALS)
+    return (clock() - c0) * TRIALS / BANK_PROBE_TRIALS, not on_disk
 
 
 def pyemd_ratio() -> dict:
@@ -263,27 +273,27 @@ def main() -> int:
     bank_s = {}
     for L in lengths:
         if L in sel_lengths:
-            bank_s[L], computed = bank_cost(L, args.cache, noise_dir)
-            print(f"noise bank {L} samples: {bank_s[L]:.1f} s "
-                  f"({'computed now' if computed else 'cached, cost of its computation'})",
-                  flush=True)  # fmt: skip
+            bank_s[L], computed = bank_cost(L, noise_dir)
+            print(f"noise bank {L} samples ({'computed now' if computed else 'cached'}): "
+                  f"{bank_s[L][0]:.0f} s wall, {bank_s[L][1]:.0f} s CPU to compute "
+                  f"({BANK_PROBE_TRIALS} trials timed, scaled)", flush=True)  # fmt: skip
     for L in lengths:
         if L not in bank_s:  # not needed by the selection: scale the largest measured one
             ref = max(bank_s)
             bank_s[L] = bank_s[ref] * L / ref
 
-    read_rate = []  # s per recorded second
-    measured = 0.0
-    projected = 0.0
+    read_rate = []  # (wall, CPU) s per recorded second
+    measured = np.zeros(2)
+    projected = np.zeros(2)
     samples_done = 0
     cond = 0
     mem = {}
     for mm, recs in sel.items():
         pieces = []
         for run in dict.fromkeys(r for r, _ in recs):
-            t0 = time.perf_counter()
+            t0 = clock()
             got, _ = read_recording(str(rec_dir / run.name))
-            dt = time.perf_counter() - t0
+            dt = clock() - t0
             read_rate.append(dt / run.duration_s)
             measured += dt
             names = sorted({a.accelerometer for rp in got for a in rp.pieces})
@@ -291,9 +301,9 @@ def main() -> int:
             pieces += [a for rp in got for a in rp.pieces if a.accelerometer in want]
         if mm == 200:  # the longest records: numpy memory of their analysis
             tracemalloc.start()
-        t0 = time.perf_counter()
+        t0 = clock()
         res = analyze_all(pieces, cfg, workers=2)
-        dt = time.perf_counter() - t0
+        dt = clock() - t0
         assert len(res) == len(pieces), "a record failed"
         n_sel = sum(a.samples_m_s2.shape[0] for a in pieces)
         n_all = sum(r.samples_per_channel for r in runs if r.opening_mm == mm) * N_ACCEL
@@ -304,10 +314,10 @@ def main() -> int:
             y = a.samples_m_s2 - a.samples_m_s2.mean()
             cond = max(cond, imf_condition(emd(y)[:-1]))
         print(
-            f"{mm} mm: {len(pieces)} record(s), {n_sel / 1e6:.2f} M samples in {dt:.1f} s "
-            f"({dt / n_sel * 1e6:.1f} s per M samples; {len(res[0].marginal_m_s2)} bins, "
-            f"{max(r.n_imfs for r in res)} IMFs max) -> {dt * n_all / n_sel / 60:.1f} min for "
-            f"the opening's {n_all / 1e6:.1f} M",
+            f"{mm} mm: {len(pieces)} record(s), {n_sel / 1e6:.2f} M samples in {dt[0]:.1f} s "
+            f"wall, {dt[1]:.1f} s CPU ({dt[1] / n_sel * 1e6:.1f} CPU s per M samples; "
+            f"{max(r.n_imfs for r in res)} IMFs max) -> {dt[1] * n_all / n_sel / 60:.1f} CPU "
+            f"min for the opening's {n_all / 1e6:.1f} M",
             flush=True,
         )
         if mm == 200:
@@ -334,26 +344,32 @@ def main() -> int:
                                epsilon=EPSILON, noise_cache_dir=str(noise_dir),
                                noise_length=noise_length(a.samples_m_s2.shape[0])))  # fmt: skip
     ce_cond = imf_condition(np.array(modes[:-1]))
-    read_all = float(np.mean(read_rate)) * sum(r.duration_s for r in runs)
-    banks_all = sum(bank_s.values())
-    hours = (projected + read_all + banks_all) / 3600.0
+    read_all = np.mean(read_rate, axis=0) * sum(r.duration_s for r in runs)
+    banks_all = np.sum(list(bank_s.values()), axis=0)
+    whole = projected + read_all + banks_all
+    hours_wall = whole[0] / 3600.0
+    hours = whole[1] / 2.0 / 3600.0  # both cores to ourselves
     print(
         f"measured: {samples_done / 1e6:.2f} M samples ({samples_done / total:.2%} of the "
-        f"archive) in {measured:.0f} s (reading + analysis; noise banks apart); projected "
-        f"whole archive on this machine: analysis {projected / 60:.0f} min + reading 32 files "
-        f"{read_all / 60:.1f} min + {len(lengths)} noise banks {banks_all / 60:.1f} min = "
-        f"{hours:.2f} h; EMD IMF condition max {cond}, CEEMDAN modes of one record {ce_cond}",
+        f"archive) in {measured[0]:.0f} s wall, {measured[1]:.0f} s CPU (reading + analysis; "
+        f"noise banks apart). Projected whole archive, CPU s: analysis {projected[1]:.0f} + "
+        f"reading 32 files {read_all[1]:.0f} + {len(lengths)} noise banks {banks_all[1]:.0f} = "
+        f"{whole[1]:.0f} CPU s = {hours:.2f} h on 2 free cores (wall at this run's load: "
+        f"{hours_wall:.2f} h); EMD IMF condition max {cond}, CEEMDAN modes of one record "
+        f"{ce_cond}",
         flush=True,
     )
     figures = {
         "thesis_scale_hours_2cores": round(hours, 3),
+        "thesis_scale_hours_wall_at_this_load": round(hours_wall, 3),
         "fraction": args.fraction,
         "samples_analysed": samples_done,
         "archive_samples": total,
-        "measured_s": round(measured, 1),
-        "projected_analysis_s": round(projected, 1),
-        "projected_read_s": round(read_all, 1),
-        "noise_banks_s": round(banks_all, 1),
+        "measured_wall_s": round(measured[0], 1),
+        "measured_cpu_s": round(measured[1], 1),
+        "projected_analysis_cpu_s": round(projected[1], 1),
+        "projected_read_cpu_s": round(read_all[1], 1),
+        "noise_banks_cpu_s": round(banks_all[1], 1),
         "imf_condition_max": cond,
         "ceemdan_mode_condition_max_one_record": ce_cond,
         **mem,
