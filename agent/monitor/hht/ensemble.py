@@ -357,6 +357,7 @@ def _compute_bank(key: tuple, workers: int | None, paths: tuple[Path, Path] | No
             paths[0].parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(dir=paths[0].parent, suffix=".npy.tmp")
             os.close(fd)
+            os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide a shared cache from other users
             bank = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=shape)
         except OSError:
             tmp = None
