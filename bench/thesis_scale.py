@@ -192,6 +192,15 @@ def pyemd_ratio() -> dict:
     return {"ceemdan_speedup_vs_pyemd": round(ref / ours, 1), "pyemd_ceemdan_s": round(ref, 1)}
 
 
+def _warm_worker() -> None:
+    """Load every numba kernel of the analysis in a worker (a 6 s accelerogram, 2 trials)."""
+    from agent.offline.sqrs_pipeline import Accelerogram, analyze_accelerogram
+
+    x = np.random.default_rng(0).standard_normal(int(6 * FS))
+    cfg = AnalysisConfig(analysis_rate_hz=None, method="ceemdan", trials=2)
+    analyze_accelerogram(Accelerogram("warm", 400.0, "s", x, FS), cfg)
+
+
 def dask_speedup(path: Path, cfg: AnalysisConfig, channels: list[str]) -> dict:
     """4 records of one file: LocalCluster (2 worker processes) against the local engine."""
     import distributed
@@ -199,6 +208,7 @@ def dask_speedup(path: Path, cfg: AnalysisConfig, channels: list[str]) -> dict:
     from agent.offline.dask_engine import DaskEngine
 
     read_kw = {"opening_mm": None, "window_s": None, "keys": None, "min_duration_s": 5.0}
+    _warm_worker()
     t0 = time.perf_counter()
     runs, _ = read_recording(str(path))
     pieces = [a for rp in runs for a in rp.pieces if a.accelerometer in channels]
@@ -211,7 +221,7 @@ def dask_speedup(path: Path, cfg: AnalysisConfig, channels: list[str]) -> dict:
         engine = DaskEngine(lc.scheduler_address)
         bin_id = runs[0].bin_id
         tasks = [ChannelTask(str(path.resolve()), bin_id, ch, read_kw, cfg) for ch in channels]
-        engine.map(analyze_channel_task, tasks[:1])  # worker start-up and numba loading
+        engine.client.run(_warm_worker)  # numba loading in every worker, untimed
         t0 = time.perf_counter()
         got = engine.map(analyze_channel_task, tasks)
         t_dask = time.perf_counter() - t0
@@ -232,32 +242,8 @@ def dask_speedup(path: Path, cfg: AnalysisConfig, channels: list[str]) -> dict:
     }
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--fraction", type=float, default=0.006, help="share of the archive's records")
-    default_cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
-    ap.add_argument("--cache", type=Path, default=default_cache / "siloquake" / "thesis_scale")
-    ap.add_argument("--no-dask", action="store_true", help="skip the LocalCluster comparison")
-    ap.add_argument("--no-pyemd", action="store_true", help="skip the PyEMD comparison")
-    args = ap.parse_args()
-    if not 0 < args.fraction <= 1:
-        ap.error("--fraction must be in (0, 1]")
-    load0 = os.getloadavg()
-    runs = archive()
-    total = sum(r.samples_per_channel for r in runs) * N_ACCEL
-    print(
-        f"archive: {len(runs)} discharges, {N_ACCEL} accelerometers at {FS:.0f} S/s, "
-        f"{total / 1e6:.2f} M gate-open samples (thesis: > 71.5 M); cache {args.cache}; "
-        f"load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} on {os.cpu_count()} cores",
-        flush=True,
-    )
-    rec_dir = args.cache / "archive"
-    noise_dir = args.cache / "noise"
-    cfg = AnalysisConfig(
-        analysis_rate_hz=None, method="ceemdan", trials=TRIALS, noise_level=EPSILON,
-        noise_cache_dir=str(noise_dir),
-    )  # fmt: skip
-    sel = selection(runs, args.fraction)
+def run_archive(args, runs, sel, rec_dir: Path, noise_dir: Path, cfg, total: int) -> dict:
+    """Generate what the selection needs, analyse it, project the whole archive."""
     gen_s = 0.0
     for recs in sel.values():
         for run, _ in recs:
@@ -359,7 +345,7 @@ def main() -> int:
         f"{ce_cond}",
         flush=True,
     )
-    figures = {
+    return {
         "thesis_scale_hours_2cores": round(hours, 3),
         "thesis_scale_hours_wall_at_this_load": round(hours_wall, 3),
         "fraction": args.fraction,
@@ -374,6 +360,38 @@ def main() -> int:
         "ceemdan_mode_condition_max_one_record": ce_cond,
         **mem,
     }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--fraction", type=float, default=0.006, help="share of the archive's records")
+    default_cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
+    ap.add_argument("--cache", type=Path, default=default_cache / "siloquake" / "thesis_scale")
+    ap.add_argument("--no-dask", action="store_true", help="skip the LocalCluster comparison")
+    ap.add_argument("--no-archive", action="store_true", help="only the Dask and PyEMD comparisons")
+    ap.add_argument("--no-pyemd", action="store_true", help="skip the PyEMD comparison")
+    args = ap.parse_args()
+    if not 0 < args.fraction <= 1:
+        ap.error("--fraction must be in (0, 1]")
+    load0 = os.getloadavg()
+    runs = archive()
+    total = sum(r.samples_per_channel for r in runs) * N_ACCEL
+    print(
+        f"archive: {len(runs)} discharges, {N_ACCEL} accelerometers at {FS:.0f} S/s, "
+        f"{total / 1e6:.2f} M gate-open samples (thesis: > 71.5 M); cache {args.cache}; "
+        f"load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} on {os.cpu_count()} cores",
+        flush=True,
+    )
+    rec_dir = args.cache / "archive"
+    noise_dir = args.cache / "noise"
+    cfg = AnalysisConfig(
+        analysis_rate_hz=None, method="ceemdan", trials=TRIALS, noise_level=EPSILON,
+        noise_cache_dir=str(noise_dir),
+    )  # fmt: skip
+    sel = selection(runs, args.fraction)
+    figures = {}
+    if not args.no_archive:
+        figures.update(run_archive(args, runs, sel, rec_dir, noise_dir, cfg, total))
     if not args.no_dask:
         r400 = sel[400][0][0]
         path, _ = ensure_run(r400, rec_dir)
