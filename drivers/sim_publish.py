@@ -69,6 +69,9 @@ def publish_on(
                 session, drivers.channel_infos()[0].key, wait_subscriber_s, min_peers
             )
         t_wall = last_status = time.monotonic()
+        # The simulated span actually sent (an interrupted or resumed run sends less than
+        # ``duration_s``): the real-time factor is that span over the wall time.
+        first_ns = last_ns = None
         try:
             batches = drivers.blocks(duration_s)
             if resume_at_s > 0:
@@ -76,15 +79,20 @@ def publish_on(
             for batch in paced(timed(batches, drivers.start_ns), speed):
                 for block in batch:
                     pub.put(block)
+                if first_ns is None:
+                    first_ns = min(b.t0_ns for b in batch)
+                last_ns = max(b.end_ns for b in batch)
                 if watcher is not None and time.monotonic() - last_status > 2.0:
                     last_status = time.monotonic()
                     print("  " + watcher.status_line(), flush=True)
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)
         elapsed = time.monotonic() - t_wall
+        sent_s = 0.0 if first_ns is None else (last_ns - first_ns) / 1e9
         print(
-            f"published {pub.blocks_sent} blocks, {pub.bytes_sent / 1e6:.1f} MB in "
-            f"{elapsed:.1f} s ({duration_s / max(elapsed, 1e-9):.1f}x real time)",
+            f"published {pub.blocks_sent} blocks, {pub.bytes_sent / 1e6:.1f} MB "
+            f"({sent_s:.1f} s of the run) in {elapsed:.1f} s "
+            f"({sent_s / max(elapsed, 1e-9):.1f}x real time)",
             flush=True,
         )
         if watcher is not None:

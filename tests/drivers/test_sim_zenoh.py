@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import time
@@ -190,3 +191,31 @@ def test_watch_prints_a_summary_of_every_channel():
     assert len(rows) >= 20
     blocks = np.array([int(r.split()[2]) for r in rows])
     assert (blocks >= 19).all()  # 2 s of 0.1 s reads: 19 full 205-sample blocks at 2048 S/s
+
+
+class _InterruptedDrivers(SimulatedDrivers):
+    """A run cut by Ctrl-C after ``stop_s`` of simulated time, as a user's SIGINT would."""
+
+    stop_s = 2.0
+
+    def blocks(self, duration_s):
+        for batch in super().blocks(duration_s):
+            if batch[0].t0_ns - self.start_ns >= self.stop_s * 1e9:
+                raise KeyboardInterrupt
+            yield batch
+
+
+def test_an_interrupted_run_reports_the_span_it_sent_and_its_real_rate(capsys):
+    from drivers.sim_publish import publish_on
+
+    drivers = _InterruptedDrivers("model-400", seed=1, start_ns=START_NS)
+    with open_session(ZenohOptions(listen=[f"tcp/127.0.0.1:{free_port()}"])) as session:
+        publish_on(session, drivers, 40.0, 2.0)  # a 40 s run paced at 2x, cut at 2 s
+    out = capsys.readouterr().out
+    # 2 s of the run sent at no more than 2x (less on a busy machine), not the 40 s run's 40 s
+    # over the wall time.
+    found = re.search(r"\(([\d.]+) s of the run\) in ([\d.]+) s \(([\d.]+)x", out)
+    span_s, wall_s, factor = (float(g) for g in found.groups())
+    assert abs(span_s - 2.0) <= 0.2, out
+    assert factor <= 2.2, out
+    assert abs(factor - span_s / wall_s) <= 0.1 + 0.05 * factor, out
