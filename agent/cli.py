@@ -93,7 +93,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     known = {name for name, _, _ in SUBCOMMANDS}
     command = next((a for a in argv if not a.startswith("-")), None)
-    parser = build_parser(command if command in known else None)
+    try:
+        parser = build_parser(command if command in known else None)
+    except KeyboardInterrupt:  # Ctrl-C while the command's libraries load (seconds when busy)
+        return 130
     args = parser.parse_args(argv)
     if getattr(args, "version", False):
         from drivers.wire import software_version  # the package metadata

@@ -121,3 +121,20 @@ def test_each_subcommand_help_is_the_table_entry():
         sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
         shown = {c.dest: c.help for c in sub._choices_actions}
         assert shown[name] == text, name
+
+
+def test_ctrl_c_while_a_command_loads_its_libraries_exits_130_without_traceback():
+    # A real SIGINT, delivered while `agent` imports scipy (tens of seconds on a busy machine).
+    code = (
+        "import os, signal, sys\n"
+        "class Hook:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'scipy':\n"
+        "            os.kill(os.getpid(), signal.SIGINT)\n"
+        "sys.meta_path.insert(0, Hook())\n"
+        "from agent.cli import main\n"
+        "sys.exit(main(sys.argv[1:]))\n"
+    )
+    proc = _siloquake("agent", "--help", code=code)
+    assert proc.returncode == 130, proc.stderr
+    assert "Traceback" not in proc.stderr
