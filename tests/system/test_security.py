@@ -35,6 +35,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from agent.service.status_cli import fetch_status
 from drivers import wire
 from drivers.router_cli import RefusalLog
 from drivers.transport import TransportError, ZenohOptions, free_port, open_session
@@ -334,6 +335,9 @@ def test_secured_deployment_refuses_and_logs_unauthorised_acknowledgements(secur
 
         # The real drivers and agent work through TLS + usrpwd + ACL: an alarm comes out.
         wait(lambda: any(e.kind == "raised" for e in events), 60, "no alert raised")
+        # A read-only client sees the agent alive (`siloquake status`, `alerts`), not "down".
+        statuses, problems = fetch_status(viewer, "*", 5.0)
+        assert [s.bin_id for s in statuses] == [BIN], (problems, router.err.read_text()[-2000:])
         assert any("/ni/accel/" in k for k in data_keys) and any("/hbm/" in k for k in data_keys)
         acked = lambda: [e for e in events if e.kind == "acknowledged"]  # noqa: E731
 
