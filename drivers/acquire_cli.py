@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import signal
 import sys
 import time
@@ -63,19 +65,40 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+@contextlib.contextmanager
+def stdout_for_output_only():
+    """A text stream on the real standard output while file descriptor 1 points at stderr.
+
+    The openDAQ SDK writes some of its own messages to fd 1 whatever its log level (mDNS
+    discovery errors on a host without a multicast interface), which would corrupt a map a
+    user redirects into a file (``acquire --list > bin.toml``)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    out = os.fdopen(os.dup(saved), "w")
+    try:
+        yield out
+    finally:
+        out.close()
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def _list(args: argparse.Namespace) -> int:
     from drivers import opendaq_driver as od
 
-    instance = od.make_instance(args.sdk_log)
-    device = od.connect(instance, args.device, args.connect_timeout)
-    try:
-        infos = [od.describe(s) for s in od.value_signals(device)]
-        print(f"# {args.device}: {len(infos)} value signal(s)")
-        for s in infos:
-            print(f"#   {s.name:<20} {s.detail}")
-        print(starter_map(infos, args.device, args.bin_id or "tlo1"))
-    finally:
-        instance.remove_device(device)
+    with stdout_for_output_only() as out:
+        instance = od.make_instance(args.sdk_log)
+        device = od.connect(instance, args.device, args.connect_timeout)
+        try:
+            infos = [od.describe(s) for s in od.value_signals(device)]
+            print(f"# {args.device}: {len(infos)} value signal(s)", file=out)
+            for s in infos:
+                print(f"#   {s.name:<20} {s.detail}", file=out)
+            print(starter_map(infos, args.device, args.bin_id or "tlo1"), file=out)
+        finally:
+            instance.remove_device(device)
     return 0
 
 

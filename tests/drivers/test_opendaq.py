@@ -11,6 +11,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,7 +20,7 @@ from scipy.optimize import curve_fit
 opendaq = pytest.importorskip("opendaq")
 
 from drivers import wire  # noqa: E402
-from drivers.channel_map import G_M_S2, MapError, parse_map  # noqa: E402
+from drivers.channel_map import G_M_S2, MapError, load_map, parse_map  # noqa: E402
 from drivers.continuity import LOST, ContinuityTracker  # noqa: E402
 from drivers.opendaq_driver import DeviceError, OpenDaqDriver  # noqa: E402
 from drivers.transport import free_port  # noqa: E402
@@ -352,3 +353,28 @@ def test_acquire_recording_replays_into_the_agent(tmp_path, served_device):
     assert set(peaks) == {"SN44327", "SN44328", "SN44329", "SN44330"}, list(runtime.summary.quality)
     for cid, rms in peaks.items():
         assert rms == pytest.approx(expected_rms, rel=0.25), cid
+
+
+def test_list_writes_a_map_that_loads_even_when_the_sdk_writes_to_stdout(tmp_path):
+    """``acquire --list > bin.toml``: only the map reaches stdout. The SDK's own writes to file
+    descriptor 1 (mDNS errors on a host without multicast) go to stderr instead."""
+    root = Path(__file__).resolve().parents[2]
+    listed = subprocess.run([sys.executable, "-m", "agent.cli", "acquire", "--device",
+                             "daqref://device0", "--list"], capture_output=True, text=True,
+                            timeout=120, cwd=root)  # fmt: skip
+    assert listed.returncode == 0, listed.stderr
+    path = tmp_path / "bin.toml"
+    path.write_text(listed.stdout)
+    cmap = load_map(str(path))  # the starter map loads as written
+    assert len(cmap.signals()) >= 2 and cmap.signals()[0] in listed.stdout
+    code = (
+        "import os, sys\n"
+        "from drivers.acquire_cli import stdout_for_output_only\n"
+        "with stdout_for_output_only() as out:\n"
+        "    os.write(1, b'MDNSDiscoveryClient: sendMdnsQuery failed\\n')\n"
+        "    print('[map]', file=out)\n"
+        "print('after')\n"
+    )
+    got = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, cwd=root)  # fmt: skip
+    assert got.stdout == "[map]\nafter\n" and "sendMdnsQuery failed" in got.stderr, got
