@@ -9,6 +9,8 @@ from them, so every raise of it reads the same.
 
 from __future__ import annotations
 
+import re
+
 
 class SiloquakeError(Exception):
     """Something the user can act on: bad input, options, files or network refusals."""
@@ -28,3 +30,14 @@ class InputError(SiloquakeError):
 
     def __str__(self) -> str:
         return self.template.format(subject=self.subject, reason=self.reason)
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]")
+_RUST_PLACE = re.compile(r"\s*(?:\bat\s+)?\(?\S+\.rs:\d+(?::\d+)?\)?\.?")
+
+
+def plain_text(message: str) -> str:
+    """A library's message as a user should read it: without terminal colour codes and
+    without the Rust source locations (``at /root/.cargo/.../x.rs:447``) zenoh and Rerun's
+    viewer append, which say nothing to a user."""
+    return _RUST_PLACE.sub("", _ANSI.sub("", str(message))).strip()

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from drivers.errors import SiloquakeError
+from drivers.errors import SiloquakeError, plain_text
 
 DEFAULT_PORT = 7447
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
@@ -281,7 +281,7 @@ def _refusal(options: ZenohOptions) -> str | None:
 def _zenoh_text(exc: Exception) -> str:
     """zenoh's message without the Rust source location it ends with (`` at /root/...rs:447.``),
     which says nothing to a user."""
-    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc)).strip()
+    return plain_text(str(exc))
 
 
 def join_failure(options: ZenohOptions, exc: Exception) -> str:

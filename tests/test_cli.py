@@ -138,3 +138,15 @@ def test_ctrl_c_while_a_command_loads_its_libraries_exits_130_without_traceback(
     proc = _siloquake("agent", "--help", code=code)
     assert proc.returncode == 130, proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_library_messages_reach_users_without_colour_codes_or_rust_source_places():
+    from drivers.errors import plain_text
+
+    viewer = ("\x1b[1m\x1b[31m[ERROR winit]\x1b[0m failed to open display "
+              "(crates/winit/src/platform/linux/x11/mod.rs:755:9)")  # fmt: skip
+    zenoh = ("Can not create a new TCP listener bound to tcp/127.0.0.1:7447: Address already in "
+             "use (os error 98) at /root/.cargo/zenoh-link-tcp/src/unicast.rs:344.")  # fmt: skip
+    assert plain_text(viewer) == "[ERROR winit] failed to open display"
+    assert plain_text(zenoh).endswith("Address already in use (os error 98)")
+    assert plain_text("no such alert in the journal") == "no such alert in the journal"

@@ -17,6 +17,7 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from agent.view.config import ViewerConfig, ViewerError
+from drivers.errors import plain_text
 
 if TYPE_CHECKING:  # no rerun import at run time: the agent names the files of its view process
     import rerun as rr
@@ -184,7 +185,7 @@ class RerunServer:
         self.stop()
         raise ViewerError(
             f"rerun exited with code {proc.returncode} {when} "
-            f"(no display for spawn=True?): {err.strip()[-400:]}"
+            f"(no display for spawn=True?): {plain_text(err)[-400:]}"
         )
 
     def stop(self) -> None:
