@@ -17,8 +17,14 @@ Every byte from the network is hostile. A block is processed only when
 Refused blocks never reach the continuity tracker, the data-quality monitor (whose median of the
 channels' latest times is the run's clock) or any filter: they are counted per key and reason and
 summarised at most once per ``REPORT_EVERY_S``. Keys without metadata are counted in bounded
-state (``MAX_TRACKED_KEYS``). What a channel that keeps its seq contiguous but lies about its time
-does is the data-quality monitor's job (state ``clock``), as for a genuine clock fault.
+state (``MAX_TRACKED_KEYS``). What a channel that keeps its seq contiguous but lies about its
+time does is the data-quality monitor's job (state ``clock``), as for a genuine clock fault.
+
+A driver that stops delivers its last, partial read: a shorter block that continues its
+channel. So does a forger who puts a short block ahead of the real one to push it out as a
+duplicate. Such a block is held (:meth:`Admission.admit`, at most one per channel) and admitted
+only once no block of its seq followed within ``HOLD_S`` (or at the end of the stream); a block
+of the same seq that does follow is the real one, and the short one is refused.
 """
 
 from __future__ import annotations
@@ -36,6 +42,8 @@ GAP_TOLERANCE = 0.02  # relative error allowed between a seq jump and its time j
 MAX_RATE_HZ = 1e6
 MAX_TRACKED_KEYS = 1000  # keys counted individually; beyond, they share one counter
 REPORT_EVERY_S = 10.0  # wall seconds between two summaries of refused input
+HOLD_S = 1.0  # wall seconds a short block that continues its channel waits for one of its seq
+HELD = "held: a short block that continues its channel"  # check()'s answer for such a block
 OTHER_KEYS = "<other keys>"
 
 
@@ -108,6 +116,51 @@ class Admission:
         self.tracks: dict[str, _Track] = {}
         self.refused = Refusals()
         self._far_ends: dict[str, int] = {}  # key -> end of its last block refused as far
+        self.held: dict[str, tuple[wire.Block, float]] = {}  # key -> (short block, release at)
+
+    def admit(
+        self, arrived_on: str, block: wire.Block, info: wire.ChannelInfo, now: float
+    ) -> tuple[list[wire.Block], list[str]]:
+        """``check`` with the hold of short contiguous blocks: the blocks to process now, in
+        order (a held block its successor releases, then ``block``), and the reasons of the
+        blocks refused (``block``'s, or a held block's that a block of its seq superseded).
+        ``now``: a monotonic clock (s)."""
+        out: list[wire.Block] = []
+        refused: list[str] = []
+        held = self.held.get(arrived_on)
+        if held is not None and block.key == arrived_on:
+            # Only the channel's next seqs decide: other blocks on the key (lies) do not
+            # release the held one.
+            short = held[0]
+            if block.seq == short.seq:
+                del self.held[arrived_on]
+                refused.append(
+                    f"{short.n} samples at seq {short.seq}, then a block of that seq with "
+                    f"{block.n} (a short block ahead of the real one)"
+                )
+            elif block.seq == short.seq + 1:
+                del self.held[arrived_on]
+                out.append(self._release(short))
+        reason = self.check(arrived_on, block, info)
+        if reason is None:
+            out.append(block)
+        elif reason is HELD:
+            self.held[arrived_on] = (block, now + HOLD_S)
+        else:
+            refused.append(reason)
+        return out, refused
+
+    def due(self, now: float, everything: bool = False) -> list[wire.Block]:
+        """Held blocks no block of their seq followed within ``HOLD_S`` (all of them with
+        ``everything``: the stream ended), admitted now in the order they came."""
+        keys = [k for k, (_, at) in self.held.items() if everything or now >= at]
+        return [self._release(self.held.pop(k)[0]) for k in keys]
+
+    def _release(self, block: wire.Block) -> wire.Block:
+        tr = self.tracks[block.key]
+        if block.seq == tr.last_seq + 1:
+            tr.last_seq, tr.end_ns = block.seq, block.end_ns
+        return block
 
     def _far(self, block: wire.Block) -> str | None:
         """Why a block that does not continue its channel is too far from the run clock (the
@@ -164,10 +217,9 @@ class Admission:
             tr.new_next_seq = block.seq + 1
             if tr.new_count < ADOPT_AFTER:
                 if contiguous and n < tr.length:
-                    # a driver's last, partial read at a stop looks like this, and so does a
-                    # short block put ahead of the real one to push it out as a duplicate:
-                    # refused either way (the last 0.1 s of a run is not worth that risk)
-                    return f"{n} samples, the channel's blocks have {tr.length} (a partial read)"
+                    # a driver's last, partial read at a stop, or a short block put ahead of
+                    # the real one to push it out as a duplicate: admit() holds it
+                    return HELD
                 return f"{n} samples, the channel's blocks have {tr.length}"
             tr.length = n
             tr.last_seq = -1  # the new stream's position is taken from this block

@@ -137,6 +137,7 @@ def run_recordings(
                 if stop():
                     break
                 runtime._handle(m.key, m.payload, step_cb)
+            runtime._release_held(step_cb, everything=True)
             runtime.summary.processing_s += time.process_time() - t
             runtime._journal = None
             runtime.close()

@@ -143,10 +143,15 @@ class AgentRuntime:
         self._history_lock = threading.Lock()
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._seqs: dict[str, int] = {}
-        self._first_data_t: float | None = None
         self._unknown = False  # data came on a key whose channel is not known (yet)
         self._refused_meta: set[str] = set()
-        self._start_tries = 0
+        # Metadata announced before any data: the data subscription is declared only once some
+        # is known, so a publisher waiting for a subscriber (a max-speed replay) cannot send
+        # its blocks, and end, before this agent asked for their channels.
+        self._announced: list[wire.ChannelInfo] = []
+        self._runs: list[wire.RunInfo] = []
+        self._meta_waiting_since = time.monotonic()
+        self._meta_told = time.monotonic()
         self.admission = Admission()
         self._by_key: dict[str, wire.ChannelInfo] = {}  # admitted channels by data key
         self._quarantine: dict[str, float] = {}  # key -> monotonic time its processing resumes
@@ -170,7 +175,6 @@ class AgentRuntime:
         self._sub = self._ack_sub = self._ack_q = self._hist_q = self._status_q = None
         self._user_ack_sub = self._user_ack_q = None
         if session is not None:
-            self._sub = PayloadSubscription(session, f"silo/{self.bin_id}/**", remote_only=True)
             self._ack_sub = session.declare_subscriber(wire.ack_key(self.bin_id), self._on_ack_put)
             self._ack_q = session.declare_queryable(wire.ack_key(self.bin_id), self._on_ack_query)
             users = wire.ack_key(self.bin_id) + "/*"  # operators' own keys (wire.user_ack_key)
@@ -325,7 +329,10 @@ class AgentRuntime:
         last_data: float | None = None
         pending: list = []
         try:
-            while not self._stop.is_set() and not self._sub.closed:
+            while not self._stop.is_set() and not (self._sub is not None and self._sub.closed):
+                if self._sub is None:
+                    self._await_metadata()
+                    continue
                 batch = self._sub.drain()
                 if not batch:
                     rec = self._sub.poll(0.05)
@@ -348,12 +355,15 @@ class AgentRuntime:
                 t = time.process_time()
                 for rec in batch:
                     self._handle(rec.key, rec.payload, on_step)
+                self._release_held(on_step)
                 self._handle_acks(on_step)
                 self._join_late_channels()
                 self._refresh_status()
                 self.summary.processing_s += time.process_time() - t
                 if duration_s is not None and self._data_time_s() >= duration_s:
                     break
+            if self.pipeline is not None:
+                self._release_held(on_step, everything=True)
         finally:
             self.close()
         return self.summary
@@ -377,30 +387,46 @@ class AgentRuntime:
             payloads = []
         return payloads, f"{len(payloads)} alert records from the retained history on Zenoh"
 
+    def _await_metadata(self) -> None:
+        """Before any data: ask for the bin's metadata (on the worker thread, each try after
+        a longer pause, up to 4 s) until a channel this agent can process is announced, then
+        declare the data subscription. Says every ``metadata_timeout_s`` that it waits."""
+        result = self._meta.result()
+        if result is not None:
+            runs, announced = result
+            self._runs += runs
+            self._announced += self._admissible(announced)
+            if self._announced:
+                self._sub = PayloadSubscription(
+                    self.session, f"silo/{self.bin_id}/**", remote_only=True
+                )
+                return
+        now = time.monotonic()
+        waited = now - self._meta_waiting_since
+        if not self._meta.busy and now - self._meta_asked >= min(4.0, 0.25 + waited / 4):
+            self._meta_asked = now
+            self._meta.request()
+        if now - self._meta_told >= self.metadata_timeout_s:
+            self._meta_told = now
+            self.console(
+                f"agent: waiting for the metadata of bin {self.bin_id}: no driver has announced"
+                f" a channel on {wire.meta_selector(self.bin_id)} for {waited:.0f} s"
+            )
+        self._refresh_status()
+        self._stop.wait(0.05)
+
     def _start_pipeline(self, pending: list) -> None:
         data = [r for r in pending if _is_input(r.key)]
         if not data:
             return
-        if self._first_data_t is None:
-            self._first_data_t = time.monotonic()
-        # Without metadata nothing is processed, so a slow answer (a loaded machine, a busy
-        # router) must not be missed: each try waits longer, up to 4 s.
-        self._start_tries += 1
-        timeout_s = min(4.0, 0.5 * 2**self._start_tries)
-        runs, announced, _ = fetch_metadata(self.session, self.bin_id, timeout_s=timeout_s)
-        channels = self._admissible(announced)
-        if not channels:
-            # Drivers usually answer within a second; keep the data meanwhile. A channel is
-            # never guessed from its blocks: without metadata nothing is processed.
-            if time.monotonic() - self._first_data_t >= self.metadata_timeout_s:
-                self._first_data_t = time.monotonic()
-                self.console(
-                    f"agent: no channel metadata for bin {self.bin_id} after "
-                    f"{self.metadata_timeout_s:g} s of data; waiting for the drivers' metadata"
-                )
-            return
-        keys = {c.key for c in channels}
+        # The channels announced before the data, and those of drivers that answer now.
+        keys = {c.key for c in self._announced}
         data = [r for r in data if r.key in keys]
+        if not data:
+            return  # only keys nobody announced so far: never a channel, nor the run's clock
+        runs, announced, _ = fetch_metadata(self.session, self.bin_id, timeout_s=1.0)
+        channels = self._announced + [c for c in self._admissible(announced) if c.key not in keys]
+        runs = self._runs + runs
         self._begin(channels, runs[0].start_ns if runs else _first_t0_ns(data), data)
 
     def _begin(self, channels: list[wire.ChannelInfo], start_ns: int, data: list) -> None:
@@ -455,17 +481,27 @@ class AgentRuntime:
                 self._refuse(key, "quarantined after an error")
                 return
             del self._quarantine[key]
-        reason = self.admission.check(key, block, info)
-        if reason is not None:
+        admitted, refused = self.admission.admit(key, block, info, time.monotonic())
+        for reason in refused:
             self._refuse(key, reason)
-            return
+        for b in admitted:
+            self._process(b, on_step)
+
+    def _process(self, block: wire.Block, on_step) -> None:
         self.summary.blocks += 1
         try:
             step = self.pipeline.ingest(block)
         except Exception as exc:  # noqa: BLE001 - contained to the channel that caused it
-            self._channel_error(key, exc, on_step)
+            self._channel_error(block.key, exc, on_step)
             return
         self._emit(step, on_step)
+
+    def _release_held(self, on_step, everything: bool = False) -> None:
+        """Process the short blocks admission held that no block of their seq followed (a
+        driver's last, partial read); ``everything`` at the end of the stream."""
+        if self.admission.held:
+            for b in self.admission.due(time.monotonic(), everything):
+                self._process(b, on_step)
 
     def _refuse(self, key: str, reason: str) -> None:
         refused = self.summary.refused
@@ -532,7 +568,7 @@ class AgentRuntime:
                 self._unknown = False
                 self._meta.request()  # answered on the worker thread, taken on a later pass
             return
-        added = self._add_channels(self._admissible(result))
+        added = self._add_channels(self._admissible(result[1]))
         if added:
             self.summary.quality.append(f"channels joined late: {', '.join(sorted(added))}")
 
@@ -716,7 +752,7 @@ def replay_into_agent(
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     player = subprocess.Popen(
         [sys.executable, "-m", "agent.cli", "replay", str(recording), "--speed", "max",
-         "--listen", endpoint, "--wait-subscriber", str(wait_s), "--linger", "5"],
+         "--listen", endpoint, "--wait-subscriber", str(wait_s)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     try:
@@ -791,7 +827,9 @@ class _MetadataWorker:
     def __init__(self, session: zenoh.Session, bin_id: str, timeout_s: float) -> None:
         self.session, self.bin_id, self.timeout_s = session, bin_id, timeout_s
         self._requests: queue.Queue[bool] = queue.Queue()
-        self._results: queue.Queue[list[wire.ChannelInfo]] = queue.Queue()
+        self._results: queue.Queue[tuple[list[wire.RunInfo], list[wire.ChannelInfo]]] = (
+            queue.Queue()
+        )
         self.busy = False
         self._thread: threading.Thread | None = None
 
@@ -807,13 +845,13 @@ class _MetadataWorker:
     def _run(self) -> None:
         while self._requests.get():
             try:
-                _, channels, _ = fetch_metadata(self.session, self.bin_id, self.timeout_s)
+                runs, channels, _ = fetch_metadata(self.session, self.bin_id, self.timeout_s)
             except Exception:  # noqa: BLE001 - a failed query must not stop monitoring
-                channels = []
-            self._results.put(channels)
+                runs, channels = [], []
+            self._results.put((runs, channels))
             self.busy = False
 
-    def result(self) -> list[wire.ChannelInfo] | None:
+    def result(self) -> tuple[list[wire.RunInfo], list[wire.ChannelInfo]] | None:
         try:
             return self._results.get_nowait()
         except queue.Empty:

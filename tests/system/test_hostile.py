@@ -15,7 +15,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from agent.monitor.admission import Admission
+from agent.monitor.admission import HOLD_S, Admission
 from agent.monitor.config import AgentConfig
 from agent.service.runtime import AgentRuntime
 from drivers import wire
@@ -143,11 +143,10 @@ def test_garbage_unknown_channels_and_lying_blocks_neither_blind_nor_end_the_age
     refused = runtime.summary.refused
     assert sum(refused.by_key[k]["no channel metadata announced"] for k in junk) > 0
     lied = dict(refused.by_key["silo/tlo1/ni/accel/SN44327"])
-    # the drivers end the run with one shorter block per channel (whole seconds of samples),
-    # which admission refuses as a partial read (a short block could push a real one out)
-    tail = {r: n for r, n in lied.items() if r.endswith("(a partial read)")}
-    assert sum(tail.values()) == 1, lied
-    assert sum(lied.values()) - 1 == lies, lied
+    # exactly the lies: the drivers' last, shorter read of each channel (whole seconds of
+    # samples) is admitted, no block of its seq having followed it
+    assert sum(lied.values()) == lies, lied
+    assert not any("(a partial read)" in r for per in refused.by_key.values() for r in per)
     assert pipe.continuity.channels["silo/tlo1/ni/accel/SN44327"].missing_blocks == 0
     assert not [q for q in runtime.summary.quality if "SN44327" in q and "-> clock" in q]
     assert any("admission:" in q for q in runtime.summary.quality)
@@ -163,22 +162,39 @@ def test_admission_judges_blocks_against_their_metadata_and_their_own_stream():
     key = "silo/tlo1/ni/accel/SN44327"
     seen = []
     batches = list(drivers.blocks(3.0))
+    short = []
     for i, batch in enumerate(batches):
         for b in batch:
-            reason = adm.check(b.key, b, infos[b.key])
+            admitted, refused = adm.admit(b.key, b, infos[b.key], now=0.0)
+            assert not refused, refused
             if i == len(batches) - 1 and b.n < b.sample_rate_hz * 0.1 - 1:
-                # the run's last, partial read (drivers/sim_drivers.py) is refused as such
-                assert reason is not None and reason.endswith("(a partial read)"), reason
+                # the run's last, partial read (drivers/sim_drivers.py) is held ...
+                assert not admitted and b.key in adm.held
+                short.append(b)
                 continue
-            assert reason is None, reason
+            assert admitted == [b]
             if b.key == key:
                 seen.append(b)
+    # ... and admitted when no block of its seq followed within HOLD_S, in the order it came
+    assert short and adm.due(HOLD_S / 2) == []
+    assert adm.due(HOLD_S) == short and not adm.held
+    seen += [b for b in short if b.key == key]
     last = seen[-1]
-    nxt = _lie(last, seq=last.seq + 1, t0_ns=last.end_ns)
+    nxt = _lie(last, seq=last.seq + 1, t0_ns=last.end_ns, samples=seen[0].samples)
+    # A forged short block put ahead of the real one: held, then refused when the real one
+    # comes; it never pushes the real one out as a duplicate.
+    forged = _lie(nxt, samples=nxt.samples[:4])
+    assert adm.admit(key, forged, infos[key], now=0.0) == ([], [])
+    admitted, refused = adm.admit(key, nxt, infos[key], now=0.1)
+    assert admitted == [nxt] and len(refused) == 1 and "ahead of the real one" in refused[0]
+    last, nxt = nxt, _lie(nxt, seq=nxt.seq + 1, t0_ns=nxt.end_ns)
     cases = {
         "not the key it came on": (key.replace("SN44327", "SN44328"), nxt),
         "announced 2048": (key, _lie(nxt, sample_rate_hz=5.0)),
-        "samples, the channel's blocks have": (key, _lie(nxt, samples=nxt.samples[:4])),
+        "samples, the channel's blocks have": (
+            key,
+            _lie(nxt, seq=nxt.seq + 1, samples=nxt.samples[:4]),
+        ),
         "seq jumps 999": (key, _lie(nxt, seq=last.seq + 1000)),
         "from the run clock": (
             key,

@@ -64,20 +64,12 @@ def test_killed_view_process_is_reported_and_restarted_while_monitoring_goes_on(
     view = views[0]
     s = runtime.summary
 
-    # the pipeline on what admission lets through: all but each channel's last, partial read
-    first_n, last_i = {}, {}
-    for i, b in enumerate(blocks):
-        first_n.setdefault(b.key, b.n)
-        last_i[b.key] = i
-    partial = {i for k, i in last_i.items() if blocks[i].n < first_n[k]}
+    # the pipeline on every block: a clean run has nothing refused, each channel's last,
+    # partial read included (held, then admitted: agent/monitor/admission.py)
     pipe = BinPipeline(AgentConfig(), infos, start_ns=s.start_ns)
-    admitted = [b for i, b in enumerate(blocks) if i not in partial]
-    expected = [e for b in admitted for e in pipe.ingest(b).alerts]
-    # every block was processed but the run's last, partial read of each accelerometer, which
-    # admission refuses as such (agent/monitor/admission.py)
-    reasons = {r for per_key in s.refused.by_key.values() for r in per_key}
-    assert all(r.endswith("(a partial read)") for r in reasons), reasons
-    assert s.blocks == len(admitted) and s.refused.total == len(partial)
+    expected = [e for b in blocks for e in pipe.ingest(b).alerts]
+    assert s.refused.total == 0, s.refused.summary()
+    assert s.blocks == len(blocks)
     key = [(e.kind, e.rule, e.alert_id, round(e.t_s, 6)) for e in s.journal]
     assert key == [(e.kind, e.rule, e.alert_id, round(e.t_s, 6)) for e in expected]
     assert any(e.kind == "raised" and e.rule == "quake_level" for e in s.journal)
