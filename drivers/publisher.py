@@ -2,20 +2,29 @@
 
 Used by the simulated drivers and by the replayer, so a subscriber sees the same thing from both.
 Publishers are reliable with blocking congestion control: at ``--speed max`` a slow subscriber slows
-the publisher down instead of losing blocks.
+the publisher down instead of losing blocks. Blocks go out through ``zenoh.ext`` advanced
+publishers: each key keeps its last ``BACKFILL_S`` of blocks in a cache, numbers its samples and
+sends a heartbeat, so an advanced subscriber (agent, recorder) that missed some (a short outage,
+a restart) gets them back from the cache, and is told what could not be (``docs/reliability.md``).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Iterable, Iterator
 from typing import TypeVar
 
 import zenoh
+import zenoh.ext
 
 from drivers import wire
 
 T = TypeVar("T")
+
+BACKFILL_S = 30.0  # seconds of blocks each key's cache keeps for subscribers that missed them
+CACHE_MAX_SAMPLES = 3000  # bound per key whatever the block length (0.01 s blocks: 30 s)
+HEARTBEAT_S = 0.5  # a subscriber learns of a lost last block within this (zenoh.ext heartbeat)
 
 
 def declare_reliable(session: zenoh.Session, key: str, type_name: str) -> zenoh.Publisher:
@@ -33,19 +42,50 @@ def declare_reliable(session: zenoh.Session, key: str, type_name: str) -> zenoh.
     )
 
 
+def declare_cached(
+    session: zenoh.Session, key: str, type_name: str, cache_samples: int
+) -> zenoh.ext.AdvancedPublisher:
+    """As :func:`declare_reliable`, through a ``zenoh.ext`` advanced publisher that keeps the
+    last ``cache_samples`` puts for advanced subscribers' history and recovery queries, numbers
+    them (sample-miss detection) with a heartbeat every ``HEARTBEAT_S``, and announces itself
+    (publisher detection: a subscriber that comes later asks it for its history)."""
+    return zenoh.ext.declare_advanced_publisher(
+        session,
+        key,
+        encoding=wire.ENCODINGS[type_name],
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+        cache=zenoh.ext.CacheConfig(max_samples=max(1, min(CACHE_MAX_SAMPLES, cache_samples))),
+        sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=HEARTBEAT_S),
+        publisher_detection=True,
+    )
+
+
+def cache_samples_for(block: wire.Block | None, backfill_s: float = BACKFILL_S) -> int:
+    """How many blocks like ``block`` make ``backfill_s`` (300 for 0.1 s reads; 300 without
+    a block)."""
+    if block is None or block.n == 0:
+        return math.ceil(backfill_s / 0.1)
+    return math.ceil(backfill_s * block.sample_rate_hz / block.n)
+
+
 class BlockPublisher:
     """Puts encoded blocks on their keys and answers ``silo/<bin>/meta/**`` queries.
 
     ``run`` is the run context served on ``silo/<bin>/meta/run``; its ``channels`` are served one
-    per key on ``silo/<bin>/meta/<source>/<quantity>/<channel>``.
+    per key on ``silo/<bin>/meta/<source>/<quantity>/<channel>``. Each key's publisher caches
+    ``backfill_s`` of its blocks (:func:`declare_cached`; 0: no cache, a plain publisher).
     """
 
-    def __init__(self, session: zenoh.Session, run: wire.RunInfo) -> None:
+    def __init__(
+        self, session: zenoh.Session, run: wire.RunInfo, backfill_s: float = BACKFILL_S
+    ) -> None:
         self.session = session
+        self.backfill_s = backfill_s
         self.run = run
         self.bytes_sent = 0
         self.blocks_sent = 0
-        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._publishers: dict[str, zenoh.Publisher | zenoh.ext.AdvancedPublisher] = {}
         self._meta = self._encode_meta(run)
         self._queryable = session.declare_queryable(
             wire.meta_selector(run.bin_id), self._answer, complete=True
@@ -77,18 +117,24 @@ class BlockPublisher:
             if query.key_expr.intersects(key):
                 query.reply(key, payload, encoding=encoding)
 
-    def put_payload(self, key: str, payload: bytes) -> None:
+    def put_payload(self, key: str, payload: bytes, block: wire.Block | None = None) -> None:
+        """Put ``payload`` on ``key``; ``block``, when known, sizes the key's cache."""
         pub = self._publishers.get(key)
         if pub is None:
             # A replay republishes the agent's records too: each under its own type.
             type_name = wire.record_type_for_key(key) or wire.SAMPLE_BLOCK_TYPE
-            pub = self._publishers[key] = declare_reliable(self.session, key, type_name)
+            if self.backfill_s > 0:
+                n = cache_samples_for(block, self.backfill_s)
+                pub = declare_cached(self.session, key, type_name, n)
+            else:
+                pub = declare_reliable(self.session, key, type_name)
+            self._publishers[key] = pub
         pub.put(payload)
         self.bytes_sent += len(payload)
         self.blocks_sent += 1
 
     def put(self, block: wire.Block) -> None:
-        self.put_payload(block.key, wire.encode_block(block))
+        self.put_payload(block.key, wire.encode_block(block), block)
 
     def close(self) -> None:
         for pub in self._publishers.values():

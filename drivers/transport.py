@@ -20,6 +20,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import zenoh
+import zenoh.ext
 
 from drivers.errors import SiloquakeError
 
@@ -328,6 +329,13 @@ class PayloadSubscription:
 
     Keeping the Zenoh callback thread free of work is what lets a blocking-congestion publisher run
     at full speed; when the FIFO is full Zenoh applies back-pressure rather than dropping.
+
+    With ``backfill`` (the default) it is a ``zenoh.ext`` advanced subscriber: on declaration it
+    asks the advanced publishers' caches (``drivers.publisher.declare_cached``) for their
+    history, also of publishers that appear later, and recovers the samples it missed (a gap in
+    a publisher's numbering, or a heartbeat announcing a sample it never got). What could not
+    be recovered (no longer cached, publisher gone) is counted in ``missed`` (samples) and
+    ``missed_by_source`` (per publisher id, bounded); ``missed_events`` counts notifications.
     """
 
     def __init__(
@@ -336,13 +344,37 @@ class PayloadSubscription:
         selector: str,
         capacity: int = 65536,
         remote_only: bool = False,
+        backfill: bool = True,
     ) -> None:
         # remote_only: skip what this session publishes itself (the agent's own results).
         origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
-        self._sub = session.declare_subscriber(
-            selector, zenoh.handlers.FifoChannel(capacity), allowed_origin=origin
-        )
+        self.missed = 0
+        self.missed_events = 0
+        self.missed_by_source: dict[str, int] = {}
+        self._miss_listener = None
+        if backfill:
+            self._sub = zenoh.ext.declare_advanced_subscriber(
+                session,
+                selector,
+                zenoh.handlers.FifoChannel(capacity),
+                allowed_origin=origin,
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
+                recovery=zenoh.ext.RecoveryConfig(heartbeat=True),
+            )
+            self._miss_listener = self._sub.sample_miss_listener(self._on_miss)
+        else:
+            self._sub = session.declare_subscriber(
+                selector, zenoh.handlers.FifoChannel(capacity), allowed_origin=origin
+            )
         self.closed = False  # set once the session went away under us
+
+    def _on_miss(self, miss) -> None:
+        # Zenoh callback thread: counters only.
+        self.missed += int(miss.nb)
+        self.missed_events += 1
+        source = str(miss.source)
+        if source in self.missed_by_source or len(self.missed_by_source) < 1000:
+            self.missed_by_source[source] = self.missed_by_source.get(source, 0) + int(miss.nb)
 
     def _try_recv(self) -> zenoh.Sample | None:
         try:
@@ -371,6 +403,8 @@ class PayloadSubscription:
         return out
 
     def close(self) -> None:
+        if self._miss_listener is not None:
+            self._miss_listener.undeclare()
         self._sub.undeclare()
 
     def __enter__(self) -> PayloadSubscription:

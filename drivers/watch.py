@@ -40,7 +40,7 @@ class Watcher:
         self.bad_payloads: dict[str, str] = {}  # key -> first error, reported once per key
         self.blocks = 0
         self.bytes = 0
-        self._sub = PayloadSubscription(session, selector)
+        self._sub = PayloadSubscription(session, selector, backfill=False)
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name="siloquake-watch", daemon=True)

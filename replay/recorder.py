@@ -6,7 +6,9 @@ log time = receive time and publish time = acquisition time of the block's first
 files (``split_every_s``) and, at close, writes the continuity report and why recording stopped.
 
 :class:`ZenohRecorder` feeds it from a subscription and fetches channel metadata and run context
-from the publishers' queryables, at start and again whenever a channel without metadata appears.
+from the publishers' queryables, at start and again whenever a channel without metadata appears;
+its subscription is a ``zenoh.ext`` advanced one, so a restarted recorder gets the drivers'
+cached history and a short outage is recovered (what could not be is ``unrecovered_blocks``).
 :func:`record_from_sim` feeds it from :class:`drivers.sim_drivers.SimulatedDrivers` without any
 network, with log time = publish time = block ``t0_ns`` and size-only chunking, so the same
 arguments give the same file, byte for byte.
@@ -86,6 +88,7 @@ class SinkStats:
     durable_messages: int = 0  # messages in complete chunks of the failed file
     not_written: int = 0  # payloads received after the output failed
     not_renamed: list[str] = field(default_factory=list)  # parts left under their .partial
+    unrecovered: int = 0  # samples missed that Zenoh's backfill (publishers' caches) lacked
 
 
 class RecordingSink:
@@ -187,6 +190,7 @@ class RecordingSink:
             "last_log_time_ns": str(w.last_log_time_ns or 0),
             "bad_payload_keys": str(len(self.stats.bad_payloads)),
             "next_part": next_path,
+            "unrecovered_blocks": str(self.stats.unrecovered),
         }
         if self.wall_clock_metadata:
             end["stopped_at_ns"] = str(time.time_ns())
@@ -454,6 +458,7 @@ class ZenohRecorder:
                     batch = [rec] if rec is not None else []
                 for rec in batch:
                     self._receive(rec.key, rec.payload, rec.receive_ns)
+                self.sink.stats.unrecovered = sub.missed
                 now = time.monotonic()
                 if batch:
                     t_last_data = now
@@ -475,6 +480,7 @@ class ZenohRecorder:
                     self.stop(f"no data for {idle_timeout_s:g} s")
             for rec in sub.drain():  # what already arrived is kept
                 self._receive(rec.key, rec.payload, rec.receive_ns)
+            self.sink.stats.unrecovered = sub.missed
         finally:
             sub.close()
             if history_q is not None:
@@ -492,6 +498,7 @@ class ZenohRecorder:
         return (
             f"  {elapsed_s:7.1f} s: {s.messages} blocks, {s.payload_bytes / 1e6:.1f} MB, "
             f"{len(chans)} channels, {sum(c.missing_blocks for c in chans)} lost"
+            + (f" ({s.unrecovered} not recovered from the caches)" if s.unrecovered else "")
         )
 
     def _on_history(self, query) -> None:

@@ -38,7 +38,7 @@ from agent.service.resume import (
     restore_alerts,
 )
 from drivers import wire
-from drivers.publisher import declare_reliable, fetch_metadata
+from drivers.publisher import cache_samples_for, declare_cached, fetch_metadata
 from drivers.transport import PayloadSubscription
 
 STATUS_EVERY_S = 0.5  # wall seconds between refreshes of the status answered to queries
@@ -48,6 +48,8 @@ JOURNAL_KEPT = 10_000  # alert transitions kept in memory and answered by the hi
 MAX_CHANNELS = 512  # channels one bin's agent takes on; announcements beyond are refused
 QUARANTINE_S = 10.0  # wall seconds a channel whose block raised an error is not processed
 REPORT_EVERY_S = 10.0  # wall seconds between two console summaries of refused input
+ALERTS_CACHED = 1000  # alert records the alert stream's publisher keeps for late subscribers
+HISTORY_SETTLE_S = 1.0  # wall seconds of data taken in before the pipeline starts (backfill)
 
 
 class Viewer(Protocol):
@@ -74,6 +76,8 @@ class AgentSummary:
     # contained to one channel: counted per key and reason, in bounded state.
     refused: Refusals = field(default_factory=Refusals)
     channel_errors: int = 0
+    # Blocks missed that Zenoh's backfill (drivers' caches) could not recover.
+    unrecovered: int = 0
     # Errors of the viewer (an .rrd that could not be written, a lost viewer), first 20.
     viewer_errors: list[str] = field(default_factory=list)
 
@@ -151,6 +155,8 @@ class AgentRuntime:
         self._announced: list[wire.ChannelInfo] = []
         self._runs: list[wire.RunInfo] = []
         self._meta_waiting_since = time.monotonic()
+        self._first_data_t: float | None = None
+        self._unrecovered_told = -math.inf
         self._meta_told = time.monotonic()
         self.admission = Admission()
         self._by_key: dict[str, wire.ChannelInfo] = {}  # admitted channels by data key
@@ -356,6 +362,7 @@ class AgentRuntime:
                 for rec in batch:
                     self._handle(rec.key, rec.payload, on_step)
                 self._release_held(on_step)
+                self._report_unrecovered()
                 self._handle_acks(on_step)
                 self._join_late_channels()
                 self._refresh_status()
@@ -424,6 +431,13 @@ class AgentRuntime:
         data = [r for r in data if r.key in keys]
         if not data:
             return  # only keys nobody announced so far: never a channel, nor the run's clock
+        # The caches' history comes one publisher (key) after the other: wait for it, then
+        # take the whole of it in acquisition order, as the blocks were read.
+        if self._first_data_t is None:
+            self._first_data_t = time.monotonic()
+        if time.monotonic() - self._first_data_t < HISTORY_SETTLE_S:
+            return
+        pending.sort(key=_t0_or_last)
         runs, announced, _ = fetch_metadata(self.session, self.bin_id, timeout_s=1.0)
         channels = self._announced + [c for c in self._admissible(announced) if c.key not in keys]
         runs = self._runs + runs
@@ -437,19 +451,27 @@ class AgentRuntime:
         self.pipeline = BinPipeline(self.config, [], start_ns=start_ns, hht=self.hht)
         self._add_channels(channels)
         first_s = (_first_t0_ns(data) - start_ns) / 1e9
-        newest_ns = max((wire.decode_alert(p).t_ns for p in self._history), default=0)
+        previous = [wire.decode_alert(p) for p in self._history]
+        newest_ns = max((r.t_ns for r in previous), default=0)
         if self.restored and start_ns > newest_ns:
             # The history is of an earlier run (this one started after its last record): its
             # alerts do not continue here; the history is still served and journaled.
             self.summary.quality.append("previous alerts are of an earlier run: not taken over")
             self.restored = {}
-        if self.restored or first_s > 1.0:
+        # With the drivers' backfill cache a restarted agent processes again up to BACKFILL_S
+        # of data that its previous life judged: the warm-up (hold, adoption) runs from that
+        # life's newest record, not from the first block, so nothing it journaled is raised
+        # again under a new id.
+        same_run = bool(previous) and newest_ns >= start_ns
+        resume_s = max(first_s, (newest_ns - start_ns) / 1e9) if same_run else first_s
+        if self.restored or first_s > 1.0 or same_run:
             # Started mid-run (a restart): hold start-up transients back, adopt the alerts
             # that were listed before. New alerts get ids after the previous life's.
-            if self.restored:
+            if same_run:
                 alerts = self.pipeline.alerts
-                alerts._next_id = max(alerts._next_id, max(self.restored) + 1)
-            self.guard = ResumeGuard(self.restored, start_ns, first_s)
+                ids = [r.alert_id for r in previous] + list(self.restored)
+                alerts._next_id = max(alerts._next_id, max(ids) + 1)
+            self.guard = ResumeGuard(self.restored, start_ns, resume_s)
             listed = ", ".join(f"{a.alert_id} {a.rule}" for a in self.restored.values())
             self.summary.quality.append(
                 f"{first_s:8.2f} s  started mid-run: alerts held back for a {WARMUP_S:g} s "
@@ -495,6 +517,25 @@ class AgentRuntime:
             self._channel_error(block.key, exc, on_step)
             return
         self._emit(step, on_step)
+
+    def _report_unrecovered(self, final: bool = False) -> None:
+        """Blocks Zenoh's backfill could not get back (no longer in a driver's cache, the
+        driver gone): counted in the summary, said at once and then every REPORT_EVERY_S.
+        The channels concerned go to ``gap`` by their sequence numbers as well."""
+        sub = self._sub
+        if sub is None or sub.missed == self.summary.unrecovered:
+            return
+        now = time.monotonic()
+        if not final and now - self._unrecovered_told < REPORT_EVERY_S:
+            return
+        self._unrecovered_told = now
+        self.summary.unrecovered = sub.missed
+        text = (
+            f"backfill: {sub.missed} block(s) missed could not be recovered from the drivers' "
+            f"caches ({len(sub.missed_by_source)} publisher(s))"
+        )
+        self.summary.quality.append(f"{self._data_time_s():8.2f} s  {text}")
+        self.console(f"agent: {text}")
 
     def _release_held(self, on_step, everything: bool = False) -> None:
         """Process the short blocks admission held that no block of their seq followed (a
@@ -698,8 +739,11 @@ class AgentRuntime:
         pub = self._pubs.get(key)
         if pub is None:
             # Reliable and blocking like the drivers': results and alerts wait, never dropped.
-            pub = self._pubs[key] = declare_reliable(
-                self.session, key, type_name or wire.SAMPLE_BLOCK_TYPE
+            # Cached like the drivers' blocks (30 s of results; the alert stream's last
+            # ALERTS_CACHED records), so a recorder or watcher that missed some gets them back.
+            n = ALERTS_CACHED if type_name == wire.ALERT_RECORD_TYPE else cache_samples_for(None)
+            pub = self._pubs[key] = declare_cached(
+                self.session, key, type_name or wire.SAMPLE_BLOCK_TYPE, n
             )
         pub.put(payload)
 
@@ -711,6 +755,7 @@ class AgentRuntime:
         if refused.total > refused.reported:
             refused.reported = refused.total
             self.summary.quality.append(f"{self._data_time_s():8.2f} s  {refused.summary()}")
+        self._report_unrecovered(final=True)
         ents = (self._sub, self._ack_sub, self._ack_q, self._hist_q, self._status_q,
                 self._user_ack_sub, self._user_ack_q)  # fmt: skip
         for ent in (*ents, *self._pubs.values()):
@@ -808,6 +853,14 @@ def _is_input(key: str) -> bool:
     """Driver data only: the agent's own results and the simulator's truth are not inputs."""
     parts = key.split("/")
     return len(parts) == 5 and parts[2] not in ("agent", "truth", "meta")
+
+
+def _t0_or_last(rec) -> int:
+    """Sort key of a received record: its block's first-sample time; undecodable last."""
+    try:
+        return wire.decode_block(rec.payload).t0_ns
+    except wire.WireError:
+        return 2**63
 
 
 def _first_t0_ns(received: list) -> int:
