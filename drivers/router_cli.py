@@ -10,9 +10,13 @@ access-control refusal only at ``trace`` level, in the same words as every permi
 when the config enables ``access_control`` the router therefore turns that trace on for the ACL
 module only, reads its own log through a pipe, drops the permitted lines and prints each refused
 message a client sent as one ``ACL REFUSED`` line on stderr (at most one line per client, message
-kind and key per :data:`REPEAT_S`, with the count of repeats). A wrong user name or password is
-said by zenoh only at ``debug`` level (``UsrPwd extension - Recv OpenSyn. Invalid password.``):
-it is printed as a ``LOGIN REFUSED`` line. TLS rejections are zenoh warnings on stdout.
+kind and key per :data:`REPEAT_S`, with the count of repeats, and at most
+:data:`LINES_PER_CLIENT` lines per client per interval: beyond, one summary line per client and
+interval with its counts, so a client refused on a thousand keys cannot flood the log). A wrong
+user name or password, or none at all from a client whose certificate was valid, is said by
+zenoh only at ``debug`` level (``UsrPwd extension - Recv OpenSyn. Invalid password.``, ``Recv
+InitSyn. Expected extension.``): it is printed as a ``LOGIN REFUSED`` line. TLS rejections are
+zenoh warnings on stdout.
 """
 
 from __future__ import annotations
@@ -39,8 +43,10 @@ from drivers.transport import (
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
 # Where zenoh 1.10 says (at debug level) that a client's user name or password was wrong.
 LOGIN_TARGET = "zenoh_transport::unicast::establishment::accept"
-_LOGIN = re.compile(r"(UsrPwd extension - .*?Invalid [^.]*\.)")
+_LOGIN = re.compile(r"(UsrPwd extension - .*?(?:Invalid [^.]*|Expected extension)\.)")
 REPEAT_S = 10.0  # a repeated refusal (same client, message kind, key) is summarised this often
+LINES_PER_CLIENT = 5  # refusal lines per client per REPEAT_S; beyond, one summary per interval
+MAX_SUMMARY_KEYS = 1000  # (kind, key) counted per client in a summary; beyond, shared
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 _THREAD = re.compile(r"ThreadId\((\d+)\)")
 # "<zid> on <subject> is unauthorized to Put (ingress) on <key>" or
@@ -102,13 +108,21 @@ class RefusalLog:
         self._lock = threading.Lock()
         self.refused = 0
         self._said: set[str] = set()  # zids whose identity was printed
+        # zid -> [interval start, lines printed in it, {(kind, key): refusals not printed}]
+        self._window: dict[str, list] = {}
 
     def feed(self, line: str) -> bool:
         """Handle one log line; True if it belonged to the access-control module."""
         if LOGIN_TARGET in line:
             clean = _ANSI.sub("", line)
             m = _LOGIN.search(clean)
-            if m:
+            if m and m.group(1).endswith("Expected extension."):
+                # mTLS comes first: this client's certificate was accepted, it sent no login
+                self._out(
+                    "siloquake router: LOGIN REFUSED: a client with a valid certificate sent no "
+                    f"user name and password ({m.group(1)})"
+                )
+            elif m:
                 self._out(f"siloquake router: LOGIN REFUSED: {m.group(1)}")
             elif (a := _ACCEPTED.search(clean)) is not None:
                 # Past TLS and user/password; its identity is printed with its first message.
@@ -151,23 +165,53 @@ class RefusalLog:
                     self._pending[tid] = (what, time.monotonic())
         return True
 
-    def flush(self, older_than_s: float = 0.0) -> None:
-        """Report held refusals that no later line allowed (older than ``older_than_s``)."""
-        now = time.monotonic()
+    def flush(self, older_than_s: float = 0.0, now: float | None = None) -> None:
+        """Report held refusals that no later line allowed (older than ``older_than_s``), and
+        the summary of each client whose interval ended (all of them with ``older_than_s`` 0).
+        ``now``: the monotonic clock (tests)."""
+        now = time.monotonic() if now is None else now
         with self._lock:
             for tid, (what, t) in list(self._pending.items()):
                 if now - t >= older_than_s:
                     del self._pending[tid]
-                    self._report(*what)
+                    self._report(*what, now=now)
+            for zid, (start, _lines, hidden) in list(self._window.items()):
+                if now - start >= self._repeat_s or not older_than_s:
+                    del self._window[zid]
+                    if hidden:
+                        self._summarise(zid, hidden, now - start)
+            if len(self._last) > MAX_SESSIONS_SAID:  # bounded: forget quiet (client, key)s
+                self._last = {k: v for k, v in self._last.items() if now - v[0] < self._repeat_s}
 
-    def _report(self, zid: str, action: str, key: str) -> None:
+    def _summarise(self, zid: str, hidden: dict[tuple[str, str], int], span_s: float) -> None:
+        (action, key), top = max(hidden.items(), key=lambda kv: kv[1])
+        who = _describe(self._subjects.get(zid, ""))
+        self._out(
+            f"siloquake router: ACL REFUSED {sum(hidden.values())} more message(s) on "
+            f"{len(hidden)} key(s) from zenoh id {zid}{' (' + who + ')' if who else ''} in "
+            f"{max(span_s, 0.0):.0f} s, not listed one by one; most: {action} on {key} ({top})"
+        )
+
+    def _report(self, zid: str, action: str, key: str, now: float | None = None) -> None:
         self.refused += 1
-        now = time.monotonic()
+        now = time.monotonic() if now is None else now
         k = (zid, action, key)
         last, repeats = self._last.get(k, (-float("inf"), 0))
         if now - last < self._repeat_s:
             self._last[k] = (last, repeats + 1)
             return
+        window = self._window.get(zid)
+        if window is None or now - window[0] >= self._repeat_s:
+            if window is not None and window[2]:
+                self._summarise(zid, window[2], now - window[0])
+            window = self._window[zid] = [now, 0, {}]
+        if window[1] >= LINES_PER_CLIENT:
+            hidden = window[2]
+            if (action, key) not in hidden and len(hidden) >= MAX_SUMMARY_KEYS:
+                action, key = "(any)", "<other keys>"
+            hidden[(action, key)] = hidden.get((action, key), 0) + 1
+            return
+        window[1] += 1
         again = f" (and {repeats} more since {self._repeat_s:g} s ago)" if repeats else ""
         who = _describe(self._subjects.get(zid, ""))
         self._out(

@@ -423,6 +423,8 @@ def test_refused_login_names_the_likely_causes(secure, tmp_path, procs):
     tmp, port, files, router = secure
     rogue = tmp_path / "rogue"
     make_pki(rogue, "someone else's CA", ["siloquake-operator"])
+    nologin = tmp_path / "nologin.json5"
+    nologin.write_text(re.sub(r"usrpwd: \{[^}]*\},?", "", files["operator"].read_text()))
     cases = {
         "wrong password": _variant(files["operator"], tmp_path, "wrongpw",
                                    **{'password: "pw-operator': 'password: "x'}),
@@ -431,6 +433,8 @@ def test_refused_login_names_the_likely_causes(secure, tmp_path, procs):
             **{f"{tmp}/tls/operator.": f"{rogue}/operator."}),
         "router not trusted": _variant(files["operator"], tmp_path, "rogueca",
                                        **{f"{tmp}/tls/ca.crt": f"{rogue}/ca.crt"}),
+        # a valid certificate without credentials (issue 16, finding 8: the router said nothing)
+        "no user name and password": ZenohOptions(mode="client", config_file=str(nologin)),
     }  # fmt: skip
     for case, options in cases.items():
         with pytest.raises(TransportError) as err:
@@ -462,6 +466,10 @@ def test_refused_login_names_the_likely_causes(secure, tmp_path, procs):
     assert "LOGIN REFUSED: UsrPwd extension - Recv OpenSyn. Invalid password." in (
         router.err.read_text()
     )
+    assert (
+        "LOGIN REFUSED: a client with a valid certificate sent no user name and password "
+        "(UsrPwd extension - Recv InitSyn. Expected extension.)"
+    ) in router.err.read_text()
 
 
 def test_config_file_listening_beyond_loopback_needs_allow_network(tmp_path):
@@ -516,4 +524,58 @@ def test_refusal_log_skips_permitted_and_cache_evaluations():
         "siloquake router: session zenoh id c5b3 is interface lo, cert CN eve, user eve",
         f"siloquake router: ACL REFUSED Put on silo/b/agent/alert/ack {who}",
         f"siloquake router: ACL REFUSED Query on silo/b/agent/alert/ack {who}",
+    ]
+
+
+def test_refusal_log_is_bounded_per_client_with_a_summary_per_interval():
+    """Finding 8: a client refused on 1000 distinct keys got 1000 lines per 10 s. Now at most
+    LINES_PER_CLIENT lines per client and interval, then one summary line with the counts;
+    another client's refusals are listed as usual, and the next interval starts afresh."""
+    from drivers.router_cli import LINES_PER_CLIENT
+
+    out: list[str] = []
+    log = RefusalLog(out.append, repeat_s=10.0)
+    acl = "zenoh::net::routing::interceptor::access_control"
+
+    def refuse(zid: str, key: str, tid: int) -> None:
+        log.feed(
+            f"T TRACE ThreadId({tid}) {acl}: Using cached result: {zid} is unauthorized to Put "
+            f"(ingress) on {key}"
+        )
+
+    for i in range(1000):
+        refuse("eeee", f"silo/b/ni/accel/JUNK{i:04d}", 7)
+    for i in range(3):
+        refuse("bbbb", f"silo/b/agent/x{i}", 8)
+    listed = [line for line in out if "ACL REFUSED Put on" in line]
+    assert len([line for line in listed if "eeee" in line]) == LINES_PER_CLIENT
+    assert len([line for line in listed if "bbbb" in line]) == 3
+    assert log.refused == 1003
+    log.flush(older_than_s=0.5)  # the interval is not over: nothing more yet
+    assert not any("more message(s)" in line for line in out)
+    log.flush(older_than_s=0.5, now=time.monotonic() + 10.0)
+    summary = [line for line in out if "more message(s)" in line]
+    assert len(summary) == 1 and "eeee" in summary[0], summary
+    assert (
+        f"{1000 - LINES_PER_CLIENT} more message(s) on {1000 - LINES_PER_CLIENT} key(s)"
+        in (summary[0])
+    )
+    # the next interval lists again, up to the bound
+    n = len(out)
+    for i in range(LINES_PER_CLIENT + 2):
+        refuse("eeee", f"silo/b/ni/accel/NEW{i}", 7)
+    assert len(out) - n == LINES_PER_CLIENT
+
+
+def test_login_without_credentials_is_said_by_the_router():
+    out: list[str] = []
+    log = RefusalLog(out.append)
+    line = (
+        "2026-12-22T03:16:06Z DEBUG acc-0 ThreadId(05) zenoh_transport::unicast::establishment::"
+        "accept: UsrPwd extension - Recv InitSyn. Expected extension. at /root/x/usrpwd.rs:380."
+    )
+    assert log.feed(line)
+    assert out == [
+        "siloquake router: LOGIN REFUSED: a client with a valid certificate sent no user name "
+        "and password (UsrPwd extension - Recv InitSyn. Expected extension.)"
     ]
