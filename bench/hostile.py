@@ -13,8 +13,8 @@ Runs:
    far ahead, a 4-sample block, a wrong rate, a forged far-future time) beside the real ones,
    and one 40 MB block. Figures: the latency again, the agent's exits, its RSS growth (psutil);
 3. outage: the agent is killed at 6 s and restarted 5 s later; the fraction of the outage's
-   data that the restarted agent processed (its ``total_mass`` results covering the window).
-   Without a backfill cache (``zenoh.ext`` advanced publishers, not built yet) that is 0.
+   data that the restarted agent processed (its ``total_mass`` results covering the window),
+   which it gets from the drivers' backfill caches (``zenoh.ext`` advanced publishers, 30 s).
 
 Last line: JSON with ``alarm_delay_under_attack_s`` (attack latency minus clean; goal <= 0.2),
 ``agent_exits`` (goal 0), ``rss_growth_mb`` (goal <= 50), ``recovered_after_outage_fraction``

@@ -330,10 +330,12 @@ class PayloadSubscription:
     Keeping the Zenoh callback thread free of work is what lets a blocking-congestion publisher run
     at full speed; when the FIFO is full Zenoh applies back-pressure rather than dropping.
 
-    With ``backfill`` (the default) it is a ``zenoh.ext`` advanced subscriber: on declaration it
-    asks the advanced publishers' caches (``drivers.publisher.declare_cached``) for their
-    history, also of publishers that appear later, and recovers the samples it missed (a gap in
-    a publisher's numbering, or a heartbeat announcing a sample it never got). What could not
+    With ``backfill`` (the default) it is a ``zenoh.ext`` advanced subscriber: it recovers the
+    samples it missed (a gap in a publisher's numbering, or a heartbeat announcing a sample it
+    never got) from the advanced publishers' caches (``drivers.publisher.declare_cached``), and
+    with ``history`` it also asks them for what they hold on declaration, and publishers that
+    appear later too (delivered publisher after publisher: see :func:`fetch_cached` for all of
+    it at once). What could not
     be recovered (no longer cached, publisher gone) is counted in ``missed`` (samples) and
     ``missed_by_source`` (per publisher id, bounded); ``missed_events`` counts notifications.
     """
@@ -345,6 +347,7 @@ class PayloadSubscription:
         capacity: int = 65536,
         remote_only: bool = False,
         backfill: bool = True,
+        history: bool = True,
     ) -> None:
         # remote_only: skip what this session publishes itself (the agent's own results).
         origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
@@ -358,7 +361,7 @@ class PayloadSubscription:
                 selector,
                 zenoh.handlers.FifoChannel(capacity),
                 allowed_origin=origin,
-                history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True) if history else None,
                 recovery=zenoh.ext.RecoveryConfig(heartbeat=True),
             )
             self._miss_listener = self._sub.sample_miss_listener(self._on_miss)
@@ -368,7 +371,7 @@ class PayloadSubscription:
             )
         self.closed = False  # set once the session went away under us
 
-    def _on_miss(self, miss) -> None:
+    def _on_miss(self, miss: zenoh.ext.Miss) -> None:
         # Zenoh callback thread: counters only.
         self.missed += int(miss.nb)
         self.missed_events += 1
@@ -412,3 +415,22 @@ class PayloadSubscription:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def fetch_cached(session: zenoh.Session, selector: str, timeout_s: float = 5.0) -> list[Received]:
+    """Everything the advanced publishers on ``selector`` hold in their caches, as received
+    payloads (oldest first per publisher). Their cache queryables answer on
+    ``<key>/@adv/pub/...`` with samples on the key itself, hence replies on any key."""
+    out = []
+    replies = session.get(
+        f"{selector}/@adv/pub/**",
+        accept_replies=zenoh.ReplyKeyExpr.ANY,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=timeout_s,
+    )
+    for reply in replies:
+        if reply.ok is not None:
+            out.append(
+                Received(str(reply.ok.key_expr), reply.ok.payload.to_bytes(), time.time_ns())
+            )
+    return out

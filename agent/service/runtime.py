@@ -39,7 +39,7 @@ from agent.service.resume import (
 )
 from drivers import wire
 from drivers.publisher import cache_samples_for, declare_cached, fetch_metadata
-from drivers.transport import PayloadSubscription
+from drivers.transport import PayloadSubscription, fetch_cached
 
 STATUS_EVERY_S = 0.5  # wall seconds between refreshes of the status answered to queries
 
@@ -49,7 +49,7 @@ MAX_CHANNELS = 512  # channels one bin's agent takes on; announcements beyond ar
 QUARANTINE_S = 10.0  # wall seconds a channel whose block raised an error is not processed
 REPORT_EVERY_S = 10.0  # wall seconds between two console summaries of refused input
 ALERTS_CACHED = 1000  # alert records the alert stream's publisher keeps for late subscribers
-HISTORY_SETTLE_S = 1.0  # wall seconds of data taken in before the pipeline starts (backfill)
+OVERLAP_S = 10.0  # wall seconds a live block is checked against the backfill read at start
 
 
 class Viewer(Protocol):
@@ -155,7 +155,10 @@ class AgentRuntime:
         self._announced: list[wire.ChannelInfo] = []
         self._runs: list[wire.RunInfo] = []
         self._meta_waiting_since = time.monotonic()
-        self._first_data_t: float | None = None
+        self._backfill: list = []  # the drivers' cached blocks, read at the start
+        self._overlap: set[bytes] | None = None  # their payloads and the first live ones ...
+        self._backfilled: set[bytes] = set()  # ... once processed: a live copy is skipped
+        self._backfilled_until = -math.inf
         self._unrecovered_told = -math.inf
         self._meta_told = time.monotonic()
         self.admission = Admission()
@@ -359,8 +362,15 @@ class AgentRuntime:
                         continue
                     batch, pending = pending, []
                 t = time.process_time()
+                if self._backfilled and time.monotonic() > self._backfilled_until:
+                    self._backfilled = set()
                 for rec in batch:
+                    if self._backfilled and rec.payload in self._backfilled:
+                        continue  # read from a driver's cache at the start already
                     self._handle(rec.key, rec.payload, on_step)
+                if self._overlap is not None:
+                    self._backfilled, self._overlap = self._overlap, None
+                    self._backfilled_until = time.monotonic() + OVERLAP_S
                 self._release_held(on_step)
                 self._report_unrecovered()
                 self._handle_acks(on_step)
@@ -404,9 +414,17 @@ class AgentRuntime:
             self._runs += runs
             self._announced += self._admissible(announced)
             if self._announced:
+                selector = f"silo/{self.bin_id}/**"
+                # Live first (it waits in the FIFO), then what the drivers' caches hold (the
+                # stretch a restarted agent missed, BACKFILL_S at most), taken in at the start
+                # in acquisition order; a block in both is processed once.
                 self._sub = PayloadSubscription(
-                    self.session, f"silo/{self.bin_id}/**", remote_only=True
+                    self.session, selector, remote_only=True, history=False
                 )
+                try:
+                    self._backfill = fetch_cached(self.session, selector)
+                except zenoh.ZError as exc:
+                    self.console(f"agent: the drivers' caches could not be read: {exc}")
                 return
         now = time.monotonic()
         waited = now - self._meta_waiting_since
@@ -431,13 +449,19 @@ class AgentRuntime:
         data = [r for r in data if r.key in keys]
         if not data:
             return  # only keys nobody announced so far: never a channel, nor the run's clock
-        # The caches' history comes one publisher (key) after the other: wait for it, then
-        # take the whole of it in acquisition order, as the blocks were read.
-        if self._first_data_t is None:
-            self._first_data_t = time.monotonic()
-        if time.monotonic() - self._first_data_t < HISTORY_SETTLE_S:
-            return
-        pending.sort(key=_t0_or_last)
+        if self._backfill:
+            # The caches' content and the live blocks so far, once each, as they were read.
+            seen: set[bytes] = set()
+            merged = []
+            for rec in (*self._backfill, *pending):
+                if rec.payload not in seen:
+                    seen.add(rec.payload)
+                    merged.append(rec)
+            merged.sort(key=_t0_or_last)
+            pending[:] = merged
+            self._backfill = []
+            self._overlap = seen
+            data = [r for r in pending if r.key in keys]
         runs, announced, _ = fetch_metadata(self.session, self.bin_id, timeout_s=1.0)
         channels = self._announced + [c for c in self._admissible(announced) if c.key not in keys]
         runs = self._runs + runs

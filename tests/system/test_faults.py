@@ -388,7 +388,7 @@ def test_agent_killed_and_restarted_takes_over_its_alerts(procs, network, tmp_pa
 
 # ---------------------------------------------------------------------------------------------
 @pytest.mark.timeout(240)
-def test_router_restart_everyone_reconnects_and_losses_are_counted(procs, network, tmp_path):
+def test_router_restart_everyone_reconnects_and_the_outage_is_backfilled(procs, network, tmp_path):
     endpoint, watch = network
     rec_path = tmp_path / "rec.mcap"
     start_agent_and_recorder(procs, endpoint, rec_path)
@@ -416,7 +416,10 @@ def test_router_restart_everyone_reconnects_and_losses_are_counted(procs, networ
     assert procs.stop("record") == 0, procs.text("record")
     assert procs.stop("agent") == 0, procs.text("agent")
 
-    # The losses, counted from the sequence numbers, and reported by the agent and the recorder.
+    # The outage lost blocks on the way (the watcher, a plain subscriber, counts them from the
+    # sequence numbers), and the agent and the recorder got every one of them back from the
+    # drivers' backfill caches (zenoh.ext advanced publishers, 30 s; before the backfill both
+    # reported them lost: `gap` on all 21 channels, the recording clean=false).
     got = {}
     for _t, b in watch.inputs():
         got.setdefault(b.key, set()).add(b.seq)
@@ -424,24 +427,25 @@ def test_router_restart_everyone_reconnects_and_losses_are_counted(procs, networ
     assert lost_watch > 0
     quality = [r for _t, r in watch.records(wire.QUALITY_RECORD_TYPE)]
     gap_keys = {q.key for q in quality if q.state == "gap"}
-    assert gap_keys >= {k for k in got if "/tray_mass/" not in k}, gap_keys
-    with Recording(str(rec_path)) as rec:
-        stored = rec.metadata_named("siloquake.continuity")[0]
-    dropped = int(stored["dropped_blocks"])
-    # The stored report covers every recorded channel (the agent's results lost blocks too).
-    everything = describe(str(rec_path))
-    assert sum(c["missing_blocks"] for c in everything["continuity"].values()) == dropped
+    assert not gap_keys & set(got), gap_keys
+    assert "could not be recovered" not in procs.text("agent")
     info = describe(str(rec_path), keys=[f"silo/{BIN}/ni/**", f"silo/{BIN}/hbm/**"])
-    assert dropped > 0 and stored["clean"] == "false"
-    # The recorder rejoined too: every channel has blocks after its gap.
-    assert all(c["gaps"] for c in info["continuity"].values()), info["continuity"]
-    assert "block(s) dropped" in procs.text("record")
+    assert set(info["continuity"]) == set(got)
+    assert all(c["missing_blocks"] == 0 for c in info["continuity"].values()), info["continuity"]
+    with Recording(str(rec_path)) as rec:
+        end = rec.metadata_named("siloquake.recording_end")[0]
+        recorded = {}
+        for m in rec.messages():
+            if m.key in got:
+                recorded.setdefault(m.key, set()).add(wire.decode_block(m.payload).seq)
+    assert end["unrecovered_blocks"] == "0"
+    # every block the drivers sent is in the file, those the watcher lost included
+    assert all(recorded[k] == set(range(max(recorded[k]) + 1)) for k in got)
+    assert all(max(recorded[k]) >= max(got[k]) for k in got)
     print(
         f"\nrouter down {down_s:.1f} s; first block {rejoin_s:.2f} s after it listened again; "
-        f"lost: {lost_watch} driver blocks at the watcher, "
-        f"{sum(c['missing_blocks'] for c in info['continuity'].values())} in the recording "
-        f"({dropped} with the agent's results), "
-        f"gap reported by the agent on {len(gap_keys)} channels"
+        f"lost on the way: {lost_watch} driver blocks at the watcher, all recovered by the "
+        "agent and the recorder"
     )
 
 
