@@ -436,6 +436,7 @@ class AgentRuntime:
             self.console(
                 f"agent: waiting for the metadata of bin {self.bin_id}: no driver has announced"
                 f" a channel on {wire.meta_selector(self.bin_id)} for {waited:.0f} s"
+                + (f" ({self._meta.problem})" if self._meta.problem else "")
             )
         self._refresh_status()
         self._stop.wait(0.05)
@@ -908,6 +909,7 @@ class _MetadataWorker:
             queue.Queue()
         )
         self.busy = False
+        self.problem = ""  # what went wrong with the last query, if anything
         self._thread: threading.Thread | None = None
 
     def request(self) -> None:
@@ -922,9 +924,10 @@ class _MetadataWorker:
     def _run(self) -> None:
         while self._requests.get():
             try:
-                runs, channels, _ = fetch_metadata(self.session, self.bin_id, self.timeout_s)
-            except Exception:  # noqa: BLE001 - a failed query must not stop monitoring
-                runs, channels = [], []
+                runs, channels, problems = fetch_metadata(self.session, self.bin_id, self.timeout_s)
+            except Exception as exc:  # noqa: BLE001 - a failed query must not stop monitoring
+                runs, channels, problems = [], [], [f"metadata query failed: {exc}"]
+            self.problem = "; ".join(problems)[:300]
             self._results.put((runs, channels))
             self.busy = False
 
