@@ -284,8 +284,8 @@ def _check_journal(path: str | None, fresh: bool, force: bool) -> None:
     if not Path(path).exists():
         check_output(path, option="--journal")
         return
-    if force:
-        return
+    if force or Path(path).stat().st_size == 0:
+        return  # empty: what an agent killed before its first record leaves; nothing to lose
     if fresh:
         raise OutputError(
             f"--journal {path} holds an earlier run's alerts and --fresh would drop them: "
