@@ -241,6 +241,17 @@ def test_agent_never_replaces_a_file_that_is_not_its_journal(tmp_path, capsys):
         assert run_main(argv) == 2, argv
         assert fragment in capsys.readouterr().err, argv
     assert rec.read_bytes() == before and rrd.read_bytes() == b"an earlier view"
+    # An empty file is what an agent killed before its first record leaves: taken over (the
+    # restarted agent of bench/hostile.py's outage exited on it); one byte more is refused.
+    from agent.service.agent_cli import _check_journal
+    from drivers.outputs import OutputError
+
+    empty = tmp_path / "killed.mcap"
+    empty.write_bytes(b"")
+    _check_journal(str(empty), fresh=False, force=False)
+    empty.write_bytes(b"x")
+    with pytest.raises(OutputError, match="not an agent alert journal"):
+        _check_journal(str(empty), fresh=False, force=False)
 
 
 @pytest.mark.timeout(120)
