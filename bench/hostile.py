@@ -217,7 +217,14 @@ def run(tmp: Path, attack: bool, outage: bool, rate_hz: float, attack_s: float) 
                     restart_at = d.blocks[-1][0]
                 time.sleep(0.2)
             stop.set()
-            time.sleep(3.0)  # the agent's last results and alerts
+            # The agent's last results and alerts: until its results reach the end of the
+            # data (a restarted agent works through the backfilled stretch first), 60 s at most.
+            deadline = time.monotonic() + 60.0
+            while time.monotonic() < deadline and max((t1 for _, t1 in d.mass), default=0) < (
+                duration_s - 1.0
+            ):
+                time.sleep(0.2)
+            time.sleep(1.0)
             if d.procs["agent"].poll() not in (None, -signal.SIGKILL):
                 exits += 1
             for sub in subs:
