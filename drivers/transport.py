@@ -335,9 +335,9 @@ class PayloadSubscription:
     never got) from the advanced publishers' caches (``drivers.publisher.declare_cached``), and
     with ``history`` it also asks them for what they hold on declaration, and publishers that
     appear later too (delivered publisher after publisher: see :func:`fetch_cached` for all of
-    it at once). What could not
-    be recovered (no longer cached, publisher gone) is counted in ``missed`` (samples) and
-    ``missed_by_source`` (per publisher id, bounded); ``missed_events`` counts notifications.
+    it at once). What could not be recovered (no longer cached, publisher gone) is counted in
+    ``missed`` (samples) and ``missed_by_source`` (per publisher id, bounded); ``missed_events``
+    counts notifications.
     """
 
     def __init__(
