@@ -190,8 +190,9 @@ class RecordingSink:
             "last_log_time_ns": str(w.last_log_time_ns or 0),
             "bad_payload_keys": str(len(self.stats.bad_payloads)),
             "next_part": next_path,
-            "unrecovered_blocks": str(self.stats.unrecovered),
         }
+        if self.mode == "zenoh":  # Zenoh's count of what its backfill could not get back
+            end["unrecovered_blocks"] = str(self.stats.unrecovered)
         if self.wall_clock_metadata:
             end["stopped_at_ns"] = str(time.time_ns())
         records = [(md.CONTINUITY, continuity_metadata(self.part, "file"))]
