@@ -38,7 +38,7 @@ from agent.service.resume import (
     restore_alerts,
 )
 from drivers import wire
-from drivers.publisher import cache_samples_for, declare_cached, fetch_metadata
+from drivers.publisher import declare_cached, fetch_metadata
 from drivers.transport import PayloadSubscription, fetch_cached
 
 STATUS_EVERY_S = 0.5  # wall seconds between refreshes of the status answered to queries
@@ -49,6 +49,9 @@ MAX_CHANNELS = 512  # channels one bin's agent takes on; announcements beyond ar
 QUARANTINE_S = 10.0  # wall seconds a channel whose block raised an error is not processed
 REPORT_EVERY_S = 10.0  # wall seconds between two console summaries of refused input
 ALERTS_CACHED = 1000  # alert records the alert stream's publisher keeps for late subscribers
+# Results (series, health, spectra) kept per key: a few seconds, enough for a router blip
+# (30 s of every result key, HHT spectra included, would hold tens of MB in the agent).
+RESULTS_CACHED = 50
 OVERLAP_S = 10.0  # wall seconds a live block is checked against the backfill read at start
 
 
@@ -764,9 +767,9 @@ class AgentRuntime:
         pub = self._pubs.get(key)
         if pub is None:
             # Reliable and blocking like the drivers': results and alerts wait, never dropped.
-            # Cached like the drivers' blocks (30 s of results; the alert stream's last
-            # ALERTS_CACHED records), so a recorder or watcher that missed some gets them back.
-            n = ALERTS_CACHED if type_name == wire.ALERT_RECORD_TYPE else cache_samples_for(None)
+            # Cached like the drivers' blocks (the alert stream's last ALERTS_CACHED records,
+            # RESULTS_CACHED of the others), so a recorder that missed some gets them back.
+            n = ALERTS_CACHED if type_name == wire.ALERT_RECORD_TYPE else RESULTS_CACHED
             pub = self._pubs[key] = declare_cached(
                 self.session, key, type_name or wire.SAMPLE_BLOCK_TYPE, n
             )
