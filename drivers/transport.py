@@ -20,6 +20,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import zenoh
+import zenoh.ext
 
 from drivers.errors import SiloquakeError, plain_text
 
@@ -328,6 +329,15 @@ class PayloadSubscription:
 
     Keeping the Zenoh callback thread free of work is what lets a blocking-congestion publisher run
     at full speed; when the FIFO is full Zenoh applies back-pressure rather than dropping.
+
+    With ``backfill`` (the default) it is a ``zenoh.ext`` advanced subscriber: it recovers the
+    samples it missed (a gap in a publisher's numbering, or a heartbeat announcing a sample it
+    never got) from the advanced publishers' caches (``drivers.publisher.declare_cached``), and
+    with ``history`` it also asks them for what they hold on declaration, and publishers that
+    appear later too (delivered publisher after publisher: see :func:`fetch_cached` for all of
+    it at once). What could not be recovered (no longer cached, publisher gone) is counted in
+    ``missed`` (samples) and ``missed_by_source`` (per publisher id, bounded); ``missed_events``
+    counts notifications.
     """
 
     def __init__(
@@ -336,13 +346,38 @@ class PayloadSubscription:
         selector: str,
         capacity: int = 65536,
         remote_only: bool = False,
+        backfill: bool = True,
+        history: bool = True,
     ) -> None:
         # remote_only: skip what this session publishes itself (the agent's own results).
         origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
-        self._sub = session.declare_subscriber(
-            selector, zenoh.handlers.FifoChannel(capacity), allowed_origin=origin
-        )
+        self.missed = 0
+        self.missed_events = 0
+        self.missed_by_source: dict[str, int] = {}
+        self._miss_listener = None
+        if backfill:
+            self._sub = zenoh.ext.declare_advanced_subscriber(
+                session,
+                selector,
+                zenoh.handlers.FifoChannel(capacity),
+                allowed_origin=origin,
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True) if history else None,
+                recovery=zenoh.ext.RecoveryConfig(heartbeat=True),
+            )
+            self._miss_listener = self._sub.sample_miss_listener(self._on_miss)
+        else:
+            self._sub = session.declare_subscriber(
+                selector, zenoh.handlers.FifoChannel(capacity), allowed_origin=origin
+            )
         self.closed = False  # set once the session went away under us
+
+    def _on_miss(self, miss: zenoh.ext.Miss) -> None:
+        # Zenoh callback thread: counters only.
+        self.missed += int(miss.nb)
+        self.missed_events += 1
+        source = str(miss.source)
+        if source in self.missed_by_source or len(self.missed_by_source) < 1000:
+            self.missed_by_source[source] = self.missed_by_source.get(source, 0) + int(miss.nb)
 
     def _try_recv(self) -> zenoh.Sample | None:
         try:
@@ -371,6 +406,8 @@ class PayloadSubscription:
         return out
 
     def close(self) -> None:
+        if self._miss_listener is not None:
+            self._miss_listener.undeclare()
         self._sub.undeclare()
 
     def __enter__(self) -> PayloadSubscription:
@@ -378,3 +415,22 @@ class PayloadSubscription:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def fetch_cached(session: zenoh.Session, selector: str, timeout_s: float = 5.0) -> list[Received]:
+    """Everything the advanced publishers on ``selector`` hold in their caches, as received
+    payloads (oldest first per publisher). Their cache queryables answer on
+    ``<key>/@adv/pub/...`` with samples on the key itself, hence replies on any key."""
+    out = []
+    replies = session.get(
+        f"{selector}/@adv/pub/**",
+        accept_replies=zenoh.ReplyKeyExpr.ANY,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=timeout_s,
+    )
+    for reply in replies:
+        if reply.ok is not None:
+            out.append(
+                Received(str(reply.ok.key_expr), reply.ok.payload.to_bytes(), time.time_ns())
+            )
+    return out

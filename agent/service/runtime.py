@@ -44,8 +44,8 @@ from agent.service.resume import (
     restore_alerts,
 )
 from drivers import wire
-from drivers.publisher import declare_reliable, fetch_metadata
-from drivers.transport import PayloadSubscription
+from drivers.publisher import declare_cached, fetch_metadata
+from drivers.transport import PayloadSubscription, fetch_cached
 
 STATUS_EVERY_S = 0.5  # wall seconds between refreshes of the status answered to queries
 
@@ -54,6 +54,11 @@ JOURNAL_KEPT = 10_000  # alert transitions kept in memory and answered by the hi
 MAX_CHANNELS = 512  # channels one bin's agent takes on; announcements beyond are refused
 QUARANTINE_S = 10.0  # wall seconds a channel whose block raised an error is not processed
 REPORT_EVERY_S = 10.0  # wall seconds between two console summaries of refused input
+ALERTS_CACHED = 1000  # alert records the alert stream's publisher keeps for late subscribers
+# Results (series, health, spectra) kept per key: a few seconds, enough for a router blip
+# (30 s of every result key, HHT spectra included, would hold tens of MB in the agent).
+RESULTS_CACHED = 50
+OVERLAP_S = 10.0  # wall seconds a live block is checked against the backfill read at start
 
 
 class Viewer(Protocol):
@@ -80,6 +85,8 @@ class AgentSummary:
     # contained to one channel: counted per key and reason, in bounded state.
     refused: Refusals = field(default_factory=Refusals)
     channel_errors: int = 0
+    # Blocks missed that Zenoh's backfill (drivers' caches) could not recover.
+    unrecovered: int = 0
     # Errors of the viewer (an .rrd that could not be written, a lost viewer), first 20.
     viewer_errors: list[str] = field(default_factory=list)
 
@@ -156,10 +163,20 @@ class AgentRuntime:
         self._history_lock = threading.Lock()
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._seqs: dict[str, int] = {}
-        self._first_data_t: float | None = None
         self._unknown = False  # data came on a key whose channel is not known (yet)
         self._refused_meta: set[str] = set()
-        self._start_tries = 0
+        # Metadata announced before any data: the data subscription is declared only once some
+        # is known, so a publisher waiting for a subscriber (a max-speed replay) cannot send
+        # its blocks, and end, before this agent asked for their channels.
+        self._announced: list[wire.ChannelInfo] = []
+        self._runs: list[wire.RunInfo] = []
+        self._meta_waiting_since = time.monotonic()
+        self._backfill: list = []  # the drivers' cached blocks, read at the start
+        self._overlap: set[bytes] | None = None  # their payloads and the first live ones ...
+        self._backfilled: set[bytes] = set()  # ... once processed: a live copy is skipped
+        self._backfilled_until = -math.inf
+        self._unrecovered_told = -math.inf
+        self._meta_told = time.monotonic()
         self.admission = Admission()
         self._by_key: dict[str, wire.ChannelInfo] = {}  # admitted channels by data key
         self._quarantine: dict[str, float] = {}  # key -> monotonic time its processing resumes
@@ -183,7 +200,6 @@ class AgentRuntime:
         self._sub = self._ack_sub = self._ack_q = self._hist_q = self._status_q = None
         self._user_ack_sub = self._user_ack_q = None
         if session is not None:
-            self._sub = PayloadSubscription(session, f"silo/{self.bin_id}/**", remote_only=True)
             self._ack_sub = session.declare_subscriber(wire.ack_key(self.bin_id), self._on_ack_put)
             self._ack_q = session.declare_queryable(wire.ack_key(self.bin_id), self._on_ack_query)
             users = wire.ack_key(self.bin_id) + "/*"  # operators' own keys (wire.user_ack_key)
@@ -338,7 +354,10 @@ class AgentRuntime:
         last_data: float | None = None
         pending: list = []
         try:
-            while not self._stop.is_set() and not self._sub.closed:
+            while not self._stop.is_set() and not (self._sub is not None and self._sub.closed):
+                if self._sub is None:
+                    self._await_metadata()
+                    continue
                 batch = self._sub.drain()
                 if not batch:
                     rec = self._sub.poll(0.05)
@@ -359,14 +378,25 @@ class AgentRuntime:
                         continue
                     batch, pending = pending, []
                 t = time.process_time()
+                if self._backfilled and time.monotonic() > self._backfilled_until:
+                    self._backfilled = set()
                 for rec in batch:
+                    if self._backfilled and rec.payload in self._backfilled:
+                        continue  # read from a driver's cache at the start already
                     self._handle(rec.key, rec.payload, on_step)
+                if self._overlap is not None:
+                    self._backfilled, self._overlap = self._overlap, None
+                    self._backfilled_until = time.monotonic() + OVERLAP_S
+                self._release_held(on_step)
+                self._report_unrecovered()
                 self._handle_acks(on_step)
                 self._join_late_channels()
                 self._refresh_status()
                 self.summary.processing_s += time.process_time() - t
                 if duration_s is not None and self._data_time_s() >= duration_s:
                     break
+            if self.pipeline is not None:
+                self._release_held(on_step, everything=True)
         finally:
             self.close()
         return self.summary
@@ -390,30 +420,68 @@ class AgentRuntime:
             payloads = []
         return payloads, f"{len(payloads)} alert records from the retained history on Zenoh"
 
+    def _await_metadata(self) -> None:
+        """Before any data: ask for the bin's metadata (on the worker thread, each try after
+        a longer pause, up to 4 s) until a channel this agent can process is announced, then
+        declare the data subscription. Says every ``metadata_timeout_s`` that it waits."""
+        result = self._meta.result()
+        if result is not None:
+            runs, announced = result
+            self._runs += runs
+            self._announced += self._admissible(announced)
+            if self._announced:
+                selector = f"silo/{self.bin_id}/**"
+                # Live first (it waits in the FIFO), then what the drivers' caches hold (the
+                # stretch a restarted agent missed, BACKFILL_S at most), taken in at the start
+                # in acquisition order; a block in both is processed once.
+                self._sub = PayloadSubscription(
+                    self.session, selector, remote_only=True, history=False
+                )
+                try:
+                    self._backfill = fetch_cached(self.session, selector)
+                except zenoh.ZError as exc:
+                    self.console(f"agent: the drivers' caches could not be read: {exc}")
+                return
+        now = time.monotonic()
+        waited = now - self._meta_waiting_since
+        if not self._meta.busy and now - self._meta_asked >= min(4.0, 0.25 + waited / 4):
+            self._meta_asked = now
+            self._meta.request()
+        if now - self._meta_told >= self.metadata_timeout_s:
+            self._meta_told = now
+            self.console(
+                f"agent: waiting for the metadata of bin {self.bin_id}: no driver has announced"
+                f" a channel on {wire.meta_selector(self.bin_id)} for {waited:.0f} s"
+                + (f" ({self._meta.problem})" if self._meta.problem else "")
+            )
+        self._refresh_status()
+        self._stop.wait(0.05)
+
     def _start_pipeline(self, pending: list) -> None:
         data = [r for r in pending if _is_input(r.key)]
         if not data:
             return
-        if self._first_data_t is None:
-            self._first_data_t = time.monotonic()
-        # Without metadata nothing is processed, so a slow answer (a loaded machine, a busy
-        # router) must not be missed: each try waits longer, up to 4 s.
-        self._start_tries += 1
-        timeout_s = min(4.0, 0.5 * 2**self._start_tries)
-        runs, announced, _ = fetch_metadata(self.session, self.bin_id, timeout_s=timeout_s)
-        channels = self._admissible(announced)
-        if not channels:
-            # Drivers usually answer within a second; keep the data meanwhile. A channel is
-            # never guessed from its blocks: without metadata nothing is processed.
-            if time.monotonic() - self._first_data_t >= self.metadata_timeout_s:
-                self._first_data_t = time.monotonic()
-                self.console(
-                    f"agent: no channel metadata for bin {self.bin_id} after "
-                    f"{self.metadata_timeout_s:g} s of data; waiting for the drivers' metadata"
-                )
-            return
-        keys = {c.key for c in channels}
+        # The channels announced before the data, and those of drivers that answer now.
+        keys = {c.key for c in self._announced}
         data = [r for r in data if r.key in keys]
+        if not data:
+            return  # only keys nobody announced so far: never a channel, nor the run's clock
+        if self._backfill:
+            # The caches' content and the live blocks so far, once each, as they were read.
+            seen: set[bytes] = set()
+            merged = []
+            for rec in (*self._backfill, *pending):
+                if rec.payload not in seen:
+                    seen.add(rec.payload)
+                    merged.append(rec)
+            merged.sort(key=_t0_or_last)
+            pending[:] = merged
+            self._backfill = []
+            self._overlap = seen
+            data = [r for r in pending if r.key in keys]
+        runs, announced, _ = fetch_metadata(self.session, self.bin_id, timeout_s=1.0)
+        channels = self._announced + [c for c in self._admissible(announced) if c.key not in keys]
+        runs = self._runs + runs
         run = runs[0] if runs else None
         self._begin(channels, run.start_ns if run else _first_t0_ns(data), data, run)
 
@@ -433,19 +501,27 @@ class AgentRuntime:
         self.pipeline.bin_differences = differences
         self._add_channels(channels)
         first_s = (_first_t0_ns(data) - start_ns) / 1e9
-        newest_ns = max((wire.decode_alert(p).t_ns for p in self._history), default=0)
+        previous = [wire.decode_alert(p) for p in self._history]
+        newest_ns = max((r.t_ns for r in previous), default=0)
         if self.restored and start_ns > newest_ns:
             # The history is of an earlier run (this one started after its last record): its
             # alerts do not continue here; the history is still served and journaled.
             self.summary.quality.append("previous alerts are of an earlier run: not taken over")
             self.restored = {}
-        if self.restored or first_s > 1.0:
+        # With the drivers' backfill cache a restarted agent processes again up to BACKFILL_S
+        # of data that its previous life judged: the warm-up (hold, adoption) runs from that
+        # life's newest record, not from the first block, so nothing it journaled is raised
+        # again under a new id.
+        same_run = bool(previous) and newest_ns >= start_ns
+        resume_s = max(first_s, (newest_ns - start_ns) / 1e9) if same_run else first_s
+        if self.restored or first_s > 1.0 or same_run:
             # Started mid-run (a restart): hold start-up transients back, adopt the alerts
             # that were listed before. New alerts get ids after the previous life's.
-            if self.restored:
+            if same_run:
                 alerts = self.pipeline.alerts
-                alerts._next_id = max(alerts._next_id, max(self.restored) + 1)
-            self.guard = ResumeGuard(self.restored, start_ns, first_s)
+                ids = [r.alert_id for r in previous] + list(self.restored)
+                alerts._next_id = max(alerts._next_id, max(ids) + 1)
+            self.guard = ResumeGuard(self.restored, start_ns, resume_s)
             listed = ", ".join(f"{a.alert_id} {a.rule}" for a in self.restored.values())
             self.summary.quality.append(
                 f"{first_s:8.2f} s  started mid-run: alerts held back for a {WARMUP_S:g} s "
@@ -525,17 +601,46 @@ class AgentRuntime:
                 self._refuse(key, "quarantined after an error")
                 return
             del self._quarantine[key]
-        reason = self.admission.check(key, block, info)
-        if reason is not None:
+        admitted, refused = self.admission.admit(key, block, info, time.monotonic())
+        for reason in refused:
             self._refuse(key, reason)
-            return
+        for b in admitted:
+            self._process(b, on_step)
+
+    def _process(self, block: wire.Block, on_step) -> None:
         self.summary.blocks += 1
         try:
             step = self.pipeline.ingest(block)
         except Exception as exc:  # noqa: BLE001 - contained to the channel that caused it
-            self._channel_error(key, exc, on_step)
+            self._channel_error(block.key, exc, on_step)
             return
         self._emit(step, on_step)
+
+    def _report_unrecovered(self, final: bool = False) -> None:
+        """Blocks Zenoh's backfill could not get back (no longer in a driver's cache, the
+        driver gone): counted in the summary, said at once and then every REPORT_EVERY_S.
+        The channels concerned go to ``gap`` by their sequence numbers as well."""
+        sub = self._sub
+        if sub is None or sub.missed == self.summary.unrecovered:
+            return
+        now = time.monotonic()
+        if not final and now - self._unrecovered_told < REPORT_EVERY_S:
+            return
+        self._unrecovered_told = now
+        self.summary.unrecovered = sub.missed
+        text = (
+            f"backfill: {sub.missed} block(s) missed could not be recovered from the drivers' "
+            f"caches ({len(sub.missed_by_source)} publisher(s))"
+        )
+        self.summary.quality.append(f"{self._data_time_s():8.2f} s  {text}")
+        self.console(f"agent: {text}")
+
+    def _release_held(self, on_step, everything: bool = False) -> None:
+        """Process the short blocks admission held that no block of their seq followed (a
+        driver's last, partial read); ``everything`` at the end of the stream."""
+        if self.admission.held:
+            for b in self.admission.due(time.monotonic(), everything):
+                self._process(b, on_step)
 
     def _refuse(self, key: str, reason: str) -> None:
         refused = self.summary.refused
@@ -602,7 +707,7 @@ class AgentRuntime:
                 self._unknown = False
                 self._meta.request()  # answered on the worker thread, taken on a later pass
             return
-        added = self._add_channels(self._admissible(result))
+        added = self._add_channels(self._admissible(result[1]))
         if added:
             self.summary.quality.append(f"channels joined late: {', '.join(sorted(added))}")
 
@@ -732,8 +837,11 @@ class AgentRuntime:
         pub = self._pubs.get(key)
         if pub is None:
             # Reliable and blocking like the drivers': results and alerts wait, never dropped.
-            pub = self._pubs[key] = declare_reliable(
-                self.session, key, type_name or wire.SAMPLE_BLOCK_TYPE
+            # Cached like the drivers' blocks (the alert stream's last ALERTS_CACHED records,
+            # RESULTS_CACHED of the others), so a recorder that missed some gets them back.
+            n = ALERTS_CACHED if type_name == wire.ALERT_RECORD_TYPE else RESULTS_CACHED
+            pub = self._pubs[key] = declare_cached(
+                self.session, key, type_name or wire.SAMPLE_BLOCK_TYPE, n
             )
         pub.put(payload)
 
@@ -745,6 +853,7 @@ class AgentRuntime:
         if refused.total > refused.reported:
             refused.reported = refused.total
             self.summary.quality.append(f"{self._data_time_s():8.2f} s  {refused.summary()}")
+        self._report_unrecovered(final=True)
         ents = (self._sub, self._ack_sub, self._ack_q, self._hist_q, self._status_q,
                 self._user_ack_sub, self._user_ack_q)  # fmt: skip
         for ent in (*ents, *self._pubs.values()):
@@ -786,7 +895,7 @@ def replay_into_agent(
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     player = subprocess.Popen(
         [sys.executable, "-m", "agent.cli", "replay", str(recording), "--speed", "max",
-         "--listen", endpoint, "--wait-subscriber", str(wait_s), "--linger", "5"],
+         "--listen", endpoint, "--wait-subscriber", str(wait_s)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     try:
@@ -844,6 +953,14 @@ def _is_input(key: str) -> bool:
     return len(parts) == 5 and parts[2] not in ("agent", "truth", "meta")
 
 
+def _t0_or_last(rec) -> int:
+    """Sort key of a received record: its block's first-sample time; undecodable last."""
+    try:
+        return wire.decode_block(rec.payload).t0_ns
+    except wire.WireError:
+        return 2**63
+
+
 def _first_t0_ns(received: list) -> int:
     """Earliest first-sample time among the decodable blocks (the run clock's origin)."""
     t0s = []
@@ -861,8 +978,11 @@ class _MetadataWorker:
     def __init__(self, session: zenoh.Session, bin_id: str, timeout_s: float) -> None:
         self.session, self.bin_id, self.timeout_s = session, bin_id, timeout_s
         self._requests: queue.Queue[bool] = queue.Queue()
-        self._results: queue.Queue[list[wire.ChannelInfo]] = queue.Queue()
+        self._results: queue.Queue[tuple[list[wire.RunInfo], list[wire.ChannelInfo]]] = (
+            queue.Queue()
+        )
         self.busy = False
+        self.problem = ""  # what went wrong with the last query, if anything
         self._thread: threading.Thread | None = None
 
     def request(self) -> None:
@@ -877,13 +997,14 @@ class _MetadataWorker:
     def _run(self) -> None:
         while self._requests.get():
             try:
-                _, channels, _ = fetch_metadata(self.session, self.bin_id, self.timeout_s)
-            except Exception:  # noqa: BLE001 - a failed query must not stop monitoring
-                channels = []
-            self._results.put(channels)
+                runs, channels, problems = fetch_metadata(self.session, self.bin_id, self.timeout_s)
+            except Exception as exc:  # noqa: BLE001 - a failed query must not stop monitoring
+                runs, channels, problems = [], [], [f"metadata query failed: {exc}"]
+            self.problem = "; ".join(problems)[:300]
+            self._results.put((runs, channels))
             self.busy = False
 
-    def result(self) -> list[wire.ChannelInfo] | None:
+    def result(self) -> tuple[list[wire.RunInfo], list[wire.ChannelInfo]] | None:
         try:
             return self._results.get_nowait()
         except queue.Empty:
