@@ -32,24 +32,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from agent.monitor.states import BAD_STATES, STATES
 from drivers import continuity, wire
 from drivers.layout import LOAD_CELL_IDS
 
-STATES = (
-    "malformed",
-    "silent",
-    "clock",
-    "fault",
-    "dead",
-    "flat",
-    "saturated",
-    "spike",
-    "drift",
-    "gap",
-    "restarted",
-    "ok",
-)
-BAD_STATES = frozenset(STATES[:9])  # states that make a channel unusable for estimation
 FLAT_CHECKED = frozenset({"accel", "force"})
 RANGE_CHECKED = frozenset({"accel", "force"})  # the tray legitimately reads its lower bound 0
 STICKY = frozenset({"gap", "restarted", "clock", "spike"})

@@ -13,15 +13,13 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import rerun as rr
 
 from agent.monitor.alerts import AlertEvent
-from agent.monitor.pipeline import Series, Step
-from agent.monitor.quality import QualityChange
-from agent.monitor.spectra import fit_sqrs
+from agent.monitor.sqrs_fit import fit_sqrs
 from agent.view.config import TIMELINE, ViewerConfig
 from agent.view.style import (
     _COLORS,
@@ -37,6 +35,10 @@ from agent.view.style import (
     quality_level,
 )
 from drivers import wire
+
+if TYPE_CHECKING:  # the view process draws plain copies (agent.view.plain)
+    from agent.monitor.pipeline import Series, Step
+    from agent.monitor.quality import QualityChange
 
 
 class _Envelope:

@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import collections
 import threading
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from agent.monitor.alerts import AlertEvent
-from agent.monitor.pipeline import Step
-from agent.monitor.quality import QualityChange
+if TYPE_CHECKING:  # the view process draws plain copies (agent.view.plain)
+    from agent.monitor.alerts import AlertEvent
+    from agent.monitor.pipeline import Step
+    from agent.monitor.quality import QualityChange
 
 
 def worth_drawing(step: Step) -> bool:

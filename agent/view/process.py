@@ -33,13 +33,16 @@ import time
 import uuid
 from collections.abc import Sequence
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from agent.monitor.pipeline import Step
 from agent.view.config import ViewerConfig, ViewerError, check_sink
 from agent.view.feed import StepQueue
+from agent.view.plain import from_plain, to_plain
 from agent.view.sink import RrdFiles
 from drivers import wire
+
+if TYPE_CHECKING:
+    from agent.monitor.pipeline import Step
 
 STATUS_EVERY_S = 0.5  # wall time between the child's status messages
 # The agent's side holds steps only while the child does not read (busy, restarting): ~2 s of
@@ -334,7 +337,8 @@ class ViewProcess:
                 conn = self._conn
                 self._sent += len(batch)
             t0 = time.thread_time()
-            data = pickle.dumps(("steps", batch, events, kept), protocol=pickle.HIGHEST_PROTOCOL)
+            plain = to_plain(batch, events, kept)  # the child imports no estimator to read it
+            data = pickle.dumps(("steps", *plain), protocol=pickle.HIGHEST_PROTOCOL)
             self.send_cpu_s += time.thread_time() - t0  # the channel's cost to the agent
             try:
                 t0 = time.thread_time()
@@ -420,7 +424,7 @@ def child_main(fd: int) -> int:
         if msg[0] == "close":
             timeout_s = float(msg[1])
             break
-        _, steps, events, kept = msg
+        steps, events, kept = from_plain(*msg[1:])
         if events or kept:
             view.queue.put_kept(events, kept)
         for s in steps:

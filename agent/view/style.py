@@ -8,14 +8,17 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import rerun as rr
 
 from agent.monitor.alerts import AlertEvent, Severity
-from agent.monitor.quality import BAD_STATES, QualityChange
+from agent.monitor.states import BAD_STATES
 from drivers import wire
+
+if TYPE_CHECKING:  # the view process draws plain copies (agent.view.plain)
+    from agent.monitor.quality import QualityChange
 
 
 def _path(*parts: str) -> str:

@@ -52,12 +52,11 @@ import sys
 import threading
 import time
 from collections.abc import Iterable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import rerun as rr
 import rerun.blueprint as rrb
 
-from agent.monitor.pipeline import Step
 from agent.view.blueprint import make_blueprint
 from agent.view.config import APPLICATION_ID, TIMELINE, ViewerConfig, ViewerError, check_sink
 from agent.view.draw import Drawer, _Envelope
@@ -65,6 +64,9 @@ from agent.view.feed import StepQueue
 from agent.view.sink import RerunServer, RrdFiles
 from agent.view.style import alert_level, alert_text, bin_outline, level_colors, quality_level
 from drivers import wire
+
+if TYPE_CHECKING:  # the view process draws plain copies (agent.view.plain)
+    from agent.monitor.pipeline import Step
 
 __all__ = [
     "APPLICATION_ID", "TIMELINE", "RerunView", "ViewerConfig", "ViewerError", "_Envelope",
