@@ -306,9 +306,20 @@ def software_version() -> str:
 # --------------------------------------------------------------------------------------------
 def check_name(what: str, value: str) -> str:
     """Return ``value`` if it is usable as one key-expression segment, else raise WireError."""
-    if not value or not _NAME.match(value):
+    if value in _GOOD_NAMES:
+        return value
+    if not value or not isinstance(value, str) or not _NAME.match(value):
         raise WireError(f"{what} {value!r} must be non-empty and use only letters, digits, _ . -")
+    if len(_GOOD_NAMES) < _GOOD_NAMES_MAX:
+        _GOOD_NAMES.add(value)
     return value
+
+
+# Names already checked: every block decoded and every result published checks the same few
+# names (three regex matches per decode, four per key); bounded, so a flood of distinct names
+# costs the regex again, never memory.
+_GOOD_NAMES: set[str] = set()
+_GOOD_NAMES_MAX = 4096
 
 
 def data_key(bin_id: str, source: str, quantity: str, channel_id: str) -> str:

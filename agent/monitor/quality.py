@@ -115,6 +115,36 @@ def _spike_kernel(y: np.ndarray, floor: float) -> int:
     return count
 
 
+@njit(cache=True, nogil=True)
+def _block_stats(
+    x: np.ndarray, lo: float, hi: float
+) -> tuple[bool, float, float, int, float, float]:
+    """One pass over a non-empty block: (all finite, min, max, samples at or beyond [lo, hi],
+    mean, mean square). ``lo``/``hi`` come in the samples' dtype, so a float32 block is compared
+    in float32 as numpy compares it."""
+    finite = True
+    mn = x[0]
+    mx = x[0]
+    pinned = 0
+    s = 0.0
+    ss = 0.0
+    for i in range(x.shape[0]):
+        v = x[i]
+        if not np.isfinite(v):
+            finite = False
+        if v < mn:
+            mn = v
+        if v > mx:
+            mx = v
+        if v >= hi or v <= lo:
+            pinned += 1
+        d = np.float64(v)
+        s += d
+        ss += d * d
+    n = x.shape[0]
+    return finite, np.float64(mn), np.float64(mx), pinned, s / n, ss / n
+
+
 @dataclass
 class QualityMonitor:
     silent_after_s: float = 2.0
@@ -151,7 +181,8 @@ class QualityMonitor:
         self.latest_s = max(self.latest_s, ends[len(ends) // 2])
         ch.last_seen_s = self.latest_s
         offset_s = end_s - self.latest_s
-        finite = bool(np.isfinite(block.samples).all())
+        stats = self._stats(block, ch)
+        finite = stats[0]
         # A stream that restarted or lost blocks may legitimately be ahead of channels that have
         # not delivered since (a whole driver restarting, a router back): not judged by offset.
         clock = kind in _CLOCK_KINDS or (
@@ -178,17 +209,17 @@ class QualityMonitor:
             state, detail = "fault", "sensor fault flag or non-finite samples"
         elif ch.external is not None and ch.external[0] in ("dead",):
             state, detail = ch.external
-        elif (flat := self._flat(block, ch, t0_s, end_s)) is not None:
+        elif (flat := self._flat(block, ch, t0_s, end_s, stats)) is not None:
             state, detail = "flat", flat
         elif block.quality & (wire.SATURATED | wire.OVER_RANGE):
             state, detail = "saturated", ", ".join(block.flag_names())
-        elif (pinned := self._pinned(block, ch)) is not None:
+        elif (pinned := self._pinned(block, ch, stats)) is not None:
             state, detail = "saturated", pinned
         elif (spikes := self._spikes(block, ch)) is not None:
             state, detail, ch.hold_s = "spike", spikes, end_s + self.sticky_s
         elif ch.external is not None:
             state, detail = ch.external
-        elif (drift := self._drift(block, ch)) is not None:
+        elif (drift := self._drift(block, ch, stats)) is not None:
             state, detail = "drift", drift
         elif kind == continuity.RESTARTED:
             state, detail, ch.hold_s = "restarted", str(continuity_note), end_s + self.sticky_s
@@ -212,7 +243,23 @@ class QualityMonitor:
         ch = self.channels.setdefault(key, _Channel())
         ch.external = None if state is None else (state, detail)
 
-    def _flat(self, block: wire.Block, ch: _Channel, t0_s: float, end_s: float) -> str | None:
+    @staticmethod
+    def _stats(block: wire.Block, ch: _Channel) -> tuple[bool, float, float, int, float, float]:
+        """:func:`_block_stats` of the block against the channel's pinned-sample limits."""
+        x = block.samples
+        if x.size == 0 or x.dtype not in (np.float32, np.float64):
+            x = np.asarray(x, dtype=np.float64)
+            if x.size == 0:
+                return True, math.nan, math.nan, 0, math.nan, math.nan
+        hi = ch.range_max - RANGE_TOLERANCE * abs(ch.range_max)
+        lo = ch.range_min + RANGE_TOLERANCE * abs(ch.range_min)
+        with np.errstate(over="ignore"):
+            lo_t, hi_t = x.dtype.type(lo), x.dtype.type(hi)
+        return _block_stats(np.ascontiguousarray(x), lo_t, hi_t)
+
+    def _flat(
+        self, block: wire.Block, ch: _Channel, t0_s: float, end_s: float, stats: tuple
+    ) -> str | None:
         """Detail text if the channel has not varied for ``flat_after_s``, else None.
 
         Only sensors whose own noise always moves the reading are judged (accelerometers, load
@@ -221,7 +268,7 @@ class QualityMonitor:
         if block.quantity not in FLAT_CHECKED:
             return None
         x = block.samples
-        lo, hi = float(x.min()), float(x.max())
+        lo, hi = stats[1], stats[2]
         if hi == lo and (ch.flat_since_s is not None or lo == ch.last_value):
             if ch.flat_since_s is None:
                 ch.flat_since_s = t0_s
@@ -232,14 +279,11 @@ class QualityMonitor:
             return f"constant at {lo:.6g} {block.unit} since {ch.flat_since_s:.1f} s"
         return None
 
-    def _pinned(self, block: wire.Block, ch: _Channel) -> str | None:
+    def _pinned(self, block: wire.Block, ch: _Channel, stats: tuple) -> str | None:
         """Samples at or beyond the sensor's range even though the driver set no flag."""
         if block.quantity not in RANGE_CHECKED or not ch.judged:
             return None
-        x = block.samples
-        hi = ch.range_max - RANGE_TOLERANCE * abs(ch.range_max)
-        lo = ch.range_min + RANGE_TOLERANCE * abs(ch.range_min)
-        n = int(np.count_nonzero((x >= hi) | (x <= lo)))
+        n = int(stats[3])
         if n == 0:
             return None
         return (
@@ -253,19 +297,17 @@ class QualityMonitor:
         n = spike_count(block.samples, ch.noise_rms)
         return f"{n} isolated outlier(s) in block seq {block.seq}" if n else None
 
-    def _drift(self, block: wire.Block, ch: _Channel) -> str | None:
+    def _drift(self, block: wire.Block, ch: _Channel, stats: tuple) -> str | None:
         """Running mean of an accelerometer (time constant ``ACCEL_DRIFT_TAU_S``) beyond
         ``ACCEL_DRIFT_M_S2``; the sensors and the DAQ are AC-coupled, so it must stay near 0."""
         if block.quantity != "accel" or not ch.judged:
             return None
-        x = block.samples
         dt = block.n / block.sample_rate_hz
-        if not np.isfinite(x).all():
+        if not stats[0]:
             return None
         a = math.exp(-dt / ACCEL_DRIFT_TAU_S)
-        y = x.astype(np.float64)
-        ch.mean = a * ch.mean + (1.0 - a) * float(np.mean(y))
-        ch.mean_square = a * ch.mean_square + (1.0 - a) * float(np.mean(y * y))
+        ch.mean = a * ch.mean + (1.0 - a) * stats[4]
+        ch.mean_square = a * ch.mean_square + (1.0 - a) * stats[5]
         ch.mean_s += dt
         rms = math.sqrt(ch.mean_square)
         # A motion (even a quake's onset through the high-pass) leaves a small mean beside its
