@@ -95,6 +95,8 @@ class MassConfigError(SiloquakeError, ValueError):
 # Live Kalman filter + state machine (estimator rate)
 # --------------------------------------------------------------------------------------------
 
+SETTLE_N = 5  # estimator samples per settle chunk (0.1 s at 50 Hz: one block of estimate_mass)
+
 _R_HAT, _NU2, _REP, _HOLD, _STATE, _CAND, _INIT, _SEG_FLOW, _SEG_N, _FEED = range(10)
 _N_STATE = 10
 
@@ -1253,8 +1255,12 @@ class MassEstimator:
         # tray
         self._tray_st = np.zeros(5)
         self._tray_buf = np.empty(0)
-        self._tray_t0 = 0.0
+        self._tray_buf_t = np.empty(0)  # their times (s)
         self._tray_seen = False
+        self._tray_hold: list[tuple[float, int, np.ndarray]] = []  # not yet due: grid, index
+        self._tray_base_s: float | None = None  # time of tray sample 0 (s)
+        self._settle_g = 0  # global index of the first estimator sample not yet settled
+        self._settle_q = [np.empty(0) for _ in range(5)]  # z, switch, state, feed, rate sigma
         self._hist_t = np.empty(0)
         self._hist = np.empty((0, 4))  # load-cell-only settled mass, sigma, flow, state
         # tray-aided mass and flow (Kalman filter + fixed-lag RTS smoother on tray nodes)
@@ -1265,7 +1271,7 @@ class MassEstimator:
             c.thrust_coefficient_s2_per_kg,
         ])  # fmt: skip
         self._fus_st = np.zeros(_N_FUSE)
-        self._fus_q: list[tuple[float, np.ndarray]] = []
+        self._fus_q: list[tuple[np.ndarray, np.ndarray]] = []  # (times s, tray kg)
         self._fus_tn = np.empty(0)
         self._fus_g = np.empty(0, dtype=np.int64)  # estimator index of an output node, -1 tray
         self._fus_x = np.empty((0, 2))
@@ -1315,7 +1321,7 @@ class MassEstimator:
         s = np.asarray(load_cell_sum_n, dtype=np.float64)
         if s.ndim != 1:
             raise MassConfigError(f"load-cell sum must be 1-D, got shape {s.shape}")
-        self._queue_tray(tray_kg, tray_t0_s)
+        self._hold_tray(tray_kg, tray_t0_s)
         kg = s / self.cfg.gravity_m_s2
         if self.tare_kg is None:
             if not self._pending_kg.size:
@@ -1346,6 +1352,45 @@ class MassEstimator:
             c.thrust_coefficient_s2_per_kg,
             self._x, self._p, self._st, m_l, md_l, smd_l, st_l, sw, zw, feed_l,
         )  # fmt: skip
+        # --- everything else in fixed chunks of SETTLE_N samples (multiples of the global
+        # index), whatever the blocks the sum came in: the noise level, the transitions, the
+        # settled fits and the tray are then the same for one block or many at a time
+        q = self._settle_q
+        for i, a in enumerate((z, sw, st_l, feed_l, smd_l)):
+            q[i] = np.concatenate([q[i], a])
+        parts = []
+        while True:
+            take = (self._settle_g // SETTLE_N + 1) * SETTLE_N - self._settle_g
+            if q[0].size < take:
+                break
+            chunk = [a[:take] for a in q]
+            self._settle_q = q = [a[take:] for a in q]
+            parts.append(self._settle_chunk(self._settle_g, *chunk))
+            self._settle_g += take
+        block = MassBlock.concat(parts) if parts else MassBlock.empty()
+        block.live_time_s = self._time(np.arange(g_first, g_first + n))
+        block.live_ore_mass_kg = m_l
+        block.live_flow_kg_s = -md_l
+        block.live_flow_sigma_kg_s = smd_l
+        block.live_state = st_l.astype(np.uint8)
+        block.observed_mass_kg = z
+        return block
+
+    def _settle_chunk(
+        self,
+        g_first: int,
+        z: np.ndarray,
+        sw: np.ndarray,
+        st_l: np.ndarray,
+        feed_l: np.ndarray,
+        smd_l: np.ndarray,
+    ) -> MassBlock:
+        """Noise level, transitions, settled and tray outputs of the estimator samples
+        ``g_first ..`` (``z`` and the live filter's switches, states, feeds and rate sigmas);
+        the live fields of the block returned are empty."""
+        n = z.size
+        g_end = g_first + n
+        self._release_tray(float(self._time(g_end)))
         # --- history and noise level
         self._z = np.concatenate([self._z, z])
         if n:
@@ -1356,7 +1401,7 @@ class MassEstimator:
             wb = 1.0 - (1.0 - self._a_noise) ** int(good.sum())
             for i, sos in enumerate(self._bp):
                 bp, self._bp_zi[i] = signal.sosfilt(sos, zf, zi=self._bp_zi[i])
-                if good.any() and self._g_next > 2 * self.half_n:  # skip the filter start-up
+                if good.any() and g_end > 2 * self.half_n:  # skip the filter start-up
                     self._bp_var[i] = (1 - wb) * self._bp_var[i] + wb * float(
                         np.mean(bp[good] ** 2)
                     )
@@ -1378,15 +1423,13 @@ class MassEstimator:
             self._seg_feed = np.append(self._seg_feed, feed_l[i] if new_state == 3 else 0.0)
             self._seg_feed_sig = np.append(self._seg_feed_sig, smd_l[i] if new_state == 3 else 0.0)
         # --- settled outputs for centres up to g_last - half_n
-        j_end = self._g_next - self.half_n - self.margin_n
+        j_end = g_end - self.half_n - self.margin_n
         j0 = self._j_out
         settled = self._settle(j_end)
         self._fuse_advance()
         fused = self._fuse_settled(j0, settled)
         # --- trim history
-        keep_from = min(
-            self._j_out - self.half_n - self.search_n - 2, self._g_next - self.search_n - 2
-        )
+        keep_from = min(self._j_out - self.half_n - self.search_n - 2, g_end - self.search_n - 2)
         if keep_from > self._g0:
             self._z = self._z[keep_from - self._g0 :]
             self._g0 = keep_from
@@ -1395,18 +1438,18 @@ class MassEstimator:
             self._seg_state = self._seg_state[-8:]
             self._seg_feed = self._seg_feed[-8:]
             self._seg_feed_sig = self._seg_feed_sig[-8:]
-        live_t = self._time(np.arange(g_first, g_first + n))
         times, m_s, sm_s, f_s, sf_s, state_s, q_s = settled
         m_f, sm_f, f_f, sf_f, ok = fused
         feed, sig_feed, out_lc, sig_out_lc = self._last_feed
+        e = np.empty(0)
         # the tray weighs the outflow itself: there, outflow = W and net = W - feed
         outflow = np.where(ok, f_f, out_lc)
         sig_out = np.where(ok, sf_f, sig_out_lc)
         block = MassBlock(
             times, np.where(ok, m_f, m_s), np.where(ok, sm_f, sm_s), np.where(ok, f_f, f_s),
             np.where(ok, sf_f, sf_s), state_s, q_s,
-            live_time_s=live_t, live_ore_mass_kg=m_l, live_flow_kg_s=-md_l,
-            live_flow_sigma_kg_s=smd_l, live_state=st_l.astype(np.uint8), observed_mass_kg=z,
+            live_time_s=e, live_ore_mass_kg=e, live_flow_kg_s=e, live_flow_sigma_kg_s=e,
+            live_state=np.empty(0, np.uint8), observed_mass_kg=e,
             lc_ore_mass_kg=m_s, lc_ore_mass_sigma_kg=sm_s, lc_flow_kg_s=f_s,
             lc_flow_sigma_kg_s=sf_s, fused=ok, outflow_kg_s=outflow,
             outflow_sigma_kg_s=sig_out, feed_kg_s=feed, feed_sigma_kg_s=sig_feed,
@@ -1434,7 +1477,7 @@ class MassEstimator:
             return
         if not self._fus_q or self._t_first is None:  # keep the queue until the grid exists
             return
-        t_parts = [t0 + np.arange(a.size) / self.tray_rate_hz for t0, a in self._fus_q]
+        t_parts = [t for t, _ in self._fus_q]
         r = np.concatenate([a for _, a in self._fus_q])
         t_tr = np.concatenate(t_parts)
         tf = self.cfg.fall_time_at_s(self._tray_outflow_before(t_tr, r))
@@ -1622,7 +1665,10 @@ class MassEstimator:
         return max(var_m, floor * self._k2[0]), max(var_v, floor * self._k2[1])
 
     # ---------------------------------------------------------------------------------------
-    def _queue_tray(self, tray_kg: np.ndarray | None, tray_t0_s: float | None) -> None:
+    def _hold_tray(self, tray_kg: np.ndarray | None, tray_t0_s: float | None) -> None:
+        """Check tray samples and keep them until the settle chunk their time falls in
+        (:meth:`_release_tray`): as long as a tray sample comes no later than the load-cell
+        samples of its time, it then meets the same chunk however the blocks were cut."""
         if tray_kg is None:
             return
         if tray_t0_s is None:
@@ -1630,12 +1676,33 @@ class MassEstimator:
         tr = np.asarray(tray_kg, dtype=np.float64)
         if tr.ndim != 1:
             raise MassConfigError(f"tray samples must be 1-D, got shape {tr.shape}")
-        if not self._tray_buf.size:
-            self._tray_t0 = float(tray_t0_s)
+        # the time of a tray sample from a whole index on the tray's own sample grid (as long
+        # as it stays on that grid), not from the first sample of whatever block it came in
+        t0 = float(tray_t0_s)
+        if self._tray_base_s is None:
+            self._tray_base_s = t0
+        k = round((t0 - self._tray_base_s) * self.tray_rate_hz)
+        if abs(t0 - (self._tray_base_s + k / self.tray_rate_hz)) > 1e-6:
+            self._tray_base_s, k = t0, 0  # a tray clock off the grid: a new grid from here
+        self._tray_hold.append((self._tray_base_s, k, tr))
+
+    def _release_tray(self, until_s: float) -> None:
+        """Queue the held tray samples taken before ``until_s`` (s)."""
+        held, self._tray_hold = self._tray_hold, []
+        for base, i0, tr in held:
+            t = base + (i0 + np.arange(tr.size)) / self.tray_rate_hz
+            k = int(np.count_nonzero(t < until_s))
+            if k:
+                self._queue_tray(tr[:k], t[:k])
+            if k < tr.size:
+                self._tray_hold.append((base, i0 + k, tr[k:]))
+
+    def _queue_tray(self, tr: np.ndarray, t_s: np.ndarray) -> None:
         self._tray_seen = True
         self._tray_buf = np.concatenate([self._tray_buf, tr])
+        self._tray_buf_t = np.concatenate([self._tray_buf_t, t_s])
         if tr.size and self.cfg.fuse_tray:
-            self._fus_q.append((float(tray_t0_s), tr))
+            self._fus_q.append((t_s, tr))
 
     def _check_tray(self, block: MassBlock) -> None:
         if block.time_s.size:
@@ -1650,14 +1717,14 @@ class MassEstimator:
             return
         if not self._tray_buf.size or not self._hist_t.size:
             return
-        t_tr = self._tray_t0 + np.arange(self._tray_buf.size) / self.tray_rate_hz
+        t_tr = self._tray_buf_t
         n = int(np.count_nonzero(t_tr <= self._hist_t[-1]))
         if n == 0:
             return
         tt = t_tr[:n]
         tray = self._tray_buf[:n]
         self._tray_buf = self._tray_buf[n:]
-        self._tray_t0 += n / self.tray_rate_hz
+        self._tray_buf_t = self._tray_buf_t[n:]
         cols = [np.interp(tt, self._hist_t, self._hist[:, i]) for i in range(3)]
         idx = np.clip(np.searchsorted(self._hist_t, tt), 0, self._hist_t.size - 1)
         state = self._hist[idx, 3].astype(np.int64)

@@ -302,16 +302,25 @@ class SupportMonitor:
             name: EwRms(self.grid_rate_hz, config.window_s)
             for name in ("res", "model", "lf", "terr", "acc")
         }
-        # force-rate buffers (raw sum, band-filtered sum), starting at sample index _f_i0
+        # force-rate buffers (raw sum, band-filtered sum), starting at sample index _f_i0 of a
+        # stream whose sample 0 is at _f_t0; the accel-rate motion buffer likewise. Times come
+        # from these whole indices, never from sums of block lengths, so that they are the same
+        # whatever the blocks were
         self._f_raw = np.empty(0)
         self._f_band = np.empty((0, 2))
         self._f_i0: int | None = None
         self._f_t0 = 0.0
-        # accel-rate motion buffer
         self._a_buf = np.empty((0, 6))
         self._a_t0: float | None = None
+        self._a_i0 = 0
+        self._mass_ready = np.empty(0, dtype=np.int64)  # grid index from which each is known
+        self._mass_m = np.empty(0)  # live ore-mass estimates (kg), their dM/dt (kg/s), times (s)
+        self._mass_rate = np.empty(0)
         self._mass_t = np.empty(0)
-        self._mass_m = np.empty(0)
+        self._g_done = 0  # grid samples processed
+        # with the tare taken from the data, no estimate exists before its period is complete
+        tare_n = int(mcfg.tare_calibration_s * self.grid_rate_hz) if mcfg.tare_kg is None else 0
+        self._tare_ready_g = tare_n - 1
         self._mass_seen = False
         self._ore_last = 0.5 * config.capacity_kg
 
@@ -348,35 +357,39 @@ class SupportMonitor:
             cols = [m.acc_m_s2, m.vel_m_s, m.disp_m, mi.acc_m_s2, mi.vel_m_s, mi.disp_m]
             self._a_buf = np.concatenate([self._a_buf, np.column_stack(cols)], axis=0)
         if tray_kg is not None:
-            self.mass._queue_tray(tray_kg, tray_t0_s)
+            self.mass._hold_tray(tray_kg, tray_t0_s)
         return self._process()
 
     def _process(self) -> MonitorBlock:
         if self._a_t0 is None or self._a_buf.shape[0] < 2:
             return self._empty()
         # force samples covered by the accelerometer buffer (interpolation needs both sides)
-        t_a_end = self._a_t0 + (self._a_buf.shape[0] - 1) / self.ar
-        n_f_cov = int(np.floor((t_a_end - self._f_t0) * self.fr)) + 1
+        t_a_end = self._a_t0 + (self._a_i0 + self._a_buf.shape[0] - 1) / self.ar
+        n_f_cov = int(np.floor((t_a_end - self._f_t0) * self.fr)) + 1 - self._f_i0
         n_f = min(self._f_raw.size, n_f_cov)
         n_grid = n_f // self.d if n_f > 0 else 0
         if n_grid <= 0:
             return self._empty()
         nf = n_grid * self.d
-        t_f = self._f_t0 + np.arange(nf) / self.fr
-        mot = motion.resample_linear(self._a_t0, self.ar, self._a_buf, t_f)
+        i_f = self._f_i0 + np.arange(nf)
+        t_f = self._f_t0 + i_f / self.fr
+        # positions in the motion stream's samples (whole part exact, hence as for any blocks)
+        pos = (t_f - self._a_t0) * self.ar
+        mot = motion.resample_linear(float(self._a_i0), 1.0, self._a_buf, pos)
         mot = mot.reshape(n_grid, self.d, 6).mean(axis=1)
         raw = self._f_raw[:nf].reshape(n_grid, self.d).mean(axis=1)
         bands = self._f_band[:nf].reshape(n_grid, self.d, 2).mean(axis=1)
         band, band_id = bands[:, 0], bands[:, 1]
-        t_g = self._f_t0 + (np.arange(n_grid) * self.d + 0.5 * (self.d - 1)) / self.fr
+        t_g = self._f_t0 + (i_f[:: self.d] + 0.5 * (self.d - 1)) / self.fr
         # consume
         self._f_raw = self._f_raw[nf:]
         self._f_band = self._f_band[nf:]
-        self._f_t0 += nf / self.fr
-        keep_from = max(0, int(np.floor((self._f_t0 - self._a_t0) * self.ar)) - 1)
+        self._f_i0 += nf
+        t_next = self._f_t0 + self._f_i0 / self.fr
+        keep_from = int(np.floor((t_next - self._a_t0) * self.ar)) - 1 - self._a_i0
         if keep_from > 0:
             self._a_buf = self._a_buf[keep_from:]
-            self._a_t0 += keep_from / self.ar
+            self._a_i0 += keep_from
         acc, vel, disp = mot[:, 0], mot[:, 1], mot[:, 2]
         vel_id, disp_id = mot[:, 4], mot[:, 5]
         cfg = self.cfg
@@ -384,14 +397,7 @@ class SupportMonitor:
         idf = self.ident.update(disp_id, vel_id, band_id)
         # --- mass (live estimate: no latency; M(t) changes slowly against the vibration)
         mb = self.mass.update(raw, float(t_g[0]))
-        if mb.live_time_s.size:
-            self._mass_t = np.concatenate([self._mass_t, mb.live_time_s])[-64:]
-            self._mass_m = np.concatenate([self._mass_m, mb.live_ore_mass_kg])[-64:]
-        if self._mass_t.size:
-            ore = np.interp(t_g, self._mass_t, self._mass_m)
-            self._ore_last = float(self._mass_m[-1])
-        else:
-            ore = np.full(n_grid, self._ore_last)
+        ore = self._ore(mb, raw)
         m_tot = cfg.stationary_mass_kg + np.maximum(ore, 0.0)
         c_nom = eom.damping_coefficient(cfg.damping_ratio, cfg.stiffness_n_per_m, m_tot)
         model_force = cfg.stiffness_n_per_m * disp_id + c_nom * vel_id
@@ -419,6 +425,44 @@ class SupportMonitor:
             natural_freq_nominal_hz=eom.natural_frequency_hz(cfg.stiffness_n_per_m, m_tot),
             excited=model_rms > cfg.min_snr * floor, mass_block=mb,
         )  # fmt: skip
+
+    def _ore(self, mb: mass.MassBlock, raw: np.ndarray) -> np.ndarray:
+        """Ore mass (kg) on the newest grid samples (``raw``: their load-cell sum, N): at each,
+        the newest live estimate complete by then, carried forward with its own rate (the live
+        Kalman filter's dM/dt). An estimate of estimator sample j is complete at the last grid
+        sample it averages, and not before the tare calibration ends; so the value at a grid
+        sample never depends on how the blocks were cut (an interpolation between estimates
+        would, at each call's end). Before the first estimate: the sum itself less the tare
+        once known, else half the capacity."""
+        g1 = self._g_done + raw.size  # grid samples done after this call
+        d = self.mass.decim
+        if mb.live_time_s.size:
+            j1 = self.mass._g_next
+            j = np.arange(j1 - mb.live_time_s.size, j1)
+            ready = np.maximum((j + 1) * d - 1, self._tare_ready_g)
+            self._mass_ready = np.concatenate([self._mass_ready, ready])[-64:]
+            self._mass_m = np.concatenate([self._mass_m, mb.live_ore_mass_kg])[-64:]
+            self._mass_rate = np.concatenate([self._mass_rate, -mb.live_flow_kg_s])[-64:]
+            self._mass_t = np.concatenate([self._mass_t, mb.live_time_s])[-64:]
+        g = np.arange(self._g_done, g1)
+        k = np.searchsorted(self._mass_ready, g, side="right") - 1
+        before = np.full(raw.size, self._ore_last)
+        if self.mass.tare_kg is not None:
+            seen = raw / self.mass.cfg.gravity_m_s2 - self.mass.tare_kg
+            before = np.where(g >= self._tare_ready_g, seen, before)
+        ore = before
+        if self._mass_m.size:
+            kk = np.maximum(k, 0)
+            t_g = self._f_t0 + (g * self.d + 0.5 * (self.d - 1)) / self.fr
+            ahead = self._mass_m[kk] + self._mass_rate[kk] * (t_g - self._mass_t[kk])
+            ore = np.where(k >= 0, ahead, before)
+        # estimates older than every grid sample still to come are not needed again
+        old = np.searchsorted(self._mass_ready, g1, side="right") - 1
+        if old > 0:
+            for name in ("_mass_ready", "_mass_m", "_mass_rate", "_mass_t"):
+                setattr(self, name, getattr(self, name)[old:])
+        self._g_done = g1
+        return ore
 
     def _empty(self) -> MonitorBlock:
         e = np.empty(0)
