@@ -314,9 +314,7 @@ class SupportMonitor:
         self._a_t0: float | None = None
         self._a_i0 = 0
         self._mass_ready = np.empty(0, dtype=np.int64)  # grid index from which each is known
-        self._mass_m = np.empty(0)  # live ore-mass estimates (kg), their dM/dt (kg/s), times (s)
-        self._mass_rate = np.empty(0)
-        self._mass_t = np.empty(0)
+        self._mass_m = np.empty(0)  # live ore-mass estimates (kg)
         self._g_done = 0  # grid samples processed
         # with the tare taken from the data, no estimate exists before its period is complete
         tare_n = int(mcfg.tare_calibration_s * self.grid_rate_hz) if mcfg.tare_kg is None else 0
@@ -428,22 +426,23 @@ class SupportMonitor:
 
     def _ore(self, mb: mass.MassBlock, raw: np.ndarray) -> np.ndarray:
         """Ore mass (kg) on the newest grid samples (``raw``: their load-cell sum, N): at each,
-        the newest live estimate complete by then, carried forward with its own rate (the live
-        Kalman filter's dM/dt). An estimate of estimator sample j is complete at the last grid
-        sample it averages, and not before the tare calibration ends; so the value at a grid
-        sample never depends on how the blocks were cut (an interpolation between estimates
-        would, at each call's end). Before the first estimate: the sum itself less the tare
-        once known, else half the capacity."""
+        the newest live estimate complete by then (held: carried forward with the filter's
+        dM/dt made the f_n error of tests/monitor/test_residual.py larger, the pulses being in
+        that rate). An estimate of estimator sample j is complete at the last grid sample it
+        averages, and not before the tare calibration ends; so the value at a grid sample
+        never depends on how the blocks were cut (an interpolation between estimates would, at
+        each call's end). The hold lags by up to 1.5 estimator intervals (30 ms; 0.06 % of M
+        at full scale). Before the first estimate: the sum less the tare once known, else half
+        the capacity."""
         g1 = self._g_done + raw.size  # grid samples done after this call
         d = self.mass.decim
         if mb.live_time_s.size:
             j1 = self.mass._g_next
             j = np.arange(j1 - mb.live_time_s.size, j1)
             ready = np.maximum((j + 1) * d - 1, self._tare_ready_g)
-            self._mass_ready = np.concatenate([self._mass_ready, ready])[-64:]
-            self._mass_m = np.concatenate([self._mass_m, mb.live_ore_mass_kg])[-64:]
-            self._mass_rate = np.concatenate([self._mass_rate, -mb.live_flow_kg_s])[-64:]
-            self._mass_t = np.concatenate([self._mass_t, mb.live_time_s])[-64:]
+            # (bounded by the trim below: one call's estimates and the one before them)
+            self._mass_ready = np.concatenate([self._mass_ready, ready])
+            self._mass_m = np.concatenate([self._mass_m, mb.live_ore_mass_kg])
         g = np.arange(self._g_done, g1)
         k = np.searchsorted(self._mass_ready, g, side="right") - 1
         before = np.full(raw.size, self._ore_last)
@@ -452,15 +451,11 @@ class SupportMonitor:
             before = np.where(g >= self._tare_ready_g, seen, before)
         ore = before
         if self._mass_m.size:
-            kk = np.maximum(k, 0)
-            t_g = self._f_t0 + (g * self.d + 0.5 * (self.d - 1)) / self.fr
-            ahead = self._mass_m[kk] + self._mass_rate[kk] * (t_g - self._mass_t[kk])
-            ore = np.where(k >= 0, ahead, before)
+            ore = np.where(k >= 0, self._mass_m[np.maximum(k, 0)], before)
         # estimates older than every grid sample still to come are not needed again
         old = np.searchsorted(self._mass_ready, g1, side="right") - 1
         if old > 0:
-            for name in ("_mass_ready", "_mass_m", "_mass_rate", "_mass_t"):
-                setattr(self, name, getattr(self, name)[old:])
+            self._mass_ready, self._mass_m = self._mass_ready[old:], self._mass_m[old:]
         self._g_done = g1
         return ore
 
