@@ -345,7 +345,10 @@ class ViewProcess:
                 with self._send_lock:
                     conn.send_bytes(data)  # waits while the child does not read: here only
                 self.send_cpu_s += time.thread_time() - t0
-            except OSError:
+            except (OSError, TypeError):
+                # TypeError: the receiver closed this connection while the write waited
+                # (multiprocessing then writes to handle None); either way the child is gone,
+                # and this thread must live on for the next child
                 with self._cond:  # the child is gone: what it did not get is dropped
                     self.queue.dropped += len(batch)
                     self._sent -= len(batch)
