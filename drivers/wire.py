@@ -67,7 +67,7 @@ QUANTITY_UNITS: dict[str, str] = {
     "voltage": "V",
 }
 
-_NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
+_NAME = re.compile(r"[A-Za-z0-9_.\-]+")  # fullmatch: "$" would let a final newline through
 # Bounds on what a payload may claim, so that times computed from it stay int64 nanoseconds
 # (a rate of 1e-300 Hz would make a block last longer than the age of the universe).
 MIN_SAMPLE_RATE_HZ = 1e-3
@@ -329,7 +329,7 @@ def check_name(what: str, value: str) -> str:
     """Return ``value`` if it is usable as one key-expression segment, else raise WireError."""
     if value in _GOOD_NAMES:
         return value
-    if not value or not isinstance(value, str) or not _NAME.match(value):
+    if not value or not isinstance(value, str) or not _NAME.fullmatch(value):
         raise WireError(f"{what} {value!r} must be non-empty and use only letters, digits, _ . -")
     if len(_GOOD_NAMES) < _GOOD_NAMES_MAX:
         _GOOD_NAMES.add(value)

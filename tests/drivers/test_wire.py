@@ -237,3 +237,9 @@ def test_fuzz_metadata_decoders_never_crash(data):
             decode(data)
         except wire.WireError:
             pass
+
+
+@pytest.mark.parametrize("bad", ["LC1\n", "LC1\r\n", "\nLC1", "LC 1", "LC1/x", "", "LC1*"])
+def test_a_name_with_a_line_break_or_separator_is_refused(bad):
+    with pytest.raises(wire.WireError, match="must be non-empty"):
+        wire.check_name("channel", bad)
