@@ -123,6 +123,7 @@ def run_case(case: dict) -> dict:
     flow: list[np.ndarray] = []
     flow_rate = None
     events = []
+    levels: dict[int, list[float]] = defaultdict(list)  # 0.1 s tick -> valid channel levels
     for batch in drv.blocks():
         for b in batch:
             if b.source == "truth":
@@ -132,8 +133,12 @@ def run_case(case: dict) -> dict:
                 continue
             if b.channel_id in accel:
                 raw[b.channel_id].append(b.samples.astype(np.float64))
-            for e in pipe.ingest(b).alerts:
+            step = pipe.ingest(b)
+            for e in step.alerts:
                 events.append((e.rule, e.kind, float(e.t_s), float(e.onset_s)))
+            for lv in step.levels.values():
+                if lv.valid:
+                    levels[round(lv.t_s * 10)].append(lv.quake_rms_m_s2)
     ids = sorted(raw)
     x = np.array([np.concatenate(raw[c]) for c in ids])
     n = x.shape[1]
@@ -158,8 +163,11 @@ def run_case(case: dict) -> dict:
     fl = np.concatenate(flow) if flow else np.zeros(0)
     flowing = np.flatnonzero(fl > 0.5)
     flow_end = float(flowing[-1] / flow_rate) if flowing.size else math.nan
+    # the quantity the quake rules vote on: the third highest channel level (vote 3)
+    third = [(k / 10, sorted(v)[-3]) for k, v in sorted(levels.items()) if len(v) >= 3]
     out = {
         "case": case,
+        "third_level": np.array(third, dtype=np.float32).reshape(-1, 2),
         "name": sc.name,
         "duration_s": float(n / RATE_HZ),
         "events": events,
@@ -282,6 +290,14 @@ def evaluate(runs: list[dict]) -> dict:
                 open_alarms += rule == "quake_level"
                 open_warnings += rule == "quake_level_warning"
     model_ord = [r for r in ordinary if not r["name"].startswith("fullscale")]
+    for what, group in (("ordinary discharges", model_ord), ("gate openings", openings)):
+        peaks = sorted(
+            ((float(lv[:, 1].max()), float(lv[np.argmax(lv[:, 1]), 0]), r["name"])
+             for r in group if (lv := r["third_level"]).size),
+            reverse=True,
+        )  # fmt: skip
+        top = ", ".join(f"{v:.2f} m/s^2 at {t:.1f} s ({n})" for v, t, n in peaks[:3])
+        print(f"{what}: highest third-channel quake level {top}")
     nuis = {
         rule: 20.0 * sum(1 for r in model_ord for e in _raises(r, rule)) / max(1, len(model_ord))
         for rule in ("resonance", "din4150")

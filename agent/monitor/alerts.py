@@ -105,19 +105,25 @@ class Rule:
     def _beyond(self, value: float, level: float) -> bool:
         return value > level if self.config.above else value < level
 
-    def update(self, t_s: float, values: Mapping[str, float]) -> str | None:
+    def update(
+        self, t_s: float, values: Mapping[str, float], raise_scale: float = 1.0
+    ) -> str | None:
         """Feed the latest value per channel. A non-finite value means "no data": the channel
         stops voting until a finite value comes back (a dead sensor cannot hold an alert up).
+        ``raise_scale`` (>= 1) multiplies the raise level of an ``above`` rule for this update
+        only (a known transient, such as a gate opening, must go further to raise); the clear
+        level stays.
 
         Returns ``"raise"``, ``"clear"`` or ``"update"`` when the alert changes, else ``None``.
         """
         c = self.config
+        level = c.raise_level * raise_scale if c.above else c.raise_level
         for ch, v in values.items():
             st = self._channels.setdefault(ch, _ChannelState())
             if not math.isfinite(v):
                 st.beyond = False
                 continue
-            if not st.beyond and self._beyond(v, c.raise_level):
+            if not st.beyond and self._beyond(v, level):
                 st.beyond = True
             elif st.beyond and not self._beyond(v, c.clear_level):
                 st.beyond = False
@@ -205,10 +211,13 @@ class AlertManager:
         self._shelved: dict[str, tuple[float, Alert]] = {}
         self._recent: dict[int, Alert] = {}  # the last alerts raised, also once off the list
 
-    def update(self, t_s: float, rule: str, values: Mapping[str, float]) -> list[AlertEvent]:
-        """Feed one rule's current values at time ``t_s`` (s); returns the transitions."""
+    def update(
+        self, t_s: float, rule: str, values: Mapping[str, float], raise_scale: float = 1.0
+    ) -> list[AlertEvent]:
+        """Feed one rule's current values at time ``t_s`` (s); returns the transitions.
+        ``raise_scale``: :meth:`Rule.update`."""
         r = self.rules[rule]
-        change = r.update(t_s, values)
+        change = r.update(t_s, values, raise_scale)
         events: list[AlertEvent] = []
         if change == "raise" and rule in self._shelved:
             pass  # not annunciated while shelved: raised at expiry if it still holds

@@ -57,6 +57,14 @@ class BinConfig:
     bulk_density_kg_m3: float = 2480.0  # ore at 0-2 % moisture (thesis ch. 7; DEM used 2334)
     outlet_diameter_m: float = 0.4  # model bin: 0.2-0.4 m openings; full scale 1.5 m
     fall_height_m: float = 0.6  # outlet to the tray (or wagon) surface
+    # Gate openings and closings (issue 15 item 2): when the live flow state starts or ends a
+    # discharge (0.5-0.9 s after the gate moves on the model bin), the quake level rules need
+    # 1 + (opening_level_factor - 1) exp(-t / opening_decay_s) times their raise level: the
+    # opening surge and the gate's jolt ring the sway down over about 1 / (zeta omega) (2.9 s
+    # at 2.7 Hz and 2 %), while a lock-in that starts at the opening grows through it. A
+    # choice from the simulator (docs/agent.md); factor 1: no special treatment.
+    opening_level_factor: float = 2.5
+    opening_decay_s: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -92,10 +100,10 @@ DEFAULT_RULES: tuple[RuleConfig, ...] = (
     RuleConfig("quake_level", raise_level=0.6, clear_level=0.3, severity=Severity.ALARM,
                clear_duration_s=3.0, vote=3.0,
                description="quake-band (< 3 Hz) acceleration RMS on the structure, m/s^2"),
-    RuleConfig("quake_level_warning", raise_level=0.5, clear_level=0.25, min_duration_s=0.5,
+    RuleConfig("quake_level_warning", raise_level=0.3, clear_level=0.25,
                clear_duration_s=3.0, vote=3.0,
-               description="quake-band acceleration RMS on the structure approaching the alarm "
-                           "level, m/s^2"),
+               description="quake-band acceleration RMS on the structure ringing up towards "
+                           "the alarm level (the alarm's first stage), m/s^2"),
     RuleConfig("resonance", raise_level=0.1, clear_level=0.15, min_duration_s=2.0,
                clear_duration_s=3.0, above=False,
                description="dominant pulsation frequency within this fraction of a natural "
@@ -177,6 +185,12 @@ def parse_config(raw: dict[str, Any]) -> AgentConfig:
     if not 0 < b.lateral_stiffness_ratio <= 10:
         raise ConfigError(
             f"bin.lateral_stiffness_ratio must be in (0, 10], got {b.lateral_stiffness_ratio}"
+        )
+    if not 0 < b.opening_decay_s <= 60:
+        raise ConfigError(f"bin.opening_decay_s must be in (0, 60], got {b.opening_decay_s}")
+    if not 1 <= b.opening_level_factor <= 10:
+        raise ConfigError(
+            f"bin.opening_level_factor must be in [1, 10], got {b.opening_level_factor}"
         )
     if not b.feed_rate_kg_s >= 0:
         raise ConfigError(f"bin.feed_rate_kg_s must not be negative, got {b.feed_rate_kg_s}")

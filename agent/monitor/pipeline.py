@@ -33,6 +33,7 @@ from agent.monitor.config import AgentConfig, mass_config
 from agent.monitor.decimate import Decimator
 from agent.monitor.hht.stream import HHTStream, WindowResult
 from agent.monitor.levels import Level, LevelTracker
+from agent.monitor.mass import STATE_DISCHARGING, STATE_DISCHARGING_FILLING
 from agent.monitor.quality import BAD_STATES, LoadShareMonitor, QualityChange, QualityMonitor
 from agent.monitor.residual import MonitorBlock, MonitorConfig, SupportMonitor
 from drivers import continuity, wire
@@ -139,6 +140,11 @@ class BinPipeline:
         self._live: set[str] = set()
         self._seen_keys: set[str] = set()
         self._natural_hz = math.nan
+        # Gate openings and closings seen by the live flow state (times, s), and how far the
+        # flow state is known (end of the last load-cell read fed to the monitor).
+        self._flow_changes: list[float] = []
+        self._flow_state: int | None = None
+        self._flow_until_s = -math.inf
         self.latest: dict[str, float] = {}  # latest value of every published series
         # A dead cell is judged only while the others carry at least half the empty bin.
         self.shares = LoadShareMonitor(
@@ -256,6 +262,7 @@ class BinPipeline:
             if self.monitor is not None:
                 self._lc[block.first_sample_index][cid] = block
                 step.extend(self._force())
+                step.alerts += self._level_rules()  # levels waiting for this flow state
         elif block.quantity == "tray_mass" and self.monitor is not None:
             self._tray.append(block)
         return self._finish(step, t0_s)
@@ -338,8 +345,11 @@ class BinPipeline:
             got = self._tick[seq]
             if not live <= set(got) and seq > newest - STRAGGLER_BLOCKS:
                 break
-            del self._tick[seq]
             t_s = max(lv.t_s for cid, lv in got.items() if cid in live or not live & set(got))
+            if self._awaits_flow(t_s) and seq > newest - STRAGGLER_BLOCKS:
+                break  # the flow state of this instant (a gate opening?) is not known yet
+            del self._tick[seq]
+            scale = self._opening_scale(t_s)
             # Channels without a valid level this block (not live, settling, missing) vote NaN:
             # no vote, and any vote they held is withdrawn.
             nan = math.nan
@@ -348,10 +358,46 @@ class BinPipeline:
             rms = {cid: ok[cid].quake_rms_m_s2 if cid in ok else nan for cid in self.accels}
             din = {cid: ok[cid].ppv_m_s / ok[cid].din_limit_m_s if cid in ok else nan
                    for cid in self.accels if self.accels[cid].din4150}  # fmt: skip
-            for rule in ("quake_level", "quake_level_warning"):
-                events += self.alerts.update(t_s, rule, rms)
+            # The warning first: at half the alarm level with no hold it is the early stage of
+            # a ring-up (docs/agent.md); on one tick it comes before the alarm in the journal.
+            for rule in ("quake_level_warning", "quake_level"):
+                events += self.alerts.update(t_s, rule, rms, scale)
             events += self.alerts.update(t_s, "din4150", din)
         return events
+
+    def _awaits_flow(self, t_s: float) -> bool:
+        """Whether the level rules at ``t_s`` must wait for the load cells' flow state: only
+        while a support monitor runs on load cells that are not in a bad state (a silent or
+        missing load-cell driver never holds the levels back beyond the straggler limit)."""
+        if self.monitor is None or self.config.bin.opening_level_factor == 1.0:
+            return False
+        if t_s <= self._flow_until_s + CLOCK_TOLERANCE_S:
+            return False
+        return any(self.quality.state(self._lc_key(lc)) not in BAD_STATES for lc in LOAD_CELLS)
+
+    def _opening_scale(self, t_s: float) -> float:
+        """Raise-level factor of the quake level rules at ``t_s``: after the live flow state
+        started or ended a discharge at ``t0``, 1 + (F - 1) exp(-(t - t0) / tau) with F
+        ``bin.opening_level_factor`` and tau ``bin.opening_decay_s``, for 2 tau: the surge of the
+        flow and the jolt of the gate ring the lightly damped sway down over 1 / (zeta omega)."""
+        b = self.config.bin
+        past = [t0 for t0 in self._flow_changes if t0 <= t_s]
+        if not past or b.opening_level_factor == 1.0:
+            return 1.0
+        age = t_s - past[-1]
+        if age >= 2.0 * b.opening_decay_s:
+            return 1.0  # the transient has rung down (to exp(-2) of its lift)
+        return 1.0 + (b.opening_level_factor - 1.0) * math.exp(-age / b.opening_decay_s)
+
+    def _note_flow_state(self, times_s: np.ndarray, states: np.ndarray) -> None:
+        """Gate openings and closings from the live flow state (``agent.monitor.mass``
+        STATE_*): into or out of a discharge. The state at the monitor's (re)start is not one."""
+        discharging = (STATE_DISCHARGING, STATE_DISCHARGING_FILLING)
+        for t, st in zip(times_s.tolist(), states.tolist(), strict=True):
+            was = self._flow_state
+            if was is not None and (was in discharging) != (st in discharging):
+                self._flow_changes = [*self._flow_changes[-3:], float(t)]
+            self._flow_state = int(st)
 
     def _resonance(self, spectra: list[tuple[str, WindowResult]]) -> list[AlertEvent]:
         events: list[AlertEvent] = []
@@ -391,6 +437,9 @@ class BinPipeline:
             del self._lc[idx]
             lc_sum, t0, n = self._lc_read(group, step)
             if lc_sum is None:
+                # no weight from this read: the flow state stays, known through its end
+                end = t0 + n / self.infos[LOAD_CELLS[0]].sample_rate_hz
+                self._flow_until_s = max(self._flow_until_s, end)
                 continue
             if self._lc_next_s is not None and abs(t0 - self._lc_next_s) > 1e-3:
                 self._restart_monitor()
@@ -401,6 +450,7 @@ class BinPipeline:
             if self._lc_t0_s is None:
                 self._lc_t0_s = t0
             step.extend(self._monitor_step(out))
+            self._flow_until_s = max(self._flow_until_s, end)
         if self._lc_t0_s is None:
             # The monitor's clock starts with the first load-cell read; until then keep only the
             # newest 20 s of motion, so a silent load-cell driver cannot grow memory.
@@ -521,6 +571,7 @@ class BinPipeline:
         self._lc_t0_s = None
         self._lc_next_s = None
         self._eom_next_s = None
+        self._flow_state = None
         self.monitor_restarts += 1
 
     def _take_tray(self, until_s: float) -> tuple[np.ndarray | None, float | None]:
@@ -580,6 +631,8 @@ class BinPipeline:
             ):
                 step.series.append(Series(name, quantity, float(mb.time_s[0]), rate, values))
                 self.latest[name] = float(values[-1])
+        if mb is not None and mb.live_time_s.size:
+            self._note_flow_state(mb.live_time_s, mb.live_state)
         if mb is not None and mb.live_time_s.size and "bin_config" in self.alerts.rules:
             step.alerts += self._bin_fit(mb)
         return step

@@ -187,3 +187,17 @@ def test_shelving_holds_a_rule_back_until_expiry_and_raises_it_then_if_it_still_
     events = feed(mgr, "a", [7.5, 8.5], [{"c": 0.0}, {"c": 0.0}])
     assert [e.kind for e in events] == ["cleared", "unshelved"]
     assert mgr.shelve(9.0, 12345, 1.0) == [] and mgr.shelve(9.0, first.alert_id, 0.0) == []
+
+
+def test_raise_scale_lifts_only_the_raise_level_of_that_update():
+    # A known transient (a gate opening) must go 1.5x further to raise; a channel already
+    # beyond stays beyond (the clear level is unchanged), and the next plain update raises.
+    rule = RuleConfig("level", raise_level=1.0, clear_level=0.5, vote=2.0)
+    mgr = AlertManager([rule])
+    two = {"a": 1.2, "b": 1.3}
+    assert mgr.update(0.0, "level", two, raise_scale=1.5) == []
+    raised = mgr.update(0.1, "level", {"a": 1.6, "b": 1.55}, raise_scale=1.5)
+    assert [e.kind for e in raised] == ["raised"] and raised[0].onset_s == 0.1
+    mgr = AlertManager([rule])
+    assert mgr.update(0.0, "level", two, raise_scale=math.inf) == []
+    assert [e.kind for e in mgr.update(0.1, "level", two)] == ["raised"]
