@@ -10,8 +10,8 @@ Signals, per seed:
 * the graded quake family on ``model-400`` (``drivers.quake_family``: 28 episodes, every mode
   x, y, z, rz, detunings 0-20 %, onsets early/mid/late, durations 2-8 s), and the same
   discharge without the episode (same seed), which is also an ordinary discharge;
-* ordinary discharges of every opening (200-400 mm) and, in the full run, ``fullscale-loadout``
-  (HHT on, so ``resonance`` is judged as live);
+* ordinary discharges of every opening (200-400 mm; HHT on, so ``resonance`` is judged as
+  live) and, with ``--fullscale``, ``fullscale-loadout``;
 * warm gate openings: ``model-400`` whose gate opens first at 6 s (the level detectors valid),
   then every 8 s for 1.5 s, each opening's surge gain drawn from 0.3-1.2
   (``flow.surge_gain_range``).
@@ -35,7 +35,8 @@ Figures:
   the largest ratio seen on every ordinary discharge and opening (zero false triggers), and
   ``trigger_onset`` gives the triggers.
 
-    python bench/detection.py [--quick] [--seeds 500,501,...] [--workers 2]
+    python bench/detection.py [--quick] [--seeds 500,501,...] [--openings 200]
+        [--ordinary-seeds 3] [--fullscale] [--workers 2]
 
 Last line: JSON with the keys of issue 15's targets table. Needs the ``bench`` extra (obspy).
 """
@@ -397,21 +398,20 @@ def report(ev: dict) -> dict:
     }
 
 
-def cases(seeds: list[int], quick: bool, openings_runs: int) -> list[dict]:
+def cases(seeds: list[int], quick: bool, openings: int, ordinary_seeds: int, fullscale: bool):
     out = []
     members = range(0, 28, 3) if quick else range(28)
     for s in seeds:
         out.append({"kind": "base", "seed": s})
         out += [{"kind": "quake", "seed": s, "member": i} for i in members]
-    ord_seeds = seeds[:1] if quick else seeds[:4]
-    for s in ord_seeds:
+    for s in seeds[:ordinary_seeds]:
         for mm in (200, 250, 300, 350, 400):
             out.append({"kind": "ordinary", "seed": s, "scenario": f"model-{mm}", "hht": True})
-    if not quick:
+    if fullscale:
         out.append({"kind": "ordinary", "seed": seeds[0], "scenario": "fullscale-loadout"})
-    n_each = 10 if quick else 25
-    for i in range(openings_runs):
-        out.append({"kind": "openings", "seed": 600 + i, "openings": n_each})
+    per_run = 10 if quick else 25
+    for i in range(math.ceil(openings / per_run)):
+        out.append({"kind": "openings", "seed": 600 + i, "openings": per_run})
     return out
 
 
@@ -420,13 +420,20 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="a small run (one seed, 10 episodes)")
     ap.add_argument("--seeds", default=None, help="comma-separated seeds (default 500-502)")
     ap.add_argument("--workers", type=int, default=2, help="processes (at most 2)")
+    ap.add_argument("--openings", type=int, default=None, help="warm gate openings (200)")
+    ap.add_argument(
+        "--ordinary-seeds", type=int, default=None, help="seeds of the ordinary discharges (3)"
+    )
+    ap.add_argument("--fullscale", action="store_true", help="also a full-scale load-out (300 s)")
     args = ap.parse_args()
     seeds = (
         [int(s) for s in args.seeds.split(",")]
         if args.seeds
         else ([500] if args.quick else [500, 501, 502])
     )
-    todo = cases(seeds, args.quick, 2 if args.quick else 9)
+    openings = args.openings if args.openings is not None else (20 if args.quick else 200)
+    n_ord = args.ordinary_seeds if args.ordinary_seeds is not None else (1 if args.quick else 3)
+    todo = cases(seeds, args.quick, openings, n_ord, args.fullscale)
     # longest first, so the two workers finish together
     todo.sort(key=lambda c: -(300 if c.get("scenario") == "fullscale-loadout" else
                               (200 if c["kind"] == "openings" else 30)))  # fmt: skip
