@@ -1,0 +1,64 @@
+"""Gate openings are not quakes (issue 15 item 2): the flow state lifts the quake rules' raise
+level while an opening rings down, without blinding them to a lock-in that starts there."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+
+from agent.monitor.config import AgentConfig
+from agent.monitor.pipeline import BinPipeline
+from drivers.scenarios import GateSchedule, QuakeEpisode, get_scenario
+from drivers.sim_drivers import SimulatedDrivers
+
+GATE_S = 6.0  # a warm agent: its level detectors are valid from about 4 s
+
+
+def _quake_raises(factor: float, lock_in: bool) -> list[tuple[str, float]]:
+    base = get_scenario("model-400")
+    # A violent opening: the strongest surge of issue 14's range (1.2) and pulses 2.5x the
+    # calibrated amplitude, so that its ring-down alone passes the alarm level.
+    sc = replace(
+        base,
+        duration_s=10.0,
+        gate=GateSchedule(first_open_s=GATE_S, open_s=1.5),
+        flow=replace(base.flow, surge_gain=1.2),
+        pulsation=replace(base.pulsation, amplitude_ref_n=2.5 * base.pulsation.amplitude_ref_n),
+        quakes=(QuakeEpisode(GATE_S + 0.5, 9.5, mode="x", gain=0.6, axis_fraction=0.75),)
+        if lock_in
+        else (),
+    )
+    cfg = AgentConfig()
+    cfg = replace(cfg, bin=replace(cfg.bin, opening_level_factor=factor))
+    drivers = SimulatedDrivers(sc, seed=21, start_ns=0)
+    pipe = BinPipeline(cfg, drivers.channel_infos(), start_ns=0, hht=False)
+    out = []
+    for batch in drivers.blocks():
+        for block in batch:
+            out += [
+                (e.rule, e.t_s)
+                for e in pipe.ingest(block).alerts
+                if e.kind == "raised" and e.rule.startswith("quake_level")
+            ]
+    return out
+
+
+@pytest.mark.parametrize("factor", [1.0, AgentConfig().bin.opening_level_factor])
+def test_an_opening_raises_no_quake_alarm_with_the_flow_state_and_does_without(factor):
+    raised = _quake_raises(factor, lock_in=False)
+    alarms = [t for rule, t in raised if rule == "quake_level"]
+    if factor == 1.0:
+        # the opening itself passes the alarm level (what the lift is for)
+        assert alarms and GATE_S < alarms[0] < GATE_S + 4.0, raised
+    else:
+        assert not alarms, raised
+
+
+def test_a_lock_in_starting_at_the_opening_is_still_caught():
+    raised = _quake_raises(AgentConfig().bin.opening_level_factor, lock_in=True)
+    alarms = [t for rule, t in raised if rule == "quake_level"]
+    warnings = [t for rule, t in raised if rule == "quake_level_warning"]
+    # within 1.5 s of its onset, and the warning (the early stage) came first
+    assert alarms and alarms[0] <= GATE_S + 0.5 + 1.5, raised
+    assert warnings and warnings[0] < alarms[0]
