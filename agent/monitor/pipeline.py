@@ -46,6 +46,7 @@ LEVEL_WINDOW_S = 0.2  # short, so a quake alarm can follow its onset within a se
 RULE_TICK_S = 0.1  # cadence of the rules fed from the support monitor
 STRAGGLER_BLOCKS = 20  # how long a group waits for a late channel (2 s of 0.1 s reads)
 LC_SILENCE_S = 2.0  # motion more than this ahead of the last load-cell read is not buffered
+FLOW_SETTLE_S = 2.0  # a (re)started support monitor's flow state settles (measured: 0.7 s)
 CLOCK_TOLERANCE_S = 1e-3  # a block starting this far from where its channel left off is a break
 
 # Mass status (series ``mass_status`` and rule ``mass_degraded``).
@@ -391,11 +392,13 @@ class BinPipeline:
 
     def _note_flow_state(self, times_s: np.ndarray, states: np.ndarray) -> None:
         """Gate openings and closings from the live flow state (``agent.monitor.mass``
-        STATE_*): into or out of a discharge. The state at the monitor's (re)start is not one."""
+        STATE_*): into or out of a discharge. Not the state the monitor settles into in its
+        first FLOW_SETTLE_S (an agent started, or a monitor restarted, mid-discharge)."""
         discharging = (STATE_DISCHARGING, STATE_DISCHARGING_FILLING)
+        settled_s = (self._lc_t0_s if self._lc_t0_s is not None else -math.inf) + FLOW_SETTLE_S
         for t, st in zip(times_s.tolist(), states.tolist(), strict=True):
             was = self._flow_state
-            if was is not None and (was in discharging) != (st in discharging):
+            if was is not None and (was in discharging) != (st in discharging) and t >= settled_s:
                 self._flow_changes = [*self._flow_changes[-3:], float(t)]
             self._flow_state = int(st)
 
