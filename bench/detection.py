@@ -350,6 +350,9 @@ def report(ev: dict) -> dict:
                 f"{cls:9s} {mode:4s} {len(sel):3d} {pd:6.2f} {med:6.2f} {mx:6.2f} {amp:6.2f} "
                 f"| {pf[0]:4.2f} {pf[1]:5.2f} | {pt[0]:4.2f} {pt[1]:5.2f}"
             )
+    for e in sorted(eps, key=lambda e: -np.nan_to_num(e["latency_s"], nan=99.0))[:8]:
+        print(f"  slowest: {e['name']} seed {e['seed']} strength {e['strength']:.1f}x "
+              f"latency {e['latency_s']:.2f} s, peer {e['peer_s']['floored']:.2f} s")  # fmt: skip
     print(f"peer on-thresholds (zero false triggers): {ev['thr']}")
     per_h = ", ".join(
         f"{k} {v / ev['hours_ord']:.1f}" for k, v in sorted(ev["per_rule_ord"].items())
