@@ -403,7 +403,8 @@ def report(ev: dict) -> dict:
 
 def cases(seeds: list[int], quick: bool, openings: int, ordinary_seeds: int, fullscale: bool):
     out = []
-    members = range(0, 28, 3) if quick else range(28)
+    # quick: two members per mode, every onset class (the family cycles onsets by index)
+    members = (0, 4, 8, 12, 16, 20, 24, 27, 2, 10) if quick else range(28)
     for s in seeds:
         out.append({"kind": "base", "seed": s})
         out += [{"kind": "quake", "seed": s, "member": i} for i in members]
