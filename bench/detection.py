@@ -2,8 +2,9 @@
 
 Every signal goes through the real pipeline offline (:class:`agent.monitor.pipeline.BinPipeline`
 fed with the simulated drivers' blocks, no Zenoh), with the default configuration (full-scale
-runs: ``docs/agent-config-fullscale.toml``). Seeds 500 and up: no test and no threshold uses
-them (tests use 0-13 and 42; thresholds were derived on seeds 400-409, docs/agent.md).
+runs: ``docs/agent-config-fullscale.toml``). Seeds 500-502 (quake family, ordinary) and 600-607
+(openings): no test uses them (tests use 0-13, 21 and 42). The opening lift's form was chosen
+after looking at openings of seeds 401, 402, 600 and 601, so 600-601 are not fully unseen.
 
 Signals, per seed:
 
