@@ -75,11 +75,11 @@ def stdout_for_output_only():
     sys.stdout.flush()
     saved = os.dup(1)
     os.dup2(2, 1)
-    out = os.fdopen(os.dup(saved), "w")
+    out = os.fdopen(saved, "w", closefd=False)
     try:
         yield out
     finally:
-        out.close()
+        out.close()  # closefd=False: fd saved stays open until restored
         sys.stdout.flush()
         os.dup2(saved, 1)
         os.close(saved)

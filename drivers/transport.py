@@ -279,15 +279,9 @@ def _refusal(options: ZenohOptions) -> str | None:
     )
 
 
-def _zenoh_text(exc: Exception) -> str:
-    """zenoh's message without the Rust source location it ends with (`` at /root/...rs:447.``),
-    which says nothing to a user."""
-    return plain_text(str(exc))
-
-
 def join_failure(options: ZenohOptions, exc: Exception) -> str:
     """A clear message for a session that could not open: refused, unreachable, or bad listen."""
-    exc = _zenoh_text(exc)
+    exc = plain_text(exc)  # no Rust source place (`` at /root/...rs:447.``)
     cfg = options.config()
     connect = _config_endpoints(cfg, "connect")
     if not connect:
