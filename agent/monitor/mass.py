@@ -914,6 +914,11 @@ class MassConfig:
         (and the fits cut at it) before the outputs next to it are final. Latency of the
         settled outputs = ``smooth_half_width_s + settle_margin_s``.
     live_bandwidth_hz : bandwidth of the live Kalman filter, Hz.
+    start_fit_s : the live filter starts from a straight line fitted to its first this-many
+        seconds of samples (mass, rate and noise level), s; the live outputs begin that much
+        later. A monitor may start mid-discharge (an agent started, or restarted after a
+        stream break): started from one sample and a zero rate instead, it read a pulse
+        trough as a filling and held the mass flat for seconds (docs/estimator.md).
     noise_floor_kg : floor of the noise standard deviation at the estimator rate, kg.
     noise_time_s : time constant of the running noise statistics, s.
     clip_sigma : innovations of the live filter beyond this many sigma are winsorised.
@@ -974,6 +979,7 @@ class MassConfig:
     smooth_half_width_s: float = 2.5
     settle_margin_s: float = 1.0
     live_bandwidth_hz: float = 0.3
+    start_fit_s: float = 1.0
     noise_floor_kg: float | None = None
     noise_time_s: float = 10.0
     clip_sigma: float = 3.0
@@ -1013,7 +1019,8 @@ class MassConfig:
                      "clip_sigma", "hold_s", "tare_calibration_s", "gravity_m_s2",
                      "transition_search_s", "tray_hold_s", "tray_noise_kg", "leave_hold_s",
                      "flow_diffusion_per_s", "offset_memory_s", "fall_height_m",
-                     "tray_smoother_lag_s", "bulk_density_kg_m3", "outlet_diameter_m"):  # fmt: skip
+                     "tray_smoother_lag_s", "bulk_density_kg_m3", "outlet_diameter_m",
+                     "start_fit_s"):  # fmt: skip
             val = getattr(self, name)
             if not (np.isfinite(val) and val > 0):
                 raise MassConfigError(f"{name} must be positive, got {val}")
@@ -1048,6 +1055,7 @@ class MassConfig:
             settle_margin_s=base.settle_margin_s * f,
             live_bandwidth_hz=base.live_bandwidth_hz / f**1.5,
             hold_s=base.hold_s * f,
+            start_fit_s=base.start_fit_s * f,
             leave_hold_s=base.leave_hold_s * f,
             transition_search_s=base.transition_search_s * f,
             noise_time_s=base.noise_time_s * f,
@@ -1219,6 +1227,8 @@ class MassEstimator:
         self.tare_kg = config.tare_kg
         self._pending_kg = np.empty(0)
         self._pending_t0 = 0.0
+        self._start_z: np.ndarray | None = np.empty(0)  # samples waiting for the start fit
+        self.start_n = max(3, round(config.start_fit_s / self.dt))  # its length, samples
         self._buf = np.empty(0)  # force-rate remainder of the decimation
         self._t_first: float | None = None  # time of estimator sample 0
         self._g_next = 0  # global index of the next estimator sample
@@ -1308,6 +1318,38 @@ class MassEstimator:
         means[cnt < d // 2 + 1] = np.nan
         return means
 
+    def _start_fit(self, z: np.ndarray) -> np.ndarray | None:
+        """Start the live filter from a least-squares line through its first ``start_fit_s``
+        of samples: ``None`` until they have arrived, then all samples held so far.
+
+        The line gives the mass and rate at the first sample, its residual variance the noise
+        level ``R`` (floored at the filter's own floor). The prior around them is the one the
+        filter always starts with (mass variance ``R``, rate variance ``R omega_b^2``): a
+        prior as wide as the line's own covariance let the first pulses swing the rate by
+        several times the rated outflow. Fewer than three finite samples: the filter starts
+        from its first finite sample with a zero rate, as the kernel does by itself."""
+        self._start_z = np.concatenate([self._start_z, z])
+        n_fit = self.start_n
+        if self._start_z.size < n_fit:
+            return None
+        z, self._start_z = self._start_z, None  # once: the estimates' timing is then fixed
+        ok = np.isfinite(z[:n_fit])
+        k = int(ok.sum())
+        if k < 3:
+            return z
+        t = np.flatnonzero(ok) * self.dt
+        a = np.column_stack([np.ones(k), t])
+        coef, *_ = np.linalg.lstsq(a, z[:n_fit][ok], rcond=None)
+        resid = z[:n_fit][ok] - a @ coef
+        r0 = max(float(resid @ resid) / (k - 2), float(self._st[_R_HAT]))
+        w = 2.0 * np.pi * self.cfg.live_bandwidth_hz
+        # the state one step before sample 0: the filter predicts before its first update
+        self._x[:] = (coef[0] - coef[1] * self.dt, coef[1])
+        self._p[:] = np.diag([r0, r0 * w * w])
+        self._st[_R_HAT] = r0
+        self._st[_INIT] = 1.0
+        return z
+
     def _time(self, g: np.ndarray | int) -> np.ndarray:
         return self._t_first + np.asarray(g, dtype=float) * self.dt
 
@@ -1337,6 +1379,10 @@ class MassEstimator:
             kg, t0_s = self._pending_kg, self._pending_t0
             self._pending_kg = np.empty(0)
         z = self._decimate(kg - self.tare_kg, float(t0_s))
+        if self._start_z is not None:
+            z = self._start_fit(z)
+            if z is None:
+                return MassBlock.empty()
         n = z.size
         g_first = self._g_next
         self._g_next += n

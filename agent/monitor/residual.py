@@ -429,17 +429,18 @@ class SupportMonitor:
         the newest live estimate complete by then (held: carried forward with the filter's
         dM/dt made the f_n error of tests/monitor/test_residual.py larger, the pulses being in
         that rate). An estimate of estimator sample j is complete at the last grid sample it
-        averages, and not before the tare calibration ends; so the value at a grid sample
-        never depends on how the blocks were cut (an interpolation between estimates would, at
-        each call's end). The hold lags by up to 1.5 estimator intervals (30 ms; 0.06 % of M
-        at full scale). Before the first estimate: the sum less the tare once known, else half
-        the capacity."""
+        averages, and not before the tare calibration and the live filter's start fit end; so
+        the value at a grid sample never depends on how the blocks were cut (an interpolation
+        between estimates would, at each call's end). The hold lags by up to 1.5 estimator
+        intervals (30 ms; 0.06 % of M at full scale). Before the first estimate: the sum less
+        the tare once known, else half the capacity."""
         g1 = self._g_done + raw.size  # grid samples done after this call
         d = self.mass.decim
         if mb.live_time_s.size:
             j1 = self.mass._g_next
             j = np.arange(j1 - mb.live_time_s.size, j1)
-            ready = np.maximum((j + 1) * d - 1, self._tare_ready_g)
+            first = max(self._tare_ready_g, self.mass.start_n * d - 1)  # the start fit's end
+            ready = np.maximum((j + 1) * d - 1, first)
             # (bounded by the trim below: one call's estimates and the one before them)
             self._mass_ready = np.concatenate([self._mass_ready, ready])
             self._mass_m = np.concatenate([self._mass_m, mb.live_ore_mass_kg])

@@ -315,3 +315,24 @@ def test_bad_input_rejected():
         est.update(np.zeros(10), 0.0, tray_kg=np.zeros((3, 2)), tray_t0_s=0.0)
     with pytest.raises(mass.MassConfigError):
         mass.MassConfig(capacity_kg=2500.0, tray_noise_kg=0.0)
+
+
+# (opening, seed, start s): the start that failed CI (an agent's monitor restarted after its
+# driver was killed, model-400 seed 2, 18.2 s: a pulse trough read as a filling, the mass
+# held 86 kg high for 2 s), and starts across a discharge of a run not looked at while fixing.
+MID_STARTS = [("model-400", 2, 18.2)] + [("model-250", 8, s) for s in np.arange(3.0, 40.0, 4.1)]
+
+
+@pytest.mark.parametrize("key", [(n, s) for n, s, _ in MID_STARTS[:1]] + [("model-250", 8)])
+def test_monitor_started_mid_discharge_converges_within_two_seconds(key):
+    """A monitor may start at any moment (an agent joining, or restarting after a stream
+    break): 2 s after its first sample the settled mass is within 2 % of capacity."""
+    sc, lc, tray, tr = _run(*key)
+    trr = sc.instruments.tray_rate_hz
+    for start in [s for n, seed, s in MID_STARTS if (n, seed) == key]:
+        i0, j0 = round(start * FS), round(start * trr)
+        est = mass.estimate_mass(lc[i0:], FS, _model_config(sc), t0_s=start,
+                                 tray_kg=tray[j0:], tray_rate_hz=trr, tray_t0_s=start)  # fmt: skip
+        sel = (est.time_s >= start + 2.0) & (est.time_s < start + 8.0)
+        err = np.abs(est.ore_mass_kg[sel] - _truth_at(tr, "ore_mass", est.time_s[sel]))
+        assert sel.sum() > 200 and err.max() < 0.02 * sc.bin.capacity_kg, (start, err.max())
