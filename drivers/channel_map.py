@@ -12,6 +12,7 @@ Nothing here talks to a device or reads a file: names in, :class:`ChannelSpec` o
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 import tomllib
@@ -97,7 +98,10 @@ _FIELDS = {
     "noise_rms",
     "beside_load_cell",
 }
-_TOP = {"bin_id", "block_s", "sample_rate_hz", "channel", "run"}
+_TOP = {"bin_id", "block_s", "sample_rate_hz", "channel", "run", "bin"}
+# [bin]: the bin the device serves, as wire.BinDescription (units in the field names)
+_BIN_FIELDS = {f.name: f for f in dataclasses.fields(wire.BinDescription)}
+_BIN_REQUIRED = ("capacity_kg", "stationary_mass_kg", "stiffness_n_per_m")
 
 
 class MapError(SiloquakeError, ValueError):
@@ -187,6 +191,7 @@ class ChannelMap:
     sample_rate_hz: float | None = None
     run: dict = field(default_factory=dict)
     path: str = ""
+    bin: wire.BinDescription | None = None  # the map's [bin] table: served in RunInfo.bin
 
     def signals(self) -> list[str]:
         return [e["signal"] for e in self.entries]
@@ -216,7 +221,42 @@ def merge_maps(maps: list[ChannelMap]) -> ChannelMap:
         if key != "sample_rate_hz" and values:
             data[key] = values.pop()
     data["run"] = {k: v for m in maps for k, v in m.run.items()}
+    bins = [m.bin for m in maps if m.bin is not None]
+    if any(b != bins[0] for b in bins):
+        raise MapError("the maps describe the bin ([bin]) differently")
+    if bins:
+        data["bin"] = dataclasses.asdict(bins[0])
     return parse_map(data, " + ".join(m.path for m in maps))
+
+
+def parse_bin(table, path: str) -> wire.BinDescription:
+    """A map's ``[bin]`` table: ``wire.BinDescription`` field names and types (capacity,
+    stationary mass and vertical stiffness required). Values are checked by the agent, which
+    receives them in ``RunInfo.bin`` and checks them as it checks its own ``[bin]`` section."""
+    where = f"{path}: [bin]"
+    if not isinstance(table, dict):
+        raise MapError(f"{where} is not a table")
+    bad = set(table) - set(_BIN_FIELDS)
+    if bad:
+        raise MapError(f"{where}: unknown field(s) {sorted(bad)}; known: {sorted(_BIN_FIELDS)}")
+    missing = [k for k in _BIN_REQUIRED if k not in table]
+    if missing:
+        raise MapError(f"{where}: {', '.join(missing)} required")
+    values = {}
+    for key, value in table.items():
+        kind = _BIN_FIELDS[key].type
+        if kind == "str":
+            ok = isinstance(value, str)
+        elif kind == "bool":
+            ok = isinstance(value, bool)
+        else:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+            ok = ok and math.isfinite(value)
+        if not ok:
+            raise MapError(f"{where}: {key} must be a {kind if kind != 'float' else 'number'}, "
+                           f"not {value!r}")  # fmt: skip
+        values[key] = float(value) if kind == "float" else value
+    return wire.BinDescription(**values)
 
 
 def parse_map(data: dict, path: str = "<map>") -> ChannelMap:
@@ -263,6 +303,7 @@ def parse_map(data: dict, path: str = "<map>") -> ChannelMap:
         sample_rate_hz=rate,
         run=dict(data.get("run", {})),
         path=path,
+        bin=parse_bin(data["bin"], path) if "bin" in data else None,
     )
 
 

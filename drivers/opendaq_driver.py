@@ -486,6 +486,7 @@ class OpenDaqDriver:
                 run.get("description", f"openDAQ device {self.connection} ({self.device_id})")
             ),
             channels=self.channel_infos(),
+            bin=self.cmap.bin if self.cmap is not None else None,
         )
 
     # ---------------------------------------------------------------- data

@@ -507,6 +507,7 @@ def import_logs(
         start_ns=first_ns,
         description=str(run_meta.get("description", f"imported from {files}")),
         channels=infos,
+        bin=cmap.bin if cmap else None,
     )
     tmp = f"{output}.tmp-{os.getpid()}"
     sink = RecordingSink(

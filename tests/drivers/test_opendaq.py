@@ -6,6 +6,7 @@ tracker; a recording of an acquire run replays into the agent."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import subprocess
 import sys
@@ -20,7 +21,7 @@ from scipy.optimize import curve_fit
 opendaq = pytest.importorskip("opendaq")
 
 from drivers import wire  # noqa: E402
-from drivers.channel_map import G_M_S2, MapError, load_map, parse_map  # noqa: E402
+from drivers.channel_map import G_M_S2, MapError, load_map, merge_maps, parse_map  # noqa: E402
 from drivers.continuity import LOST, ContinuityTracker  # noqa: E402
 from drivers.opendaq_driver import DeviceError, OpenDaqDriver  # noqa: E402
 from drivers.transport import free_port  # noqa: E402
@@ -299,6 +300,33 @@ def test_documented_maps_reproduce_the_sensor_table():
         assert (info.range_min, info.range_max) == pytest.approx(
             (ref.range_min, ref.range_max), rel=1e-5
         )
+    # Its [bin] table is the simulated drivers' description of the same bin.
+    from drivers.sim_drivers import bin_description
+
+    ref_bin = dataclasses.asdict(bin_description(get_scenario("model-400")))
+    for f, v in dataclasses.asdict(cmap.bin).items():
+        assert v == (pytest.approx(ref_bin[f], rel=1e-4) if isinstance(v, float) else ref_bin[f]), f
+
+
+def test_bin_table_errors_name_the_field():
+    ch = accel_map()["channel"]
+    need = {"capacity_kg": 2500.0, "stationary_mass_kg": 175.0, "stiffness_n_per_m": 4.55e6}
+    assert parse_map({"channel": ch, "bin": need}).bin.capacity_kg == 2500.0
+    for table, match in (
+        ({"capacity_kg": 2500.0}, "stationary_mass_kg, stiffness_n_per_m required"),
+        ({**need, "capacity_t": 2.5}, r"unknown field\(s\) \['capacity_t'\]"),
+        ({**need, "capacity_kg": "2.5 t"}, "capacity_kg must be a number, not '2.5 t'"),
+        ({**need, "has_tray": 1}, "has_tray must be a bool"),
+        ({**need, "capacity_kg": float("nan")}, "capacity_kg must be a number"),
+    ):
+        with pytest.raises(MapError, match=match):
+            parse_map({"channel": ch, "bin": table}, "m.toml")
+    a = parse_map({"channel": ch, "bin": need}, "a.toml")
+    b = parse_map(
+        {"channel": accel_map(("AI1",))["channel"], "bin": {**need, "damping_ratio": 0.05}}
+    )
+    with pytest.raises(MapError, match=r"describe the bin \(\[bin\]\) differently"):
+        merge_maps([a, b])
 
 
 def test_acquire_recording_replays_into_the_agent(tmp_path, served_device):
@@ -313,6 +341,8 @@ def test_acquire_recording_replays_into_the_agent(tmp_path, served_device):
     port, _procs, start = served_device
     start("--channels", "4", "--amplitude", "0.2", "--frequency", "1.5")
     cmap = parse_map(accel_map(("AI0", "AI1", "AI2", "AI3")))
+    cmap.bin = wire.BinDescription(capacity_kg=3.0e6, stationary_mass_kg=4.0e5,
+                                   stiffness_n_per_m=2.0e9, label="site bin")  # fmt: skip
     out = str(tmp_path / "acquire.mcap")
     ep = f"tcp/127.0.0.1:{free_port()}"
     sent = 0
@@ -346,6 +376,7 @@ def test_acquire_recording_replays_into_the_agent(tmp_path, served_device):
         }
         assert {i.sensitivity_unit for i in infos.values()} == {"V/(m/s^2)"}
         assert rec.runs()[0].scenario == "acquire"
+        assert rec.runs()[0].bin == cmap.bin  # the map's [bin], through Zenoh and the file
     runtime = replay_into_agent(out, config=AgentConfig(), hht=False)
     assert runtime.summary.blocks == sent
     expected_rms = 0.2 / 0.1 * G_M_S2 / math.sqrt(2)
