@@ -64,8 +64,10 @@ class QualityChange:
 @dataclass
 class _Channel:
     state: str = "ok"
-    last_end_s: float = 0.0
-    last_seen_s: float = 0.0  # the run's "now" when the channel last delivered a block
+    # -inf / NaN until the channel delivers: a channel known from the metadata only is not a
+    # time (an agent joining mid-run saw "40 s ahead" and "no data since 0.0 s")
+    last_end_s: float = -math.inf
+    last_seen_s: float = math.nan  # the run's "now" when the channel last delivered a block
     flat_since_s: float | None = None
     last_value: float = np.nan
     hold_s: float = 0.0  # sticky states stay until this time before going back to ok
@@ -153,6 +155,7 @@ class QualityMonitor:
     clock_offset_s: float = 2.0  # a channel this far from the others' median time is ``clock``
     channels: dict[str, _Channel] = field(default_factory=dict)
     latest_s: float = 0.0
+    first_s: float | None = None  # run time of the first block judged: "since" of the others
 
     def configure(self, info: wire.ChannelInfo) -> None:
         """Take a channel's metadata: its range (for pinned samples), noise, quantity."""
@@ -170,14 +173,16 @@ class QualityMonitor:
         """Judge one decoded block (``t0_s``: its first-sample time on the run's clock, s)."""
         ch = self.channels.get(block.key)
         if ch is None:
-            ch = self.channels[block.key] = _Channel(last_seen_s=self.latest_s)
+            ch = self.channels[block.key] = _Channel()
+        if self.first_s is None:
+            self.first_s = self.latest_s = t0_s
         end_s = t0_s + block.n / block.sample_rate_hz
         kind = getattr(continuity_note, "kind", None)
         prev_end_s = ch.last_end_s
         ch.last_end_s = max(ch.last_end_s, end_s)
         # The run's "now" is the median channel's latest data, so one block with a wild
         # timestamp cannot make every other channel look silent.
-        ends = sorted(c.last_end_s for c in self.channels.values())
+        ends = sorted(c.last_end_s for c in self.channels.values() if c.last_end_s > -math.inf)
         self.latest_s = max(self.latest_s, ends[len(ends) // 2])
         ch.last_seen_s = self.latest_s
         offset_s = end_s - self.latest_s
@@ -335,11 +340,14 @@ class QualityMonitor:
     def tick(self) -> list[QualityChange]:
         """Mark channels that fell silent while the rest of the run went on."""
         out = []
+        if self.first_s is None:
+            return out  # no data at all yet: nothing to be silent against
         for key, ch in self.channels.items():
-            if ch.state != "silent" and self.latest_s - ch.last_seen_s > self.silent_after_s:
-                out += self._set(
-                    self.latest_s, key, ch, "silent", f"no data since {ch.last_seen_s:.1f} s"
-                )
+            # a channel that never delivered is silent since the first block of the run
+            seen = ch.last_seen_s if math.isfinite(ch.last_seen_s) else self.first_s
+            if ch.state != "silent" and self.latest_s - seen > self.silent_after_s:
+                since = f"{seen:.1f} s" if math.isfinite(ch.last_seen_s) else "the start"
+                out += self._set(self.latest_s, key, ch, "silent", f"no data since {since}")
         return out
 
     def _set(

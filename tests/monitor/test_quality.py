@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from agent.monitor.quality import QualityMonitor
 from drivers import wire
@@ -85,3 +86,25 @@ def test_malformed_payload_reported_once_per_key():
     again = mon.observe_malformed(1.1, "silo/b/ni/accel/x", "bad bytes")
     assert [c.state for c in first] == ["malformed"] and again == []
     assert mon.bad_channels() == ["silo/b/ni/accel/x"]
+
+
+def test_joining_mid_run_flags_nothing_while_the_channels_catch_up():
+    """An agent started 40 s into a run knows every channel from the metadata before any data;
+    the drivers' caches then deliver them in acquisition order. No channel is a clock fault (the
+    run's "now" is that of the channels that delivered, not 0 s); one announced channel that
+    never delivers is silent from the first block on, and says so."""
+    mon, tr = QualityMonitor(silent_after_s=2.0), ContinuityTracker()
+    names = [f"c{i}" for i in range(7)]
+    for name in names:
+        mon.configure(wire.ChannelInfo(bin_id="b", source="ni", device_id="d", channel_id=name,
+                                       quantity="accel", sample_rate_hz=RATE))  # fmt: skip
+    first = {name: 400 if name < "c2" else 401 for name in names}  # in blocks of 0.1 s
+    merged = sorted(
+        (b for name in names[:-1] for b in blocks(name, 520 - first[name], start_seq=first[name])),
+        key=lambda b: (b.t0_ns, b.channel_id),
+    )
+    changes = feed(mon, tr, merged)
+    assert [(c.key[-2:], c.state, c.detail) for c in changes] == [
+        ("c6", "silent", "no data since the start")
+    ]
+    assert changes[0].t_s == pytest.approx(42.1, abs=0.15)
