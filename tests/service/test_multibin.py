@@ -157,6 +157,14 @@ def fleet_run(tmp_path_factory):
                 _cli("status", "--json", "--connect", ep), capture_output=True, text=True,
                 timeout=60, cwd=ROOT,
             )  # fmt: skip
+            # The truth at the acquisition time of each mass the command printed: the bins
+            # discharge at up to 90 kg/s while the command starts, so its masses are not the
+            # snapshot's.
+            cmd_truth = {}
+            if cmd.returncode == 0:
+                for row in json.loads(cmd.stdout.strip().splitlines()[-1])["bins"]:
+                    t_ns = round(row["mass_time_s"] * 1e9)
+                    cmd_truth[row["bin_id"]] = truth.at(row["bin_id"], t_ns)
             # A bin whose agent stops is listed as down while its drivers still answer.
             procs["agent-tloB"].terminate()
             procs["agent-tloB"].wait(30)
@@ -175,6 +183,7 @@ def fleet_run(tmp_path_factory):
             "rows": snapshot,
             "truth": masses,
             "cmd": cmd,
+            "cmd_truth": cmd_truth,
             "after": {r.bin_id: r for r in after},
             "seen": seen,
             "logs": tmp,
@@ -247,7 +256,8 @@ def test_status_command_json_and_a_stopped_agent_shows_as_down(fleet_run):
     assert set(bins) == set(BINS)
     for b, row in bins.items():
         assert row["agent"] == "alive"
-        assert abs(row["ore_mass_kg"] - fleet_run["rows"][b].ore_mass_kg) < 200.0
+        tol = max(MASS_TOL_KG, 3.0 * row["ore_mass_sigma_kg"])
+        assert abs(row["ore_mass_kg"] - fleet_run["cmd_truth"][b]) < tol, (b, row)
         assert row["ore_mass_sigma_kg"] > 0
     assert any(a["rule"] == "quake_level" for a in bins["tloA"]["alerts"])
     after = fleet_run["after"]
