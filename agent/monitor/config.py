@@ -45,7 +45,9 @@ class BinConfig:
     capacity_kg: float = 2500.0  # ore the bin holds when full
     tare_from_data: bool = False  # calibrate the tare from an empty-bin period instead
     lateral_stiffness_ratio: float = 0.1  # lateral / vertical stiffness (DOMAIN: about 1/10)
-    resonance_min_m_s2: float = 0.05  # HHT band amplitude below which resonance is not judged
+    # The resonance rule judges a mode while the pulse harmonic nearest it amplifies at least
+    # this much (agent.monitor.resonance: D(r); 5 at 2 %: |r - 1| within about 10 %).
+    resonance_min_amplification: float = 5.0
     # The flow scale and instruments: the mass estimator's settings follow from these
     # (agent.monitor.mass.MassConfig.for_bin, docs/estimator.md "Settings from the bin").
     rated_outflow_kg_s: float = 80.0  # gate fully open (model: 2 t in 25 s at 400 mm)
@@ -104,10 +106,11 @@ DEFAULT_RULES: tuple[RuleConfig, ...] = (
                clear_duration_s=3.0, vote=3.0,
                description="quake-band acceleration RMS on the structure ringing up towards "
                            "the alarm level (the alarm's first stage), m/s^2"),
-    RuleConfig("resonance", raise_level=0.1, clear_level=0.15, min_duration_s=2.0,
-               clear_duration_s=3.0, above=False,
-               description="dominant pulsation frequency within this fraction of a natural "
-                           "frequency"),
+    RuleConfig("resonance", raise_level=0.3, clear_level=0.15, min_duration_s=0.5,
+               clear_duration_s=3.0,
+               description="lock-in: share of the excitation's power within +-2 zeta f_n of a "
+                           "natural frequency (vertical, lateral) that a pulse harmonic sits "
+                           "at"),
     RuleConfig("stiffness_loss", raise_level=0.85, clear_level=0.92, severity=Severity.ALARM,
                min_duration_s=2.0, clear_duration_s=5.0, above=False,
                description="identified support stiffness as a fraction of the configured "
@@ -212,6 +215,9 @@ def check_bin(b: BinConfig, where: str = "bin") -> BinConfig:
     if not 0 < b.lateral_stiffness_ratio <= 10:
         raise ConfigError(f"{where}.lateral_stiffness_ratio must be in (0, 10], got "
                           f"{b.lateral_stiffness_ratio}")  # fmt: skip
+    if not b.resonance_min_amplification >= 1:
+        raise ConfigError(f"{where}.resonance_min_amplification must be >= 1, got "
+                          f"{b.resonance_min_amplification}")  # fmt: skip
     if not 0 < b.opening_decay_s <= 60:
         raise ConfigError(f"{where}.opening_decay_s must be in (0, 60], got {b.opening_decay_s}")
     if not 1 <= b.opening_level_factor <= 10:

@@ -15,8 +15,9 @@ Data flow per block:
 * load cells (summed over LC1..LC4 block by block) and tray: the support monitor
   (``agent.monitor.residual.SupportMonitor``): remaining mass, flow, state, motion, support
   residual, reconstructed excitation, thesis comparison, identified stiffness and natural frequency;
+  from the excitation, the pulse rate and each mode's lock-in (``agent.monitor.resonance``);
 * rules (``agent.monitor.alerts``) on the structure channels' levels (weighted vote), on the
-  identified stiffness and residual, on HHT dominant frequency against the natural frequencies, and
+  identified stiffness and residual, on the excitation's lock-in at the natural frequencies, and
   on sensor health.
 """
 
@@ -36,6 +37,7 @@ from agent.monitor.levels import Level, LevelTracker
 from agent.monitor.mass import STATE_DISCHARGING, STATE_DISCHARGING_FILLING
 from agent.monitor.quality import BAD_STATES, LoadShareMonitor, QualityChange, QualityMonitor
 from agent.monitor.residual import MonitorBlock, MonitorConfig, SupportMonitor
+from agent.monitor.resonance import ResonanceBlock, ResonanceConfig, ResonanceTracker
 from drivers import continuity, wire
 from drivers.constants import GRAVITY_M_S2
 from drivers.continuity import ContinuityTracker
@@ -48,6 +50,10 @@ RULE_TICK_S = 0.1  # cadence of the rules fed from the support monitor
 STRAGGLER_BLOCKS = 20  # how long a group waits for a late channel (2 s of 0.1 s reads)
 LC_SILENCE_S = 2.0  # motion more than this ahead of the last load-cell read is not buffered
 FLOW_SETTLE_S = 2.0  # a (re)started support monitor's flow state settles (measured: 0.7 s)
+RESONANCE_MODES = ("vertical", "lateral")  # the rule's channels: the modes the agent knows
+# Floor of the pulse detector's slope hysteresis over (2 pi lowpass x the load-cell noise floor):
+# above the reconstructed force's noise with the gate shut (model bin, seeds 3-4).
+PULSE_SLOPE_FLOOR = 2.6
 CLOCK_TOLERANCE_S = 1e-3  # a block starting this far from where its channel left off is a break
 
 # Mass status (series ``mass_status`` and rule ``mass_degraded``).
@@ -155,6 +161,7 @@ class BinPipeline:
         self._live: set[str] = set()
         self._seen_keys: set[str] = set()
         self._natural_hz = math.nan
+        self.resonance: ResonanceTracker | None = None  # with the support monitor
         # Gate openings and closings seen by the live flow state (times, s), and how far the
         # flow state is known (end of the last load-cell read fed to the monitor).
         self._flow_changes: list[float] = []
@@ -359,7 +366,6 @@ class BinPipeline:
                 # The engine finds gaps from t0 itself (the decimated blocks have no seq).
                 for res in a.hht.update(t_first_ns, a.decimator.rate_out_hz, y):
                     step.spectra.append((block.channel_id, res))
-            step.alerts += self._resonance(step.spectra)
         if a.eom and self.monitor is not None:  # without load cells there is nothing to pair
             self._eom[block.first_sample_index][block.channel_id] = block
             step.extend(self._force())
@@ -431,22 +437,6 @@ class BinPipeline:
             if was is not None and (was in discharging) != (st in discharging) and t >= settled_s:
                 self._flow_changes = [*self._flow_changes[-3:], float(t)]
             self._flow_state = int(st)
-
-    def _resonance(self, spectra: list[tuple[str, WindowResult]]) -> list[AlertEvent]:
-        events: list[AlertEvent] = []
-        if not math.isfinite(self._natural_hz):
-            return events
-        lateral = self._natural_hz * math.sqrt(self.config.bin.lateral_stiffness_ratio)
-        for cid, res in spectra:
-            if cid not in self._live:
-                events += self.alerts.update(self._t(res.t_end_ns), "resonance", {cid: math.nan})
-                continue
-            f = res.dominant_freq_hz
-            gap = math.nan  # too little quake-band amplitude to judge: no vote
-            if math.isfinite(f) and res.band_amplitude > self.config.bin.resonance_min_m_s2:
-                gap = min(abs(f - fn) / fn for fn in (self._natural_hz, lateral))
-            events += self.alerts.update(self._t(res.t_end_ns), "resonance", {cid: gap})
-        return events
 
     # ---------------------------------------------------------------- load cells + EOM
     def _force(self) -> Step:
@@ -605,6 +595,7 @@ class BinPipeline:
         self._lc_next_s = None
         self._eom_next_s = None
         self._flow_state = None
+        self.resonance = None
         self.monitor_restarts += 1
 
     def _take_tray(self, until_s: float) -> tuple[np.ndarray | None, float | None]:
@@ -641,7 +632,10 @@ class BinPipeline:
             fn_id = float(out.natural_freq_hz[-1])
             fn_ok = bool(out.excited[-1]) and math.isfinite(fn_id) and fn_id > 0
             self._natural_hz = fn_id if fn_ok else float(out.natural_freq_nominal_hz[-1])
-            step.alerts += self._monitor_rules(out)
+            res = self._resonance_step(out)
+            step.series.append(Series("pulse_rate", "freq", t0, rate, res.pulse_rate_hz))
+            self.latest["pulse_rate"] = float(res.pulse_rate_hz[-1])
+            step.alerts += self._monitor_rules(out, res)
         mb = out.mass_block
         if mb is not None and mb.time_s.size:
             rate = self.monitor.mass.fe
@@ -685,7 +679,24 @@ class BinPipeline:
         excess = max(ore - b.capacity_kg, -ore, 0.0) / b.capacity_kg
         return self.alerts.update(float(mb.live_time_s[-1]), "bin_config", {"bin": excess})
 
-    def _monitor_rules(self, out: MonitorBlock) -> list[AlertEvent]:
+    def _resonance_step(self, out: MonitorBlock) -> ResonanceBlock:
+        """Pulse rate and lock-in from the reconstructed excitation, against the vertical mode
+        (identified when the bin moves enough, else nominal) and the lateral one
+        (``bin.lateral_stiffness_ratio``: f_lat = f_n sqrt(k_lat / k))."""
+        b = self.config.bin
+        if self.resonance is None:
+            lp = ResonanceConfig.lowpass_hz
+            floor = PULSE_SLOPE_FLOOR * 2.0 * math.pi * lp * self.monitor.cfg.noise_floor_n
+            cfg = ResonanceConfig(damping_ratio=max(b.damping_ratio, 1e-3), min_slope_n_s=floor)
+            self.resonance = ResonanceTracker(cfg, self.monitor.grid_rate_hz, len(RESONANCE_MODES))
+        fn_id = out.natural_freq_hz
+        with np.errstate(invalid="ignore"):
+            ok = out.excited & np.isfinite(fn_id) & (fn_id > 0)
+        fn = np.where(ok, fn_id, out.natural_freq_nominal_hz)
+        modes = np.vstack([fn, fn * math.sqrt(b.lateral_stiffness_ratio)])
+        return self.resonance.update(out.time_s, out.excitation_n, modes)
+
+    def _monitor_rules(self, out: MonitorBlock, res: ResonanceBlock) -> list[AlertEvent]:
         """Rules on the monitor's grid, evaluated at the first grid sample of each RULE_TICK_S."""
         events: list[AlertEvent] = []
         k_nominal = self.config.bin.stiffness_n_per_m
@@ -696,10 +707,20 @@ class BinPipeline:
         # the dynamic reaction (a rocking couple no longer cancels): while the load cells are
         # degraded the support rules get no vote (NaN withdraws it) rather than false alarms.
         degraded = self.mass_status != MASS_OK
+        d_min = self.config.bin.resonance_min_amplification
         for j in new:
+            t = float(out.time_s[j])
+            # Each mode's lock-in share votes while a pulse harmonic amplifies there (NaN: no
+            # pulse rate, or the pulses far from the mode); not on a sum of three cells.
+            lock = {
+                mode: float(res.lock_in[m, j])
+                if not degraded and res.amplification[m, j] >= d_min
+                else math.nan
+                for m, mode in enumerate(RESONANCE_MODES)
+            }
+            events += self.alerts.update(t, "resonance", lock)
             if not out.excited[j]:
                 continue  # too little motion to identify anything: no vote
-            t = float(out.time_s[j])
             ratio = math.nan if degraded else float(out.stiffness_n_m[j] / k_nominal)
             residual = math.nan if degraded else float(out.residual_norm[j])
             events += self.alerts.update(t, "stiffness_loss", {"support": ratio})

@@ -236,7 +236,7 @@ toml_values = st.one_of(
 )
 CONFIG_KEYS = {
     "bin": ["id", "stationary_mass_kg", "stiffness_n_per_m", "damping_ratio", "capacity_kg",
-            "tare_from_data", "lateral_stiffness_ratio", "resonance_min_m_s2", "bogus"],
+            "tare_from_data", "lateral_stiffness_ratio", "resonance_min_amplification", "bogus"],
     "hht": ["window_s", "hop_s", "quake_band_hz", "max_channels"],
     "channels": ["eom", "structure", "ignore"],
     "alerts.quake_level": ["raise", "clear", "severity", "min_duration_s", "clear_duration_s",
