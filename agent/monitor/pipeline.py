@@ -51,9 +51,6 @@ STRAGGLER_BLOCKS = 20  # how long a group waits for a late channel (2 s of 0.1 s
 LC_SILENCE_S = 2.0  # motion more than this ahead of the last load-cell read is not buffered
 FLOW_SETTLE_S = 2.0  # a (re)started support monitor's flow state settles (measured: 0.7 s)
 RESONANCE_MODES = ("vertical", "lateral")  # the rule's channels: the modes the agent knows
-# Floor of the pulse detector's slope hysteresis over (2 pi lowpass x the load-cell noise floor):
-# above the reconstructed force's noise with the gate shut (model bin, seeds 3-4).
-PULSE_SLOPE_FLOOR = 2.6
 CLOCK_TOLERANCE_S = 1e-3  # a block starting this far from where its channel left off is a break
 
 # Mass status (series ``mass_status`` and rule ``mass_degraded``).
@@ -685,9 +682,8 @@ class BinPipeline:
         (``bin.lateral_stiffness_ratio``: f_lat = f_n sqrt(k_lat / k))."""
         b = self.config.bin
         if self.resonance is None:
-            lp = ResonanceConfig.lowpass_hz
-            floor = PULSE_SLOPE_FLOOR * 2.0 * math.pi * lp * self.monitor.cfg.noise_floor_n
-            cfg = ResonanceConfig(damping_ratio=max(b.damping_ratio, 1e-3), min_slope_n_s=floor)
+            cfg = ResonanceConfig.for_noise(self.monitor.cfg.noise_floor_n,
+                                            max(b.damping_ratio, 1e-3))  # fmt: skip
             self.resonance = ResonanceTracker(cfg, self.monitor.grid_rate_hz, len(RESONANCE_MODES))
         fn_id = out.natural_freq_hz
         with np.errstate(invalid="ignore"):

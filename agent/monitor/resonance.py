@@ -12,8 +12,8 @@ rate the ore pulses.
    steeply, the arrest being the fastest change of the force. Successive pulses overlap (their
    spacing is a few pulse widths), so the force itself often shows two pulses as one swing; its
    slope separates them. The onset of a pulse is a peak of ``dF/dt`` (the force through a
-   second-order low-pass at ``lowpass_hz``, first difference): a maximum that the slope rose
-   to and fell back from by more than ``d`` (``threshold_fraction`` x the slope's
+   second-order low-pass at ``lowpass_hz``, first difference): a maximum above ``+d`` that the
+   slope rose to and fell back from by more than ``d`` (``threshold_fraction`` x the slope's
    exponentially weighted RMS, floored at ``min_slope_n_s``: offset-free, unlike a level
    trigger), its time refined by a parabola through three samples. The rate is ``1 / median``
    of the last ``n_intervals`` onset intervals (a missed or doubled pulse moves one interval,
@@ -64,6 +64,10 @@ _S_EXT_M1 = 10  # the sample before the running maximum (N)
 _S_NEXT = 11  # 1: the next sample refines the maximum's time
 _N_S = 12
 _MAX_RING = 64
+# Floor of the slope hysteresis over (2 pi lowpass_hz x the load-cell noise floor): above the
+# reconstructed force's noise with the gate shut and in weak 200-250 mm flow. Chosen on model-bin
+# seeds 3-4 (at half of it the 200 mm rate came out 23 % high); no test or bench seed.
+SLOPE_FLOOR_FACTOR = 5.0
 
 
 @dataclass(frozen=True)
@@ -74,8 +78,9 @@ class ResonanceConfig:
     min_slope_n_s : floor of the peak hysteresis d (N/s), above the slope of the force's noise.
     threshold_fraction : d / RMS of the slope.
     rms_window_s : time constant of the slope RMS behind d (s).
-    lowpass_hz : corner of the low-pass before the slope (the vertical mode's lock-ins reach
-        about 12 Hz mid-discharge on the model bin).
+    lowpass_hz : corner of the low-pass before the slope: above the pulse rates (the vertical
+        mode's lock-ins reach about 12 Hz mid-discharge on the model bin), below the lower
+        hopper's local mode (35 Hz), whose ringing would add peaks.
     n_intervals, min_intervals : onset intervals the median takes at most / needs at least.
     max_age_s : onsets older than this leave the median (s).
     stale_periods : no onset for this many periods (and at least 1 s): rate NaN.
@@ -85,8 +90,8 @@ class ResonanceConfig:
 
     damping_ratio: float = 0.02
     min_slope_n_s: float = 2000.0
-    threshold_fraction: float = 0.25
-    lowpass_hz: float = 25.0
+    threshold_fraction: float = 0.8
+    lowpass_hz: float = 12.0
     rms_window_s: float = 2.0
     n_intervals: int = 6
     min_intervals: int = 3
@@ -111,6 +116,13 @@ class ResonanceConfig:
                 raise ValueError(f"{name} must be positive")
         if not self.max_rate_hz > self.min_rate_hz:
             raise ValueError("max_rate_hz must exceed min_rate_hz")
+
+    @classmethod
+    def for_noise(cls, noise_floor_n: float, damping_ratio: float) -> ResonanceConfig:
+        """Defaults with the slope floor from the force's noise floor (N RMS, the support
+        monitor's ``MonitorConfig.noise_floor_n``)."""
+        floor = SLOPE_FLOOR_FACTOR * 2.0 * math.pi * cls.lowpass_hz * noise_floor_n
+        return cls(damping_ratio=damping_ratio, min_slope_n_s=floor)
 
     @property
     def resonator_damping(self) -> float:
@@ -187,13 +199,22 @@ def _onset_kernel(t, x, a_ms, frac, floor, ring, st, n_int, min_int, max_age, st
                 st[_S_EXT_M1] = st[_S_PREV_X]
                 st[_S_NEXT] = 1.0
             elif xi < st[_S_EXT] - d:
-                # a peak: the force rose by more than d and fell back by more than d
+                # a turn: the slope rose by more than d and fell back by more than d; a pulse
+                # only if the force rose at least d fast (between isolated pulses the slope
+                # climbs from the last pulse's negative lobe back to zero, not above)
+                st[_S_SEEK_PEAK] = 0.0
+                st[_S_NEXT] = 0.0
+                if st[_S_EXT] <= 0.3 * d:
+                    st[_S_EXT] = xi
+                    st[_S_MS] = (1.0 - a_ms) * st[_S_MS] + a_ms * xi * xi
+                    st[_S_PREV_X] = xi
+                    st[_S_PREV_T] = ti
+                    out[i] = st[_S_RATE]
+                    continue
                 ring[int(st[_S_HEAD])] = st[_S_EXT_T]
                 st[_S_HEAD] = (st[_S_HEAD] + 1.0) % nring
                 st[_S_COUNT] = min(st[_S_COUNT] + 1.0, nring)
-                st[_S_SEEK_PEAK] = 0.0
                 st[_S_EXT] = xi
-                st[_S_NEXT] = 0.0
                 cnt = int(st[_S_COUNT])
                 head = int(st[_S_HEAD])
                 newest = ring[(head - 1) % nring]
@@ -293,6 +314,9 @@ class ResonanceTracker:
                                   dtype=np.float64)  # fmt: skip
         if t.shape != x.shape or x.ndim != 1:
             raise ValueError("time_s and force_n must be (n,) alike")
+        if x.size == 0:
+            e = np.empty((self.n_modes, 0))
+            return ResonanceBlock(t, x.copy(), e.astype(np.int64), e, e.copy(), e.copy())
         # the slope between samples, at the later one (NaN input: a gap in the slope, not a jump)
         lp, self._zi = signal.sosfilt(self._sos, np.nan_to_num(x), zi=self._zi)
         lp[~np.isfinite(x)] = np.nan
