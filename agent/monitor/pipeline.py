@@ -592,7 +592,8 @@ class BinPipeline:
         self._lc_next_s = None
         self._eom_next_s = None
         self._flow_state = None
-        self.resonance = None
+        if self.resonance is not None:
+            self.resonance.restart()
         self.monitor_restarts += 1
 
     def _take_tray(self, until_s: float) -> tuple[np.ndarray | None, float | None]:
@@ -682,8 +683,7 @@ class BinPipeline:
         (``bin.lateral_stiffness_ratio``: f_lat = f_n sqrt(k_lat / k))."""
         b = self.config.bin
         if self.resonance is None:
-            cfg = ResonanceConfig.for_noise(self.monitor.cfg.noise_floor_n,
-                                            max(b.damping_ratio, 1e-3))  # fmt: skip
+            cfg = ResonanceConfig(damping_ratio=max(b.damping_ratio, 1e-3))
             self.resonance = ResonanceTracker(cfg, self.monitor.grid_rate_hz, len(RESONANCE_MODES))
         fn_id = out.natural_freq_hz
         with np.errstate(invalid="ignore"):

@@ -14,8 +14,10 @@ rate the ore pulses.
    slope separates them. The onset of a pulse is a peak of ``dF/dt`` (the force through a
    second-order low-pass at ``lowpass_hz``, first difference): a maximum above ``+d`` that the
    slope rose to and fell back from by more than ``d`` (``threshold_fraction`` x the slope's
-   exponentially weighted RMS, floored at ``min_slope_n_s``: offset-free, unlike a level
-   trigger), its time refined by a parabola through three samples. The rate is ``1 / median``
+   exponentially weighted RMS, floored at ``noise_factor`` x the slope RMS of the quietest
+   second in the last ``noise_memory_s``: the noise of the reconstruction, learnt while the gate
+   is shut, whatever the bin's size; offset-free, unlike a level trigger), its time refined by a
+   parabola through three samples. The rate is ``1 / median``
    of the last ``n_intervals`` onset intervals (a missed or doubled pulse moves one interval,
    not the median), none older than ``max_age_s``; NaN before ``min_intervals`` intervals and
    once no onset came for ``stale_periods`` periods (the flow stopped).
@@ -62,12 +64,12 @@ _S_STARTED = 8  # 1 once a sample was seen
 _S_EXT_T = 9  # time of the running maximum (s)
 _S_EXT_M1 = 10  # the sample before the running maximum (N)
 _S_NEXT = 11  # 1: the next sample refines the maximum's time
-_N_S = 12
+_S_ACC = 12  # sum of squared slopes in the current noise second
+_S_ACC_N = 13  # samples in it
+_S_FLOOR = 14  # noise_factor x the quietest second's slope RMS (N/s); inf until one is known
+_S_NHEAD = 15  # next slot of the noise ring
+_N_S = 16
 _MAX_RING = 64
-# Floor of the slope hysteresis over (2 pi lowpass_hz x the load-cell noise floor): above the
-# reconstructed force's noise with the gate shut and in weak 200-250 mm flow. Chosen on model-bin
-# seeds 3-4 (at half of it the 200 mm rate came out 23 % high); no test or bench seed.
-SLOPE_FLOOR_FACTOR = 5.0
 
 
 @dataclass(frozen=True)
@@ -75,7 +77,11 @@ class ResonanceConfig:
     """Settings of :class:`ResonanceTracker` (SI).
 
     damping_ratio : modal damping ratio zeta of the modes judged (Table 6-2: 2 %).
-    min_slope_n_s : floor of the peak hysteresis d (N/s), above the slope of the force's noise.
+    min_slope_n_s : absolute floor of the peak hysteresis d (N/s), 0: none.
+    noise_factor, noise_memory_s : d is at least noise_factor x the slope RMS of the quietest
+        whole second in the last noise_memory_s (min statistics). 12 puts it above the noise of
+        weak 200-250 mm flow on the model bin (seeds 3-4, no test or bench seed; at 6 the 200 mm
+        rate came out 23 % high) and a third below typical pulse slopes at full scale.
     threshold_fraction : d / RMS of the slope.
     rms_window_s : time constant of the slope RMS behind d (s).
     lowpass_hz : corner of the low-pass before the slope: above the pulse rates (the vertical
@@ -89,7 +95,9 @@ class ResonanceConfig:
     """
 
     damping_ratio: float = 0.02
-    min_slope_n_s: float = 2000.0
+    min_slope_n_s: float = 0.0
+    noise_factor: float = 12.0
+    noise_memory_s: int = 120
     threshold_fraction: float = 0.8
     lowpass_hz: float = 12.0
     rms_window_s: float = 2.0
@@ -110,19 +118,14 @@ class ResonanceConfig:
             raise ValueError("min_intervals must be in [1, n_intervals]")
         if self.harmonics < 1:
             raise ValueError("harmonics must be >= 1")
-        for name in ("min_slope_n_s", "threshold_fraction", "lowpass_hz", "rms_window_s",
+        if not (self.min_slope_n_s >= 0 and 1 <= self.noise_memory_s <= 3600):
+            raise ValueError("min_slope_n_s must be >= 0 and noise_memory_s in [1, 3600]")
+        for name in ("noise_factor", "threshold_fraction", "lowpass_hz", "rms_window_s",
                      "max_age_s", "stale_periods", "min_rate_hz"):  # fmt: skip
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive")
         if not self.max_rate_hz > self.min_rate_hz:
             raise ValueError("max_rate_hz must exceed min_rate_hz")
-
-    @classmethod
-    def for_noise(cls, noise_floor_n: float, damping_ratio: float) -> ResonanceConfig:
-        """Defaults with the slope floor from the force's noise floor (N RMS, the support
-        monitor's ``MonitorConfig.noise_floor_n``)."""
-        floor = SLOPE_FLOOR_FACTOR * 2.0 * math.pi * cls.lowpass_hz * noise_floor_n
-        return cls(damping_ratio=damping_ratio, min_slope_n_s=floor)
 
     @property
     def resonator_damping(self) -> float:
@@ -169,8 +172,8 @@ def nearest_harmonic(
 
 
 @njit(cache=True)
-def _onset_kernel(t, x, a_ms, frac, floor, ring, st, n_int, min_int, max_age, stale, fmin,
-                  fmax, out):  # fmt: skip
+def _onset_kernel(t, x, a_ms, frac, floor, noise, n_sec, nfac, ring, st, n_int, min_int, max_age,
+                  stale, fmin, fmax, out):  # fmt: skip
     nring = ring.shape[0]
     for i in range(x.shape[0]):
         ti = t[i]
@@ -185,7 +188,16 @@ def _onset_kernel(t, x, a_ms, frac, floor, ring, st, n_int, min_int, max_age, st
             st[_S_EXT_T] = ti
             st[_S_PREV_X] = xi
             st[_S_PREV_T] = ti
-        d = max(frac * math.sqrt(st[_S_MS]), floor)
+        # min statistics of the noise: per whole second, the quietest in the ring
+        st[_S_ACC] += xi * xi
+        st[_S_ACC_N] += 1.0
+        if st[_S_ACC_N] >= n_sec:
+            noise[int(st[_S_NHEAD])] = st[_S_ACC] / st[_S_ACC_N]
+            st[_S_NHEAD] = (st[_S_NHEAD] + 1.0) % noise.shape[0]
+            st[_S_ACC] = 0.0
+            st[_S_ACC_N] = 0.0
+            st[_S_FLOOR] = nfac * math.sqrt(np.nanmin(noise))
+        d = max(frac * math.sqrt(st[_S_MS]), floor, st[_S_FLOOR])
         if st[_S_NEXT] == 1.0:
             # the sample after the running maximum: parabolic vertex through the three
             st[_S_NEXT] = 0.0
@@ -284,7 +296,8 @@ class ResonanceTracker:
 
     ``update(time_s, force_n, natural_hz)``: grid times (n,) s, the reconstructed excitation
     (n,) N (band-filtered, mean free), the natural frequency of each mode (n_modes, n) Hz.
-    Samples must be contiguous across calls (start a new tracker after a break).
+    Samples must be contiguous across calls (``restart()`` after a break). The noise is learnt
+    from the quiet seconds it has seen: until one (a shut gate) was seen, no pulse rate.
     """
 
     def __init__(self, config: ResonanceConfig, rate_hz: float, n_modes: int) -> None:
@@ -296,6 +309,9 @@ class ResonanceTracker:
         self._a_ms = min(1.0, 1.0 / (config.rms_window_s * self.rate_hz))
         self._ring = np.full(config.n_intervals + 1, np.nan)
         self._st = np.zeros(_N_S)
+        self._st[_S_FLOOR] = np.inf
+        self._noise = np.full(int(config.noise_memory_s), np.nan)
+        self._n_sec = max(1, round(self.rate_hz))
         self._st[_S_RATE] = np.nan
         self._lock = np.zeros((self.n_modes, 6))
         if not config.lowpass_hz < 0.5 * self.rate_hz:
@@ -303,6 +319,13 @@ class ResonanceTracker:
         self._sos = signal.butter(2, config.lowpass_hz, fs=self.rate_hz, output="sos")
         self._zi = np.zeros((self._sos.shape[0], 2))
         self._last = math.nan  # last low-passed force of the previous call (N)
+
+    def restart(self) -> None:
+        """Forget the signal after a break in it (filters, onsets, lock-in), but keep the noise
+        learnt so far, so that a restart mid-discharge can still tell pulses from noise."""
+        noise, floor = self._noise.copy(), self._st[_S_FLOOR]
+        self.__init__(self.cfg, self.rate_hz, self.n_modes)
+        self._noise[:], self._st[_S_FLOOR] = noise, floor
 
     def update(
         self, time_s: np.ndarray, force_n: np.ndarray, natural_hz: np.ndarray
@@ -324,7 +347,8 @@ class ResonanceTracker:
         if lp.size:
             self._last = float(lp[-1])
         rate = np.empty_like(x)
-        _onset_kernel(t, slope, self._a_ms, c.threshold_fraction, c.min_slope_n_s, self._ring,
+        _onset_kernel(t, slope, self._a_ms, c.threshold_fraction, c.min_slope_n_s, self._noise,
+                      self._n_sec, c.noise_factor, self._ring,
                       self._st, c.n_intervals, c.min_intervals, c.max_age_s, c.stale_periods,
                       c.min_rate_hz, c.max_rate_hz, rate)  # fmt: skip
         lock = np.empty_like(fn)

@@ -63,11 +63,12 @@ def test_lock_in_share_line_and_flat_spectrum():
 
 def _pulse_train(rate_hz, jitter, seed, duration_s=40.0, amp_n=900.0):
     """Derivative-of-Gaussian pulses (the simulator's shape, sigma = min(0.3 T, 0.15 s)) with
-    lognormal amplitudes and jittered periods, plus noise."""
+    lognormal amplitudes and jittered periods, plus noise; the first 3 s quiet (a shut gate,
+    from which the tracker learns the noise)."""
     rng = np.random.default_rng(seed)
     t = np.arange(int(duration_s * RATE)) / RATE
     x = rng.normal(0.0, 5.0, t.size)
-    tc = 1.0
+    tc = 3.0
     n = 0
     while tc < duration_s - 1.0:
         period = max(0.2, 1.0 + jitter * rng.standard_normal()) / rate_hz
@@ -78,7 +79,7 @@ def _pulse_train(rate_hz, jitter, seed, duration_s=40.0, amp_n=900.0):
         x[near] += a * s[near] * np.exp(0.5 * (1 - s[near] ** 2))
         tc += period
         n += 1
-    return t, x, n / (tc - 1.0)
+    return t, x, n / (tc - 3.0)
 
 
 @pytest.mark.parametrize("rate_hz,jitter", [(0.6, 0.15), (2.0, 0.15), (3.0, 0.01), (9.0, 0.02)])
@@ -112,9 +113,9 @@ def test_streaming_is_independent_of_block_cuts():
 def test_no_pulse_rate_from_noise():
     rng = np.random.default_rng(7)
     x = rng.normal(0.0, 5.0, int(30 * RATE))  # a shut gate: the load cells' noise only
-    cfg = ResonanceConfig.for_noise(residual.MonitorConfig(175.0, 4.55e6, ZETA, 2500.0)
-                                    .noise_floor_n, ZETA)  # fmt: skip
-    out = ResonanceTracker(cfg, RATE, 1).update(np.arange(x.size) / RATE, x, np.full(x.size, 8.0))
+    out = ResonanceTracker(ResonanceConfig(damping_ratio=ZETA), RATE, 1).update(
+        np.arange(x.size) / RATE, x, np.full(x.size, 8.0)
+    )
     assert np.isnan(out.pulse_rate_hz).all()
 
 
@@ -127,7 +128,7 @@ def _monitor_pulse_rate(name, seed, duration_s):
     beside = [s for s in sim.sensors if s.beside_load_cell]
     cfg = residual.MonitorConfig(175.0, 4.55e6, ZETA, 2500.0)
     mon = residual.SupportMonitor(cfg, fs, fa, beside[0].highpass_corners_hz)
-    tr = ResonanceTracker(ResonanceConfig.for_noise(cfg.noise_floor_n, ZETA), mon.grid_rate_hz, 1)
+    tr = ResonanceTracker(ResonanceConfig(damping_ratio=ZETA), mon.grid_rate_hz, 1)
     est_t, est, truth = [], [], []
     t = 0.0
     while t < duration_s - 1e-9:
