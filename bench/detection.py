@@ -177,6 +177,7 @@ def run_case(case: dict) -> dict:
         "peer": {k: v.astype(np.float32) for k, v in peer.items()},
         "flow_end_s": flow_end,
         "quakes": [(qe.t_start_s, qe.t_end_s, qe.mode) for qe in sc.quakes],
+        "detuning": sc.quakes[0].detuning if sc.quakes else math.nan,
         "gates": sc.gate.windows(sc.duration_s),
         "wall_s": time.perf_counter() - t_wall,
     }
@@ -256,6 +257,7 @@ def evaluate(runs: list[dict]) -> dict:
         alarm = [t for t, _ in _raises(r, "quake_level") if t0 <= t <= t1 + DETECT_AFTER_S]
         warn = [t for t, _ in _raises(r, "quake_level_warning") if t0 - 1.0 <= t <= t1 + 2.0]
         lat = alarm[0] - t0 if alarm else math.nan
+        reso = [t for t, _ in _raises(r, "resonance") if t0 <= t <= t1 + DETECT_AFTER_S]
         env = np.sqrt(np.mean([r["env"][d] ** 2 for d in MODE_DIRS[mode]], axis=0))
         i0, i1 = int(round(t0 * 10)), int(round(t1 * 10)) + 1
         peak = float(np.max(env[i0:i1]))
@@ -270,6 +272,8 @@ def evaluate(runs: list[dict]) -> dict:
                 "latency_s": lat,
                 "amp_fraction": amp,
                 "lead_s": (alarm[0] - warn[0]) if alarm and warn else math.nan,
+                "resonance_s": reso[0] - t0 if reso else math.nan,
+                "detuning": r["detuning"],
                 "peer_s": {k: _peer_first(r["peer"][k], thr[k], t0, t1) for k in thr},
             }
         )
@@ -355,6 +359,15 @@ def report(ev: dict) -> dict:
         print(f"  slowest: {e['name']} seed {e['seed']} strength {e['strength']:.1f}x "
               f"latency {e['latency_s']:.2f} s, peer {e['peer_s']['floored']:.2f} s")  # fmt: skip
     print(f"peer on-thresholds (zero false triggers): {ev['thr']}")
+    # the resonance warning (a cause, not a level): episodes it rose in, by mode and detuning
+    for mode in ("x", "y", "z", "rz"):
+        for lo, hi, what in ((0.0, 0.01, "0 %"), (0.04, 0.06, "5 %"), (0.09, 1.0, ">= 10 %")):
+            sel = [e["resonance_s"] for e in ev["episodes"]
+                   if e["mode"] == mode and lo <= abs(e["detuning"]) < hi]  # fmt: skip
+            if sel:
+                pd, med, _ = _stats(sel)
+                print(f"resonance warning, {mode} detuned {what}: {pd:.2f} of {len(sel)} "
+                      f"episodes, median {med:.2f} s after the onset")  # fmt: skip
     per_h = ", ".join(
         f"{k} {v / ev['hours_ord']:.1f}" for k, v in sorted(ev["per_rule_ord"].items())
     )

@@ -106,7 +106,7 @@ DEFAULT_RULES: tuple[RuleConfig, ...] = (
                clear_duration_s=3.0, vote=3.0,
                description="quake-band acceleration RMS on the structure ringing up towards "
                            "the alarm level (the alarm's first stage), m/s^2"),
-    RuleConfig("resonance", raise_level=0.3, clear_level=0.15, min_duration_s=0.5,
+    RuleConfig("resonance", raise_level=0.2, clear_level=0.1, min_duration_s=0.5,
                clear_duration_s=3.0,
                description="lock-in: share of the excitation's power within +-2 zeta f_n of a "
                            "natural frequency (vertical, lateral) that a pulse harmonic sits "
