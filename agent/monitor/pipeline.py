@@ -157,7 +157,6 @@ class BinPipeline:
         self.monitor_restarts = 0
         self._live: set[str] = set()
         self._seen_keys: set[str] = set()
-        self._natural_hz = math.nan
         self.resonance: ResonanceTracker | None = None  # with the support monitor
         # Gate openings and closings seen by the live flow state (times, s), and how far the
         # flow state is known (end of the last load-cell read fed to the monitor).
@@ -626,10 +625,6 @@ class BinPipeline:
             ):
                 step.series.append(Series(name, quantity, t0, rate, values))
                 self.latest[name] = float(values[-1])
-            # The live (identified) natural frequency when the bin moves enough to identify it.
-            fn_id = float(out.natural_freq_hz[-1])
-            fn_ok = bool(out.excited[-1]) and math.isfinite(fn_id) and fn_id > 0
-            self._natural_hz = fn_id if fn_ok else float(out.natural_freq_nominal_hz[-1])
             res = self._resonance_step(out)
             step.series.append(Series("pulse_rate", "freq", t0, rate, res.pulse_rate_hz))
             self.latest["pulse_rate"] = float(res.pulse_rate_hz[-1])
