@@ -68,6 +68,10 @@ OPEN_FIRST_S, OPEN_EVERY_S, OPEN_FOR_S = 6.0, 8.0, 1.5
 WARM_SHIFT_S = 4.0
 QUAKE_RUN_S = 32.0  # model-400's flow ends at about 25.5 s + WARM_SHIFT_S
 MODE_DIRS = {"x": ("x",), "y": ("y",), "z": ("z",), "rz": ("x", "y")}
+MODE_FREQ = {"x": "natural_freq_x", "y": "natural_freq_y", "z": "natural_freq",
+             "rz": "natural_freq_rz"}  # fmt: skip
+TRUTH_DECIMATION = 24  # simulator truth kept at 100 Hz (2400 S/s / 24)
+LOCKED = 0.04  # |r - 1| <= 2 zeta: the pulses inside the mode's +-2 zeta band
 
 
 # ------------------------------------------------------------------------- one run (a worker)
@@ -126,6 +130,19 @@ def run_case(case: dict) -> dict:
     flow_rate = None
     events = []
     levels: dict[int, list[float]] = defaultdict(list)  # 0.1 s tick -> valid channel levels
+    # the simulator's own truth (not on the wire): pulse rate and mode frequencies, at 100 Hz
+    truth: dict[str, list[np.ndarray]] = defaultdict(list)
+    advance = drv.sim.advance
+
+    def advance_keeping_truth(t_s):
+        chunk = advance(t_s)
+        for k in ("pulse_rate", *MODE_FREQ.values()):
+            x = chunk.truth[k].samples
+            i0 = (-chunk.truth[k].first_index) % TRUTH_DECIMATION
+            truth[k].append(np.asarray(x[i0::TRUTH_DECIMATION], dtype=np.float64))
+        return chunk
+
+    drv.sim.advance = advance_keeping_truth
     for batch in drv.blocks():
         for b in batch:
             if b.source == "truth":
@@ -141,6 +158,14 @@ def run_case(case: dict) -> dict:
             for lv in step.levels.values():
                 if lv.valid:
                     levels[round(lv.t_s * 10)].append(lv.quake_rms_m_s2)
+    truth_rate = drv.sim.truth_rate_hz / TRUTH_DECIMATION
+    tr = {k: np.concatenate(v) for k, v in truth.items()}
+    ratios = []  # per episode: median true pulse rate / the locked mode's frequency
+    for qe in sc.quakes:
+        i0, i1 = int(qe.t_start_s * truth_rate), int(qe.t_end_s * truth_rate)
+        pr, fm = tr["pulse_rate"][i0:i1], tr[MODE_FREQ[qe.mode]][i0:i1]
+        on = pr > 0
+        ratios.append(float(np.median(pr[on] / fm[on])) if on.any() else math.nan)
     ids = sorted(raw)
     x = np.array([np.concatenate(raw[c]) for c in ids])
     n = x.shape[1]
@@ -177,7 +202,7 @@ def run_case(case: dict) -> dict:
         "peer": {k: v.astype(np.float32) for k, v in peer.items()},
         "flow_end_s": flow_end,
         "quakes": [(qe.t_start_s, qe.t_end_s, qe.mode) for qe in sc.quakes],
-        "detuning": sc.quakes[0].detuning if sc.quakes else math.nan,
+        "true_ratio": ratios[0] if ratios else math.nan,
         "gates": sc.gate.windows(sc.duration_s),
         "wall_s": time.perf_counter() - t_wall,
     }
@@ -273,7 +298,7 @@ def evaluate(runs: list[dict]) -> dict:
                 "amp_fraction": amp,
                 "lead_s": (alarm[0] - warn[0]) if alarm and warn else math.nan,
                 "resonance_s": reso[0] - t0 if reso else math.nan,
-                "detuning": r["detuning"],
+                "true_ratio": r["true_ratio"],
                 "peer_s": {k: _peer_first(r["peer"][k], thr[k], t0, t1) for k in thr},
             }
         )
@@ -359,15 +384,18 @@ def report(ev: dict) -> dict:
         print(f"  slowest: {e['name']} seed {e['seed']} strength {e['strength']:.1f}x "
               f"latency {e['latency_s']:.2f} s, peer {e['peer_s']['floored']:.2f} s")  # fmt: skip
     print(f"peer on-thresholds (zero false triggers): {ev['thr']}")
-    # the resonance warning (a cause, not a level): episodes it rose in, by mode and detuning
+    # the resonance warning (a cause, not a level): episodes it rose in, by mode and by how
+    # close the true pulse rate came to the mode (median over the episode; the family's detuning
+    # and partial lock strength set it together)
     for mode in ("x", "y", "z", "rz"):
-        for lo, hi, what in ((0.0, 0.01, "0 %"), (0.04, 0.06, "5 %"), (0.09, 1.0, ">= 10 %")):
+        for lo, hi, what in ((0.0, LOCKED, "locked, |r-1| <= 0.04"), (LOCKED, 0.1, "0.04-0.1"),
+                             (0.1, math.inf, "off, > 0.1")):  # fmt: skip
             sel = [e["resonance_s"] for e in ev["episodes"]
-                   if e["mode"] == mode and lo <= abs(e["detuning"]) < hi]  # fmt: skip
+                   if e["mode"] == mode and lo <= abs(e["true_ratio"] - 1) < hi]  # fmt: skip
             if sel:
-                pd, med, _ = _stats(sel)
-                print(f"resonance warning, {mode} detuned {what}: {pd:.2f} of {len(sel)} "
-                      f"episodes, median {med:.2f} s after the onset")  # fmt: skip
+                pd, med, mx = _stats(sel)
+                print(f"resonance warning, {mode} {what}: {pd:.2f} of {len(sel)} episodes, "
+                      f"median {med:.2f} s (max {mx:.2f} s) after the onset")  # fmt: skip
     per_h = ", ".join(
         f"{k} {v / ev['hours_ord']:.1f}" for k, v in sorted(ev["per_rule_ord"].items())
     )
@@ -399,6 +427,8 @@ def report(ev: dict) -> dict:
         _, theirs, _ = _stats([e["peer_s"]["floored"] for e in group])
         margins.append(theirs - ours)
     scale = 200.0 / max(1, ev["n_open"])
+    locked_xy = [e["resonance_s"] for e in ev["episodes"]
+                 if e["mode"] in ("x", "y") and abs(e["true_ratio"] - 1) <= LOCKED]  # fmt: skip
     return {
         "gate_opening_false_alarms_per_200": ev["open_alarms"] * scale,
         "gate_opening_false_warnings_per_200": ev["open_warnings"] * scale,
@@ -411,6 +441,9 @@ def report(ev: dict) -> dict:
         "latency_median_s_strong": med_s,
         "peer_latency_margin_s": float(np.nanmin(margins)) if margins else math.nan,
         "nuisance_per_20_discharges": max(ev["nuisance"].values()),
+        "resonance_nuisance_per_20_discharges": ev["nuisance"]["resonance"],
+        "resonance_pd_locked_xy": _stats(locked_xy)[0],
+        "resonance_latency_median_s_locked_xy": _stats(locked_xy)[1],
         "warning_leads_alarm_fraction": len(lead) / len(detected) if detected else math.nan,
     }
 
