@@ -11,8 +11,8 @@ Signals, per seed:
 * the graded quake family on ``model-400`` (``drivers.quake_family``: 28 episodes, every mode
   x, y, z, rz, detunings 0-20 %, onsets early/mid/late, durations 2-8 s), and the same
   discharge without the episode (same seed), which is also an ordinary discharge;
-* ordinary discharges of every opening (200-400 mm; HHT on, so ``resonance`` is judged as
-  live) and, with ``--fullscale``, ``fullscale-loadout``;
+* ordinary discharges of every opening (200-400 mm; HHT on, as live) and, with
+  ``--fullscale``, ``fullscale-loadout``;
 * warm gate openings: ``model-400`` whose gate opens first at 6 s (the level detectors valid),
   then every 8 s for 1.5 s, each opening's surge gain drawn from 0.3-1.2
   (``flow.surge_gain_range``).
