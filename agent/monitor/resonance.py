@@ -264,6 +264,49 @@ def _onset_kernel(t, x, a_ms, frac, floor, noise, n_sec, nfac, ring, st, n_int, 
 
 
 @njit(cache=True)
+def _slope_kernel(x, sos, zs, rate_hz, out):
+    """dF/dt (N/s) of ``x`` through one second-order section ``sos`` (b0 b1 b2 1 a1 a2,
+    transposed direct form II), first difference at the later sample. zs = (z1, z2, last
+    filtered value); a NaN sample gives NaN and leaves the state as it was."""
+    b0, b1, b2, a1, a2 = sos[0], sos[1], sos[2], sos[4], sos[5]
+    z1, z2, last = zs[0], zs[1], zs[2]
+    for i in range(x.shape[0]):
+        xi = x[i]
+        if not np.isfinite(xi):
+            out[i] = np.nan
+            continue
+        y = b0 * xi + z1
+        z1 = b1 * xi - a1 * y + z2
+        z2 = b2 * xi - a2 * y
+        out[i] = (y - last) * rate_hz
+        last = y
+    zs[0], zs[1], zs[2] = z1, z2, last
+
+
+@njit(cache=True)
+def _ratio_kernel(rate, fn, harmonics, zeta, h_out, r_out, d_out):
+    """Per sample and mode: the harmonic nearest the mode in |ln r|, r, D(r) (the scalar form
+    of :func:`nearest_harmonic` and :func:`dynamic_amplification`)."""
+    for m in range(fn.shape[0]):
+        for i in range(rate.shape[0]):
+            r1 = rate[i] / fn[m, i]
+            if not (np.isfinite(r1) and r1 > 0.0):
+                h_out[m, i] = 0
+                r_out[m, i] = np.nan
+                d_out[m, i] = np.nan
+                continue
+            best, gap = 1, abs(math.log(r1))
+            for h in range(2, harmonics + 1):
+                g = abs(math.log(h * r1))
+                if g < gap:
+                    best, gap = h, g
+            r = best * r1
+            h_out[m, i] = best
+            r_out[m, i] = r
+            d_out[m, i] = 1.0 / math.sqrt((1.0 - r * r) ** 2 + (2.0 * zeta * r) ** 2)
+
+
+@njit(cache=True)
 def _lockin_kernel(x, fn, dt, zb, st, out):
     """Per mode m: band power / total power, both EW-averaged over 1 / (zb omega).
 
@@ -316,9 +359,8 @@ class ResonanceTracker:
         self._lock = np.zeros((self.n_modes, 6))
         if not config.lowpass_hz < 0.5 * self.rate_hz:
             raise ValueError(f"lowpass_hz must be below half the rate ({self.rate_hz} Hz)")
-        self._sos = signal.butter(2, config.lowpass_hz, fs=self.rate_hz, output="sos")
-        self._zi = np.zeros((self._sos.shape[0], 2))
-        self._last = math.nan  # last low-passed force of the previous call (N)
+        self._sos = signal.butter(2, config.lowpass_hz, fs=self.rate_hz, output="sos")[0]
+        self._zs = np.array([0.0, 0.0, np.nan])  # low-pass state, last low-passed force (N)
 
     def restart(self) -> None:
         """Forget the signal after a break in it (filters, onsets, lock-in), but keep the noise
@@ -333,19 +375,17 @@ class ResonanceTracker:
         c = self.cfg
         t = np.ascontiguousarray(time_s, dtype=np.float64)
         x = np.ascontiguousarray(force_n, dtype=np.float64)
-        fn = np.ascontiguousarray(np.broadcast_to(natural_hz, (self.n_modes, x.size)),
-                                  dtype=np.float64)  # fmt: skip
+        fn = np.asarray(natural_hz, dtype=np.float64)
+        if fn.shape != (self.n_modes, x.size):
+            fn = np.broadcast_to(fn, (self.n_modes, x.size))
+        fn = np.ascontiguousarray(fn)
         if t.shape != x.shape or x.ndim != 1:
             raise ValueError("time_s and force_n must be (n,) alike")
         if x.size == 0:
             e = np.empty((self.n_modes, 0))
             return ResonanceBlock(t, x.copy(), e.astype(np.int64), e, e.copy(), e.copy())
-        # the slope between samples, at the later one (NaN input: a gap in the slope, not a jump)
-        lp, self._zi = signal.sosfilt(self._sos, np.nan_to_num(x), zi=self._zi)
-        lp[~np.isfinite(x)] = np.nan
-        slope = np.diff(lp, prepend=self._last) * self.rate_hz
-        if lp.size:
-            self._last = float(lp[-1])
+        slope = np.empty_like(x)
+        _slope_kernel(x, self._sos, self._zs, self.rate_hz, slope)
         rate = np.empty_like(x)
         _onset_kernel(t, slope, self._a_ms, c.threshold_fraction, c.min_slope_n_s, self._noise,
                       self._n_sec, c.noise_factor, self._ring,
@@ -353,8 +393,8 @@ class ResonanceTracker:
                       c.min_rate_hz, c.max_rate_hz, rate)  # fmt: skip
         lock = np.empty_like(fn)
         _lockin_kernel(x, fn, 1.0 / self.rate_hz, c.resonator_damping, self._lock, lock)
-        h, r = nearest_harmonic(rate, fn, c.harmonics)
-        return ResonanceBlock(
-            time_s=t, pulse_rate_hz=rate, harmonic=h, ratio=r,
-            amplification=dynamic_amplification(r, c.damping_ratio), lock_in=lock,
-        )  # fmt: skip
+        h = np.empty(fn.shape, dtype=np.int64)
+        r, amp = np.empty_like(fn), np.empty_like(fn)
+        _ratio_kernel(rate, fn, c.harmonics, c.damping_ratio, h, r, amp)
+        return ResonanceBlock(time_s=t, pulse_rate_hz=rate, harmonic=h, ratio=r,
+                              amplification=amp, lock_in=lock)  # fmt: skip

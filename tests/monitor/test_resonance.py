@@ -92,6 +92,11 @@ def test_pulse_rate_of_synthetic_trains(rate_hz, jitter):
     est = out.pulse_rate_hz[(t > 15.0) & (t < 118.0)]  # the train stops at 119 s
     assert np.isfinite(est).all()
     assert abs(np.median(est) / mean_rate - 1) < 0.05
+    # the kernel's ratio and amplification: those of the array functions on its rate
+    h, r = nearest_harmonic(out.pulse_rate_hz, np.full((1, t.size), 3.0), 3)
+    np.testing.assert_array_equal(out.harmonic, h)
+    np.testing.assert_allclose(out.ratio, r, rtol=1e-12)
+    np.testing.assert_allclose(out.amplification, dynamic_amplification(r, ZETA), rtol=1e-12)
 
 
 def test_streaming_is_independent_of_block_cuts():
