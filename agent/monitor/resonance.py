@@ -17,15 +17,15 @@ rate the ore pulses.
    exponentially weighted RMS, floored at ``noise_factor`` x the slope RMS of the quietest
    second in the last ``noise_memory_s``: the noise of the reconstruction, learnt while the gate
    is shut, whatever the bin's size; offset-free, unlike a level trigger), its time refined by a
-   parabola through three samples. The rate is ``1 / median``
-   of the last ``n_intervals`` onset intervals (a missed or doubled pulse moves one interval,
-   not the median), none older than ``max_age_s``; NaN before ``min_intervals`` intervals and
-   once no onset came for ``stale_periods`` periods (the flow stopped).
+   parabola through three samples. The rate is ``1 / median`` of the last ``n_intervals`` onset
+   intervals (a missed or doubled pulse moves one interval, not the median), none older than
+   ``max_age_s``; NaN before ``min_intervals`` intervals and once no onset came for
+   ``stale_periods`` periods (the flow stopped).
 2. **Ratio and amplification.** For each mode of natural frequency ``f_n`` and each harmonic
    ``h = 1..harmonics`` of the pulse rate ``f_p``: ``r = h f_p / f_n``; the harmonic nearest
    ``r = 1`` is kept, with the steady-state dynamic amplification of a single-degree-of-freedom
-   mode under harmonic forcing (Chopra, Dynamics of Structures, Eq 3.2.11; the thesis' Eq 6-7
-   with constant M, c, k)::
+   mode under harmonic forcing (the deformation response factor of Chopra, Dynamics of
+   Structures, 3.2; the thesis' Eq 6-7 with constant M, c, k)::
 
        D(r) = 1 / sqrt((1 - r^2)^2 + (2 zeta r)^2)
 
@@ -34,12 +34,12 @@ rate the ore pulses.
    sample as ``f_n`` moves) whose equivalent noise bandwidth is that band, ``4 zeta f_n``
    (resonator damping ``4 zeta / pi``), over the force's own power, both exponentially averaged
    over the resonator's time constant ``1 / (zeta_b omega_n)`` (2.7 s at 2.3 Hz). A flat force
-   spectrum gives the share of the band (about 4 zeta f_n / band width, a few %); a pulse train
-   locked on ``f_n`` gives nearly 1. It rises with the resonator's time constant, as the mode
-   itself rings up.
+   spectrum gives the band's part of it (4 zeta f_n over the spectrum's width); the jittered
+   pulses of an ordinary discharge 0.01-0.12; a pulse train locked on ``f_n`` nearly 1. It rises
+   with the resonator's time constant, as the mode itself rings up.
 
 The rule ``resonance`` (agent.monitor.pipeline) judges the lock-in share of each mode while the
-nearest pulse harmonic amplifies at least ``min_amplification``.
+nearest pulse harmonic amplifies at least ``bin.resonance_min_amplification``.
 """
 
 from __future__ import annotations
@@ -52,17 +52,17 @@ from numba import njit
 from scipy import signal
 
 # Onset-tracker state (one float64 array, carried between calls).
-_S_MS = 0  # exponentially weighted mean square of the force (N^2)
+_S_MS = 0  # exponentially weighted mean square of the slope ((N/s)^2)
 _S_SEEK_PEAK = 1  # 1 while looking for the next peak, 0 for the next valley
-_S_PREV_X = 2  # previous sample's force (N)
+_S_PREV_X = 2  # previous sample's slope (N/s)
 _S_PREV_T = 3  # previous sample's time (s)
-_S_EXT = 4  # running extreme since the last turn (N)
+_S_EXT = 4  # running extreme of the slope since the last turn (N/s)
 _S_COUNT = 5  # onsets in the ring
 _S_HEAD = 6  # next ring slot
 _S_RATE = 7  # current rate estimate (Hz), NaN none
 _S_STARTED = 8  # 1 once a sample was seen
 _S_EXT_T = 9  # time of the running maximum (s)
-_S_EXT_M1 = 10  # the sample before the running maximum (N)
+_S_EXT_M1 = 10  # the slope's sample before the running maximum (N/s)
 _S_NEXT = 11  # 1: the next sample refines the maximum's time
 _S_ACC = 12  # sum of squared slopes in the current noise second
 _S_ACC_N = 13  # samples in it
@@ -147,7 +147,7 @@ class ResonanceBlock:
 
 
 def dynamic_amplification(ratio: np.ndarray | float, damping_ratio: float) -> np.ndarray:
-    """``D(r) = 1 / sqrt((1 - r^2)^2 + (2 zeta r)^2)`` (steady-state SDOF, Chopra Eq 3.2.11)."""
+    """``D(r) = 1 / sqrt((1 - r^2)^2 + (2 zeta r)^2)`` (steady-state SDOF, Chopra 3.2)."""
     r = np.asarray(ratio, dtype=np.float64)
     return 1.0 / np.sqrt((1.0 - r * r) ** 2 + (2.0 * damping_ratio * r) ** 2)
 
