@@ -312,15 +312,25 @@ def mass_config(b: BinConfig) -> MassConfig:
     )
 
 
+# Fields an older configuration may still hold, and what took their place.
+RETIRED = {
+    "resonance_min_m_s2": "the resonance rule judges the excitation's pulse rate now; a mode "
+    "is judged while its dynamic amplification is at least bin.resonance_min_amplification "
+    "(docs/agent.md, rule resonance)",
+}
+
+
 def _only(table: Any, allowed: set[str], where: str) -> None:
     if not isinstance(table, dict):
         raise ConfigError(f"{where or 'config'} must be a table")
     unknown = set(table) - allowed
     if unknown:
         prefix = f"{where}." if where else ""
+        name = sorted(unknown)[0]
+        if name in RETIRED:
+            raise ConfigError(f"config field {prefix}{name} is retired: {RETIRED[name]}")
         raise ConfigError(
-            f"unknown config field {prefix}{sorted(unknown)[0]} "
-            f"(known: {', '.join(sorted(allowed))})"
+            f"unknown config field {prefix}{name} (known: {', '.join(sorted(allowed))})"
         )
 
 

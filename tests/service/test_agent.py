@@ -170,6 +170,10 @@ def test_bad_config_is_refused_naming_the_field(tmp_path):
     from agent.cli import main
 
     assert main(["agent", "--config", str(bad)]) == 2
+    # a field of an older configuration says what replaced it
+    with pytest.raises(ConfigError, match=r"bin\.resonance_min_m_s2 is retired: .*"
+                                          r"resonance_min_amplification"):  # fmt: skip
+        load_config(text="[bin]\nresonance_min_m_s2 = 0.05\n")
 
 
 def test_replaying_the_recording_gives_the_live_run_alert_journal(tmp_path):
