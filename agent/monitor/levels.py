@@ -80,6 +80,9 @@ class LevelTracker:
         self._hp = signal.butter(2, lo / 2, "highpass", fs=self.fs, output="sos")
         self.window_n = max(1, round(window_s * self.fs))
         self.settle_n = round(4.0 * self.fs / lo)  # filters ring down from a reset
+        # DIN limit per half-cycle span (samples): the span is a whole or half number below
+        # 4 windows, so the few values met are kept rather than interpolated every block.
+        self._din_by_span: dict[float, float] = {}
         self.reset()
 
     def reset(self) -> None:
@@ -98,7 +101,7 @@ class LevelTracker:
         x = np.ascontiguousarray(samples, dtype=np.float64)
         if not contiguous:
             self.reset()
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             self.reset()
             return Level(t_end_s, np.nan, np.nan, np.nan, np.nan, np.nan, False)
         self._seen += x.size
@@ -108,13 +111,16 @@ class LevelTracker:
         )  # fmt: skip
         self._pos = (self._pos + x.size) % self.window_n
         freq = self.fs / span if span > 0 else 1.0  # no crossing: the most conservative DIN line
+        din = self._din_by_span.get(span)
+        if din is None:
+            din = self._din_by_span[span] = float(din4150_3_limit_m_s(freq))
         return Level(
             t_s=t_end_s,
             quake_rms_m_s2=rms,
             quake_peak_m_s2=q_peak,
             ppv_m_s=ppv,
             ppv_freq_hz=freq,
-            din_limit_m_s=float(din4150_3_limit_m_s(freq)),
+            din_limit_m_s=din,
             valid=self._seen >= self.settle_n + self.window_n,
         )
 

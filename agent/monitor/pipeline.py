@@ -571,7 +571,7 @@ class BinPipeline:
                 healthy = [lc for lc in healthy if lc not in verdict.bad]
         if len(healthy) == len(LOAD_CELLS):
             self._set_mass_status(MASS_OK, t0, step, "")
-            return np.sum([blocks[lc].samples.astype(np.float64) for lc in LOAD_CELLS], 0), t0, n
+            return np.sum(x, 0), t0, n  # healthy only shrank: x holds all four
         if len(healthy) == len(LOAD_CELLS) - 1 and self.shares.learnt:
             self._mass_rel_sigma = self.shares.rel_sigma(healthy)
             bad = sorted(set(LOAD_CELLS) - set(healthy))

@@ -26,6 +26,7 @@ exactly what the live run reported. Continuity is judged from the tracker's stru
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -145,6 +146,16 @@ def _block_stats(
     return finite, np.float64(mn), np.float64(mx), pinned, s / n, ss / n
 
 
+@functools.lru_cache(maxsize=256)
+def _pinned_limits(dtype: np.dtype, range_min: float, range_max: float) -> tuple:
+    """(lo, hi) in ``dtype``: a sample at or beyond them is pinned at the sensor's range
+    (the same few channel ranges every block, so kept rather than recomputed)."""
+    hi = range_max - RANGE_TOLERANCE * abs(range_max)
+    lo = range_min + RANGE_TOLERANCE * abs(range_min)
+    with np.errstate(over="ignore"):
+        return dtype.type(lo), dtype.type(hi)
+
+
 @dataclass
 class QualityMonitor:
     silent_after_s: float = 2.0
@@ -251,10 +262,7 @@ class QualityMonitor:
             x = np.asarray(x, dtype=np.float64)
             if x.size == 0:
                 return True, math.nan, math.nan, 0, math.nan, math.nan
-        hi = ch.range_max - RANGE_TOLERANCE * abs(ch.range_max)
-        lo = ch.range_min + RANGE_TOLERANCE * abs(ch.range_min)
-        with np.errstate(over="ignore"):
-            lo_t, hi_t = x.dtype.type(lo), x.dtype.type(hi)
+        lo_t, hi_t = _pinned_limits(x.dtype, ch.range_min, ch.range_max)
         return _block_stats(np.ascontiguousarray(x), lo_t, hi_t)
 
     def _flat(

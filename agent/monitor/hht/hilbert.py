@@ -268,8 +268,25 @@ def bin_points(
     Frequencies outside [edges[0], edges[-1]] are dropped (the top edge belongs to the last bin).
     """
     e = np.ascontiguousarray(freq_edges_hz, dtype=np.float64)
-    w = np.diff(e)
-    uniform = bool(np.allclose(w, w[0], rtol=1e-12, atol=0.0))
+    return bin_points_on(weights, freq_hz, e, uniform_edges(e), time_bin, n_time_bins)
+
+
+def uniform_edges(freq_edges_hz: np.ndarray) -> bool:
+    """Whether the bin edges are equally spaced (to 1e-12): the O(1) bin look-up applies."""
+    w = np.diff(freq_edges_hz)
+    return bool(np.allclose(w, w[0], rtol=1e-12, atol=0.0))
+
+
+def bin_points_on(
+    weights: np.ndarray,
+    freq_hz: np.ndarray,
+    e: np.ndarray,
+    uniform: bool,
+    time_bin: np.ndarray,
+    n_time_bins: int,
+) -> np.ndarray:
+    """:func:`bin_points` on float64 contiguous edges ``e`` whose :func:`uniform_edges` is
+    known (a caller binning many windows on the same edges checks them once)."""
     out = np.zeros((e.size - 1, int(n_time_bins)))
     core.bin_amplitudes(
         np.ascontiguousarray(weights, dtype=np.float64),

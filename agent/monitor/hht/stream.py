@@ -46,7 +46,7 @@ from agent.monitor.hht.emd import HHTInputError, Sifting, default_max_imfs, make
 from agent.monitor.hht.emd import emd as _emd
 from agent.monitor.hht.ensemble import ceemdan as _ceemdan
 from agent.monitor.hht.ensemble import eemd as _eemd
-from agent.monitor.hht.hilbert import _decimation, bin_points, instantaneous
+from agent.monitor.hht.hilbert import _decimation, bin_points_on, instantaneous, uniform_edges
 
 
 class StreamConfigError(HHTInputError):
@@ -272,6 +272,9 @@ class HHTStream:
             if e.ndim != 1 or e.size < 2 or np.any(np.diff(e) <= 0):
                 raise StreamConfigError("freq_edges_hz must be strictly increasing")
             self.freq_edges_hz = e
+        self.freq_edges_hz = np.ascontiguousarray(self.freq_edges_hz, dtype=np.float64)
+        self._uniform = uniform_edges(self.freq_edges_hz)
+        self._time_bins: dict[tuple[int, int, int, int, int], tuple[np.ndarray, np.ndarray]] = {}
         fc = 0.5 * (self.freq_edges_hz[1:] + self.freq_edges_hz[:-1])
         lo, hi = self.quake_band_hz
         self._band = (fc >= lo) & (fc <= hi)
@@ -421,12 +424,22 @@ class HHTStream:
             sel = [i for i, v in enumerate(qs) if v == q]
             sub = np.ascontiguousarray(rows[sel, ::q])
             amp, freq = instantaneous(sub, fs / q)
-            pos = np.arange(sub.shape[1]) * q
-            use = (pos >= s0) & (pos < s1)
-            tb = (pos[use] - s0) // self.col_n + col0
-            out += bin_points(amp[:, use] * q, freq[:, use], edges, tb, n_cols)
+            use, tb = self._time_bin(q, sub.shape[1], s0, s1, col0)
+            out += bin_points_on(amp[:, use] * q, freq[:, use], edges, self._uniform, tb, n_cols)
         out /= self.col_n
         return out
+
+    def _time_bin(self, q: int, n: int, s0: int, s1: int, col0: int):
+        """Samples of a row subsampled by ``q`` (``n`` kept) that fall in [s0, s1), and their
+        time columns; the same few shapes recur every window, so they are kept."""
+        key = (q, n, s0, s1, col0)
+        got = self._time_bins.get(key)
+        if got is None:
+            pos = np.arange(n) * q
+            use = (pos >= s0) & (pos < s1)
+            tb = np.ascontiguousarray((pos[use] - s0) // self.col_n + col0, dtype=np.int64)
+            got = self._time_bins[key] = (use, tb)
+        return got
 
     def _band_figures(self, marginal: np.ndarray) -> tuple[float, float]:
         band = self._band
