@@ -62,6 +62,7 @@ import numpy as np
 from numba import njit
 from scipy import signal
 
+from agent.monitor.sosfilt import sosfilt as sosfilt_kernel
 from drivers.constants import GRAVITY_M_S2
 from drivers.errors import SiloquakeError
 
@@ -1400,7 +1401,7 @@ class MassEstimator:
             good = np.isfinite(z)
             wb = 1.0 - (1.0 - self._a_noise) ** int(good.sum())
             for i, sos in enumerate(self._bp):
-                bp, self._bp_zi[i] = signal.sosfilt(sos, zf, zi=self._bp_zi[i])
+                bp = sosfilt_kernel(sos, zf, self._bp_zi[i])  # state carried in place
                 if good.any() and g_end > 2 * self.half_n:  # skip the filter start-up
                     self._bp_var[i] = (1 - wb) * self._bp_var[i] + wb * float(
                         np.mean(bp[good] ** 2)
