@@ -43,7 +43,6 @@ from agent.service.resume import (
     read_journal,
     restore_alerts,
 )
-from agent.service.warmup import load_cached_kernels
 from drivers import wire
 from drivers.publisher import declare_cached, fetch_metadata
 from drivers.transport import PayloadSubscription, fetch_cached
@@ -140,7 +139,6 @@ class AgentRuntime:
         console: Callable[[str], None] | None = None,
         bin_source: str | None = None,
     ) -> None:
-        load_cached_kernels()  # before any data: the first reads do not wait for numba
         self.session = session
         # Where the [bin] comes from: "drivers" (no --config: the drivers' RunInfo.bin where
         # they describe it, else the configured default), "config" (--config: it wins, a

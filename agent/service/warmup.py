@@ -62,59 +62,6 @@ def _index_file_exists(core_file: str) -> bool:
     return where.is_dir() and any(where.glob(pattern))
 
 
-def load_cached_kernels(prefix: str = "agent.monitor.") -> int:
-    """Load from numba's cache, now, every kernel of the imported ``prefix`` modules that the
-    cache holds for the source as it is; returns how many were loaded.
-
-    numba loads a cached kernel at its first call: ~0.8 s of CPU for the pipeline's ~70 in
-    its first block, which a live agent would spend while the first reads wait (and alarms
-    with them). Called where the agent starts, before any data. Never compiles: a kernel not
-    in the cache (cold, or stale) is left to compile at its first call as before. Uses
-    numba's private cache API (as :func:`kernels_cached`); a numba without it loads nothing
-    here."""
-    try:
-        from numba.core.compiler_lock import global_compiler_lock
-        from numba.core.dispatcher import Dispatcher
-    except ImportError:
-        return 0
-    kernels = {
-        id(obj): obj
-        for name, mod in list(sys.modules.items())
-        if name.startswith(prefix) and mod is not None
-        for obj in list(vars(mod).values())
-        if isinstance(obj, Dispatcher)
-    }
-    loaded = 0
-    for k in kernels.values():
-        try:
-            with global_compiler_lock:  # as numba's own compile: one thread at a time
-                loaded += _load_cached(k)
-        except Exception:  # noqa: BLE001 - private API: the kernel loads at its first call
-            continue
-    return loaded
-
-
-def _load_cached(kernel) -> int:
-    cache = getattr(kernel, "_cache", None)
-    if cache is None or not getattr(cache, "_enabled", False):
-        return 0
-    ctx = kernel.targetctx
-    codegen = ctx.codegen()
-    n = 0
-    for key in cache._cache_file._load_index():
-        sig = key[0]
-        if tuple(sig) in kernel.overloads or cache._index_key(sig, codegen) != key:
-            continue  # loaded already, or for another machine or source
-        cres = cache.load_overload(sig, ctx)
-        if cres is None or cres.objectmode:
-            continue
-        # what numba's Dispatcher.compile does with a cache hit
-        ctx.insert_user_function(cres.entry_point, cres.fndesc, [cres.library])
-        kernel.add_overload(cres)
-        n += 1
-    return n
-
-
 class Heartbeat:
     """Prints ``line()`` every ``every_s`` seconds from a daemon thread until stopped."""
 
