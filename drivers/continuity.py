@@ -109,8 +109,9 @@ class ContinuityTracker:
             ch = self.channels[key] = ChannelContinuity(
                 key, block.sample_rate_hz, first_t0_ns=block.t0_ns
             )
-        for name in block.flag_names():
-            ch.quality_blocks[name] = ch.quality_blocks.get(name, 0) + 1
+        if block.quality:  # most blocks carry no flag: no look-up of the flag names
+            for name in block.flag_names():
+                ch.quality_blocks[name] = ch.quality_blocks.get(name, 0) + 1
         ch.blocks += 1
         ch.samples += block.n
         note = None

@@ -101,14 +101,15 @@ class LevelTracker:
         x = np.ascontiguousarray(samples, dtype=np.float64)
         if not contiguous:
             self.reset()
-        if not np.isfinite(x).all():
+        rms, q_peak, ppv, span = _level_kernel(
+            x, self._lp, self._zlp, self._bp, self._zbp, self._hp, self._zhp, self._state,
+            self._qring, self._vring, self._pos, min(self._seen + x.size, self.window_n),
+            1.0 / self.fs,
+        )  # fmt: skip
+        if span < 0:  # a non-finite sample: the kernel touched nothing
             self.reset()
             return Level(t_end_s, np.nan, np.nan, np.nan, np.nan, np.nan, False)
         self._seen += x.size
-        rms, q_peak, ppv, span = _level_kernel(
-            x, self._lp, self._zlp, self._bp, self._zbp, self._hp, self._zhp, self._state,
-            self._qring, self._vring, self._pos, min(self._seen, self.window_n), 1.0 / self.fs,
-        )  # fmt: skip
         self._pos = (self._pos + x.size) % self.window_n
         freq = self.fs / span if span > 0 else 1.0  # no crossing: the most conservative DIN line
         din = self._din_by_span.get(span)
@@ -131,8 +132,12 @@ def _level_kernel(x, lp, zlp, bp, zbp, hp, zhp, state, qring, vring, pos, filled
 
     Returns (quake RMS, quake peak, peak |velocity|, samples per cycle of the peak's half cycle:
     twice the zero-crossing span, or four times the crossing-to-peak distance when the window
-    cuts one side off; 0 when there is no crossing).
+    cuts one side off; 0 when there is no crossing), or span -1 with no state changed when
+    ``x`` holds a non-finite sample.
     """
+    for k in range(x.shape[0]):
+        if not np.isfinite(x[k]):
+            return np.nan, np.nan, np.nan, -1.0
     quake = _sosfilt(lp, x, zlp)
     band = _sosfilt(bp, x, zbp)
     vel_raw = np.empty_like(band)

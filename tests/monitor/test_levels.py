@@ -101,3 +101,19 @@ def test_decimator_output_does_not_depend_on_block_cuts():
     hi, _ = Decimator(16, FS).update(np.sin(2 * np.pi * 100 * t))
     lo, _ = Decimator(16, FS).update(np.sin(2 * np.pi * 5 * t))
     assert np.std(hi[64:]) < 1e-2 and np.std(lo[64:]) > 0.69  # -40 dB at 100 Hz
+
+
+def test_one_nan_sample_resets_the_tracker_as_a_gap_does():
+    # the block is refused whole: what follows is what a fresh tracker gives on the same data
+    x = sine(1.5, 0.5)
+    tracker = LevelTracker(FS)
+    run(x[: 40 * BLOCK], tracker)
+    bad = x[40 * BLOCK : 41 * BLOCK].copy()
+    bad[100] = np.nan
+    assert not tracker.update(41 * BLOCK / FS, bad).valid
+    fresh = LevelTracker(FS)
+    for k in range(41, 97):
+        block = x[k * BLOCK : (k + 1) * BLOCK]
+        assert tracker.update((k + 1) * BLOCK / FS, block) == fresh.update(
+            (k + 1) * BLOCK / FS, block
+        )
