@@ -345,13 +345,24 @@ _GOOD_NAMES_MAX = 4096
 
 def data_key(bin_id: str, source: str, quantity: str, channel_id: str) -> str:
     """``silo/<bin_id>/<source>/<quantity>/<channel>``."""
+    names = (bin_id, source, quantity, channel_id)
+    try:
+        return _KEYS[names]  # every decoded block asks for one of the same few keys
+    except (KeyError, TypeError):  # new, or not names at all (refused just below)
+        pass
     parts = (
         ("bin_id", bin_id),
         ("source", source),
         ("quantity", quantity),
         ("channel", channel_id),
     )
-    return "/".join([KEY_ROOT, *(check_name(w, v) for w, v in parts)])
+    key = "/".join([KEY_ROOT, *(check_name(w, v) for w, v in parts)])
+    if len(_KEYS) < _GOOD_NAMES_MAX:  # bounded like _GOOD_NAMES
+        _KEYS[names] = key
+    return key
+
+
+_KEYS: dict[tuple[str, str, str, str], str] = {}
 
 
 def meta_key(bin_id: str, source: str, quantity: str, channel_id: str) -> str:
