@@ -21,9 +21,10 @@ from drivers import wire
 
 WARMUP_S = 10.0  # acquisition time after a mid-run (re)start in which a raise may be an alert
 # of the previous life continuing (adopted under its old id instead of raised again)
-HOLD_S = 3.0  # raises held back after a mid-run start: channels not yet heard from count as
-# silent and the load shares are still being learnt (sensor_health and mass_degraded for
-# ~2.2 s, measured); the level rules cannot rise before their filters settle (~4 s) anyway
+HOLD_S = 3.0  # raises held back after a mid-run start: the load shares are still being learnt
+# (mass_degraded), and channels not yet heard from counted as silent (sensor_health for ~2.2 s,
+# measured, until the data-quality monitor stopped counting them); the level rules cannot rise
+# before their filters settle (~4 s) anyway
 # Rules fed by the support monitor: its identification, started afresh mid-discharge (and in a
 # quake), raised transient stiffness_loss / support_residual alerts lasting up to 12 s (measured).
 MONITOR_RULES = frozenset({"stiffness_loss", "support_residual"})
@@ -111,9 +112,9 @@ class ResumeGuard:
     """Keeps a restarted (or mid-run started) agent from raising a false alarm burst.
 
     Two things go wrong when the agent starts in the middle of a run: its filters, levels and
-    identification settle from nothing (transient raises, channels not yet heard from counted as
-    silent), and the conditions of alerts its previous life had already raised are seen again as
-    new. Times are acquisition time after the first block:
+    identification settle from nothing (transient raises), and the conditions of alerts its
+    previous life had already raised are seen again as new. Times are acquisition time after
+    the first block:
 
     * a raise within ``hold_s`` (``monitor_warmup_s`` for the rules of the support monitor,
       whose identification settles longer) is held; if it clears again within that time it was

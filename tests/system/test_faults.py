@@ -601,7 +601,10 @@ def test_resume_guard_adopts_a_continuing_alarm_and_drops_warmup_transients():
     events, guard = run(True)
     raised = [e for e in events if e.kind == "raised"]
     assert not [e for e in raised if e.severity == Severity.ALARM], raised
-    assert guard.adopted >= 1 and guard.suppressed >= 1
+    # (the start-up transients it also dropped, sensor_health from channels counted as silent
+    # before they were heard from, no longer happen: the data-quality fix of session 6; the
+    # drop itself is tested on its own below)
+    assert guard.adopted >= 1
     cleared = [e for e in events if e.alert_id == 2]
     assert [e.kind for e in cleared] == ["cleared"]
     assert abs(cleared[0].onset_s - 10.91) < 1e-6
@@ -641,8 +644,10 @@ def test_resume_guard_does_not_delay_a_new_alarm_after_a_restart():
         return events, guard
 
     bare, _ = run(False)
+    # Started mid-run, the bare pipeline no longer counts channels not yet heard from as silent
+    # (they were the sensor_health transient the hold was made for).
     transients = [e for e in bare if e.t_s < restart_s + 1.0]
-    assert {e.rule for e in transients} >= {"sensor_health"}, bare  # what the hold is for
+    assert "sensor_health" not in {e.rule for e in transients}, bare
     alarm = [e for e in bare if e.rule == "quake_level" and e.severity == Severity.ALARM]
     assert alarm and alarm[0].t_s < restart_s + WARMUP_S  # inside the old 10 s hold
     events, guard = run(True)
@@ -650,6 +655,25 @@ def test_resume_guard_does_not_delay_a_new_alarm_after_a_restart():
     assert guard.suppressed >= len(transients)
     got = [e for e in events if e.rule == "quake_level" and e.severity == Severity.ALARM]
     assert got and got[0].t_s == alarm[0].t_s, (got, alarm)  # not delayed at all
+
+
+def test_resume_guard_drops_a_start_up_transient_and_passes_what_persists():
+    """Within the hold after a mid-run start, a raise that clears again is a start-up transient
+    (dropped, counted); one that persists goes out at the hold's end, marked as raised then."""
+    from agent.monitor.alerts import AlertManager, RuleConfig, Severity
+    from agent.service.resume import HOLD_S, ResumeGuard
+
+    manager = AlertManager([RuleConfig("sensor_health", 0.5, 0.5, Severity.ADVISORY),
+                            RuleConfig("din4150", 1.0, 0.8, Severity.WARNING)])  # fmt: skip
+    guard = ResumeGuard({}, START_NS, first_s=40.0)
+    out = []
+    for t in np.arange(40.0, 40.0 + HOLD_S + 1.0, 0.1):
+        evs = manager.update(t, "sensor_health", {"channels": 3.0 if t < 40.6 else 0.0})
+        evs += manager.update(t, "din4150", {"SN1": 2.0 if t > 40.5 else 0.0})
+        out += [e for e in guard.filter(t, evs, manager) if e.kind != "updated"]
+    assert guard.suppressed == 1
+    assert [(e.kind, e.rule) for e in out] == [("raised", "din4150")], out
+    assert out[0].t_s >= 40.0 + HOLD_S - 1e-9
 
 
 def test_resume_guard_acknowledges_restored_alarms_and_keeps_ids_apart():
