@@ -1085,20 +1085,26 @@ def local_mean_ws(r, mode, with_mode, beta, stop, params, max_sifts, out, work, 
 
 
 @njit(cache=True, nogil=True)
+def std_head(a, n):
+    """Population standard deviation of a[:n] (two passes, accumulated in float64)."""
+    mean = 0.0
+    for i in range(n):
+        mean += a[i]
+    mean /= n
+    ss = 0.0
+    for i in range(n):
+        d = a[i] - mean
+        ss += d * d
+    return np.sqrt(ss / n)
+
+
+@njit(cache=True, nogil=True)
 def unit_std_rows(src, k, dst):
     """dst[j] = src[j] / std(src[j]) for j < k (rows with zero std are copied unchanged):
     the CEEMDAN noise modes E_j(w) scaled to unit standard deviation (Colominas' code)."""
     n = src.shape[1]
     for j in range(k):
-        mean = 0.0
-        for i in range(n):
-            mean += src[j, i]
-        mean /= n
-        ss = 0.0
-        for i in range(n):
-            d = src[j, i] - mean
-            ss += d * d
-        sd = np.sqrt(ss / n)
+        sd = std_head(src[j], n)
         inv = 1.0 / sd if sd > 0.0 else 1.0
         for i in range(n):
             dst[j, i] = src[j, i] * inv
@@ -1158,15 +1164,7 @@ def row_inv_std(rows, n, out):
     """out[t] = 1 / std(rows[t, :n]) (0 where that std is 0), accumulated in float64 whatever
     the dtype of ``rows``: the unit-std scaling of a shared noise mode over a shorter record."""
     for t in range(rows.shape[0]):
-        mean = 0.0
-        for i in range(n):
-            mean += rows[t, i]
-        mean /= n
-        ss = 0.0
-        for i in range(n):
-            d = rows[t, i] - mean
-            ss += d * d
-        sd = np.sqrt(ss / n)
+        sd = std_head(rows[t], n)
         out[t] = 1.0 / sd if sd > 0.0 else 0.0
 
 
