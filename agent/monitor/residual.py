@@ -319,6 +319,8 @@ class SupportMonitor:
         # with the tare taken from the data, no estimate exists before its period is complete
         tare_n = int(mcfg.tare_calibration_s * self.grid_rate_hz) if mcfg.tare_kg is None else 0
         self._tare_ready_g = tare_n - 1
+        # ... nor before the live filter's start fit ends (agent.monitor.mass start_fit_s)
+        self._first_ready_g = max(self._tare_ready_g, self.mass.start_n * self.mass.decim - 1)
         self._mass_seen = False
         self._ore_last = 0.5 * config.capacity_kg
 
@@ -439,8 +441,7 @@ class SupportMonitor:
         if mb.live_time_s.size:
             j1 = self.mass._g_next
             j = np.arange(j1 - mb.live_time_s.size, j1)
-            first = max(self._tare_ready_g, self.mass.start_n * d - 1)  # the start fit's end
-            ready = np.maximum((j + 1) * d - 1, first)
+            ready = np.maximum((j + 1) * d - 1, self._first_ready_g)
             # (bounded by the trim below: one call's estimates and the one before them)
             self._mass_ready = np.concatenate([self._mass_ready, ready])
             self._mass_m = np.concatenate([self._mass_m, mb.live_ore_mass_kg])
