@@ -65,8 +65,9 @@ def exact_linear_mass(t, m0, mu, k, y0, v0, form):
     return y, v
 
 
-def ring_up_time_s(scenario: Scenario, seed: int, t_s: float) -> float:
-    """1 / (zeta omega_x) of the lateral x sway at ``t_s`` of ``scenario``'s discharge (s).
+def ring_up_time_s(scenario: Scenario, seed: int, t_s: float, mode: str = "x") -> float:
+    """1 / (zeta omega) of a global mode (``"x"`` the lateral sway, ``"z"`` vertical, ``"rz"``
+    torsion) at ``t_s`` of ``scenario``'s discharge (s).
 
     A lightly damped mode driven at its own frequency grows as 1 - exp(-zeta omega t) (Chopra
     3.2; thesis 6.2 with the forcing at resonance): this is the time it takes to reach 63 % of its
@@ -79,5 +80,9 @@ def ring_up_time_s(scenario: Scenario, seed: int, t_s: float) -> float:
     st = scenario.structure
     m_kg = st.stationary_mass_kg + r["ore_mass"][int(round(t_s * rate_hz))]
     omega = np.sqrt(st.lateral_ratio_x * st.k_vertical_n_m / m_kg)
+    if mode == "z":
+        return float(1.0 / (st.zeta * np.sqrt(st.k_vertical_n_m / m_kg)))
+    if mode == "rz":
+        omega *= st.torsion_freq_ratio  # drivers.scenarios.Structure: f_rz = ratio x f_x
     zeta = st.zeta if st.lateral_zeta is None else st.lateral_zeta
     return float(1.0 / (zeta * omega))

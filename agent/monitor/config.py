@@ -101,6 +101,35 @@ class ChannelConfig:
 
 
 @dataclass(frozen=True)
+class ModesConfig:
+    """Bands about the global modes in the quake level rules (agent.monitor.modes; issue 15
+    item 1). A channel's quake level is the larger of its quake-band RMS and, for each mode
+    band it is judged in (vertical channels: the vertical mode; horizontal ones: torsion), the
+    band's level scaled so that ``<mode>_raise_m_s2`` counts as the alarm's raise level and
+    ``warning_fraction`` of it as the warning's. Levels chosen from ordinary 200-400 mm
+    discharges of the simulator on seeds 300-305 and 65 warm gate openings on 310-312 (no test
+    or bench seed): the highest third-channel band level (after the opening scale) was 0.12-
+    0.17 m/s^2 vertical (the jolt as the last ore leaves) and 0.14 m/s^2 in the torsion band
+    (the sway late in a 400 mm discharge), up to 0.4 m/s^2 of real torsion where an ordinary
+    pulse rate passes the torsion mode late in a discharge (docs/agent.md). The quake-band
+    warning sits at half the alarm; a mode band rings up within one or two of its cycles
+    (0.1-0.3 s), so half its raise level would lead by one tick at most and warn on those
+    passages: its warning sits at ``warning_fraction``."""
+
+    enabled: bool = True
+    # band f / ratio .. ratio f about each mode: vertical lock-ins detuned by up to 20 %; the
+    # torsion band narrower, so the sway at f_rz / 1.4 in the same channels stays out of it
+    vertical_band_ratio: float = 1.25
+    torsion_band_ratio: float = 1.15
+    # f_rz / f_lateral: the simulator's choice (drivers.scenarios.Structure; the thesis names
+    # the torsional mode, Figure 6-1, without a frequency); a plant's bin needs its own.
+    torsion_freq_ratio: float = 1.4
+    vertical_raise_m_s2: float = 0.4
+    torsion_raise_m_s2: float = 0.6
+    warning_fraction: float = 0.75
+
+
+@dataclass(frozen=True)
 class HhtConfig:
     window_s: float = 10.0
     hop_s: float = 1.0
@@ -156,6 +185,7 @@ class AgentConfig:
     bin: BinConfig = field(default_factory=BinConfig)
     channels: ChannelConfig = field(default_factory=ChannelConfig)
     hht: HhtConfig = field(default_factory=HhtConfig)
+    modes: ModesConfig = field(default_factory=ModesConfig)
     rules: tuple[RuleConfig, ...] = DEFAULT_RULES
 
     def rule(self, name: str) -> RuleConfig:
@@ -187,14 +217,24 @@ def load_config(path: str | Path | None = None, text: str | None = None) -> Agen
 
 
 def parse_config(raw: dict[str, Any]) -> AgentConfig:
-    _only(raw, {"bin", "channels", "hht", "alerts"}, "")
+    _only(raw, {"bin", "channels", "hht", "modes", "alerts"}, "")
     cfg = AgentConfig(
         bin=_dataclass(BinConfig, raw.get("bin", {}), "bin"),
         channels=_channels(raw.get("channels", {})),
         hht=_dataclass(HhtConfig, raw.get("hht", {}), "hht"),
+        modes=_dataclass(ModesConfig, raw.get("modes", {}), "modes"),
         rules=_rules(raw.get("alerts", {})),
     )
     check_bin(cfg.bin)
+    m = cfg.modes
+    for name in ("vertical_band_ratio", "torsion_band_ratio"):
+        if not 1.05 <= getattr(m, name) <= 2.0:
+            raise ConfigError(f"modes.{name} must be in [1.05, 2], got {getattr(m, name)}")
+    for name in ("torsion_freq_ratio", "vertical_raise_m_s2", "torsion_raise_m_s2"):
+        if not getattr(m, name) > 0:
+            raise ConfigError(f"modes.{name} must be positive, got {getattr(m, name)}")
+    if not 0 < m.warning_fraction <= 1:
+        raise ConfigError(f"modes.warning_fraction must be in (0, 1], got {m.warning_fraction}")
     h = cfg.hht
     if not (h.window_s > 0 and 0 < h.hop_s <= h.window_s):
         raise ConfigError("hht.hop_s must be positive and at most hht.window_s")

@@ -35,6 +35,7 @@ from agent.monitor.decimate import Decimator
 from agent.monitor.hht.stream import HHTStream, WindowResult
 from agent.monitor.levels import Level, LevelTracker
 from agent.monitor.mass import STATE_DISCHARGING, STATE_DISCHARGING_FILLING
+from agent.monitor.modes import MODE_NAMES, ModeBandLevels, mode_frequencies_hz
 from agent.monitor.quality import BAD_STATES, LoadShareMonitor, QualityChange, QualityMonitor
 from agent.monitor.residual import MonitorBlock, MonitorConfig, SupportMonitor
 from agent.monitor.resonance import ResonanceBlock, ResonanceConfig, ResonanceTracker
@@ -52,6 +53,12 @@ LC_SILENCE_S = 2.0  # motion more than this ahead of the last load-cell read is 
 FLOW_SETTLE_S = 2.0  # a (re)started support monitor's flow state settles (measured: 0.7 s)
 RESONANCE_MODES = ("vertical", "lateral")  # the rule's channels: the modes the agent knows
 CLOCK_TOLERANCE_S = 1e-3  # a block starting this far from where its channel left off is a break
+# The mode bands of a tick use the natural frequency this long before its end: the support
+# monitor's grid trails the data by at most 0.1 s (measured), so the value is known whatever the
+# order the blocks came in, and a replay gives the same levels.
+MODE_FREQ_LAG_S = 0.25
+# Which global modes a channel is judged in, by its direction (agent.monitor.modes).
+MODES_BY_DIRECTION = {"z": ("vertical",), "x": ("torsion",), "y": ("torsion",)}
 
 # Mass status (series ``mass_status`` and rule ``mass_degraded``).
 MASS_OK, MASS_RECONSTRUCTED, MASS_UNAVAILABLE = 0, 1, 2
@@ -109,6 +116,9 @@ class _Accel:
     decimator: Decimator | None
     eom: bool
     din4150: bool = False  # judged by the din4150 rule (ChannelConfig.applies_din4150)
+    modes: ModeBandLevels | None = None  # bands about the global modes it sees
+    mode_index: tuple[int, ...] = ()  # their indices in MODE_NAMES
+    mode_seq: int = -2  # block number last fed to the mode bands
     last_seq: int = -1
     next_ns: int | None = None  # where the channel's last used block ended (ns)
 
@@ -149,6 +159,9 @@ class BinPipeline:
         self._lc: dict[int, dict[str, wire.Block]] = defaultdict(dict)
         self._eom: dict[int, dict[str, wire.Block]] = defaultdict(dict)
         self._tick: dict[int, dict[str, Level]] = defaultdict(dict)
+        self._tick_x: dict[int, dict[str, tuple[np.ndarray, bool]]] = defaultdict(dict)
+        # (grid time s, vertical natural frequency Hz) of the support monitor, newest last
+        self._fn_history: list[tuple[float, float]] = []
         self._tray: list[wire.Block] = []
         self._last_tick = -1
         self._lc_t0_s: float | None = None  # time of the first load-cell read
@@ -200,6 +213,7 @@ class BinPipeline:
                 continue
             n_hht = sum(1 for a in self.accels.values() if a.hht)
             use_hht = self.hht and n_hht < self.config.hht.max_channels
+            modes = MODES_BY_DIRECTION.get(c.direction, ()) if self.config.modes.enabled else ()
             self.accels[c.channel_id] = _Accel(
                 info=c,
                 levels=LevelTracker(c.sample_rate_hz, self.config.hht.quake_band_hz,
@@ -212,6 +226,10 @@ class BinPipeline:
                 if use_hht else None,
                 eom=c.channel_id in eom_ids,
                 din4150=cmap.applies_din4150(c),
+                modes=ModeBandLevels(c.sample_rate_hz, LEVEL_WINDOW_S,
+                                     tuple(getattr(self.config.modes, f"{m}_band_ratio")
+                                           for m in modes)) if modes else None,
+                mode_index=tuple(MODE_NAMES.index(m) for m in modes),
             )  # fmt: skip
         self.eom_ids = sorted(a for a in self.accels if self.accels[a].eom)
         if self.monitor is None:
@@ -366,6 +384,8 @@ class BinPipeline:
             self._eom[block.first_sample_index][block.channel_id] = block
             step.extend(self._force())
         self._tick[block.seq][block.channel_id] = level
+        if a.modes is not None:
+            self._tick_x[block.seq][block.channel_id] = (x, contiguous)
         step.alerts += self._level_rules()
         return step
 
@@ -379,24 +399,79 @@ class BinPipeline:
             if not live <= set(got) and seq > newest - STRAGGLER_BLOCKS:
                 break
             t_s = max(lv.t_s for cid, lv in got.items() if cid in live or not live & set(got))
-            if self._awaits_flow(t_s) and seq > newest - STRAGGLER_BLOCKS:
-                break  # the flow state of this instant (a gate opening?) is not known yet
+            if (self._awaits_flow(t_s) or self._awaits_modes(t_s)) and (
+                seq > newest - STRAGGLER_BLOCKS
+            ):
+                break  # the flow state (a gate opening?) or the modes are not known yet
             del self._tick[seq]
+            modes = self._mode_fractions(seq, self._tick_x.pop(seq, {}), t_s)
             scale = self._opening_scale(t_s)
             # Channels without a valid level this block (not live, settling, missing) vote NaN:
             # no vote, and any vote they held is withdrawn.
             nan = math.nan
             ok = {cid: got[cid] for cid in self.accels if cid in got and cid in live
                   and got[cid].valid}  # fmt: skip
-            rms = {cid: ok[cid].quake_rms_m_s2 if cid in ok else nan for cid in self.accels}
             din = {cid: ok[cid].ppv_m_s / ok[cid].din_limit_m_s if cid in ok else nan
                    for cid in self.accels if self.accels[cid].din4150}  # fmt: skip
             # The warning first: at half the alarm level with no hold it is the early stage of
             # a ring-up (docs/agent.md); on one tick it comes before the alarm in the journal.
-            for rule in ("quake_level_warning", "quake_level"):
-                events += self.alerts.update(t_s, rule, rms, scale)
+            for rule, band_at in (
+                ("quake_level_warning", self.config.modes.warning_fraction),
+                ("quake_level", 1.0),
+            ):
+                # a mode band at band_at x its raise level counts as this rule's raise level
+                level = self.alerts.rules[rule].config.raise_level / band_at
+                values = {
+                    cid: max(ok[cid].quake_rms_m_s2, modes.get(cid, -math.inf) * level)
+                    if cid in ok else nan
+                    for cid in self.accels
+                }  # fmt: skip
+                events += self.alerts.update(t_s, rule, values, scale)
             events += self.alerts.update(t_s, "din4150", din)
         return events
+
+    def _mode_fractions(
+        self, seq: int, blocks: dict[str, tuple[np.ndarray, bool]], t_s: float
+    ) -> dict[str, float]:
+        """Feed block ``seq`` of each channel to its mode bands (in block order, whatever the
+        arrival order) and return, per channel, its largest band level as a fraction of that
+        mode's raise level ``modes.<mode>_raise_m_s2`` (agent.monitor.modes)."""
+        out: dict[str, float] = {}
+        if not blocks:
+            return out
+        m = self.config.modes
+        fn = self._natural_freq_at(t_s - MODE_FREQ_LAG_S)
+        freqs = mode_frequencies_hz(fn, self.config.bin.lateral_stiffness_ratio,
+                                    m.torsion_freq_ratio)  # fmt: skip
+        scale = 1.0 / np.array([m.vertical_raise_m_s2, m.torsion_raise_m_s2])
+        for cid, (x, contiguous) in blocks.items():
+            a = self.accels[cid]
+            idx = list(a.mode_index)
+            levels = a.modes.update(x, freqs[idx], contiguous and a.mode_seq == seq - 1)
+            a.mode_seq = seq
+            with np.errstate(invalid="ignore"):
+                v = np.nanmax(levels * scale[idx]) if np.isfinite(levels).any() else math.nan
+            if math.isfinite(v):
+                out[cid] = float(v)
+        return out
+
+    def _natural_freq_at(self, t_s: float) -> float:
+        """The support monitor's vertical natural frequency (Hz) at its newest grid time up to
+        ``t_s``; NaN before the first."""
+        for t, f in reversed(self._fn_history):
+            if t <= t_s:
+                return f
+        return math.nan
+
+    def _awaits_modes(self, t_s: float) -> bool:
+        """Whether the mode bands at ``t_s`` must wait for the natural frequency (as
+        ``_awaits_flow``: only while the load cells that give it are healthy)."""
+        if not self._tick_x or self.monitor is None:
+            return False
+        known = self._fn_history[-1][0] if self._fn_history else -math.inf
+        if known >= t_s - MODE_FREQ_LAG_S:
+            return False
+        return any(self.quality.state(self._lc_key(lc)) not in BAD_STATES for lc in LOAD_CELLS)
 
     def _awaits_flow(self, t_s: float) -> bool:
         """Whether the level rules at ``t_s`` must wait for the load cells' flow state: only
@@ -684,6 +759,8 @@ class BinPipeline:
         with np.errstate(invalid="ignore"):
             ok = out.excited & np.isfinite(fn_id) & (fn_id > 0)
         fn = np.where(ok, fn_id, out.natural_freq_nominal_hz)
+        if math.isfinite(fn[-1]) and fn[-1] > 0:
+            self._fn_history = [*self._fn_history[-49:], (float(out.time_s[-1]), float(fn[-1]))]
         modes = np.vstack([fn, fn * math.sqrt(b.lateral_stiffness_ratio)])
         return self.resonance.update(out.time_s, out.excitation_n, modes)
 
