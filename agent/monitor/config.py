@@ -142,7 +142,8 @@ class HhtConfig:
 DEFAULT_RULES: tuple[RuleConfig, ...] = (
     RuleConfig("quake_level", raise_level=0.6, clear_level=0.3, severity=Severity.ALARM,
                clear_duration_s=3.0, vote=3.0,
-               description="quake-band (< 3 Hz) acceleration RMS on the structure, m/s^2"),
+               description="quake-band (< 3 Hz) acceleration RMS on the structure, or the "
+                           "level about a global mode scaled to it ([modes]), m/s^2"),
     RuleConfig("quake_level_warning", raise_level=0.3, clear_level=0.25,
                clear_duration_s=3.0, vote=3.0,
                description="quake-band acceleration RMS on the structure ringing up towards "
