@@ -6,7 +6,8 @@ pipeline, HHT on, no journal) and every ``Step`` is hashed: each series (name, q
 rate, values), level, spectrum (all fields but its wall time ``compute_s``), alert and
 data-quality change, floats by their bits, plus the ``--json`` line of every alert. Two trees give
 the same SHA-256 only if every one of these values is bit-identical. Also printed: the CPU time
-of the run (``processing_s``, as the ``--json`` summary), a noisy figure on a shared machine.
+of the run (``processing_s``, as the ``--json`` summary, less the hashing), a noisy figure on
+a shared machine.
 Without ``--recording``, the 60 s 16-channel ``model-400-quake`` replay of ``bench/agent_rtf.py``
 is made first (seed 1).
 
@@ -23,6 +24,7 @@ import hashlib
 import json
 import struct
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -72,13 +74,16 @@ def digest(recording: str, hht: bool = True) -> dict:
     config = AgentConfig()
     h = hashlib.sha256()
     counts = {"steps": 0, "alerts": 0}
+    hashing_s = [0.0]
 
     def on_step(run, step) -> None:
+        t = time.process_time()
         counts["steps"] += 1
         counts["alerts"] += len(step.alerts)
         _feed(h, [step.series, step.levels, step.spectra, step.alerts, step.quality])
         for e in step.alerts:
             h.update(json.dumps(alert_json(run.index, run.start_ns, e, config)).encode())
+        hashing_s[0] += time.process_time() - t
 
     with Recording(recording) as rec:
         result = run_recordings(
@@ -88,7 +93,7 @@ def digest(recording: str, hht: bool = True) -> dict:
         "digest": h.hexdigest(),
         **counts,
         "blocks": result.blocks,
-        "processing_s": round(sum(r.summary.processing_s for r in result.runs), 3),
+        "processing_s": round(sum(r.summary.processing_s for r in result.runs) - hashing_s[0], 3),
     }
 
 
