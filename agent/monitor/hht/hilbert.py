@@ -25,8 +25,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 import scipy.fft
+from numba import njit
 
 from agent.monitor.hht import core
 from agent.monitor.hht.emd import HHTInputError
@@ -106,7 +109,7 @@ def _decimation(row: np.ndarray, min_samples_per_period: int = 16, zc: int | Non
     """Power-of-two subsampling factor keeping >= min_samples_per_period per mean period
     (``zc``: the row's zero-crossing count if already known)."""
     n = row.shape[0]
-    nz = int(np.count_nonzero(np.signbit(row[1:]) != np.signbit(row[:-1]))) if zc is None else zc
+    nz = int(_crossings_kernel(row[None, :])[0]) if zc is None else zc
     if nz < 2:
         return 1
     period = 2.0 * n / nz
@@ -137,7 +140,28 @@ def _inst_freq_rows(x: np.ndarray, y: np.ndarray, fs: float) -> np.ndarray:
 
 
 def _zero_crossings(rows: np.ndarray) -> np.ndarray:
-    return np.count_nonzero(np.signbit(rows[:, 1:]) != np.signbit(rows[:, :-1]), axis=1)
+    """Sign changes along each row (m, n): samples whose sign bit differs from the previous
+    one's, as ``count_nonzero(signbit(r[1:]) != signbit(r[:-1]))`` (-0.0 counts as negative)."""
+    return _crossings_kernel(rows)
+
+
+@njit(cache=True, nogil=True)
+def _crossings_kernel(rows: np.ndarray) -> np.ndarray:
+    # one pass instead of numpy's two signbit arrays, a comparison and a count (~10 us a
+    # window for each of the three places that count an IMF's crossings)
+    m, n = rows.shape
+    out = np.zeros(m, dtype=np.int64)
+    for r in range(m):
+        if n == 0:
+            continue
+        prev = math.copysign(1.0, rows[r, 0]) < 0.0
+        c = 0
+        for i in range(1, n):
+            neg = math.copysign(1.0, rows[r, i]) < 0.0
+            c += neg != prev
+            prev = neg
+        out[r] = c
+    return out
 
 
 def _freq_rows(carriers: np.ndarray, fs: float, decimate: bool) -> np.ndarray:

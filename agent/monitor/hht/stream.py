@@ -46,7 +46,13 @@ from agent.monitor.hht.emd import HHTInputError, Sifting, default_max_imfs, make
 from agent.monitor.hht.emd import emd as _emd
 from agent.monitor.hht.ensemble import ceemdan as _ceemdan
 from agent.monitor.hht.ensemble import eemd as _eemd
-from agent.monitor.hht.hilbert import _decimation, bin_points_on, instantaneous, uniform_edges
+from agent.monitor.hht.hilbert import (
+    _decimation,
+    _zero_crossings,
+    bin_points_on,
+    instantaneous,
+    uniform_edges,
+)
 
 
 class StreamConfigError(HHTInputError):
@@ -467,7 +473,7 @@ def _cycle_weights(imfs: np.ndarray, min_cycles: float) -> np.ndarray:
     switching the spectrum on and off."""
     if imfs.shape[0] == 0:
         return np.zeros(0)
-    zc = np.count_nonzero(np.signbit(imfs[:, 1:]) != np.signbit(imfs[:, :-1]), axis=1)
+    zc = _zero_crossings(imfs)
     if min_cycles <= 0:
         return np.ones(imfs.shape[0])
     cycles = zc / 2.0
