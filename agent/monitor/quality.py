@@ -167,6 +167,14 @@ class QualityMonitor:
     channels: dict[str, _Channel] = field(default_factory=dict)
     latest_s: float = 0.0
     first_s: float | None = None  # run time of the first block judged: "since" of the others
+    # Per block, kept rather than recomputed over every channel (~20 us a block with 21):
+    # the channels' ``last_end_s`` that are times (the run's "now" is their median), and the
+    # earliest "seen" of the channels not silent at the last full tick with the channel count
+    # then (a channel's "seen" only grows, so while ``latest_s - floor <= silent_after_s`` no
+    # channel can fall silent; any state change or new channel asks for a full pass again).
+    _ends: dict[str, float] = field(default_factory=dict, init=False, repr=False)
+    _seen_floor_s: float = field(default=math.inf, init=False, repr=False)
+    _seen_floor_n: int = field(default=-1, init=False, repr=False)
 
     def configure(self, info: wire.ChannelInfo) -> None:
         """Take a channel's metadata: its range (for pinned samples), noise, quantity."""
@@ -191,9 +199,10 @@ class QualityMonitor:
         kind = getattr(continuity_note, "kind", None)
         prev_end_s = ch.last_end_s
         ch.last_end_s = max(ch.last_end_s, end_s)
+        self._note_end(block.key, ch)
         # The run's "now" is the median channel's latest data, so one block with a wild
         # timestamp cannot make every other channel look silent.
-        ends = sorted(c.last_end_s for c in self.channels.values() if c.last_end_s > -math.inf)
+        ends = sorted(self._ends.values())
         self.latest_s = max(self.latest_s, ends[len(ends) // 2])
         ch.last_seen_s = self.latest_s
         offset_s = end_s - self.latest_s
@@ -209,6 +218,7 @@ class QualityMonitor:
         if kind in _CLOCK_KINDS:
             # Times of a block with a broken clock are not the channel's progress.
             ch.last_end_s = prev_end_s
+            self._note_end(block.key, ch)
         if clock:
             ch.hold_s = self.latest_s + self.sticky_s  # sticky on the run's time, not its own
         if kind in _CLOCK_KINDS:
@@ -250,6 +260,12 @@ class QualityMonitor:
         # A clock problem is reported at the run's time, not at the block's own (wrong) time.
         t_s = self.latest_s if state == "clock" else end_s
         return self._set(t_s, block.key, ch, state, detail)
+
+    def _note_end(self, key: str, ch: _Channel) -> None:
+        if ch.last_end_s > -math.inf:
+            self._ends[key] = ch.last_end_s
+        else:
+            self._ends.pop(key, None)
 
     def set_external(self, key: str, state: str | None, detail: str = "") -> None:
         """State found by a cross-channel check (``dead`` / ``drift`` load cell), or None to
@@ -350,12 +366,21 @@ class QualityMonitor:
         out = []
         if self.first_s is None:
             return out  # no data at all yet: nothing to be silent against
+        if (
+            len(self.channels) == self._seen_floor_n
+            and not self.latest_s - self._seen_floor_s > self.silent_after_s
+        ):
+            return out  # the earliest seen channel is not silent yet, so none is
+        floor = math.inf
         for key, ch in self.channels.items():
             # a channel that never delivered is silent since the first block of the run
             seen = ch.last_seen_s if math.isfinite(ch.last_seen_s) else self.first_s
             if ch.state != "silent" and self.latest_s - seen > self.silent_after_s:
                 since = f"{seen:.1f} s" if math.isfinite(ch.last_seen_s) else "the start"
                 out += self._set(self.latest_s, key, ch, "silent", f"no data since {since}")
+            elif ch.state != "silent":
+                floor = min(floor, seen)
+        self._seen_floor_s, self._seen_floor_n = floor, len(self.channels)
         return out
 
     def _set(
@@ -365,6 +390,7 @@ class QualityMonitor:
             return []
         change = QualityChange(t_s, key, state, ch.state, detail)
         ch.state = state
+        self._seen_floor_n = -1  # a channel back from silent without new data: a full tick
         return [change]
 
     def bad_channels(self) -> list[str]:
