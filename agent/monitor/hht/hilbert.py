@@ -23,9 +23,8 @@ f[i] = angle(z[i+1] conj(z[i-1])) / (4 pi dt), which needs no phase unwrapping.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.fft
