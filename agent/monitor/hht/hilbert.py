@@ -307,10 +307,13 @@ def bin_points_on(
     uniform: bool,
     time_bin: np.ndarray,
     n_time_bins: int,
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
     """:func:`bin_points` on float64 contiguous edges ``e`` whose :func:`uniform_edges` is
-    known (a caller binning many windows on the same edges checks them once)."""
-    out = np.zeros((e.size - 1, int(n_time_bins)))
+    known (a caller binning many windows on the same edges checks them once); ``out``, a
+    float64 (nf, n_time_bins) C-contiguous array, is added into (and returned) if given."""
+    if out is None:
+        out = np.zeros((e.size - 1, int(n_time_bins)))
     core.bin_amplitudes(
         np.ascontiguousarray(weights, dtype=np.float64),
         np.ascontiguousarray(freq_hz, dtype=np.float64),

@@ -365,7 +365,8 @@ class HHTStream:
             wts = _cycle_weights(coarse, self.min_cycles)
             coarse = coarse[wts > 0] * wts[wts > 0, None]
             coarse_cols = self._bin(coarse, 0, W, 0, ncols, decimate=True)
-            total_cols = st.fine_cols + coarse_cols
+            coarse_cols += st.fine_cols  # (the sum fine + coarse, without a new array)
+            total_cols = coarse_cols
             n_imfs = nfine + coarse.shape[0]
         else:
             if self.method in ("eemd", "ceemdan"):
@@ -425,26 +426,38 @@ class HHTStream:
         out = np.zeros((edges.size - 1, n_cols))
         if rows.shape[0] == 0:
             return out
-        qs = [(_decimation(r) if decimate else 1) for r in rows]
-        for q in sorted(set(qs)):
+        if decimate:
+            zc = _zero_crossings(rows)
+            qs = [_decimation(r, zc=int(z)) for r, z in zip(rows, zc, strict=True)]
+        else:
+            qs = [1] * rows.shape[0]
+        for k, q in enumerate(sorted(set(qs))):
             sel = [i for i, v in enumerate(qs) if v == q]
             sub = np.ascontiguousarray(rows[sel, ::q])
             amp, freq = instantaneous(sub, fs / q)
             use, tb = self._time_bin(q, sub.shape[1], s0, s1, col0)
-            out += bin_points_on(amp[:, use] * q, freq[:, use], edges, self._uniform, tb, n_cols)
+            w = amp[:, use] * q if q > 1 else amp[:, use]
+            # The first group is binned straight into the zeroed columns (the same sums as
+            # zeros + its own columns); the others are added as before, in the same order.
+            if k == 0:
+                bin_points_on(w, freq[:, use], edges, self._uniform, tb, n_cols, out=out)
+            else:
+                out += bin_points_on(w, freq[:, use], edges, self._uniform, tb, n_cols)
         out /= self.col_n
         return out
 
     def _time_bin(self, q: int, n: int, s0: int, s1: int, col0: int):
-        """Samples of a row subsampled by ``q`` (``n`` kept) that fall in [s0, s1), and their
-        time columns; the same few shapes recur every window, so they are kept."""
+        """Samples of a row subsampled by ``q`` (``n`` kept) that fall in [s0, s1), as a slice
+        (the positions increase, so they are one run), and their time columns; the same few
+        shapes recur every window, so they are kept."""
         key = (q, n, s0, s1, col0)
         got = self._time_bins.get(key)
         if got is None:
             pos = np.arange(n) * q
-            use = (pos >= s0) & (pos < s1)
+            use = np.flatnonzero((pos >= s0) & (pos < s1))
             tb = np.ascontiguousarray((pos[use] - s0) // self.col_n + col0, dtype=np.int64)
-            got = self._time_bins[key] = (use, tb)
+            run = slice(int(use[0]), int(use[-1]) + 1) if use.size else slice(0, 0)
+            got = self._time_bins[key] = (run, tb)
         return got
 
     def _band_figures(self, marginal: np.ndarray) -> tuple[float, float]:
