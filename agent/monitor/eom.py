@@ -153,15 +153,16 @@ def _as_node_array(name: str, value: float | np.ndarray, n: int) -> np.ndarray:
         arr = np.full(n, float(arr))
     if arr.shape != (n,):
         raise EomInputError(f"{name} must be a scalar or have shape ({n},), got {arr.shape}")
-    bad = np.flatnonzero(~np.isfinite(arr))
-    if bad.size:
+    if not np.isfinite(arr).all():
+        bad = np.flatnonzero(~np.isfinite(arr))
         raise EomInputError(f"{name} is not finite at sample {bad[0]} (value {arr[bad[0]]})")
     return np.ascontiguousarray(arr)
 
 
 def _first_bad(mask: np.ndarray) -> int | None:
-    idx = np.flatnonzero(mask)
-    return int(idx[0]) if idx.size else None
+    if not mask.any():  # the usual case, checked without building the index array
+        return None
+    return int(np.flatnonzero(mask)[0])
 
 
 def damping_coefficient(

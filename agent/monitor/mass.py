@@ -1664,7 +1664,7 @@ class MassEstimator:
             m = m + self.cfg.thrust_coefficient_s2_per_kg * w_out**2
         times = self._time(np.arange(j0, j0 + n))
         g_rel = np.arange(j0, j0 + n) - self._g0
-        zz = self._z[np.clip(g_rel, 0, max(self._z.size - 1, 0))] if self._z.size else m
+        zz = self._z[np.minimum(np.maximum(g_rel, 0), self._z.size - 1)] if self._z.size else m
         quality = np.where(np.isfinite(zz), QUALITY_OK, QUALITY_LOAD_CELL_GAP).astype(np.uint8)
         return times, m, sig_m, -md, sig_v, st.astype(np.uint8), quality
 
@@ -1682,7 +1682,7 @@ class MassEstimator:
         if n:
             j = np.arange(j0, j0 + n, dtype=float)
             seg = np.searchsorted(self._seg_pos, j, side="right") - 1
-            seg = np.clip(seg, 0, self._seg_pos.size - 1)
+            seg = np.minimum(np.maximum(seg, 0), self._seg_pos.size - 1)
             df = self._seg_state[seg] == STATE_DISCHARGING_FILLING
             f_held = self._seg_feed[seg]
             s_held = np.hypot(self._seg_feed_sig[seg], self.cfg.feed_sigma_relative * f_held)
@@ -1701,7 +1701,8 @@ class MassEstimator:
         s1 = self._bp_var[0] / (f1b - f1a)
         s2 = self._bp_var[1] / (f2b - f2a)
         fm1, fm2 = np.sqrt(f1a * f1b), np.sqrt(f2a * f2b)
-        alpha = float(np.clip(np.log(max(s2, 1e-30) / max(s1, 1e-30)) / np.log(fm2 / fm1), 0, 2))
+        alpha = float(np.log(max(s2, 1e-30) / max(s1, 1e-30)) / np.log(fm2 / fm1))
+        alpha = min(max(alpha, 0.0), 2.0)  # (a clip of a Python float: np.clip costs ~4 us)
         f = self._f_grid
         psd = s1 * (np.maximum(f, f[1]) / fm1) ** alpha  # one-sided, kg^2/Hz
         psd = np.minimum(psd, max(s1, s2) * (f2b / fm1) ** alpha)
@@ -1773,7 +1774,7 @@ class MassEstimator:
         self._tray_buf = self._tray_buf[n:]
         self._tray_buf_t = self._tray_buf_t[n:]
         cols = [np.interp(tt, self._hist_t, self._hist[:, i]) for i in range(3)]
-        idx = np.clip(np.searchsorted(self._hist_t, tt), 0, self._hist_t.size - 1)
+        idx = np.minimum(np.searchsorted(self._hist_t, tt), self._hist_t.size - 1)
         state = self._hist[idx, 3].astype(np.int64)
         bal = np.empty(n)
         flag = np.empty(n)
@@ -1789,7 +1790,7 @@ class MassEstimator:
         block.tray_flag = flag > 0
         if block.time_s.size:
             j = np.searchsorted(tt, block.time_s, side="right") - 1
-            fl = np.where(j >= 0, block.tray_flag[np.clip(j, 0, n - 1)], False)
+            fl = np.where(j >= 0, block.tray_flag[np.minimum(np.maximum(j, 0), n - 1)], False)
             block.quality |= np.where(fl, QUALITY_TRAY_MISMATCH, 0).astype(np.uint8)
 
 

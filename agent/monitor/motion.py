@@ -251,7 +251,8 @@ def resample_linear(
     """Linear interpolation of a uniformly sampled block (first sample at ``t_src_s``) at the
     times ``t_dst_s`` (s). Accurate for band-limited signals (error ~ (pi f / rate)^2 / 2)."""
     pos = (np.asarray(t_dst_s) - t_src_s) * rate_src_hz
-    i0 = np.clip(np.floor(pos).astype(np.int64), 0, max(values.shape[0] - 2, 0))
+    # (np.minimum/np.maximum: the same for integers, and np.clip costs ~5 us a call)
+    i0 = np.minimum(np.maximum(np.floor(pos).astype(np.int64), 0), max(values.shape[0] - 2, 0))
     w = (pos - i0)[(...,) + (None,) * (values.ndim - 1)]
     if values.shape[0] == 1:
         return np.repeat(values, len(pos), axis=0)
