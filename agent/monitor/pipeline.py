@@ -58,6 +58,14 @@ MASS_OK, MASS_RECONSTRUCTED, MASS_UNAVAILABLE = 0, 1, 2
 NO_LOAD_CELLS = f"no load cells ({', '.join(LOAD_CELLS)}) in the channel set: mass not estimated"
 
 
+def _median_int(values: list[int]) -> int:
+    """``int(np.median(values))`` of a few integers (nanosecond stamps) without numpy's ~30 us:
+    the middle value, or the mean of the two middle ones in float64 as numpy takes it."""
+    s = sorted(values)
+    k = len(s) // 2
+    return int(float(s[k])) if len(s) % 2 else int((float(s[k - 1]) + float(s[k])) / 2.0)
+
+
 def hht_decimation(rate_hz: float, column_s: float = HHT_COLUMN_S) -> int:
     """Decimation factor q of the HHT copy: nearest to rate / HHT_RATE_HZ with a whole number of
     decimated samples per HHT column (2048 S/s: 16 -> 128 Hz; 2400 S/s, the EOM tests' rate
@@ -378,7 +386,8 @@ class BinPipeline:
             got = self._tick[seq]
             if not live <= set(got) and seq > newest - STRAGGLER_BLOCKS:
                 break
-            t_s = max(lv.t_s for cid, lv in got.items() if cid in live or not live & set(got))
+            none_live = not live & got.keys()
+            t_s = max(lv.t_s for cid, lv in got.items() if cid in live or none_live)
             if self._awaits_flow(t_s) and seq > newest - STRAGGLER_BLOCKS:
                 break  # the flow state of this instant (a gate opening?) is not known yet
             del self._tick[seq]
@@ -525,7 +534,7 @@ class BinPipeline:
             return None, self._t(first.t0_ns), first.n
         # The cells of one read share one amplifier clock: a cell stamped elsewhere (its clock
         # stepped) is left out of this read rather than shift the monitor's time.
-        t0_ns = int(np.median([b.t0_ns for b in blocks.values()]))
+        t0_ns = _median_int([b.t0_ns for b in blocks.values()])
         off = {lc for lc, b in blocks.items() if abs(b.t0_ns - t0_ns) > CLOCK_TOLERANCE_S * 1e9}
         if len(off) < len(blocks):
             blocks = {lc: b for lc, b in blocks.items() if lc not in off}
@@ -546,9 +555,10 @@ class BinPipeline:
             or self.quality.state(b.key) in share_states
         ]
         if len(healthy) == len(LOAD_CELLS):
-            x = [blocks[lc].samples.astype(np.float64) for lc in LOAD_CELLS]
-            means = np.array([v.mean() for v in x])
-            stds = np.array([v.std() for v in x])
+            # one (4, n) array: its row means and deviations are those of each cell's block
+            x = np.array([blocks[lc].samples for lc in LOAD_CELLS], dtype=np.float64)
+            means = x.mean(axis=1)
+            stds = x.std(axis=1)
             verdict = self.shares.update(means, n / first.sample_rate_hz, t0, stds)
             for lc in LOAD_CELLS:
                 key = blocks[lc].key
