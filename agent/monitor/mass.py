@@ -1414,7 +1414,10 @@ class MassEstimator:
             self._settle_q = q = [a[take:] for a in q]
             parts.append(self._settle_chunk(self._settle_g, *chunk))
             self._settle_g += take
-        block = MassBlock.concat(parts) if parts else MassBlock.empty()
+        if len(parts) == 1:
+            block = parts[0]  # (its arrays are this call's own: a concatenation would copy them)
+        else:
+            block = MassBlock.concat(parts) if parts else MassBlock.empty()
         block.live_time_s = self._time(np.arange(g_first, g_first + n))
         block.live_ore_mass_kg = m_l
         block.live_flow_kg_s = -md_l
