@@ -18,6 +18,7 @@ kernel with carried state (``agent.monitor.sosfilt``), no per-sample Python.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -146,7 +147,7 @@ class LevelTracker:
         freq = self.fs / span if span > 0 else 1.0  # no crossing: the most conservative DIN line
         din = self._din_by_span.get(span)
         if din is None:
-            din = self._din_by_span[span] = float(din4150_3_limit_m_s(freq, self.din_part))
+            din = self._din_by_span[span] = _din_limit(freq, self.din_part)
         return Level(
             t_s=t_end_s,
             quake_rms_m_s2=rms,
@@ -156,6 +157,13 @@ class LevelTracker:
             din_limit_m_s=din,
             valid=self._seen >= self.settle_n + self.window_n,
         )
+
+
+@functools.lru_cache(maxsize=8192)
+def _din_limit(freq_hz: float, part: str) -> float:
+    """:func:`din4150_3_limit_m_s` of one frequency, kept across the channels: each meets
+    the same few half-cycle spans (and so frequencies) block after block."""
+    return float(din4150_3_limit_m_s(freq_hz, part))
 
 
 @njit(cache=True, nogil=True)

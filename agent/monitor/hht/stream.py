@@ -36,6 +36,7 @@ result.
 
 from __future__ import annotations
 
+import math
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -210,7 +211,7 @@ class HHTStream:
         if x.ndim != 1:
             raise HHTInputError(f"samples must be 1-D, got shape {x.shape}")
         fs = float(sample_rate_hz)
-        if not (np.isfinite(fs) and fs > 0):
+        if not (math.isfinite(fs) and fs > 0):
             raise HHTInputError(f"sample_rate_hz must be positive and finite, got {sample_rate_hz}")
         x = x.astype(np.float64, copy=False)
         st = self._st
@@ -228,10 +229,12 @@ class HHTStream:
         st.last_seq = seq
         st.expected_t0_ns = t0 + int(round(x.size * st.period_ns))
         results: list[WindowResult] = []
-        good = np.isfinite(x)
-        if good.all():
+        # A finite sum means finite samples (cheaper than a mask; a sum that overflows takes
+        # the split below, which then finds no bad run and appends the block whole all the same)
+        if math.isfinite(x.sum()):
             self._append(x, results)
             return results
+        good = np.isfinite(x)
         # split at non-finite runs: each bad run is a gap inside the block
         idx = 0
         n = x.size
