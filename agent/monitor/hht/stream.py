@@ -286,7 +286,10 @@ class HHTStream:
         self._time_bins: dict[tuple[int, int, int, int, int], tuple[np.ndarray, np.ndarray]] = {}
         fc = 0.5 * (self.freq_edges_hz[1:] + self.freq_edges_hz[:-1])
         lo, hi = self.quake_band_hz
+        self._fc = fc
         self._band = (fc >= lo) & (fc <= hi)
+        self._band_any = bool(self._band.any())
+        self._margin_w = (np.arange(self.M) + 0.5) / self.M if self.M else None
         self._st.fs = fs
         self._st.period_ns = 1e9 / fs
 
@@ -350,7 +353,7 @@ class HHTStream:
                 fine = np.empty((nfine, W))
                 fine[:, : W - H] = st.fine[:, H:]
                 if M:
-                    w = (np.arange(M) + 0.5) / M
+                    w = self._margin_w
                     a0 = W - H - M
                     fine[:, a0 : W - H] = (1 - w) * fine[:, a0 : W - H] + w * new[:, M : 2 * M]
                 fine[:, W - H :] = new[:, 2 * M :]
@@ -366,7 +369,8 @@ class HHTStream:
             rest = win - st.fine.sum(axis=0)
             coarse = _emd(rest, max_imfs=max(1, k_all - nfine), sifting=self.sifting)[:-1]
             wts = _cycle_weights(coarse, self.min_cycles)
-            coarse = coarse[wts > 0] * wts[wts > 0, None]
+            if not (wts == 1.0).all():  # (all full weight: the IMFs as they are, x 1 exact)
+                coarse = coarse[wts > 0] * wts[wts > 0, None]
             coarse_cols = self._bin(coarse, 0, W, 0, ncols, decimate=True)
             coarse_cols += st.fine_cols  # (the sum fine + coarse, without a new array)
             total_cols = coarse_cols
@@ -465,19 +469,21 @@ class HHTStream:
 
     def _band_figures(self, marginal: np.ndarray) -> tuple[float, float]:
         band = self._band
+        if not self._band_any:
+            return float("nan"), 0.0
         vals = np.where(band, marginal, -np.inf)
-        level = float(marginal[band].sum()) if band.any() else 0.0
-        if not band.any() or not np.isfinite(vals).any() or level <= 0:
+        level = float(marginal[band].sum())
+        if not np.isfinite(vals).any() or level <= 0:
             return float("nan"), level
         j = int(np.argmax(vals))
-        fc = 0.5 * (self.freq_edges_hz[1:] + self.freq_edges_hz[:-1])
+        fc = self._fc
         f = fc[j]
         if 0 < j < marginal.size - 1 and band[j - 1] and band[j + 1]:
             y0, y1, y2 = marginal[j - 1], marginal[j], marginal[j + 1]
             den = y0 - 2 * y1 + y2
             if den < 0:
                 delta = 0.5 * (y0 - y2) / den
-                f = fc[j] + np.clip(delta, -0.5, 0.5) * (fc[j + 1] - fc[j])
+                f = fc[j] + min(max(delta, -0.5), 0.5) * (fc[j + 1] - fc[j])
         return float(f), level
 
 
