@@ -109,6 +109,17 @@ def _spike_kernel(y: np.ndarray, floor: float) -> int:
     for i in range(n - 2):
         e[i] = y[i + 1] - 0.5 * (y[i] + y[i + 2])
     sigma = 1.4826 * np.median(np.abs(e - np.median(e)))
+    # The threshold is at least this; when no departure whose neighbours agree exceeds it,
+    # there is no spike whatever the block's spread, and its two medians (half the cost on
+    # recorded blocks, whose quickselects take ~3 us each) are not needed.
+    least = max(SPIKE_SIGMAS * sigma, floor, 1e-12)
+    top = 0.0
+    for i in range(n - 2):
+        a = abs(e[i])
+        if abs(y[i + 2] - y[i]) < 0.25 * a and a > top:
+            top = a
+    if top <= least:
+        return 0
     spread = 1.4826 * np.median(np.abs(y - np.median(y)))
     thr = max(SPIKE_SIGMAS * sigma, SPIKE_SPREAD * spread, floor, 1e-12)
     count = 0
