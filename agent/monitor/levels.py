@@ -192,18 +192,22 @@ def _level_kernel(x, lp, zlp, bp, zbp, hp, zhp, state, qring, vring, pos, filled
     vel = _sosfilt(hp, vel_raw, zhp)
     m = qring.shape[0]
     p = pos
+    # ring indices stepped and wrapped by hand: an integer modulo per sample was most of
+    # this kernel's time on a 0.2 s window
     for k in range(x.shape[0]):
         qring[p] = quake[k]
         vring[p] = vel[k]
-        p = (p + 1) % m
+        p += 1
+        if p == m:
+            p = 0
     # p is now the oldest sample of a full ring; only the newest `filled` samples are data.
     oldest = (p - filled) % m
     ss = 0.0
     q_peak = 0.0
     v_peak = -1.0
     i_peak = 0
+    r = oldest
     for j in range(filled):
-        r = (oldest + j) % m
         ss += qring[r] * qring[r]
         a = abs(qring[r])
         if a > q_peak:
@@ -212,6 +216,9 @@ def _level_kernel(x, lp, zlp, bp, zbp, hp, zhp, state, qring, vring, pos, filled
         if b > v_peak:
             v_peak = b
             i_peak = j
+        r += 1
+        if r == m:
+            r = 0
     sign = vring[(oldest + i_peak) % m] < 0.0
     left = -1
     for j in range(i_peak - 1, -1, -1):
