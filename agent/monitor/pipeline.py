@@ -386,8 +386,7 @@ class BinPipeline:
             got = self._tick[seq]
             if not live <= set(got) and seq > newest - STRAGGLER_BLOCKS:
                 break
-            none_live = not live & got.keys()
-            t_s = max(lv.t_s for cid, lv in got.items() if cid in live or none_live)
+            t_s = max(lv.t_s for cid, lv in got.items() if cid in live or not live & set(got))
             if self._awaits_flow(t_s) and seq > newest - STRAGGLER_BLOCKS:
                 break  # the flow state of this instant (a gate opening?) is not known yet
             del self._tick[seq]
