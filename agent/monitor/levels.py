@@ -18,6 +18,7 @@ kernel with carried state (``agent.monitor.sosfilt``), no per-sample Python.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -146,7 +147,7 @@ class LevelTracker:
         freq = self.fs / span if span > 0 else 1.0  # no crossing: the most conservative DIN line
         din = self._din_by_span.get(span)
         if din is None:
-            din = self._din_by_span[span] = float(din4150_3_limit_m_s(freq, self.din_part))
+            din = self._din_by_span[span] = _din_limit(freq, self.din_part)
         return Level(
             t_s=t_end_s,
             quake_rms_m_s2=rms,
@@ -156,6 +157,13 @@ class LevelTracker:
             din_limit_m_s=din,
             valid=self._seen >= self.settle_n + self.window_n,
         )
+
+
+@functools.lru_cache(maxsize=8192)
+def _din_limit(freq_hz: float, part: str) -> float:
+    """:func:`din4150_3_limit_m_s` of one frequency, kept across the channels: each meets
+    the same few half-cycle spans (and so frequencies) block after block."""
+    return float(din4150_3_limit_m_s(freq_hz, part))
 
 
 @njit(cache=True, nogil=True)
@@ -184,18 +192,22 @@ def _level_kernel(x, lp, zlp, bp, zbp, hp, zhp, state, qring, vring, pos, filled
     vel = _sosfilt(hp, vel_raw, zhp)
     m = qring.shape[0]
     p = pos
+    # ring indices stepped and wrapped by hand: an integer modulo per sample was most of
+    # this kernel's time on a 0.2 s window
     for k in range(x.shape[0]):
         qring[p] = quake[k]
         vring[p] = vel[k]
-        p = (p + 1) % m
+        p += 1
+        if p == m:
+            p = 0
     # p is now the oldest sample of a full ring; only the newest `filled` samples are data.
     oldest = (p - filled) % m
     ss = 0.0
     q_peak = 0.0
     v_peak = -1.0
     i_peak = 0
+    r = oldest
     for j in range(filled):
-        r = (oldest + j) % m
         ss += qring[r] * qring[r]
         a = abs(qring[r])
         if a > q_peak:
@@ -204,6 +216,9 @@ def _level_kernel(x, lp, zlp, bp, zbp, hp, zhp, state, qring, vring, pos, filled
         if b > v_peak:
             v_peak = b
             i_peak = j
+        r += 1
+        if r == m:
+            r = 0
     sign = vring[(oldest + i_peak) % m] < 0.0
     left = -1
     for j in range(i_peak - 1, -1, -1):

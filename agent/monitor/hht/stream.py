@@ -36,6 +36,7 @@ result.
 
 from __future__ import annotations
 
+import math
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -46,7 +47,13 @@ from agent.monitor.hht.emd import HHTInputError, Sifting, default_max_imfs, make
 from agent.monitor.hht.emd import emd as _emd
 from agent.monitor.hht.ensemble import ceemdan as _ceemdan
 from agent.monitor.hht.ensemble import eemd as _eemd
-from agent.monitor.hht.hilbert import _decimation, bin_points_on, instantaneous, uniform_edges
+from agent.monitor.hht.hilbert import (
+    _decimation,
+    _zero_crossings,
+    bin_points_on,
+    instantaneous,
+    uniform_edges,
+)
 
 
 class StreamConfigError(HHTInputError):
@@ -204,7 +211,7 @@ class HHTStream:
         if x.ndim != 1:
             raise HHTInputError(f"samples must be 1-D, got shape {x.shape}")
         fs = float(sample_rate_hz)
-        if not (np.isfinite(fs) and fs > 0):
+        if not (math.isfinite(fs) and fs > 0):
             raise HHTInputError(f"sample_rate_hz must be positive and finite, got {sample_rate_hz}")
         x = x.astype(np.float64, copy=False)
         st = self._st
@@ -222,10 +229,12 @@ class HHTStream:
         st.last_seq = seq
         st.expected_t0_ns = t0 + int(round(x.size * st.period_ns))
         results: list[WindowResult] = []
-        good = np.isfinite(x)
-        if good.all():
+        # A finite sum means finite samples (cheaper than a mask; a sum that overflows takes
+        # the split below, which then finds no bad run and appends the block whole all the same)
+        if math.isfinite(x.sum()):
             self._append(x, results)
             return results
+        good = np.isfinite(x)
         # split at non-finite runs: each bad run is a gap inside the block
         idx = 0
         n = x.size
@@ -277,7 +286,10 @@ class HHTStream:
         self._time_bins: dict[tuple[int, int, int, int, int], tuple[np.ndarray, np.ndarray]] = {}
         fc = 0.5 * (self.freq_edges_hz[1:] + self.freq_edges_hz[:-1])
         lo, hi = self.quake_band_hz
+        self._fc = fc
         self._band = (fc >= lo) & (fc <= hi)
+        self._band_any = bool(self._band.any())
+        self._margin_w = (np.arange(self.M) + 0.5) / self.M if self.M else None
         self._st.fs = fs
         self._st.period_ns = 1e9 / fs
 
@@ -341,7 +353,7 @@ class HHTStream:
                 fine = np.empty((nfine, W))
                 fine[:, : W - H] = st.fine[:, H:]
                 if M:
-                    w = (np.arange(M) + 0.5) / M
+                    w = self._margin_w
                     a0 = W - H - M
                     fine[:, a0 : W - H] = (1 - w) * fine[:, a0 : W - H] + w * new[:, M : 2 * M]
                 fine[:, W - H :] = new[:, 2 * M :]
@@ -357,9 +369,11 @@ class HHTStream:
             rest = win - st.fine.sum(axis=0)
             coarse = _emd(rest, max_imfs=max(1, k_all - nfine), sifting=self.sifting)[:-1]
             wts = _cycle_weights(coarse, self.min_cycles)
-            coarse = coarse[wts > 0] * wts[wts > 0, None]
+            if not (wts == 1.0).all():  # (all full weight: the IMFs as they are, x 1 exact)
+                coarse = coarse[wts > 0] * wts[wts > 0, None]
             coarse_cols = self._bin(coarse, 0, W, 0, ncols, decimate=True)
-            total_cols = st.fine_cols + coarse_cols
+            coarse_cols += st.fine_cols  # (the sum fine + coarse, without a new array)
+            total_cols = coarse_cols
             n_imfs = nfine + coarse.shape[0]
         else:
             if self.method in ("eemd", "ceemdan"):
@@ -419,43 +433,57 @@ class HHTStream:
         out = np.zeros((edges.size - 1, n_cols))
         if rows.shape[0] == 0:
             return out
-        qs = [(_decimation(r) if decimate else 1) for r in rows]
-        for q in sorted(set(qs)):
+        if decimate:
+            zc = _zero_crossings(rows)
+            qs = [_decimation(r, zc=int(z)) for r, z in zip(rows, zc, strict=True)]
+        else:
+            qs = [1] * rows.shape[0]
+        for k, q in enumerate(sorted(set(qs))):
             sel = [i for i, v in enumerate(qs) if v == q]
             sub = np.ascontiguousarray(rows[sel, ::q])
             amp, freq = instantaneous(sub, fs / q)
             use, tb = self._time_bin(q, sub.shape[1], s0, s1, col0)
-            out += bin_points_on(amp[:, use] * q, freq[:, use], edges, self._uniform, tb, n_cols)
+            w = amp[:, use] * q if q > 1 else amp[:, use]
+            # The first group is binned straight into the zeroed columns (the same sums as
+            # zeros + its own columns); the others are added as before, in the same order.
+            if k == 0:
+                bin_points_on(w, freq[:, use], edges, self._uniform, tb, n_cols, out=out)
+            else:
+                out += bin_points_on(w, freq[:, use], edges, self._uniform, tb, n_cols)
         out /= self.col_n
         return out
 
     def _time_bin(self, q: int, n: int, s0: int, s1: int, col0: int):
-        """Samples of a row subsampled by ``q`` (``n`` kept) that fall in [s0, s1), and their
-        time columns; the same few shapes recur every window, so they are kept."""
+        """Samples of a row subsampled by ``q`` (``n`` kept) that fall in [s0, s1), as a slice
+        (the positions increase, so they are one run), and their time columns; the same few
+        shapes recur every window, so they are kept."""
         key = (q, n, s0, s1, col0)
         got = self._time_bins.get(key)
         if got is None:
             pos = np.arange(n) * q
-            use = (pos >= s0) & (pos < s1)
+            use = np.flatnonzero((pos >= s0) & (pos < s1))
             tb = np.ascontiguousarray((pos[use] - s0) // self.col_n + col0, dtype=np.int64)
-            got = self._time_bins[key] = (use, tb)
+            run = slice(int(use[0]), int(use[-1]) + 1) if use.size else slice(0, 0)
+            got = self._time_bins[key] = (run, tb)
         return got
 
     def _band_figures(self, marginal: np.ndarray) -> tuple[float, float]:
         band = self._band
+        if not self._band_any:
+            return float("nan"), 0.0
         vals = np.where(band, marginal, -np.inf)
-        level = float(marginal[band].sum()) if band.any() else 0.0
-        if not band.any() or not np.isfinite(vals).any() or level <= 0:
+        level = float(marginal[band].sum())
+        if not np.isfinite(vals).any() or level <= 0:
             return float("nan"), level
         j = int(np.argmax(vals))
-        fc = 0.5 * (self.freq_edges_hz[1:] + self.freq_edges_hz[:-1])
+        fc = self._fc
         f = fc[j]
         if 0 < j < marginal.size - 1 and band[j - 1] and band[j + 1]:
             y0, y1, y2 = marginal[j - 1], marginal[j], marginal[j + 1]
             den = y0 - 2 * y1 + y2
             if den < 0:
                 delta = 0.5 * (y0 - y2) / den
-                f = fc[j] + np.clip(delta, -0.5, 0.5) * (fc[j + 1] - fc[j])
+                f = fc[j] + min(max(delta, -0.5), 0.5) * (fc[j + 1] - fc[j])
         return float(f), level
 
 
@@ -467,7 +495,7 @@ def _cycle_weights(imfs: np.ndarray, min_cycles: float) -> np.ndarray:
     switching the spectrum on and off."""
     if imfs.shape[0] == 0:
         return np.zeros(0)
-    zc = np.count_nonzero(np.signbit(imfs[:, 1:]) != np.signbit(imfs[:, :-1]), axis=1)
+    zc = _zero_crossings(imfs)
     if min_cycles <= 0:
         return np.ones(imfs.shape[0])
     cycles = zc / 2.0
