@@ -13,10 +13,9 @@ from scipy import signal
 
 from agent.monitor.config import AgentConfig, ConfigError, parse_config
 from agent.monitor.modes import ModeBandLevels, band_sos
-from agent.monitor.pipeline import BinPipeline
 from drivers.scenarios import QuakeEpisode, get_scenario
-from drivers.sim_drivers import SimulatedDrivers
 from tests.closed_forms import ring_up_time_s
+from tests.monitor.runs import quake_level_raises
 
 FS = 2048.0
 BLOCK = 205
@@ -116,18 +115,7 @@ def _quake_raises(mode: str | None, enabled: bool = True) -> list[tuple[str, flo
     )
     sc = replace(base, duration_s=24.0, quakes=episodes)
     cfg = AgentConfig()
-    cfg = replace(cfg, modes=replace(cfg.modes, enabled=enabled))
-    drivers = SimulatedDrivers(sc, seed=9, start_ns=0)
-    pipe = BinPipeline(cfg, drivers.channel_infos(), start_ns=0, hht=False)
-    out = []
-    for batch in drivers.blocks():
-        for block in batch:
-            out += [
-                (e.rule, e.t_s)
-                for e in pipe.ingest(block).alerts
-                if e.kind == "raised" and e.rule.startswith("quake_level")
-            ]
-    return out
+    return quake_level_raises(sc, replace(cfg, modes=replace(cfg.modes, enabled=enabled)), 9)
 
 
 @pytest.mark.parametrize("mode", ["z", "rz"])

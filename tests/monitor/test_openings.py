@@ -8,9 +8,8 @@ from dataclasses import replace
 import pytest
 
 from agent.monitor.config import AgentConfig
-from agent.monitor.pipeline import BinPipeline
 from drivers.scenarios import GateSchedule, QuakeEpisode, get_scenario
-from drivers.sim_drivers import SimulatedDrivers
+from tests.monitor.runs import quake_level_raises
 
 GATE_S = 6.0  # a warm agent: its level detectors are valid from about 4 s
 
@@ -30,18 +29,9 @@ def _quake_raises(factor: float, lock_in: bool) -> list[tuple[str, float]]:
         else (),
     )
     cfg = AgentConfig()
-    cfg = replace(cfg, bin=replace(cfg.bin, opening_level_factor=factor))
-    drivers = SimulatedDrivers(sc, seed=21, start_ns=0)
-    pipe = BinPipeline(cfg, drivers.channel_infos(), start_ns=0, hht=False)
-    out = []
-    for batch in drivers.blocks():
-        for block in batch:
-            out += [
-                (e.rule, e.t_s)
-                for e in pipe.ingest(block).alerts
-                if e.kind == "raised" and e.rule.startswith("quake_level")
-            ]
-    return out
+    return quake_level_raises(
+        sc, replace(cfg, bin=replace(cfg.bin, opening_level_factor=factor)), 21
+    )
 
 
 @pytest.mark.parametrize("factor", [1.0, AgentConfig().bin.opening_level_factor])
