@@ -41,6 +41,9 @@ from agent.monitor.sosfilt import _sosfilt
 MODE_NAMES = ("vertical", "torsion")
 _GRID_STEP = math.log(1.01)  # coefficient grid: 1 % in frequency
 SETTLE_PERIODS = 3.0  # a reset band's envelope settles in about 3 periods (-3 dB width ~0.45 f)
+# A band below this (a frequency no bin's global mode has) is not judged: its filter would need
+# minutes to settle and its coefficients lose precision at the channel's rate.
+MIN_BAND_HZ = 0.05
 
 
 def mode_frequencies_hz(
@@ -118,7 +121,7 @@ class ModeBandLevels:
             return out
         for m in range(self.n_modes):
             f, ratio = float(freqs_hz[m]), self.band_ratios[m]
-            if not (math.isfinite(f) and 0 < f * ratio < 0.5 * self.fs):
+            if not (math.isfinite(f) and MIN_BAND_HZ <= f / ratio and f * ratio < 0.5 * self.fs):
                 self.reset(m)
                 continue
             sos, f_grid = band_sos(f, self.fs, ratio)
@@ -144,13 +147,18 @@ def _envelope_kernel(x, sos, zi, prev, ring, pos, filled, w_dt):
     m = ring.shape[0]
     p = pos
     yp = prev[0]
+    # ring indices stepped and wrapped by hand rather than an integer modulo per sample
     for k in range(y.shape[0]):
         d = (y[k] - yp) / w_dt
         ring[p] = 0.5 * (y[k] * y[k] + d * d)
         yp = y[k]
-        p = (p + 1) % m
+        p += 1
+        if p == m:
+            p = 0
     prev[0] = yp
     s = 0.0
-    for j in range(filled):
-        s += ring[(p - 1 - j) % m]
+    r = p
+    for _ in range(filled):  # newest first
+        r = m - 1 if r == 0 else r - 1
+        s += ring[r]
     return math.sqrt(s / filled)

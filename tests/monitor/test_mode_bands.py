@@ -84,6 +84,8 @@ def test_gaps_bad_samples_and_unknown_frequencies_reset_the_band():
     assert math.isnan(again[0]) and math.isfinite(again[-1])
     restarted = tr.update(x[:BLOCK], f, contiguous=False)
     assert math.isnan(restarted[0])
+    # a frequency no global mode has (a band below 0.05 Hz, or beyond Nyquist) is not judged
+    assert np.isnan(tr.update(x[:BLOCK], np.array([0.04, 2000.0]))).all()
 
 
 def test_the_same_frequency_always_gives_the_same_filter():
