@@ -137,3 +137,17 @@ def test_vertical_and_torsional_lock_ins_raise_the_quake_alarm_through_their_ban
 
 def test_an_ordinary_discharge_raises_nothing_through_the_bands():
     assert _quake_raises(None) == []
+
+
+def test_alarms_do_not_wait_for_the_mode_frequency_when_the_motion_sensors_fail():
+    """The level rules wait for the natural frequency as for the flow state; with the four
+    accelerometers beside the load cells dead (NaN, flagged) from 3 s, the support monitor's
+    frequency no longer comes from their motion, and the lateral quake is alarmed exactly when
+    it is with them."""
+    from drivers.scenarios import SensorFault
+
+    sc = replace(get_scenario("model-400-quake"), duration_s=22.0)
+    eom = ("SN44341", "SN44342", "SN44343", "SN44344")
+    dead = replace(sc, sensor_faults=tuple(SensorFault(c, "dropout", 3.0) for c in eom))
+    healthy = quake_level_raises(sc, AgentConfig(), 1)
+    assert healthy and quake_level_raises(dead, AgentConfig(), 1) == healthy
