@@ -24,7 +24,7 @@ Data flow per block:
 from __future__ import annotations
 
 import math
-from collections import defaultdict
+from collections import defaultdict, deque
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -125,7 +125,7 @@ class _Accel:
     eom: bool
     din4150: bool = False  # judged by the din4150 rule (ChannelConfig.applies_din4150)
     modes: ModeBandLevels | None = None  # bands about the global modes it sees
-    mode_index: tuple[int, ...] = ()  # their indices in MODE_NAMES
+    mode_index: np.ndarray | None = None  # their indices in MODE_NAMES
     mode_seq: int = -2  # block number last fed to the mode bands
     last_seq: int = -1
     next_ns: int | None = None  # where the channel's last used block ended (ns)
@@ -169,7 +169,11 @@ class BinPipeline:
         self._tick: dict[int, dict[str, Level]] = defaultdict(dict)
         self._tick_x: dict[int, dict[str, tuple[np.ndarray, bool]]] = defaultdict(dict)
         # (grid time s, vertical natural frequency Hz) of the support monitor, newest last
-        self._fn_history: list[tuple[float, float]] = []
+        self._fn_history: deque[tuple[float, float]] = deque(maxlen=50)
+        # 1 / each mode's raise level (per MODE_NAMES): band level -> fraction of it
+        self._mode_scale = 1.0 / np.array(
+            [config.modes.vertical_raise_m_s2, config.modes.torsion_raise_m_s2]
+        )
         self._tray: list[wire.Block] = []
         self._last_tick = -1
         self._lc_t0_s: float | None = None  # time of the first load-cell read
@@ -237,7 +241,7 @@ class BinPipeline:
                 modes=ModeBandLevels(c.sample_rate_hz, LEVEL_WINDOW_S,
                                      tuple(getattr(self.config.modes, f"{m}_band_ratio")
                                            for m in modes)) if modes else None,
-                mode_index=tuple(MODE_NAMES.index(m) for m in modes),
+                mode_index=np.array([MODE_NAMES.index(m) for m in modes], dtype=np.intp),
             )  # fmt: skip
         self.eom_ids = sorted(a for a in self.accels if self.accels[a].eom)
         if self.monitor is None:
@@ -412,7 +416,7 @@ class BinPipeline:
             ):
                 break  # the flow state (a gate opening?) or the modes are not known yet
             del self._tick[seq]
-            modes = self._mode_fractions(seq, self._tick_x.pop(seq, {}), t_s)
+            bands = self._mode_fractions(seq, self._tick_x.pop(seq, {}), t_s)
             scale = self._opening_scale(t_s)
             # Channels without a valid level this block (not live, settling, missing) vote NaN:
             # no vote, and any vote they held is withdrawn.
@@ -430,7 +434,7 @@ class BinPipeline:
                 # a mode band at band_at x its raise level counts as this rule's raise level
                 level = self.alerts.rules[rule].config.raise_level / band_at
                 values = {
-                    cid: max(ok[cid].quake_rms_m_s2, modes.get(cid, -math.inf) * level)
+                    cid: max(ok[cid].quake_rms_m_s2, bands.get(cid, -math.inf) * level)
                     if cid in ok else nan
                     for cid in self.accels
                 }  # fmt: skip
@@ -451,14 +455,17 @@ class BinPipeline:
         fn = self._natural_freq_at(t_s - MODE_FREQ_LAG_S)
         freqs = mode_frequencies_hz(fn, self.config.bin.lateral_stiffness_ratio,
                                     m.torsion_freq_ratio)  # fmt: skip
-        scale = 1.0 / np.array([m.vertical_raise_m_s2, m.torsion_raise_m_s2])
         for cid, (x, contiguous) in blocks.items():
             a = self.accels[cid]
-            idx = list(a.mode_index)
+            idx = a.mode_index
             levels = a.modes.update(x, freqs[idx], contiguous and a.mode_seq == seq - 1)
             a.mode_seq = seq
             with np.errstate(invalid="ignore"):
-                v = np.nanmax(levels * scale[idx]) if np.isfinite(levels).any() else math.nan
+                v = (
+                    np.nanmax(levels * self._mode_scale[idx])
+                    if np.isfinite(levels).any()
+                    else math.nan
+                )
             if math.isfinite(v):
                 out[cid] = float(v)
         return out
@@ -479,6 +486,11 @@ class BinPipeline:
         known = self._fn_history[-1][0] if self._fn_history else -math.inf
         if known >= t_s - MODE_FREQ_LAG_S:
             return False
+        return self._load_cells_usable()
+
+    def _load_cells_usable(self) -> bool:
+        """Whether any load cell is outside a bad data-quality state (so the support monitor's
+        outputs will come)."""
         return any(self.quality.state(self._lc_key(lc)) not in BAD_STATES for lc in LOAD_CELLS)
 
     def _awaits_flow(self, t_s: float) -> bool:
@@ -489,7 +501,7 @@ class BinPipeline:
             return False
         if t_s <= self._flow_until_s + CLOCK_TOLERANCE_S:
             return False
-        return any(self.quality.state(self._lc_key(lc)) not in BAD_STATES for lc in LOAD_CELLS)
+        return self._load_cells_usable()
 
     def _opening_scale(self, t_s: float) -> float:
         """Raise-level factor of the quake level rules at ``t_s``: after the live flow state
@@ -769,7 +781,7 @@ class BinPipeline:
             ok = out.excited & np.isfinite(fn_id) & (fn_id > 0)
         fn = np.where(ok, fn_id, out.natural_freq_nominal_hz)
         if math.isfinite(fn[-1]) and fn[-1] > 0:
-            self._fn_history = [*self._fn_history[-49:], (float(out.time_s[-1]), float(fn[-1]))]
+            self._fn_history.append((float(out.time_s[-1]), float(fn[-1])))
         modes = np.vstack([fn, fn * math.sqrt(b.lateral_stiffness_ratio)])
         return self.resonance.update(out.time_s, out.excitation_n, modes)
 
