@@ -25,7 +25,10 @@ Figures:
   it. Classes weak 1.5-3x, moderate 3-8x, strong > 8x; below 1.5x the episode is not counted
   (it barely changed the response);
 * P(detect): the quake alarm raised between the episode's start and 2 s after its end;
-  latency from the start; amplitude at the alarm over the episode's peak (same band, 0.2 s RMS);
+  latency from the start; amplitude at the alarm over the episode's peak (same band, 0.2 s RMS),
+  and the same 0.1 s bin of the discharge without the episode over that peak
+  (``amplitude_floor_fraction_weak``: the ordinary response's share, which no detector gets
+  under);
 * false alerts per hour per rule on ordinary discharges and gate openings; quake alarms and
   warnings per opening (window from the opening to the next);
 * the warning's lead: the share of detected episodes whose ``quake_level_warning`` rose at
@@ -37,7 +40,7 @@ Figures:
   ``trigger_onset`` gives the triggers.
 
     python bench/detection.py [--quick] [--seeds 500,501,...] [--openings 200]
-        [--ordinary-seeds 3] [--fullscale] [--workers 2]
+        [--opening-seed 600] [--ordinary-seeds 3] [--fullscale] [--workers 2]
 
 Last line: JSON with the keys of issue 15's targets table. Needs the ``bench`` extra (obspy).
 """
@@ -275,9 +278,15 @@ def evaluate(runs: list[dict]) -> dict:
         lat = alarm[0] - t0 if alarm else math.nan
         reso = [t for t, _ in _raises(r, "resonance") if t0 <= t <= t1 + DETECT_AFTER_S]
         env = np.sqrt(np.mean([r["env"][d] ** 2 for d in MODE_DIRS[mode]], axis=0))
+        base_env = np.sqrt(np.mean([base["env"][d] ** 2 for d in MODE_DIRS[mode]], axis=0))
         i0, i1 = int(round(t0 * 10)), int(round(t1 * 10)) + 1
         peak = float(np.max(env[i0:i1]))
-        amp = float(env[int(round(alarm[0] * 10)) - 1]) / peak if alarm else math.nan
+        amp = floor = math.nan
+        if alarm:
+            # the same 0.1 s bin on the discharge without the episode: the part of the level at
+            # the alarm that the ordinary response carries, which no detector can get under
+            ia = int(round(alarm[0] * 10)) - 1
+            amp, floor = float(env[ia]) / peak, float(base_env[ia]) / peak
         episodes.append(
             {
                 "name": r["name"],
@@ -287,6 +296,7 @@ def evaluate(runs: list[dict]) -> dict:
                 "cls": _class(strength),
                 "latency_s": lat,
                 "amp_fraction": amp,
+                "floor_fraction": floor,
                 "lead_s": (alarm[0] - warn[0]) if alarm and warn else math.nan,
                 "resonance_s": reso[0] - t0 if reso else math.nan,
                 "true_ratio": r["true_ratio"],
@@ -410,6 +420,7 @@ def report(ev: dict) -> dict:
     _, med_s, _ = _stats([e["latency_s"] for e in strong])
     pd_mz, _, _ = _stats([e["latency_s"] for e in sel("moderate", ("z",))])
     amp_w = [e["amp_fraction"] for e in weak if math.isfinite(e["amp_fraction"])]
+    floor_w = [e["floor_fraction"] for e in weak if math.isfinite(e["floor_fraction"])]
     detected = [e for e in eps if math.isfinite(e["latency_s"])]
     lead = [e for e in detected if math.isfinite(e["lead_s"]) and e["lead_s"] >= LEAD_S - 1e-6]
     margins = []
@@ -428,6 +439,7 @@ def report(ev: dict) -> dict:
         "latency_median_s_weak": med_w_all,
         "latency_max_s_weak": max_w_all,
         "amplitude_at_alarm_fraction_weak": float(np.median(amp_w)) if amp_w else math.nan,
+        "amplitude_floor_fraction_weak": float(np.median(floor_w)) if floor_w else math.nan,
         "latency_median_s_moderate": med_m,
         "latency_median_s_strong": med_s,
         "peer_latency_margin_s": float(np.nanmin(margins)) if margins else math.nan,
@@ -439,7 +451,14 @@ def report(ev: dict) -> dict:
     }
 
 
-def cases(seeds: list[int], quick: bool, openings: int, ordinary_seeds: int, fullscale: bool):
+def cases(
+    seeds: list[int],
+    quick: bool,
+    openings: int,
+    ordinary_seeds: int,
+    fullscale: bool,
+    opening_seed: int = 600,
+):
     out = []
     # quick: two members per mode, every onset class (the family cycles onsets by index)
     members = (0, 4, 8, 12, 16, 20, 24, 27, 2, 10) if quick else range(28)
@@ -453,7 +472,7 @@ def cases(seeds: list[int], quick: bool, openings: int, ordinary_seeds: int, ful
         out.append({"kind": "ordinary", "seed": seeds[0], "scenario": "fullscale-loadout"})
     per_run = 10 if quick else 25
     for i in range(math.ceil(openings / per_run)):
-        out.append({"kind": "openings", "seed": 600 + i, "openings": per_run})
+        out.append({"kind": "openings", "seed": opening_seed + i, "openings": per_run})
     return out
 
 
@@ -467,6 +486,9 @@ def main() -> None:
         "--ordinary-seeds", type=int, default=None, help="seeds of the ordinary discharges (3)"
     )
     ap.add_argument("--fullscale", action="store_true", help="also a full-scale load-out (300 s)")
+    ap.add_argument(
+        "--opening-seed", type=int, default=600, help="seed of the first openings run (600)"
+    )
     args = ap.parse_args()
     seeds = (
         [int(s) for s in args.seeds.split(",")]
@@ -475,7 +497,7 @@ def main() -> None:
     )
     openings = args.openings if args.openings is not None else (20 if args.quick else 200)
     n_ord = args.ordinary_seeds if args.ordinary_seeds is not None else (1 if args.quick else 3)
-    todo = cases(seeds, args.quick, openings, n_ord, args.fullscale)
+    todo = cases(seeds, args.quick, openings, n_ord, args.fullscale, args.opening_seed)
     # longest first, so the two workers finish together
     todo.sort(key=lambda c: -(300 if c.get("scenario") == "fullscale-loadout" else
                               (200 if c["kind"] == "openings" else 30)))  # fmt: skip

@@ -124,9 +124,22 @@ class ModesConfig:
     # f_rz / f_lateral: the simulator's choice (drivers.scenarios.Structure; the thesis names
     # the torsional mode, Figure 6-1, without a frequency); a plant's bin needs its own.
     torsion_freq_ratio: float = 1.4
+    # below the vertical band, the vertical mode forced by a partly locked pulse train: a band
+    # centred on vertical_forced_centre x f_z, 0.44-0.81 f_z (lock strengths ~0.4-0.8), judged
+    # at vertical_raise_m_s2
+    vertical_forced_centre: float = 0.6
+    vertical_forced_band_ratio: float = 1.35
     vertical_raise_m_s2: float = 0.4
     torsion_raise_m_s2: float = 0.6
     warning_fraction: float = 0.75
+    # A vertical channel also counts as at the alarm's raise level when its vertical bands are
+    # at vertical_relative_ratio x their median of 2-10 s before (agent.monitor.baseline) AND
+    # at vertical_relative_min_m_s2, in a discharge the flow state saw start (0: off). Chosen
+    # on ordinary discharges of seeds 300-303, 501 and 520-522: once judged, the third-channel
+    # level reached 0.099 m/s^2 (a 0.4 s burst late in a 400 mm run), 0.071 elsewhere, and
+    # its ratio 3.6 below that (docs/agent.md).
+    vertical_relative_ratio: float = 3.0
+    vertical_relative_min_m_s2: float = 0.15
 
 
 @dataclass(frozen=True)
@@ -228,12 +241,22 @@ def parse_config(raw: dict[str, Any]) -> AgentConfig:
     )
     check_bin(cfg.bin)
     m = cfg.modes
-    for name in ("vertical_band_ratio", "torsion_band_ratio"):
+    for name in ("vertical_band_ratio", "torsion_band_ratio", "vertical_forced_band_ratio"):
         if not 1.05 <= getattr(m, name) <= 2.0:
             raise ConfigError(f"modes.{name} must be in [1.05, 2], got {getattr(m, name)}")
-    for name in ("torsion_freq_ratio", "vertical_raise_m_s2", "torsion_raise_m_s2"):
+    for name in ("torsion_freq_ratio", "vertical_raise_m_s2", "torsion_raise_m_s2",
+                 "vertical_relative_min_m_s2"):  # fmt: skip
         if not getattr(m, name) > 0:
             raise ConfigError(f"modes.{name} must be positive, got {getattr(m, name)}")
+    if not (m.vertical_relative_ratio == 0 or m.vertical_relative_ratio > 1):
+        raise ConfigError(
+            f"modes.vertical_relative_ratio must be 0 (off) or above 1, got "
+            f"{m.vertical_relative_ratio}"
+        )
+    if not 0 < m.vertical_forced_centre < 1:
+        raise ConfigError(
+            f"modes.vertical_forced_centre must be in (0, 1), got {m.vertical_forced_centre}"
+        )
     if not 0 < m.warning_fraction <= 1:
         raise ConfigError(f"modes.warning_fraction must be in (0, 1], got {m.warning_fraction}")
     h = cfg.hht

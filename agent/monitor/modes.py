@@ -9,7 +9,12 @@ mode a single degree of freedom of the time-varying mass, ``f = sqrt(k / M(t)) /
 
 * the vertical mode ``f_z``: the support monitor's natural frequency (identified stiffness when
   the bin moves enough, else the configured one, over the estimated mass);
-* torsion ``f_rz = torsion_freq_ratio x sqrt(lateral_stiffness_ratio) x f_z``.
+* torsion ``f_rz = torsion_freq_ratio x sqrt(lateral_stiffness_ratio) x f_z``;
+* the vertical mode forced below resonance, a band centred on ``vertical_forced_centre x f_z``:
+  a pulse train only partly locked onto the vertical mode runs between its free slip-stick rate
+  (1-3 Hz) and ``f_z``, and drives the stiff vertical mode at its own rate (dynamic amplification
+  ``1 / (1 - r^2)``: 1.2-3 at ``r`` = 0.45-0.8), outside the band about ``f_z`` and above the
+  quake band.
 
 The band is ``f / band_ratio`` to ``f x band_ratio`` (a 2nd-order Butterworth band-pass, i.e.
 two sections), ``band_ratio`` per mode: a pulse train locked a little off the mode drives the
@@ -38,7 +43,7 @@ from scipy import signal
 
 from agent.monitor.sosfilt import _sosfilt
 
-MODE_NAMES = ("vertical", "torsion")
+MODE_NAMES = ("vertical", "torsion", "vertical_forced")
 _GRID_STEP = math.log(1.01)  # coefficient grid: 1 % in frequency
 SETTLE_PERIODS = 3.0  # a reset band's envelope settles in about 3 periods (-3 dB width ~0.45 f)
 # A band below this (a frequency no bin's global mode has) is not judged: its filter would need
@@ -47,12 +52,19 @@ MIN_BAND_HZ = 0.05
 
 
 def mode_frequencies_hz(
-    f_vertical_hz: float, lateral_stiffness_ratio: float, torsion_freq_ratio: float
+    f_vertical_hz: float,
+    lateral_stiffness_ratio: float,
+    torsion_freq_ratio: float,
+    vertical_forced_centre: float,
 ) -> np.ndarray:
-    """Live frequencies (Hz) of ``MODE_NAMES`` from the vertical one: vertical, torsion
-    (``torsion_freq_ratio`` x the lateral ``sqrt(lateral_stiffness_ratio) f_z``)."""
+    """Live centre frequencies (Hz) of the ``MODE_NAMES`` bands from the vertical mode's:
+    vertical, torsion (``torsion_freq_ratio`` x the lateral ``sqrt(lateral_stiffness_ratio)
+    f_z``), the forced vertical band (``vertical_forced_centre`` x ``f_z``)."""
     f_lat = f_vertical_hz * math.sqrt(lateral_stiffness_ratio)
-    return np.array([f_vertical_hz, torsion_freq_ratio * f_lat], dtype=np.float64)
+    return np.array(
+        [f_vertical_hz, torsion_freq_ratio * f_lat, vertical_forced_centre * f_vertical_hz],
+        dtype=np.float64,
+    )
 
 
 @lru_cache(maxsize=2048)

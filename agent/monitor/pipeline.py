@@ -30,6 +30,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from agent.monitor.alerts import AlertEvent, AlertManager
+from agent.monitor.baseline import LaggedBaseline
 from agent.monitor.config import AgentConfig, mass_config
 from agent.monitor.decimate import Decimator
 from agent.monitor.hht.stream import HHTStream, WindowResult
@@ -58,7 +59,11 @@ CLOCK_TOLERANCE_S = 1e-3  # a block starting this far from where its channel lef
 # order the blocks came in, and a replay gives the same levels.
 MODE_FREQ_LAG_S = 0.25
 # Which global modes a channel is judged in, by its direction (agent.monitor.modes).
-MODES_BY_DIRECTION = {"z": ("vertical",), "x": ("torsion",), "y": ("torsion",)}
+MODES_BY_DIRECTION = {"z": ("vertical", "vertical_forced"), "x": ("torsion",), "y": ("torsion",)}
+# The vertical bands' level over its own recent past is not judged once the bin holds less than
+# this fraction of its capacity: the last ore leaving jolts the vertical mode, and the light
+# bin's response changes within seconds (docs/agent.md).
+RELATIVE_MIN_FILL = 0.1
 
 # Mass status (series ``mass_status`` and rule ``mass_degraded``).
 MASS_OK, MASS_RECONSTRUCTED, MASS_UNAVAILABLE = 0, 1, 2
@@ -127,6 +132,7 @@ class _Accel:
     modes: ModeBandLevels | None = None  # bands about the global modes it sees
     mode_index: np.ndarray | None = None  # their indices in MODE_NAMES
     mode_seq: int = -2  # block number last fed to the mode bands
+    baseline: LaggedBaseline | None = None  # its vertical band level's recent past
     last_seq: int = -1
     next_ns: int | None = None  # where the channel's last used block ended (ns)
 
@@ -168,11 +174,13 @@ class BinPipeline:
         self._eom: dict[int, dict[str, wire.Block]] = defaultdict(dict)
         self._tick: dict[int, dict[str, Level]] = defaultdict(dict)
         self._tick_x: dict[int, dict[str, tuple[np.ndarray, bool]]] = defaultdict(dict)
-        # (grid time s, vertical natural frequency Hz) of the support monitor, newest last
-        self._fn_history: deque[tuple[float, float]] = deque(maxlen=50)
+        # (grid time s, vertical natural frequency Hz, vibrating mass kg) of the support
+        # monitor, newest last
+        self._fn_history: deque[tuple[float, float, float]] = deque(maxlen=50)
         # 1 / each mode's raise level (per MODE_NAMES): band level -> fraction of it
+        m = config.modes
         self._mode_scale = 1.0 / np.array(
-            [config.modes.vertical_raise_m_s2, config.modes.torsion_raise_m_s2]
+            [m.vertical_raise_m_s2, m.torsion_raise_m_s2, m.vertical_raise_m_s2]
         )
         self._tray: list[wire.Block] = []
         self._last_tick = -1
@@ -185,7 +193,9 @@ class BinPipeline:
         self.resonance: ResonanceTracker | None = None  # with the support monitor
         # Gate openings and closings seen by the live flow state (times, s), and how far the
         # flow state is known (end of the last load-cell read fed to the monitor).
-        self._flow_changes: list[float] = []
+        # (time s, into a discharge) of each, newest last
+        self._flow_changes: list[tuple[float, bool]] = []
+        self._baselines_from_s: float | None = None  # the discharge the baselines belong to
         self._flow_state: int | None = None
         self._flow_until_s = -math.inf
         self.latest: dict[str, float] = {}  # latest value of every published series
@@ -242,6 +252,7 @@ class BinPipeline:
                                      tuple(getattr(self.config.modes, f"{m}_band_ratio")
                                            for m in modes)) if modes else None,
                 mode_index=np.array([MODE_NAMES.index(m) for m in modes], dtype=np.intp),
+                baseline=LaggedBaseline() if "vertical" in modes else None,
             )  # fmt: skip
         self.eom_ids = sorted(a for a in self.accels if self.accels[a].eom)
         if self.monitor is None:
@@ -418,6 +429,7 @@ class BinPipeline:
             del self._tick[seq]
             bands = self._mode_fractions(seq, self._tick_x.pop(seq, {}), t_s)
             scale = self._opening_scale(t_s)
+            relative = self._relative_fractions(t_s, bands)
             # Channels without a valid level this block (not live, settling, missing) vote NaN:
             # no vote, and any vote they held is withdrawn.
             nan = math.nan
@@ -431,10 +443,13 @@ class BinPipeline:
                 ("quake_level_warning", self.config.modes.warning_fraction),
                 ("quake_level", 1.0),
             ):
-                # a mode band at band_at x its raise level counts as this rule's raise level
+                # a mode band at band_at x its raise level counts as this rule's raise level; so
+                # does a vertical band at band_at x its relative criteria, which measure against
+                # this discharge's own response and so take no opening lift
                 level = self.alerts.rules[rule].config.raise_level / band_at
                 values = {
-                    cid: max(ok[cid].quake_rms_m_s2, bands.get(cid, -math.inf) * level)
+                    cid: max(ok[cid].quake_rms_m_s2, bands.get(cid, -math.inf) * level,
+                             relative.get(cid, -math.inf) * level * scale)
                     if cid in ok else nan
                     for cid in self.accels
                 }  # fmt: skip
@@ -452,9 +467,9 @@ class BinPipeline:
         if not blocks:
             return out
         m = self.config.modes
-        fn = self._natural_freq_at(t_s - MODE_FREQ_LAG_S)
+        fn = self._monitor_at(t_s - MODE_FREQ_LAG_S)[0]
         freqs = mode_frequencies_hz(fn, self.config.bin.lateral_stiffness_ratio,
-                                    m.torsion_freq_ratio)  # fmt: skip
+                                    m.torsion_freq_ratio, m.vertical_forced_centre)  # fmt: skip
         for cid, (x, contiguous) in blocks.items():
             a = self.accels[cid]
             idx = a.mode_index
@@ -470,13 +485,42 @@ class BinPipeline:
                 out[cid] = float(v)
         return out
 
-    def _natural_freq_at(self, t_s: float) -> float:
-        """The support monitor's vertical natural frequency (Hz) at its newest grid time up to
-        ``t_s``; NaN before the first."""
-        for t, f in reversed(self._fn_history):
+    def _relative_fractions(self, t_s: float, bands: dict[str, float]) -> dict[str, float]:
+        """Per vertical channel, its vertical bands' level against this discharge's own recent
+        level (agent.monitor.baseline): ``min(level / baseline / modes.vertical_relative_ratio,
+        level / modes.vertical_relative_min_m_s2)``, 1 where both criteria are just met. Only
+        in a discharge the flow state saw start (the baselines restart with it), with the bin
+        at least RELATIVE_MIN_FILL full; nothing without load cells."""
+        m = self.config.modes
+        past = [(t, into) for t, into in self._flow_changes if t <= t_s]
+        if not (m.vertical_relative_ratio > 0 and past and past[-1][1]):
+            return {}
+        if self._baselines_from_s != past[-1][0]:
+            for a in self.accels.values():
+                if a.baseline is not None:
+                    a.baseline.reset()
+            self._baselines_from_s = past[-1][0]
+        b = self.config.bin
+        ore_kg = self._monitor_at(t_s - MODE_FREQ_LAG_S)[1] - b.stationary_mass_kg
+        judged = ore_kg >= RELATIVE_MIN_FILL * b.capacity_kg  # False for NaN
+        out: dict[str, float] = {}
+        for cid, a in self.accels.items():
+            if a.baseline is None:
+                continue
+            level = bands.get(cid, math.nan) * m.vertical_raise_m_s2
+            base = a.baseline.update(t_s, level)
+            if judged and base > 0 and math.isfinite(level):
+                out[cid] = min(level / base / m.vertical_relative_ratio,
+                               level / m.vertical_relative_min_m_s2)  # fmt: skip
+        return out
+
+    def _monitor_at(self, t_s: float) -> tuple[float, float]:
+        """The support monitor's (vertical natural frequency Hz, vibrating mass kg) at its
+        newest grid time up to ``t_s``; NaN before the first."""
+        for t, f, mass_kg in reversed(self._fn_history):
             if t <= t_s:
-                return f
-        return math.nan
+                return f, mass_kg
+        return math.nan, math.nan
 
     def _awaits_modes(self, t_s: float) -> bool:
         """Whether the mode bands at ``t_s`` must wait for the natural frequency (as
@@ -497,7 +541,9 @@ class BinPipeline:
         """Whether the level rules at ``t_s`` must wait for the load cells' flow state: only
         while a support monitor runs on load cells that are not in a bad state (a silent or
         missing load-cell driver never holds the levels back beyond the straggler limit)."""
-        if self.monitor is None or self.config.bin.opening_level_factor == 1.0:
+        uses_flow = (self.config.bin.opening_level_factor != 1.0
+                     or self.config.modes.vertical_relative_ratio > 0)  # fmt: skip
+        if self.monitor is None or not uses_flow:
             return False
         if t_s <= self._flow_until_s + CLOCK_TOLERANCE_S:
             return False
@@ -509,7 +555,7 @@ class BinPipeline:
         ``bin.opening_level_factor`` and tau ``bin.opening_decay_s``, for 2 tau: the surge of the
         flow and the jolt of the gate ring the lightly damped sway down over 1 / (zeta omega)."""
         b = self.config.bin
-        past = [t0 for t0 in self._flow_changes if t0 <= t_s]
+        past = [t0 for t0, _ in self._flow_changes if t0 <= t_s]
         if not past or b.opening_level_factor == 1.0:
             return 1.0
         age = t_s - past[-1]
@@ -526,7 +572,7 @@ class BinPipeline:
         for t, st in zip(times_s.tolist(), states.tolist(), strict=True):
             was = self._flow_state
             if was is not None and (was in discharging) != (st in discharging) and t >= settled_s:
-                self._flow_changes = [*self._flow_changes[-3:], float(t)]
+                self._flow_changes = [*self._flow_changes[-3:], (float(t), st in discharging)]
             self._flow_state = int(st)
 
     # ---------------------------------------------------------------- load cells + EOM
@@ -781,7 +827,7 @@ class BinPipeline:
             ok = out.excited & np.isfinite(fn_id) & (fn_id > 0)
         fn = np.where(ok, fn_id, out.natural_freq_nominal_hz)
         if math.isfinite(fn[-1]) and fn[-1] > 0:
-            self._fn_history.append((float(out.time_s[-1]), float(fn[-1])))
+            self._fn_history.append((float(out.time_s[-1]), float(fn[-1]), float(out.mass_kg[-1])))
         modes = np.vstack([fn, fn * math.sqrt(b.lateral_stiffness_ratio)])
         return self.resonance.update(out.time_s, out.excitation_n, modes)
 

@@ -100,6 +100,10 @@ def test_mode_settings_are_checked():
         parse_config({"modes": {"torsion_band_ratio": 1.0}})
     with pytest.raises(ConfigError, match="modes.torsion_raise_m_s2"):
         parse_config({"modes": {"torsion_raise_m_s2": 0}})
+    with pytest.raises(ConfigError, match="modes.vertical_relative_ratio"):
+        parse_config({"modes": {"vertical_relative_ratio": 0.5}})
+    with pytest.raises(ConfigError, match="modes.vertical_forced_centre"):
+        parse_config({"modes": {"vertical_forced_centre": 1.0}})
     with pytest.raises(ConfigError, match="unknown config field modes.nope"):
         parse_config({"modes": {"nope": 1}})
 
@@ -133,6 +137,46 @@ def test_vertical_and_torsional_lock_ins_raise_the_quake_alarm_through_their_ban
     # skirt once it has grown further)
     late = [t for rule, t in _quake_raises(mode, enabled=False) if rule == "quake_level"]
     assert not [t for t in late if t <= ONSET_S + ring_up], (late, ring_up)
+
+
+def test_a_lock_in_of_a_few_times_the_vertical_response_is_alarmed_against_its_own_past():
+    """A gentle vertical lock-in (gain 0.05) mid-discharge stays under the vertical bands' raise
+    level for over two ring-up times, but is alarmed within one through its level against the
+    discharge's own recent one (modes.vertical_relative_ratio)."""
+    sc = replace(
+        get_scenario("model-400"),
+        duration_s=24.0,
+        quakes=(QuakeEpisode(ONSET_S, ONSET_S + 4.0, mode="z", gain=0.05, lock_strength=1.0),),
+    )
+    ring_up = ring_up_time_s(sc, 9, ONSET_S, "z")
+    cfg = AgentConfig()
+    alarms = [t for r, t in quake_level_raises(sc, cfg, 9) if r == "quake_level"]
+    assert alarms and ONSET_S < alarms[0] <= ONSET_S + ring_up, (alarms, ring_up)
+    absolute = replace(cfg, modes=replace(cfg.modes, vertical_relative_ratio=0.0))
+    late = [t for r, t in quake_level_raises(sc, absolute, 9) if r == "quake_level"]
+    assert not [t for t in late if t <= ONSET_S + 2 * ring_up], (late, ring_up)
+
+
+def test_a_partly_locked_vertical_lock_in_is_alarmed_through_the_forced_band(monkeypatch):
+    """Pulses at 0.8 x 0.8 f_z + 0.2 x their free rate force the vertical mode below its band
+    (f_z / 1.25): the forced band (0.44-0.81 f_z) alarms it during the episode, the band about
+    f_z alone does not (both with the relative criterion off)."""
+    from agent.monitor import pipeline
+
+    episode = QuakeEpisode(ONSET_S, ONSET_S + 4.0, mode="z", gain=0.6, lock_strength=0.8,
+                           detuning=-0.2)  # fmt: skip
+    sc = replace(get_scenario("model-400"), duration_s=24.0, quakes=(episode,))
+    cfg = AgentConfig()
+    cfg = replace(cfg, modes=replace(cfg.modes, vertical_relative_ratio=0.0))
+
+    def alarms() -> list[float]:
+        return [t for r, t in quake_level_raises(sc, cfg, 9) if r == "quake_level"]
+
+    got = alarms()
+    assert got and ONSET_S < got[0] <= ONSET_S + 4.0, got
+    without = dict(pipeline.MODES_BY_DIRECTION, z=("vertical",))
+    monkeypatch.setattr(pipeline, "MODES_BY_DIRECTION", without)
+    assert alarms() == []
 
 
 def test_an_ordinary_discharge_raises_nothing_through_the_bands():
