@@ -45,7 +45,7 @@ from agent.service.resume import (
 )
 from drivers import wire
 from drivers.publisher import declare_cached, fetch_metadata
-from drivers.transport import PayloadSubscription, fetch_cached
+from drivers.transport import PayloadSubscription, Received, fetch_cached
 
 STATUS_EVERY_S = 0.5  # wall seconds between refreshes of the status answered to queries
 
@@ -58,6 +58,11 @@ ALERTS_CACHED = 1000  # alert records the alert stream's publisher keeps for lat
 # Results (series, health, spectra) kept per key: a few seconds, enough for a router blip
 # (30 s of every result key, HHT spectra included, would hold tens of MB in the agent).
 RESULTS_CACHED = 50
+# Input payloads taken from the subscription per pass. An agent that lags (catching up after a
+# stall, a replay at max speed) would otherwise copy the whole backlog out of Zenoh's bounded
+# FIFO into Python at once (the 60 s replay of bench/agent_rtf.py: ~8 MB more peak RSS); at
+# real time a pass takes one read's 21 blocks, far fewer.
+DRAIN_MAX = 256
 OVERLAP_S = 10.0  # wall seconds a live block is checked against the backfill read at start
 
 
@@ -358,7 +363,7 @@ class AgentRuntime:
                 if self._sub is None:
                     self._await_metadata()
                     continue
-                batch = self._sub.drain()
+                batch = _take(self._sub, DRAIN_MAX)
                 if not batch:
                     rec = self._sub.poll(0.05)
                     batch = [rec] if rec is not None else []
@@ -868,6 +873,14 @@ class AgentRuntime:
         if self.viewer is not None:
             self.viewer.close()
             self._take_viewer_errors()
+
+
+def _take(sub: PayloadSubscription, n: int) -> list[Received]:
+    """At most ``n`` of the payloads waiting in ``sub``, without blocking."""
+    out: list[Received] = []
+    while len(out) < n and (rec := sub.poll(0.0)) is not None:
+        out.append(rec)
+    return out
 
 
 def _to_stderr(text: str) -> None:
