@@ -255,13 +255,27 @@ def build_report(
     )
 
 
-def note_message(rec: Recording, m, counts: dict[str, int], tracker: ContinuityTracker) -> None:
+def is_block_message(rec: Recording, m) -> bool:
+    """Whether message ``m`` of ``rec`` is recorded as a ``SampleBlock``."""
+    return not m.raw and rec.record_type(m.channel_id) is None
+
+
+def note_message(
+    rec: Recording,
+    m,
+    counts: dict[str, int],
+    tracker: ContinuityTracker,
+    block: wire.Block | None = None,
+) -> None:
     """Count one message of ``rec`` for its report and, for a sample block, follow its
-    channel's continuity (what :func:`build_report` needs from a pass over the messages)."""
+    channel's continuity (what :func:`build_report` needs from a pass over the messages).
+    ``block``: the message decoded already by the caller (its header is read otherwise)."""
     from replay.blocks import peek_block
 
     counts[m.key] = counts.get(m.key, 0) + 1
-    if not m.raw and rec.record_type(m.channel_id) is None:
+    if block is not None:
+        tracker.observe(block)
+    elif is_block_message(rec, m):
         try:
             tracker.observe(peek_block(m.payload))
         except wire.WireError:

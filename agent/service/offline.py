@@ -38,7 +38,7 @@ from drivers.outputs import commit, partial_path
 from replay.blocks import peek_block
 from replay.mcap_reader import RecordedMessage, Recording
 from replay.player import replay_run_info
-from replay.recovery import RecoveryReport, build_report, note_message
+from replay.recovery import RecoveryReport, build_report, is_block_message, note_message
 
 # Log time read before the pipeline starts, as the live agent's first batch (what arrived before
 # the metadata answered): tells a run joined mid-way, and gives the channel list of files
@@ -132,12 +132,12 @@ def run_recordings(
             if first is None:
                 continue  # nothing of this bin in these files
             off.start_ns = runtime.summary.start_ns
-            for m in first:
-                runtime._handle(m.key, m.payload, step_cb)
-            for m in messages:
+            for m, block in first:
+                runtime._handle(m.key, m.payload, step_cb, block)
+            for m, block in messages:
                 if stop():
                     break
-                runtime._handle(m.key, m.payload, step_cb)
+                runtime._handle(m.key, m.payload, step_cb, block)
             runtime._release_held(step_cb, everything=True)
             runtime.summary.processing_s += time.process_time() - t
             runtime._journal = None
@@ -156,41 +156,55 @@ def run_recordings(
     return result
 
 
+Input = tuple[RecordedMessage, wire.Block | None]
+
+
 def _messages(
     group: list[Recording], accept: Callable[[str], bool], reports: list[RecoveryReport]
-) -> Iterator[RecordedMessage]:
-    """The bin's input payloads of ``group`` in file order; after each file, its recovery
-    report (from this same pass over every message) is appended to ``reports``."""
+) -> Iterator[Input]:
+    """The bin's input payloads of ``group`` in file order, each with its decoded block (None
+    if it does not decode: the agent reports it); after each file, its recovery report (from
+    this same pass over every message) is appended to ``reports``. A block is decoded once,
+    for the report's continuity and for the agent."""
     for rec in group:
         counts: dict[str, int] = {}
         tracker = ContinuityTracker()
         for m in rec.messages():
-            note_message(rec, m, counts, tracker)
-            if accept(m.key):
-                yield m
+            if not accept(m.key):
+                note_message(rec, m, counts, tracker)
+                continue
+            block = None
+            if is_block_message(rec, m):
+                try:
+                    block = wire.decode_block(m.payload)
+                except wire.WireError:
+                    pass
+            note_message(rec, m, counts, tracker, block)
+            yield m, block
         reports.append(build_report(rec, counts, tracker))
 
 
-def _head(messages: Iterator[RecordedMessage], run: wire.RunInfo, runtime: AgentRuntime):
+def _head(messages: Iterator[Input], run: wire.RunInfo, runtime: AgentRuntime) -> list | None:
     """Start the pipeline from the run context (channels, clock) and the first messages, as
     the live agent does once the metadata has answered; returns those messages to feed."""
-    first: list[RecordedMessage] = []
-    for m in messages:
-        first.append(m)
-        if m.log_time_ns - first[0].log_time_ns > HEAD_S * 1e9:
+    first: list[Input] = []
+    for m, block in messages:
+        first.append((m, block))
+        if m.log_time_ns - first[0][0].log_time_ns > HEAD_S * 1e9:
             break
     if not first:
         return None
-    channels = list(run.channels) or _infos_from_blocks(first)
+    received = [m for m, _ in first]
+    channels = list(run.channels) or _infos_from_blocks(received)
     t0s = []
-    for m in first:
+    for m in received:
         try:
             t0s.append(peek_block(m.payload).t0_ns)
         except wire.WireError:
             continue
-    start_ns = run.start_ns or (min(t0s) if t0s else first[0].log_time_ns)
+    start_ns = run.start_ns or (min(t0s) if t0s else received[0].log_time_ns)
     # the live agent's admission of the announced channels (agent.monitor.admission)
-    runtime._begin(runtime._admissible(channels), start_ns, first, run)
+    runtime._begin(runtime._admissible(channels), start_ns, received, run)
     return first
 
 

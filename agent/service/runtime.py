@@ -584,9 +584,10 @@ class AgentRuntime:
                        f"{where}: {'; '.join(off)} (advisory bin_description)")  # fmt: skip
         return diff
 
-    def _handle(self, key: str, payload: bytes, on_step) -> None:
+    def _handle(self, key: str, payload: bytes, on_step, decoded: wire.Block | None = None) -> None:
         """Admit one payload (see ``agent.monitor.admission``) and process it; whatever it
-        holds, an error stays with its channel (state ``fault``), never ends the agent."""
+        holds, an error stays with its channel (state ``fault``), never ends the agent.
+        ``decoded``: ``payload`` decoded already (the offline agent's one pass), else None."""
         info = self._by_key.get(key)
         if info is None:
             # Never decoded (a flood of junk costs a dictionary look-up each), never a channel
@@ -596,7 +597,7 @@ class AgentRuntime:
                 self._refuse(key, "no channel metadata announced")
             return
         try:
-            block = wire.decode_block(payload)
+            block = decoded if decoded is not None else wire.decode_block(payload)
         except wire.WireError as exc:
             self.summary.bad_payloads += 1
             self._emit(self.pipeline.ingest_malformed(key, str(exc)), on_step)
