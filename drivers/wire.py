@@ -493,7 +493,10 @@ def encode_block(block: Block) -> bytes:
         first_sample_index=int(block.first_sample_index),
         quality=int(block.quality),
     )
-    head = msg.SerializeToString()
+    return _with_samples(msg.SerializeToString(), samples)
+
+
+def _with_samples(head: bytes, samples: np.ndarray) -> bytes:
     # Appending the packed field ourselves is valid protobuf (a message is the concatenation of its
     # fields) and avoids a per-sample Python conversion on the publishing hot path.
     if samples.dtype == np.float32:
@@ -501,6 +504,35 @@ def encode_block(block: Block) -> bytes:
     else:
         tag, raw = 14, samples.astype("<f8", copy=False).tobytes()
     return head + _varint((tag << 3) | 2) + _varint(len(raw)) + raw
+
+
+class StreamEncoder:
+    """:func:`encode_block` for the successive blocks of one stream (same names, quantity and
+    rate; quality 0, first_sample_index 0): the fields are validated and its key built once,
+    and each block costs a serialisation of its clock fields (the agent publishes ~20 result
+    series per monitor update). Same bytes as :func:`encode_block` of the same block."""
+
+    def __init__(
+        self, bin_id: str, source: str, device_id: str, channel_id: str, quantity: str,
+        sample_rate_hz: float,
+    ) -> None:  # fmt: skip
+        unit = QUANTITY_UNITS.get(quantity, "")
+        _validate_fields(bin_id, source, channel_id, quantity, unit, sample_rate_hz)
+        self.key = data_key(bin_id, source, quantity, channel_id)
+        self._msg = SampleBlockMsg(
+            schema_version=SCHEMA_VERSION, bin_id=bin_id, source=source, device_id=device_id,
+            channel_id=channel_id, quantity=quantity, unit=unit,
+            sample_rate_hz=float(sample_rate_hz),
+        )  # fmt: skip
+
+    def encode(self, t0_ns: int, seq: int, samples: np.ndarray) -> bytes:
+        """One block of float64 (or float32) ``samples`` starting at ``t0_ns``, number ``seq``."""
+        samples = np.asarray(samples)
+        if samples.ndim != 1 or samples.size == 0:
+            raise WireError(f"samples must be a non-empty 1-D array, got shape {samples.shape}")
+        self._msg.t0_ns = int(t0_ns)
+        self._msg.seq = int(seq)
+        return _with_samples(self._msg.SerializeToString(), samples)
 
 
 def _varint(value: int) -> bytes:

@@ -168,6 +168,7 @@ class AgentRuntime:
         self._history_lock = threading.Lock()
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._seqs: dict[str, int] = {}
+        self._encoders: dict[tuple[str, str, float], wire.StreamEncoder] = {}  # per series
         self._unknown = False  # data came on a key whose channel is not known (yet)
         self._refused_meta: set[str] = set()
         # Metadata announced before any data: the data subscription is declared only once some
@@ -793,18 +794,14 @@ class AgentRuntime:
 
     def _publish(self, step: Step, start_ns: int) -> None:
         for ser in step.series:
-            block = wire.Block(
-                bin_id=self.bin_id,
-                source="agent",
-                device_id="siloquake-agent",
-                channel_id=ser.name,
-                quantity=ser.quantity,
-                sample_rate_hz=ser.rate_hz,
-                t0_ns=start_ns + round(ser.t0_s * 1e9),
-                seq=self._next_seq(ser.name),
-                samples=np.asarray(ser.values, dtype=np.float64),
-            )
-            self._put(block.key, wire.encode_block(block), None)
+            enc = self._encoders.get((ser.name, ser.quantity, ser.rate_hz))
+            if enc is None:
+                enc = self._encoders[(ser.name, ser.quantity, ser.rate_hz)] = wire.StreamEncoder(
+                    self.bin_id, "agent", "siloquake-agent", ser.name, ser.quantity, ser.rate_hz
+                )
+            t0_ns = start_ns + round(ser.t0_s * 1e9)
+            values = np.asarray(ser.values, dtype=np.float64)
+            self._put(enc.key, enc.encode(t0_ns, self._next_seq(ser.name), values), None)
         for q in step.quality:
             rec = wire.encode_record(
                 wire.QualityRecordMsg(

@@ -121,6 +121,27 @@ def test_decoder_rejects_empty_and_sample_less_payloads():
         wire.decode_block(msg.SerializeToString())
 
 
+def test_stream_encoder_gives_the_bytes_of_encode_block_block_after_block():
+    # the agent's result series: one encoder per series, t0 and seq changing (0 included:
+    # a proto3 default field is left out, by both)
+    enc = wire.StreamEncoder("tlo1", "agent", "siloquake-agent", "total_mass", "mass", 50.0)
+    rng = np.random.default_rng(2)
+    for seq, t0_ns in ((0, 0), (1, 20_000_000), (7, 1_700_000_000_123_456_789)):
+        for dtype in (np.float64, np.float32):
+            x = rng.normal(size=seq + 1).astype(dtype)
+            block = wire.Block(bin_id="tlo1", source="agent", device_id="siloquake-agent",
+                               channel_id="total_mass", quantity="mass", sample_rate_hz=50.0,
+                               t0_ns=t0_ns, seq=seq, samples=x)  # fmt: skip
+            assert enc.encode(t0_ns, seq, x) == wire.encode_block(block)
+            assert enc.key == block.key
+    with pytest.raises(wire.WireError):
+        enc.encode(0, 0, np.zeros(0))
+    with pytest.raises(wire.WireError):
+        wire.StreamEncoder("tlo1", "agent", "x", "bad/name", "mass", 50.0)
+    with pytest.raises(wire.WireError):
+        wire.StreamEncoder("tlo1", "agent", "x", "total_mass", "mass", float("nan"))
+
+
 def test_encoder_refuses_what_the_decoder_would_refuse():
     with pytest.raises(wire.WireError):
         wire.encode_block(make_block(samples=np.zeros((2, 3))))
