@@ -30,6 +30,7 @@ known gives NaN and starts afresh when it is.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from functools import lru_cache
 
 import numpy as np
@@ -89,52 +90,63 @@ class ModeBandLevels:
         self.band_ratios = tuple(float(r) for r in band_ratios)
         self.n_modes = len(self.band_ratios)
         self.window_n = max(1, round(window_s * self.fs))
-        self._zi = np.zeros((self.n_modes, 2, 2))
-        self._prev = np.zeros((self.n_modes, 1))
-        self._ring = np.zeros((self.n_modes, self.window_n))
-        self._pos = np.zeros(self.n_modes, dtype=np.int64)
-        self._seen = np.zeros(self.n_modes, dtype=np.int64)
-        self._settle = np.zeros(self.n_modes, dtype=np.int64)
+        # per mode: filter state, last filtered sample and envelope ring (kernel arguments, one
+        # array each rather than rows of one: a row view costs ~0.2 us every block), and the
+        # ring position and counts as Python ints (numpy scalars cost as much per operation)
+        self._zi = [np.zeros((2, 2)) for _ in range(self.n_modes)]
+        self._prev = [np.zeros(1) for _ in range(self.n_modes)]
+        self._ring = [np.zeros(self.window_n) for _ in range(self.n_modes)]
+        self._pos = [0] * self.n_modes
+        self._seen = [0] * self.n_modes
+        self._settle = [0] * self.n_modes
 
     def reset(self, mode: int | None = None) -> None:
         """Forget the state of one mode band (or all): after a gap, bad data or no frequency."""
         modes = range(self.n_modes) if mode is None else (mode,)
         for m in modes:
-            self._zi[m] = 0.0
-            self._prev[m] = 0.0
-            self._ring[m] = 0.0
+            self._zi[m][:] = 0.0
+            self._prev[m][:] = 0.0
+            self._ring[m][:] = 0.0
             self._pos[m] = 0
             self._seen[m] = 0
 
     def update(
-        self, samples: np.ndarray, freqs_hz: np.ndarray, contiguous: bool = True
+        self, samples: np.ndarray, freqs_hz: Sequence[float], contiguous: bool = True
     ) -> np.ndarray:
         """Feed one block; ``freqs_hz`` (n_modes,) the modes' live frequencies (NaN: unknown).
         Returns the envelope RMS per mode (m/s^2 for an accelerometer), NaN while a band is
         settling, its frequency unknown, or the block holds a non-finite sample."""
+        return np.array(self.update_levels(samples, freqs_hz, contiguous), dtype=np.float64)
+
+    def update_levels(
+        self, samples: np.ndarray, freqs_hz: Sequence[float], contiguous: bool = True
+    ) -> list[float]:
+        """:meth:`update` as a list of floats (the pipeline's per-block path)."""
         x = np.ascontiguousarray(samples, dtype=np.float64)
-        out = np.full(self.n_modes, np.nan)
+        out = [math.nan] * self.n_modes
         if not contiguous:
             self.reset()
         if not np.isfinite(x).all():
             self.reset()
             return out
+        n = x.shape[0]
         for m in range(self.n_modes):
             f, ratio = float(freqs_hz[m]), self.band_ratios[m]
             if not (math.isfinite(f) and MIN_BAND_HZ <= f / ratio and f * ratio < 0.5 * self.fs):
                 self.reset(m)
                 continue
             sos, f_grid = band_sos(f, self.fs, ratio)
-            if self._seen[m] == 0:
+            seen = self._seen[m]
+            if seen == 0:
                 self._settle[m] = math.ceil(SETTLE_PERIODS * self.fs / f_grid)
-            filled = min(int(self._seen[m]) + x.size, self.window_n)
+            filled = min(seen + n, self.window_n)
             w_dt = 2.0 * math.sin(math.pi * f_grid / self.fs)  # |1 - e^{-i w dt}| at f
             rms = _envelope_kernel(
-                x, sos, self._zi[m], self._prev[m], self._ring[m], int(self._pos[m]), filled, w_dt
+                x, sos, self._zi[m], self._prev[m], self._ring[m], self._pos[m], filled, w_dt
             )
-            self._pos[m] = (self._pos[m] + x.size) % self.window_n
-            self._seen[m] += x.size
-            if self._seen[m] >= self._settle[m] + self.window_n:
+            self._pos[m] = (self._pos[m] + n) % self.window_n
+            self._seen[m] = seen = seen + n
+            if seen >= self._settle[m] + self.window_n:
                 out[m] = rms
         return out
 

@@ -125,7 +125,7 @@ class _Accel:
     eom: bool
     din4150: bool = False  # judged by the din4150 rule (ChannelConfig.applies_din4150)
     modes: ModeBandLevels | None = None  # bands about the global modes it sees
-    mode_index: np.ndarray | None = None  # their indices in MODE_NAMES
+    mode_index: tuple[int, ...] = ()  # their indices in MODE_NAMES
     mode_seq: int = -2  # block number last fed to the mode bands
     last_seq: int = -1
     next_ns: int | None = None  # where the channel's last used block ended (ns)
@@ -171,9 +171,9 @@ class BinPipeline:
         # (grid time s, vertical natural frequency Hz) of the support monitor, newest last
         self._fn_history: deque[tuple[float, float]] = deque(maxlen=50)
         # 1 / each mode's raise level (per MODE_NAMES): band level -> fraction of it
-        self._mode_scale = 1.0 / np.array(
-            [config.modes.vertical_raise_m_s2, config.modes.torsion_raise_m_s2]
-        )
+        self._mode_scale = (
+            1.0 / np.array([config.modes.vertical_raise_m_s2, config.modes.torsion_raise_m_s2])
+        ).tolist()
         self._tray: list[wire.Block] = []
         self._last_tick = -1
         self._lc_t0_s: float | None = None  # time of the first load-cell read
@@ -241,7 +241,7 @@ class BinPipeline:
                 modes=ModeBandLevels(c.sample_rate_hz, LEVEL_WINDOW_S,
                                      tuple(getattr(self.config.modes, f"{m}_band_ratio")
                                            for m in modes)) if modes else None,
-                mode_index=np.array([MODE_NAMES.index(m) for m in modes], dtype=np.intp),
+                mode_index=tuple(MODE_NAMES.index(m) for m in modes),
             )  # fmt: skip
         self.eom_ids = sorted(a for a in self.accels if self.accels[a].eom)
         if self.monitor is None:
@@ -454,20 +454,24 @@ class BinPipeline:
         m = self.config.modes
         fn = self._natural_freq_at(t_s - MODE_FREQ_LAG_S)
         freqs = mode_frequencies_hz(fn, self.config.bin.lateral_stiffness_ratio,
-                                    m.torsion_freq_ratio)  # fmt: skip
+                                    m.torsion_freq_ratio).tolist()  # fmt: skip
+        scale = self._mode_scale
         for cid, (x, contiguous) in blocks.items():
             a = self.accels[cid]
             idx = a.mode_index
-            levels = a.modes.update(x, freqs[idx], contiguous and a.mode_seq == seq - 1)
+            levels = a.modes.update_levels(
+                x, [freqs[i] for i in idx], contiguous and a.mode_seq == seq - 1
+            )
             a.mode_seq = seq
-            with np.errstate(invalid="ignore"):
-                v = (
-                    np.nanmax(levels * self._mode_scale[idx])
-                    if np.isfinite(levels).any()
-                    else math.nan
-                )
-            if math.isfinite(v):
-                out[cid] = float(v)
+            if not any(math.isfinite(v) for v in levels):
+                continue
+            # numpy's nanmax of the products in Python floats (the same products, NaN left
+            # out, the same maximum) without its ~10 us per channel
+            fractions = [
+                p for v, i in zip(levels, idx, strict=True) if not math.isnan(p := v * scale[i])
+            ]
+            if fractions and math.isfinite(v := max(fractions)):
+                out[cid] = v
         return out
 
     def _natural_freq_at(self, t_s: float) -> float:
