@@ -8,7 +8,7 @@ import numpy as np
 
 from agent.service.runtime import DRAIN_MAX, _take
 from drivers import wire
-from drivers.publisher import BlockPublisher
+from drivers.publisher import BlockPublisher, wait_for_subscriber
 from drivers.transport import PayloadSubscription, loopback_pair, open_session
 
 
@@ -20,11 +20,8 @@ def test_a_backlog_is_taken_at_most_drain_max_at_a_time_in_order():
             block = wire.Block(
                 "tlo7", "ni", "d", "c", "accel", 100.0, 0, 0, np.zeros(10, np.float32)
             )
+            assert wait_for_subscriber(a, block.key, 10.0)  # nothing published to no one
             deadline = time.monotonic() + 10
-            probe = a.declare_publisher(block.key)  # publish only once the subscriber matches
-            while not probe.matching_status.matching and time.monotonic() < deadline:
-                time.sleep(0.02)
-            probe.undeclare()
             for seq in range(n):
                 block.seq = seq
                 pub.put(block)
