@@ -5,7 +5,8 @@ memory is not counted as the agent's), replayed by ``siloquake replay --speed ma
 process, and consumed by the agent in this one with the Hilbert-Huang spectrum, result
 publishing, the alert journal and a headless Rerun recording all on; the Rerun view runs in its
 own process (``agent.view.process.ViewProcess``, as ``siloquake agent`` runs it). Wall time is
-taken from the first to the last block processed. Reference measured in the same run: the time
+taken from the first to the last block processed, less the admission's hold of the recording's
+last, partial read when the agent waits for it. Reference measured in the same run: the time
 this process needs just to decode every block.
 Last line: JSON with ``agent_realtime_factor``, ``peak_rss_mb`` (this process, the agent) and
 ``viewer_process_rss_mb`` (peak of the view process).
@@ -24,6 +25,9 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
+from agent.monitor.admission import HOLD_S
 from agent.service.runtime import replay_into_agent
 from drivers import wire
 from replay.mcap_reader import Recording
@@ -65,13 +69,10 @@ def main() -> None:
             from agent.view.process import ViewProcess as View
         return View(channels, "tlo1", start_ns=start_ns, rrd=str(tmp / "run.rrd"))
 
-    first: list[float] = []
-    last = [0.0]
+    times: list[float] = []  # wall time of every step
 
     def on_step(_step) -> None:
-        last[0] = time.perf_counter()
-        if not first:
-            first.append(last[0])
+        times.append(time.perf_counter())
 
     runtime = replay_into_agent(
         rec_path,
@@ -79,7 +80,14 @@ def main() -> None:
         journal_path=tmp / "alerts.mcap",
         on_step=on_step,
     )
-    wall = last[0] - first[0]  # the idle timeout and closing the view are not work
+    # The idle timeout and closing the view are not work; nor is the admission's hold of the
+    # recording's last, partial read (HOLD_S of wall time for blocks of its seq that never
+    # come): when the agent has caught up it is a pause before the last steps, else it ends
+    # while the agent works.
+    gaps = np.diff(times)
+    tail = gaps[-len(runtime.pipeline.infos) :]
+    hold_s = float(tail.max()) if tail.size and tail.max() > 0.5 * HOLD_S else 0.0
+    wall = times[-1] - times[0] - hold_s
     s = runtime.summary
     rtf = args.duration / wall
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -91,6 +99,7 @@ def main() -> None:
         f"  {rtf:8.1f}x real time (wall, first to last block), CPU in the agent loop "
         f"{s.processing_s:.1f} s = {args.duration / max(s.processing_s, 1e-9):.1f}x"
     )
+    print(f"  the final read's hold by admission, left out of the wall time: {hold_s:.2f} s")
     print(
         f"  reference: decoding the same {s.blocks} blocks alone takes {decode_s:.2f} s "
         f"({args.duration / decode_s:.0f}x real time)"
@@ -113,6 +122,7 @@ def main() -> None:
                 "viewer_process_rss_mb": round(view_mb, 1),
                 "agent_cpu_realtime_factor": round(args.duration / max(s.processing_s, 1e-9), 2),
                 "view": args.view,
+                "hold_excluded_s": round(hold_s, 3),
             }
         )
     )
