@@ -45,7 +45,7 @@ from agent.service.resume import (
 )
 from drivers import wire
 from drivers.publisher import declare_cached, fetch_metadata
-from drivers.transport import PayloadSubscription, fetch_cached
+from drivers.transport import PayloadSubscription, Received, fetch_cached
 
 STATUS_EVERY_S = 0.5  # wall seconds between refreshes of the status answered to queries
 
@@ -58,6 +58,11 @@ ALERTS_CACHED = 1000  # alert records the alert stream's publisher keeps for lat
 # Results (series, health, spectra) kept per key: a few seconds, enough for a router blip
 # (30 s of every result key, HHT spectra included, would hold tens of MB in the agent).
 RESULTS_CACHED = 50
+# Input payloads taken from the subscription per pass. An agent that lags (catching up after a
+# stall, a replay at max speed) would otherwise copy the whole backlog out of Zenoh's bounded
+# FIFO into Python at once (the 60 s replay of bench/agent_rtf.py: ~8 MB more peak RSS); at
+# real time a pass takes one read's 21 blocks, far fewer.
+DRAIN_MAX = 256
 OVERLAP_S = 10.0  # wall seconds a live block is checked against the backfill read at start
 
 
@@ -163,6 +168,7 @@ class AgentRuntime:
         self._history_lock = threading.Lock()
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._seqs: dict[str, int] = {}
+        self._encoders: dict[tuple[str, str, float], wire.StreamEncoder] = {}  # per series
         self._unknown = False  # data came on a key whose channel is not known (yet)
         self._refused_meta: set[str] = set()
         # Metadata announced before any data: the data subscription is declared only once some
@@ -358,7 +364,7 @@ class AgentRuntime:
                 if self._sub is None:
                     self._await_metadata()
                     continue
-                batch = self._sub.drain()
+                batch = _take(self._sub, DRAIN_MAX)
                 if not batch:
                     rec = self._sub.poll(0.05)
                     batch = [rec] if rec is not None else []
@@ -579,9 +585,10 @@ class AgentRuntime:
                        f"{where}: {'; '.join(off)} (advisory bin_description)")  # fmt: skip
         return diff
 
-    def _handle(self, key: str, payload: bytes, on_step) -> None:
+    def _handle(self, key: str, payload: bytes, on_step, decoded: wire.Block | None = None) -> None:
         """Admit one payload (see ``agent.monitor.admission``) and process it; whatever it
-        holds, an error stays with its channel (state ``fault``), never ends the agent."""
+        holds, an error stays with its channel (state ``fault``), never ends the agent.
+        ``decoded``: ``payload`` decoded already (the offline agent's one pass), else None."""
         info = self._by_key.get(key)
         if info is None:
             # Never decoded (a flood of junk costs a dictionary look-up each), never a channel
@@ -591,7 +598,7 @@ class AgentRuntime:
                 self._refuse(key, "no channel metadata announced")
             return
         try:
-            block = wire.decode_block(payload)
+            block = decoded if decoded is not None else wire.decode_block(payload)
         except wire.WireError as exc:
             self.summary.bad_payloads += 1
             self._emit(self.pipeline.ingest_malformed(key, str(exc)), on_step)
@@ -787,18 +794,14 @@ class AgentRuntime:
 
     def _publish(self, step: Step, start_ns: int) -> None:
         for ser in step.series:
-            block = wire.Block(
-                bin_id=self.bin_id,
-                source="agent",
-                device_id="siloquake-agent",
-                channel_id=ser.name,
-                quantity=ser.quantity,
-                sample_rate_hz=ser.rate_hz,
-                t0_ns=start_ns + round(ser.t0_s * 1e9),
-                seq=self._next_seq(ser.name),
-                samples=np.asarray(ser.values, dtype=np.float64),
-            )
-            self._put(block.key, wire.encode_block(block), None)
+            enc = self._encoders.get((ser.name, ser.quantity, ser.rate_hz))
+            if enc is None:
+                enc = self._encoders[(ser.name, ser.quantity, ser.rate_hz)] = wire.StreamEncoder(
+                    self.bin_id, "agent", "siloquake-agent", ser.name, ser.quantity, ser.rate_hz
+                )
+            t0_ns = start_ns + round(ser.t0_s * 1e9)
+            values = np.asarray(ser.values, dtype=np.float64)
+            self._put(enc.key, enc.encode(t0_ns, self._next_seq(ser.name), values), None)
         for q in step.quality:
             rec = wire.encode_record(
                 wire.QualityRecordMsg(
@@ -868,6 +871,14 @@ class AgentRuntime:
         if self.viewer is not None:
             self.viewer.close()
             self._take_viewer_errors()
+
+
+def _take(sub: PayloadSubscription, n: int) -> list[Received]:
+    """At most ``n`` of the payloads waiting in ``sub``, without blocking."""
+    out: list[Received] = []
+    while len(out) < n and (rec := sub.poll(0.0)) is not None:
+        out.append(rec)
+    return out
 
 
 def _to_stderr(text: str) -> None:
