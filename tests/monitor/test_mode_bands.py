@@ -179,6 +179,19 @@ def test_a_partly_locked_vertical_lock_in_is_alarmed_through_the_forced_band(mon
     assert alarms() == []
 
 
+def test_the_last_ore_leaving_is_not_judged_against_the_discharge(monkeypatch):
+    """The jolt as the last ore leaves rings every vertical channel at several times the
+    discharge's own level before the flow state sees the end (seed 300, a calibration seed of
+    the relative criterion): below RELATIVE_MIN_FILL of the capacity it is not judged."""
+    from agent.monitor import pipeline
+
+    sc = replace(get_scenario("model-400"), duration_s=33.0)
+    assert quake_level_raises(sc, AgentConfig(), 300) == []
+    monkeypatch.setattr(pipeline, "RELATIVE_MIN_FILL", 0.0)
+    raised = quake_level_raises(sc, AgentConfig(), 300)
+    assert raised and all(28.5 < t < 31.0 for _, t in raised), raised
+
+
 def test_an_ordinary_discharge_raises_nothing_through_the_bands():
     assert _quake_raises(None) == []
 
