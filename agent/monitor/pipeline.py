@@ -179,9 +179,9 @@ class BinPipeline:
         self._fn_history: deque[tuple[float, float, float]] = deque(maxlen=50)
         # 1 / each mode's raise level (per MODE_NAMES): band level -> fraction of it
         m = config.modes
-        self._mode_scale = (
-            1.0 / np.array([m.vertical_raise_m_s2, m.torsion_raise_m_s2, m.vertical_raise_m_s2])
-        ).tolist()
+        raise_m_s2 = {"vertical": m.vertical_raise_m_s2, "torsion": m.torsion_raise_m_s2,
+                      "vertical_forced": m.vertical_raise_m_s2}  # fmt: skip
+        self._mode_scale = [1.0 / raise_m_s2[name] for name in MODE_NAMES]
         self._tray: list[wire.Block] = []
         self._last_tick = -1
         self._lc_t0_s: float | None = None  # time of the first load-cell read
@@ -421,15 +421,17 @@ class BinPipeline:
             got = self._tick[seq]
             if not live <= set(got) and seq > newest - STRAGGLER_BLOCKS:
                 break
-            t_s = max(lv.t_s for cid, lv in got.items() if cid in live or not live & set(got))
+            none_live = not live & got.keys()
+            t_s = max(lv.t_s for cid, lv in got.items() if cid in live or none_live)
             if (self._awaits_flow(t_s) or self._awaits_modes(t_s)) and (
                 seq > newest - STRAGGLER_BLOCKS
             ):
                 break  # the flow state (a gate opening?) or the modes are not known yet
             del self._tick[seq]
-            bands = self._mode_fractions(seq, self._tick_x.pop(seq, {}), t_s)
+            fn_hz, mass_kg = self._monitor_at(t_s - MODE_FREQ_LAG_S)
+            bands = self._mode_fractions(seq, self._tick_x.pop(seq, {}), fn_hz)
             scale = self._opening_scale(t_s)
-            relative = self._relative_fractions(t_s, bands)
+            relative = self._relative_fractions(t_s, bands, mass_kg)
             # Channels without a valid level this block (not live, settling, missing) vote NaN:
             # no vote, and any vote they held is withdrawn.
             nan = math.nan
@@ -458,18 +460,17 @@ class BinPipeline:
         return events
 
     def _mode_fractions(
-        self, seq: int, blocks: dict[str, tuple[np.ndarray, bool]], t_s: float
+        self, seq: int, blocks: dict[str, tuple[np.ndarray, bool]], fn_hz: float
     ) -> dict[str, float]:
         """Feed block ``seq`` of each channel to its mode bands (in block order, whatever the
-        arrival order) and return, per channel, its largest band level as a fraction of that
-        mode's raise level ``modes.<mode>_raise_m_s2`` (agent.monitor.modes)."""
+        arrival order), the vertical mode at ``fn_hz``, and return, per channel, its largest
+        band level as a fraction of that mode's raise level (agent.monitor.modes)."""
         out: dict[str, float] = {}
         if not blocks:
             return out
         m = self.config.modes
-        fn = self._monitor_at(t_s - MODE_FREQ_LAG_S)[0]
         freqs = mode_frequencies_hz(
-            fn,
+            fn_hz,
             self.config.bin.lateral_stiffness_ratio,
             m.torsion_freq_ratio,
             m.vertical_forced_centre,
@@ -493,23 +494,26 @@ class BinPipeline:
                 out[cid] = v
         return out
 
-    def _relative_fractions(self, t_s: float, bands: dict[str, float]) -> dict[str, float]:
+    def _relative_fractions(
+        self, t_s: float, bands: dict[str, float], mass_kg: float
+    ) -> dict[str, float]:
         """Per vertical channel, its vertical bands' level against this discharge's own recent
         level (agent.monitor.baseline): ``min(level / baseline / modes.vertical_relative_ratio,
         level / modes.vertical_relative_min_m_s2)``, 1 where both criteria are just met. Only
         in a discharge the flow state saw start (the baselines restart with it), with the bin
-        at least RELATIVE_MIN_FILL full; nothing without load cells."""
+        (vibrating mass ``mass_kg``) at least RELATIVE_MIN_FILL full; nothing without load
+        cells."""
         m = self.config.modes
-        past = [(t, into) for t, into in self._flow_changes if t <= t_s]
-        if not (m.vertical_relative_ratio > 0 and past and past[-1][1]):
+        change = self._last_flow_change(t_s)
+        if not (m.vertical_relative_ratio > 0 and change is not None and change[1]):
             return {}
-        if self._baselines_from_s != past[-1][0]:
+        if self._baselines_from_s != change[0]:
             for a in self.accels.values():
                 if a.baseline is not None:
                     a.baseline.reset()
-            self._baselines_from_s = past[-1][0]
+            self._baselines_from_s = change[0]
         b = self.config.bin
-        ore_kg = self._monitor_at(t_s - MODE_FREQ_LAG_S)[1] - b.stationary_mass_kg
+        ore_kg = mass_kg - b.stationary_mass_kg
         judged = ore_kg >= RELATIVE_MIN_FILL * b.capacity_kg  # False for NaN
         out: dict[str, float] = {}
         for cid, a in self.accels.items():
@@ -563,13 +567,18 @@ class BinPipeline:
         ``bin.opening_level_factor`` and tau ``bin.opening_decay_s``, for 2 tau: the surge of the
         flow and the jolt of the gate ring the lightly damped sway down over 1 / (zeta omega)."""
         b = self.config.bin
-        past = [t0 for t0, _ in self._flow_changes if t0 <= t_s]
-        if not past or b.opening_level_factor == 1.0:
+        change = self._last_flow_change(t_s)
+        if change is None or b.opening_level_factor == 1.0:
             return 1.0
-        age = t_s - past[-1]
+        age = t_s - change[0]
         if age >= 2.0 * b.opening_decay_s:
             return 1.0  # the transient has rung down (to exp(-2) of its lift)
         return 1.0 + (b.opening_level_factor - 1.0) * math.exp(-age / b.opening_decay_s)
+
+    def _last_flow_change(self, t_s: float) -> tuple[float, bool] | None:
+        """The live flow state's newest (time s, into a discharge) change up to ``t_s``."""
+        past = [c for c in self._flow_changes if c[0] <= t_s]
+        return past[-1] if past else None
 
     def _note_flow_state(self, times_s: np.ndarray, states: np.ndarray) -> None:
         """Gate openings and closings from the live flow state (``agent.monitor.mass``

@@ -13,7 +13,7 @@ from scipy import signal
 
 from agent.monitor.config import AgentConfig, ConfigError, parse_config
 from agent.monitor.modes import ModeBandLevels, band_sos
-from drivers.scenarios import QuakeEpisode, get_scenario
+from drivers.scenarios import QuakeEpisode, Scenario, get_scenario
 from tests.closed_forms import ring_up_time_s
 from tests.monitor.runs import quake_level_raises
 
@@ -112,14 +112,18 @@ def test_mode_settings_are_checked():
 ONSET_S = 16.0
 
 
+def _lock_in(mode: str | None, **episode) -> Scenario:
+    """model-400 (24 s) with one 4 s lock-in from ONSET_S (none if ``mode`` is None)."""
+    quakes = (QuakeEpisode(ONSET_S, ONSET_S + 4.0, mode=mode, **episode),) if mode else ()
+    return replace(get_scenario("model-400"), duration_s=24.0, quakes=quakes)
+
+
+def _without_relative(cfg: AgentConfig) -> AgentConfig:
+    return replace(cfg, modes=replace(cfg.modes, vertical_relative_ratio=0.0))
+
+
 def _quake_raises(mode: str | None, enabled: bool = True) -> list[tuple[str, float]]:
-    base = get_scenario("model-400")
-    episodes = (
-        (QuakeEpisode(ONSET_S, ONSET_S + 4.0, mode=mode, gain=0.5, lock_strength=1.0),)
-        if mode
-        else ()
-    )
-    sc = replace(base, duration_s=24.0, quakes=episodes)
+    sc = _lock_in(mode, gain=0.5, lock_strength=1.0)
     cfg = AgentConfig()
     return quake_level_raises(sc, replace(cfg, modes=replace(cfg.modes, enabled=enabled)), 9)
 
@@ -143,17 +147,12 @@ def test_a_lock_in_of_a_few_times_the_vertical_response_is_alarmed_against_its_o
     """A gentle vertical lock-in (gain 0.05) mid-discharge stays under the vertical bands' raise
     level for over two ring-up times, but is alarmed within one through its level against the
     discharge's own recent one (modes.vertical_relative_ratio)."""
-    sc = replace(
-        get_scenario("model-400"),
-        duration_s=24.0,
-        quakes=(QuakeEpisode(ONSET_S, ONSET_S + 4.0, mode="z", gain=0.05, lock_strength=1.0),),
-    )
+    sc = _lock_in("z", gain=0.05, lock_strength=1.0)
     ring_up = ring_up_time_s(sc, 9, ONSET_S, "z")
     cfg = AgentConfig()
     alarms = [t for r, t in quake_level_raises(sc, cfg, 9) if r == "quake_level"]
     assert alarms and ONSET_S < alarms[0] <= ONSET_S + ring_up, (alarms, ring_up)
-    absolute = replace(cfg, modes=replace(cfg.modes, vertical_relative_ratio=0.0))
-    late = [t for r, t in quake_level_raises(sc, absolute, 9) if r == "quake_level"]
+    late = [t for r, t in quake_level_raises(sc, _without_relative(cfg), 9) if r == "quake_level"]
     assert not [t for t in late if t <= ONSET_S + 2 * ring_up], (late, ring_up)
 
 
@@ -163,11 +162,8 @@ def test_a_partly_locked_vertical_lock_in_is_alarmed_through_the_forced_band(mon
     f_z alone does not (both with the relative criterion off)."""
     from agent.monitor import pipeline
 
-    episode = QuakeEpisode(ONSET_S, ONSET_S + 4.0, mode="z", gain=0.6, lock_strength=0.8,
-                           detuning=-0.2)  # fmt: skip
-    sc = replace(get_scenario("model-400"), duration_s=24.0, quakes=(episode,))
-    cfg = AgentConfig()
-    cfg = replace(cfg, modes=replace(cfg.modes, vertical_relative_ratio=0.0))
+    sc = _lock_in("z", gain=0.6, lock_strength=0.8, detuning=-0.2)
+    cfg = _without_relative(AgentConfig())
 
     def alarms() -> list[float]:
         return [t for r, t in quake_level_raises(sc, cfg, 9) if r == "quake_level"]
