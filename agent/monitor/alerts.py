@@ -7,6 +7,9 @@ practice (ISA-18.2 / EEMUA 191) expects of a plant alarm:
 * hysteresis: an alert is raised when its value has stayed beyond ``raise_level`` for
   ``min_duration_s`` and cleared when it has stayed on the safe side of ``clear_level`` for
   ``clear_duration_s``;
+* stages: a rule with ``stage_after`` (an alarm) is raised only once that rule (its warning) has
+  been active for ``stage_s``, so the warning leads it; or once its own condition has held for
+  ``stage_s``, so it is never more than ``stage_s`` late, whatever the warning does;
 * severities ``advisory < warning < alarm``; alarms **latch**: a cleared alarm stays on the list
   until acknowledged, and an acknowledged alarm that is still active clears by itself;
 * a vote across channels, so one loose sensor cannot raise a structure-wide alarm: each channel
@@ -56,17 +59,22 @@ class RuleConfig:
     vote: float = 0.0  # summed channel weight needed; 0 = any one channel
     weights: Mapping[str, float] = field(default_factory=dict)  # default weight 1
     description: str = ""
+    stage_after: str = ""  # the rule whose alert must have stood stage_s before this raises
+    stage_s: float = 0.0
 
     def __post_init__(self) -> None:
-        for what in ("raise_level", "clear_level", "min_duration_s", "clear_duration_s", "vote"):
+        for what in ("raise_level", "clear_level", "min_duration_s", "clear_duration_s", "vote",
+                     "stage_s"):  # fmt: skip
             if not math.isfinite(getattr(self, what)):
                 raise ValueError(f"rule {self.name!r}: {what} must be finite")
         if self.above and self.clear_level > self.raise_level:
             raise ValueError(f"rule {self.name!r}: clear_level must be <= raise_level")
         if not self.above and self.clear_level < self.raise_level:
             raise ValueError(f"rule {self.name!r}: clear_level must be >= raise_level")
-        if self.min_duration_s < 0 or self.clear_duration_s < 0 or self.vote < 0:
+        if min(self.min_duration_s, self.clear_duration_s, self.vote, self.stage_s) < 0:
             raise ValueError(f"rule {self.name!r}: durations and vote must not be negative")
+        if self.stage_after == self.name:
+            raise ValueError(f"rule {self.name!r}: stage_after cannot name the rule itself")
 
 
 @dataclass(frozen=True)
@@ -100,19 +108,25 @@ class Rule:
         self._since: float | None = None  # when the condition last changed
         self.active = False
         self.onset_s = math.nan
+        self.raised_s = math.nan
         self.peak: dict[str, float] = {}
 
     def _beyond(self, value: float, level: float) -> bool:
         return value > level if self.config.above else value < level
 
     def update(
-        self, t_s: float, values: Mapping[str, float], raise_scale: float = 1.0
+        self,
+        t_s: float,
+        values: Mapping[str, float],
+        raise_scale: float = 1.0,
+        stage_ready: bool = True,
     ) -> str | None:
         """Feed the latest value per channel. A non-finite value means "no data": the channel
         stops voting until a finite value comes back (a dead sensor cannot hold an alert up).
         ``raise_scale`` (>= 1) multiplies the raise level of an ``above`` rule for this update
         only (a known transient, such as a gate opening, must go further to raise); the clear
-        level stays.
+        level stays. ``stage_ready``: whether the rule this one follows (``stage_after``) has
+        stood ``stage_s``; if not, the condition must hold ``stage_s`` itself.
 
         Returns ``"raise"``, ``"clear"`` or ``"update"`` when the alert changes, else ``None``.
         """
@@ -148,9 +162,11 @@ class Rule:
                 self.active = False
                 return "clear"
             return None
-        if condition and held >= c.min_duration_s:
+        hold_s = c.min_duration_s if stage_ready else max(c.min_duration_s, c.stage_s)
+        if condition and held >= hold_s:
             self.active = True
             self.onset_s = self._since if self._since is not None else t_s
+            self.raised_s = t_s
             self.peak = {
                 ch: float(values[ch])
                 for ch, st in self._channels.items()
@@ -197,6 +213,9 @@ class AlertManager:
         names = [r.name for r in rules]
         if len(set(names)) != len(names):
             raise ValueError(f"rule names must be unique: {names}")
+        for r in rules:
+            if r.stage_after and r.stage_after not in names:
+                raise ValueError(f"rule {r.name!r}: stage_after {r.stage_after!r} is no rule")
         self.rules = {r.name: Rule(r) for r in rules}
         self.alerts: dict[int, Alert] = {}
         self.journal: deque[AlertEvent] = deque(maxlen=history)
@@ -217,7 +236,7 @@ class AlertManager:
         """Feed one rule's current values at time ``t_s`` (s); returns the transitions.
         ``raise_scale``: :meth:`Rule.update`."""
         r = self.rules[rule]
-        change = r.update(t_s, values, raise_scale)
+        change = r.update(t_s, values, raise_scale, self._stage_ready(t_s, r.config))
         events: list[AlertEvent] = []
         if change == "raise" and rule in self._shelved:
             pass  # not annunciated while shelved: raised at expiry if it still holds
@@ -234,6 +253,15 @@ class AlertManager:
                 events.append(self._event(t_s, "updated", alert, "more channels joined"))
         self._record(events, t_s)
         return events
+
+    def _stage_ready(self, t_s: float, c: RuleConfig) -> bool:
+        """Whether the rule ``c`` follows has been active for ``c.stage_s`` at ``t_s`` (its
+        state, so a shelved warning still stages the alarm); True for a rule with no stage."""
+        if not c.stage_after:
+            return True
+        lead = self.rules[c.stage_after]
+        # a nanosecond of slack, as for the holds: 0.1 s ticks add up exactly
+        return lead.active and t_s - lead.raised_s + 1e-9 >= c.stage_s
 
     def _raise(self, t_s: float, r: Rule) -> AlertEvent:
         c = r.config

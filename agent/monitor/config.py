@@ -111,10 +111,11 @@ class ModesConfig:
     or bench seed): the highest third-channel band level (after the opening scale) was 0.12-
     0.17 m/s^2 vertical (the jolt as the last ore leaves) and 0.14 m/s^2 in the torsion band
     (the sway late in a 400 mm discharge), up to 0.4 m/s^2 of real torsion where an ordinary
-    pulse rate passes the torsion mode late in a discharge (docs/agent.md). The quake-band
-    warning sits at half the alarm; a mode band rings up within one or two of its cycles
-    (0.1-0.3 s), so half its raise level would lead by one tick at most and warn on those
-    passages: its warning sits at ``warning_fraction``."""
+    pulse rate passes the torsion mode late in a discharge (docs/agent.md). The warning sits at
+    half the alarm in the quake band and in the bands (``warning_fraction``): the alarm follows
+    it by ``alerts.quake_level.stage_s``, so an earlier warning is a quicker alarm; at 0.5 no
+    warning was added on ordinary discharges of seeds 300-305 and 520-522 or 150 warm
+    openings of seeds 610-615 against 0.75 (0.4 added five)."""
 
     enabled: bool = True
     # band f / ratio .. ratio f about each mode: vertical lock-ins detuned by up to 20 %; the
@@ -131,7 +132,7 @@ class ModesConfig:
     vertical_forced_band_ratio: float = 1.35
     vertical_raise_m_s2: float = 0.4
     torsion_raise_m_s2: float = 0.6
-    warning_fraction: float = 0.75
+    warning_fraction: float = 0.5
     # A vertical channel also counts as at the alarm's raise level when its vertical bands are
     # at vertical_relative_ratio x their median of 2-10 s before (agent.monitor.baseline) AND
     # at vertical_relative_min_m_s2, in a discharge the flow state saw start (0: off). Chosen
@@ -155,8 +156,10 @@ class HhtConfig:
 DEFAULT_RULES: tuple[RuleConfig, ...] = (
     RuleConfig("quake_level", raise_level=0.6, clear_level=0.3, severity=Severity.ALARM,
                clear_duration_s=3.0, vote=3.0,
+               stage_after="quake_level_warning", stage_s=0.3,
                description="quake-band (< 3 Hz) acceleration RMS on the structure, or the "
-                           "level about a global mode scaled to it ([modes]), m/s^2"),
+                           "level about a global mode scaled to it ([modes]), m/s^2; staged after "
+                           "its warning (stage_s)"),
     RuleConfig("quake_level_warning", raise_level=0.3, clear_level=0.25,
                clear_duration_s=3.0, vote=3.0,
                description="quake-band acceleration RMS on the structure ringing up towards "
@@ -214,6 +217,7 @@ _RULE_KEYS = {
     "clear_duration_s": "clear_duration_s",
     "vote": "vote",
     "weights": "weights",
+    "stage_s": "stage_s",
 }
 
 

@@ -142,6 +142,9 @@ def test_same_input_gives_the_same_journal():
         dict(raise_level=1.0, clear_level=2.0),
         dict(raise_level=math.nan, clear_level=0.0),
         dict(raise_level=1.0, clear_level=0.5, min_duration_s=-1),
+        dict(raise_level=1.0, clear_level=0.5, stage_s=-0.1),
+        dict(raise_level=1.0, clear_level=0.5, stage_s=math.inf),
+        dict(raise_level=1.0, clear_level=0.5, stage_after="x"),
     ],
 )
 def test_bad_rule_configs_are_refused(kw):
@@ -201,3 +204,60 @@ def test_raise_scale_lifts_only_the_raise_level_of_that_update():
     mgr = AlertManager([rule])
     assert mgr.update(0.0, "level", two, raise_scale=math.inf) == []
     assert [e.kind for e in mgr.update(0.1, "level", two)] == ["raised"]
+
+
+def _staged(stage_s: float = 0.3) -> AlertManager:
+    """A warning at 1 and an alarm at 2 that follows it by ``stage_s``, as the quake rules."""
+    return AlertManager([
+        RuleConfig("warn", 1.0, 0.5, clear_duration_s=0.0),
+        RuleConfig("alarm", 2.0, 0.5, Severity.ALARM, clear_duration_s=0.0,
+                   stage_after="warn", stage_s=stage_s),
+    ])  # fmt: skip
+
+
+def _tick(mgr: AlertManager, t: float, value: float) -> list[tuple[str, str, float]]:
+    """One tick: the warning first, then the alarm, on the same value (as the pipeline)."""
+    events = mgr.update(t, "warn", {"c": value}) + mgr.update(t, "alarm", {"c": value})
+    return [(e.rule, e.kind, e.t_s) for e in events]
+
+
+def test_a_staged_alarm_waits_for_its_warning_to_stand_stage_s():
+    # Both levels crossed on one tick: the alarm comes stage_s after the warning, with the
+    # onset at the crossing; a warning already standing lets the alarm through at once.
+    mgr = _staged()
+    times = np.round(np.arange(0.0, 1.0, 0.1), 10)
+    events = [e for t in times for e in _tick(mgr, float(t), 0.0 if t < 0.2 else 3.0)]
+    assert events == [("warn", "raised", 0.2), ("alarm", "raised", 0.5)]
+    assert mgr.rules["alarm"].onset_s == pytest.approx(0.2)
+    mgr = _staged()
+    events = [e for t in times for e in _tick(mgr, float(t), 1.5 if t < 0.6 else 3.0)]
+    assert events == [("warn", "raised", 0.0), ("alarm", "raised", 0.6)]
+    # stage_s = 0: the former behaviour, both on one tick
+    mgr = _staged(0.0)
+    events = [e for t in times for e in _tick(mgr, float(t), 0.0 if t < 0.2 else 3.0)]
+    assert events == [("warn", "raised", 0.2), ("alarm", "raised", 0.2)]
+
+
+def test_a_staged_alarm_is_never_more_than_stage_s_late():
+    # A warning that never rises (its vote cannot be met) or is shelved must not hold the
+    # alarm back: the alarm's own condition standing stage_s raises it.
+    mgr = AlertManager([
+        RuleConfig("warn", 1.0, 0.5, clear_duration_s=0.0, vote=2.0),
+        RuleConfig("alarm", 2.0, 0.5, Severity.ALARM, clear_duration_s=0.0,
+                   stage_after="warn", stage_s=0.3),
+    ])  # fmt: skip
+    times = np.round(np.arange(0.0, 1.0, 0.1), 10)
+    events = [e for t in times for e in _tick(mgr, float(t), 0.0 if t < 0.4 else 3.0)]
+    assert events == [("alarm", "raised", 0.7)]
+    mgr = _staged()
+    first = mgr.update(0.0, "warn", {"c": 1.5})[0]
+    mgr.shelve(0.05, first.alert_id, 60.0)
+    mgr.update(0.1, "warn", {"c": 0.0})  # cleared while shelved
+    events = [e for t in times[2:] for e in _tick(mgr, float(t), 3.0)]
+    # the shelved warning's re-raise at 0.2 s is not annunciated but still stages the alarm
+    assert events == [("alarm", "raised", 0.5)]
+
+
+def test_stage_after_must_name_a_rule():
+    with pytest.raises(ValueError, match="stage_after 'nothing' is no rule"):
+        AlertManager([RuleConfig("alarm", 2.0, 0.5, stage_after="nothing", stage_s=0.3)])

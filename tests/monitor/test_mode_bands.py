@@ -136,7 +136,9 @@ def test_vertical_and_torsional_lock_ins_raise_the_quake_alarm_through_their_ban
     alarms = [t for rule, t in raised if rule == "quake_level" and t >= ONSET_S]
     assert alarms and alarms[0] <= ONSET_S + ring_up, (raised, ring_up)
     warnings = [t for rule, t in raised if rule == "quake_level_warning" and t >= ONSET_S]
-    assert warnings and warnings[0] <= alarms[0]
+    # the early stage: the alarm is staged behind the warning (alerts.quake_level.stage_s)
+    stage_s = next(r.stage_s for r in AgentConfig().rules if r.name == "quake_level")
+    assert warnings and warnings[0] <= alarms[0] - stage_s + 1e-9, (raised, stage_s)
     # the fixed quake band alone does not see it within the ring-up (torsion leaks through its
     # skirt once it has grown further)
     late = [t for rule, t in _quake_raises(mode, enabled=False) if rule == "quake_level"]
