@@ -441,6 +441,7 @@ class BinPipeline:
                    for cid in self.accels if self.accels[cid].din4150}  # fmt: skip
             # The warning first: at half the alarm level with no hold it is the early stage of
             # a ring-up (docs/agent.md); on one tick it comes before the alarm in the journal.
+            alarm_raise = self.alerts.rules["quake_level"].config.raise_level
             for rule, band_at in (
                 ("quake_level_warning", self.config.modes.warning_fraction),
                 ("quake_level", 1.0),
@@ -448,14 +449,18 @@ class BinPipeline:
                 # a mode band at band_at x its raise level counts as this rule's raise level; so
                 # does a vertical band at band_at x its relative criteria, which measure against
                 # this discharge's own response and so take no opening lift
-                level = self.alerts.rules[rule].config.raise_level / band_at
+                raise_level = self.alerts.rules[rule].config.raise_level
+                level = raise_level / band_at
+                # the opening's transient adds the same m/s^2 whichever rule watches it, so each
+                # rule's level is lifted by the alarm's lift in m/s^2 (the warning's by 2F - 1)
+                lift = 1.0 + (scale - 1.0) * (alarm_raise / raise_level if raise_level > 0 else 1.0)
                 values = {
                     cid: max(ok[cid].quake_rms_m_s2, bands.get(cid, -math.inf) * level,
-                             relative.get(cid, -math.inf) * level * scale)
+                             relative.get(cid, -math.inf) * level * lift)
                     if cid in ok else nan
                     for cid in self.accels
                 }  # fmt: skip
-                events += self.alerts.update(t_s, rule, values, scale)
+                events += self.alerts.update(t_s, rule, values, lift)
             events += self.alerts.update(t_s, "din4150", din)
         return events
 

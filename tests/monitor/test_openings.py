@@ -76,3 +76,24 @@ def test_built_in_scenarios_open_the_gate_after_the_agents_warm_up():
     for s in SCENARIOS.values():
         if s.gate.first_open_s is not None:
             assert s.gate.first_open_s >= valid_s + 1.0, s.name
+
+
+def test_the_warning_is_lifted_by_the_alarms_lift_in_m_s2():
+    """An ordinary opening at the strongest surge of issue 14's range (1.2; seed 35). Its
+    transient passes both levels without a lift, and passed the warning's when it was
+    lifted by the alarm's factor F (F x 0.3 m/s^2, a warning at 7.1 s). The transient adds the
+    same m/s^2 whichever rule watches it, so the warning now gets the alarm's lift in m/s^2,
+    (F - 1) x 0.6 on top of its 0.3, and the opening raises nothing."""
+    base = get_scenario("model-400")
+    sc = replace(
+        base,
+        duration_s=10.0,
+        gate=GateSchedule(first_open_s=GATE_S, open_s=1.5),
+        flow=replace(base.flow, surge_gain=1.2),
+    )
+    cfg = AgentConfig()
+    assert quake_level_raises(sc, cfg, 35) == []
+    unlifted = quake_level_raises(
+        sc, replace(cfg, bin=replace(cfg.bin, opening_level_factor=1.0)), 35
+    )
+    assert [rule for rule, _ in unlifted] == ["quake_level_warning", "quake_level"], unlifted
