@@ -14,24 +14,32 @@ from tests.monitor.runs import quake_level_raises
 GATE_S = 6.0  # a warm agent: its level detectors are valid from about 4 s
 
 
-def _quake_raises(factor: float, lock_in: bool) -> list[tuple[str, float]]:
+def _opening(pulse_scale: float = 1.0, quakes: tuple[QuakeEpisode, ...] = ()):
+    """model-400 for 10 s with one opening at GATE_S at the strongest surge of issue 14's range
+    (1.2), the pulses ``pulse_scale`` x the calibrated amplitude."""
     base = get_scenario("model-400")
-    # A violent opening: the strongest surge of issue 14's range (1.2) and pulses 2.5x the
-    # calibrated amplitude, so that its ring-down alone passes the alarm level.
-    sc = replace(
+    return replace(
         base,
         duration_s=10.0,
         gate=GateSchedule(first_open_s=GATE_S, open_s=1.5),
         flow=replace(base.flow, surge_gain=1.2),
-        pulsation=replace(base.pulsation, amplitude_ref_n=2.5 * base.pulsation.amplitude_ref_n),
-        quakes=(QuakeEpisode(GATE_S + 0.5, 9.5, mode="x", gain=0.6, axis_fraction=0.75),)
-        if lock_in
-        else (),
+        pulsation=replace(
+            base.pulsation, amplitude_ref_n=pulse_scale * base.pulsation.amplitude_ref_n
+        ),
+        quakes=quakes,
     )
+
+
+def _lifted(factor: float) -> AgentConfig:
     cfg = AgentConfig()
-    return quake_level_raises(
-        sc, replace(cfg, bin=replace(cfg.bin, opening_level_factor=factor)), 21
-    )
+    return replace(cfg, bin=replace(cfg.bin, opening_level_factor=factor))
+
+
+def _quake_raises(factor: float, lock_in: bool) -> list[tuple[str, float]]:
+    # A violent opening: pulses 2.5x the calibrated amplitude, so that its ring-down alone
+    # passes the alarm level.
+    quake = QuakeEpisode(GATE_S + 0.5, 9.5, mode="x", gain=0.6, axis_fraction=0.75)
+    return quake_level_raises(_opening(2.5, (quake,) if lock_in else ()), _lifted(factor), 21)
 
 
 @pytest.mark.parametrize("factor", [1.0, AgentConfig().bin.opening_level_factor])
@@ -84,16 +92,6 @@ def test_the_warning_is_lifted_by_the_alarms_lift_in_m_s2():
     lifted by the alarm's factor F (F x 0.3 m/s^2, a warning at 7.1 s). The transient adds the
     same m/s^2 whichever rule watches it, so the warning now gets the alarm's lift in m/s^2,
     (F - 1) x 0.6 on top of its 0.3, and the opening raises nothing."""
-    base = get_scenario("model-400")
-    sc = replace(
-        base,
-        duration_s=10.0,
-        gate=GateSchedule(first_open_s=GATE_S, open_s=1.5),
-        flow=replace(base.flow, surge_gain=1.2),
-    )
-    cfg = AgentConfig()
-    assert quake_level_raises(sc, cfg, 35) == []
-    unlifted = quake_level_raises(
-        sc, replace(cfg, bin=replace(cfg.bin, opening_level_factor=1.0)), 35
-    )
+    assert quake_level_raises(_opening(), AgentConfig(), 35) == []
+    unlifted = quake_level_raises(_opening(), _lifted(1.0), 35)
     assert [rule for rule, _ in unlifted] == ["quake_level_warning", "quake_level"], unlifted
