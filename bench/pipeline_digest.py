@@ -2,10 +2,13 @@
 no result.
 
 The agent runs on the recording as ``siloquake agent --from-recording`` does (admission, the
-pipeline, HHT on, no journal) and every ``Step`` is hashed: each series (name, quantity, start,
-rate, values), level, spectrum (all fields but its wall time ``compute_s``), alert and
-data-quality change, floats by their bits, plus the ``--json`` line of every alert. Two trees give
-the same SHA-256 only if every one of these values is bit-identical. Also printed: the CPU time
+pipeline, HHT on, no journal) and everything its steps carry is hashed: each series (name,
+quantity, start, rate, values), level (with its channel), spectrum (all fields but its wall time
+``compute_s``), alert and data-quality change, floats by their bits, plus the ``--json`` line of
+every alert. Each kind is one stream in the order the steps give it, whatever steps it came in
+(a step per block, or per read since ``BinPipeline.ingest_many``), and the digest is the
+SHA-256 of the five streams' digests. Two trees give the same digest only if every one of these
+values is bit-identical and in the same order. Also printed: the CPU time
 of the run (``processing_s``, as the ``--json`` summary, less the hashing), a noisy figure on
 a shared machine.
 Without ``--recording``, the 60 s 16-channel ``model-400-quake`` replay of ``bench/agent_rtf.py``
@@ -72,7 +75,8 @@ def _feed(h, value) -> None:
 
 def digest(recording: str, hht: bool = True) -> dict:
     config = AgentConfig()
-    h = hashlib.sha256()
+    kinds = ("series", "levels", "spectra", "alerts", "quality")
+    hs = {k: hashlib.sha256() for k in kinds}
     counts = {"steps": 0, "alerts": 0}
     hashing_s = [0.0]
 
@@ -80,15 +84,26 @@ def digest(recording: str, hht: bool = True) -> dict:
         t = time.process_time()
         counts["steps"] += 1
         counts["alerts"] += len(step.alerts)
-        _feed(h, [step.series, step.levels, step.spectra, step.alerts, step.quality])
+        for item in step.series:
+            _feed(hs["series"], item)
+        for item in step.levels.items():
+            _feed(hs["levels"], item)
+        for item in step.spectra:
+            _feed(hs["spectra"], item)
         for e in step.alerts:
-            h.update(json.dumps(alert_json(run.index, run.start_ns, e, config)).encode())
+            _feed(hs["alerts"], e)
+            hs["alerts"].update(json.dumps(alert_json(run.index, run.start_ns, e, config)).encode())
+        for item in step.quality:
+            _feed(hs["quality"], item)
         hashing_s[0] += time.process_time() - t
 
     with Recording(recording) as rec:
         result = run_recordings(
             [rec], config.bin.id, config, hht=hht, on_step=on_step, bin_source="drivers"
         )
+    h = hashlib.sha256()
+    for k in kinds:
+        h.update(k.encode() + hs[k].digest())
     return {
         "digest": h.hexdigest(),
         **counts,

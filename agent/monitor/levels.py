@@ -86,6 +86,8 @@ class LevelTracker:
     velocity_band_hz : band of the velocity measurement (DIN 4150-3 uses 1-80 Hz)
     din_part : the part of the structure the sensor is on, which sets the guideline value
         (``DIN4150_PARTS``; default the foundation's frequency-dependent values)
+    bank : a :class:`LevelBank` of trackers of the same rate, band and window to join (default:
+        a bank of its own)
     """
 
     def __init__(
@@ -95,6 +97,7 @@ class LevelTracker:
         window_s: float = 1.0,
         velocity_band_hz: tuple[float, float] = (1.0, 80.0),
         din_part: str = "foundation",
+        bank: LevelBank | None = None,
     ) -> None:
         if not sample_rate_hz > 0:
             raise ValueError(f"sample_rate_hz must be positive, got {sample_rate_hz}")
@@ -116,34 +119,35 @@ class LevelTracker:
         # DIN limit per half-cycle span (samples): the span is a whole or half number below
         # 4 windows, so the few values met are kept rather than interpolated every block.
         self._din_by_span: dict[float, float] = {}
+        # The filter states and rings are one row of a bank (LevelBank) that trackers of the
+        # same filters share, so that update_many feeds them all in one kernel call.
+        if bank is None:
+            bank = LevelBank(self)
+        elif not bank.fits(self):
+            raise ValueError("the bank holds trackers of another rate, band or window")
+        self._bank = bank
+        self._row = bank.add()
         self.reset()
 
     def reset(self) -> None:
         """Forget filter state and window (after a gap or bad data)."""
-        self._zlp = np.zeros((self._lp.shape[0], 2))
-        self._zbp = np.zeros((self._bp.shape[0], 2))
-        self._zhp = np.zeros((self._hp.shape[0], 2))
-        self._state = np.zeros(2)  # running velocity integral, previous band acceleration
-        self._qring = np.zeros(self.window_n)
-        self._vring = np.zeros(self.window_n)
+        self._bank.clear(self._row)
         self._pos = 0  # next write position in the rings
         self._seen = 0
 
     def update(self, t_end_s: float, samples: np.ndarray, contiguous: bool = True) -> Level:
         """Feed one block ending at ``t_end_s`` (s). ``contiguous=False`` resets first."""
-        x = np.ascontiguousarray(samples, dtype=np.float64)
-        if not contiguous:
-            self.reset()
-        rms, q_peak, ppv, span = _level_kernel(
-            x, self._lp, self._zlp, self._bp, self._zbp, self._hp, self._zhp, self._state,
-            self._qring, self._vring, self._pos, min(self._seen + x.size, self.window_n),
-            1.0 / self.fs,
-        )  # fmt: skip
-        if span < 0:  # a non-finite sample: the kernel touched nothing
+        return update_many([self], [t_end_s], [samples], [contiguous])[0]
+
+    def _level(self, t_end_s: float, n: int, rms: float, q_peak: float, ppv: float,
+               span: float) -> Level:  # fmt: skip
+        """The level from the kernel's figures of an ``n``-sample block (span -1: a
+        non-finite sample, which the kernel left untouched)."""
+        if span < 0:
             self.reset()
             return Level(t_end_s, np.nan, np.nan, np.nan, np.nan, np.nan, False)
-        self._seen += x.size
-        self._pos = (self._pos + x.size) % self.window_n
+        self._seen += n
+        self._pos = (self._pos + n) % self.window_n
         freq = self.fs / span if span > 0 else 1.0  # no crossing: the most conservative DIN line
         din = self._din_by_span.get(span)
         if din is None:
@@ -157,6 +161,107 @@ class LevelTracker:
             din_limit_m_s=din,
             valid=self._seen >= self.settle_n + self.window_n,
         )
+
+
+class LevelBank:
+    """Filter states and rings of the trackers of one rate, band and window, one row each,
+    so that the blocks of one read of all of them go through one kernel call
+    (:func:`update_many`) rather than one call per channel. Grows as trackers join (the rows
+    are copied; a tracker keeps its row number)."""
+
+    def __init__(self, like: LevelTracker) -> None:
+        self.lp, self.bp, self.hp = like._lp, like._bp, like._hp
+        self.window_n = like.window_n
+        self.dt = 1.0 / like.fs
+        self.n = 0
+        self._alloc(1)
+
+    def fits(self, tracker: LevelTracker) -> bool:
+        return (
+            tracker.window_n == self.window_n
+            and 1.0 / tracker.fs == self.dt
+            and all(np.array_equal(a, b) for a, b in ((tracker._lp, self.lp),
+                    (tracker._bp, self.bp), (tracker._hp, self.hp)))
+        )  # fmt: skip
+
+    def _alloc(self, rows: int) -> None:
+        old = getattr(self, "zlp", None)
+        shapes = {"zlp": (self.lp.shape[0], 2), "zbp": (self.bp.shape[0], 2),
+                  "zhp": (self.hp.shape[0], 2), "state": (2,), "qring": (self.window_n,),
+                  "vring": (self.window_n,)}  # fmt: skip
+        for name, shape in shapes.items():
+            grown = np.zeros((rows, *shape))
+            if old is not None:
+                grown[: self.n] = getattr(self, name)[: self.n]
+            setattr(self, name, grown)
+
+    def add(self) -> int:
+        if self.n == self.zlp.shape[0]:
+            self._alloc(2 * self.n)
+        self.n += 1
+        return self.n - 1
+
+    def clear(self, row: int) -> None:
+        for a in (self.zlp, self.zbp, self.zhp, self.state, self.qring, self.vring):
+            a[row] = 0.0
+
+
+def update_many(
+    trackers: list[LevelTracker],
+    t_end_s: list[float],
+    samples: list[np.ndarray],
+    contiguous: list[bool],
+) -> list[Level]:
+    """:meth:`LevelTracker.update` of each tracker with its block, the same levels bit for
+    bit; trackers of one bank with blocks of one length (one read of a set of channels) in one
+    kernel call. A tracker may appear more than once: its blocks are fed in order."""
+    out: list[Level | None] = [None] * len(trackers)
+    todo = list(range(len(trackers)))
+    while todo:
+        # one kernel call: the first tracker's bank and block length, each tracker once
+        bank, n = trackers[todo[0]]._bank, len(samples[todo[0]])
+        batch, rest, rows = [], [], set()
+        for i in todo:
+            tr = trackers[i]
+            if tr._bank is bank and len(samples[i]) == n and tr._row not in rows and not rest:
+                batch.append(i)
+                rows.add(tr._row)
+            else:
+                rest.append(i)
+        x = np.empty((len(batch), n))
+        pos = np.empty(len(batch), dtype=np.int64)
+        filled = np.empty(len(batch), dtype=np.int64)
+        row = np.empty(len(batch), dtype=np.int64)
+        for k, i in enumerate(batch):
+            tr = trackers[i]
+            if not contiguous[i]:
+                tr.reset()
+            x[k] = samples[i]
+            row[k], pos[k] = tr._row, tr._pos
+            filled[k] = min(tr._seen + n, tr.window_n)
+        figures = _level_kernel_many(
+            x, row, bank.lp, bank.zlp, bank.bp, bank.zbp, bank.hp, bank.zhp, bank.state,
+            bank.qring, bank.vring, pos, filled, bank.dt,
+        ).tolist()  # fmt: skip
+        for i, f in zip(batch, figures, strict=True):
+            out[i] = trackers[i]._level(t_end_s[i], n, *f)
+        todo = rest
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _level_kernel_many(x, row, lp, zlp, bp, zbp, hp, zhp, state, qring, vring, pos, filled, dt):
+    """:func:`_level_kernel` of each block ``x[k]`` on the bank's row ``row[k]``; returns
+    (k, 4): quake RMS, quake peak, peak |velocity|, span."""
+    out = np.empty((x.shape[0], 4))
+    for k in range(x.shape[0]):
+        r = row[k]
+        rms, q_peak, ppv, span = _level_kernel(
+            x[k], lp, zlp[r], bp, zbp[r], hp, zhp[r], state[r], qring[r], vring[r], pos[k],
+            filled[k], dt,
+        )  # fmt: skip
+        out[k, 0], out[k, 1], out[k, 2], out[k, 3] = rms, q_peak, ppv, span
+    return out
 
 
 @functools.lru_cache(maxsize=8192)

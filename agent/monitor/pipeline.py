@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -34,7 +35,7 @@ from agent.monitor.baseline import LaggedBaseline
 from agent.monitor.config import AgentConfig, mass_config
 from agent.monitor.decimate import Decimator
 from agent.monitor.hht.stream import HHTStream, WindowResult
-from agent.monitor.levels import Level, LevelTracker
+from agent.monitor.levels import Level, LevelBank, LevelTracker, update_many
 from agent.monitor.mass import STATE_DISCHARGING, STATE_DISCHARGING_FILLING
 from agent.monitor.modes import MODE_NAMES, ModeBandLevels, mode_frequencies_hz
 from agent.monitor.quality import BAD_STATES, LoadShareMonitor, QualityChange, QualityMonitor
@@ -137,6 +138,19 @@ class _Accel:
     next_ns: int | None = None  # where the channel's last used block ended (ns)
 
 
+@dataclass
+class _Pending:
+    """An accelerometer block whose channel's own work (levels, HHT copy) waits to be done
+    with the other channels' blocks of the batch; ``t_s`` (its end) is all the vote rules
+    need of it before its level exists."""
+
+    block: wire.Block
+    x: np.ndarray
+    contiguous: bool
+    t_s: float
+    tick: dict  # the block number's levels, where its level goes
+
+
 class BinPipeline:
     """Processing of one bin from its channel metadata and the agent configuration.
 
@@ -169,6 +183,7 @@ class BinPipeline:
                 for r in config.rules
             ]
         )
+        self._level_banks: dict[tuple[float, float], LevelBank] = {}  # by (rate, band) Hz
         self.add_channels(channels)
         self._lc: dict[int, dict[str, wire.Block]] = defaultdict(dict)
         self._eom: dict[int, dict[str, wire.Block]] = defaultdict(dict)
@@ -212,6 +227,11 @@ class BinPipeline:
         # rule bin_description: the configured [bin] against the drivers' RunInfo.bin
         self.bin_differences: dict[str, float] = {}
         self.dropped_blocks = 0  # duplicated, out-of-order or back-in-time blocks not used
+        # accelerometer blocks of the batch in ingest_many waiting for their per-channel work,
+        # the batch's step and error handler
+        self._pending: list[_Pending] = []
+        self._step: Step | None = None
+        self._on_error: Callable[[wire.Block, Exception], Step] | None = None
 
     # ---------------------------------------------------------------- setup
     def add_channels(self, channels: list[wire.ChannelInfo]) -> list[str]:
@@ -238,8 +258,7 @@ class BinPipeline:
             modes = MODES_BY_DIRECTION.get(c.direction, ()) if self.config.modes.enabled else ()
             self.accels[c.channel_id] = _Accel(
                 info=c,
-                levels=LevelTracker(c.sample_rate_hz, self.config.hht.quake_band_hz,
-                                    LEVEL_WINDOW_S, din_part=cmap.din4150_part(c)),
+                levels=self._level_tracker(c),
                 hht=HHTStream(window_s=self.config.hht.window_s, hop_s=self.config.hht.hop_s,
                               quake_band_hz=(0.1, self.config.hht.quake_band_hz),
                               column_s=HHT_COLUMN_S)
@@ -262,6 +281,16 @@ class BinPipeline:
         # rather than publish nothing unexplained.
         self._no_load_cells = not any(lc in self.infos for lc in LOAD_CELLS)
         return [c.channel_id for c in new]
+
+    def _level_tracker(self, c: wire.ChannelInfo) -> LevelTracker:
+        """A channel's level tracker, in the bank of the others of its rate (one kernel call
+        per read for all of them)."""
+        key = (c.sample_rate_hz, self.config.hht.quake_band_hz)
+        part = self.config.channels.din4150_part(c)
+        tracker = LevelTracker(*key, LEVEL_WINDOW_S, din_part=part,
+                               bank=self._level_banks.get(key))  # fmt: skip
+        self._level_banks.setdefault(key, tracker._bank)
+        return tracker
 
     def _make_monitor(self, channels: list[wire.ChannelInfo]) -> SupportMonitor | None:
         by_id = {c.channel_id: c for c in channels}
@@ -292,9 +321,42 @@ class BinPipeline:
     # ---------------------------------------------------------------- input
     def ingest(self, block: wire.Block) -> Step:
         """Process one decoded block; returns everything it completed."""
-        step = Step()
+        return self.ingest_many([block])
+
+    def ingest_many(
+        self,
+        blocks: list[wire.Block],
+        on_error: Callable[[wire.Block, Exception], Step] | None = None,
+    ) -> Step:
+        """Process decoded blocks in order (typically one read of every channel); returns
+        everything they completed, in one step.
+
+        The same results as :meth:`ingest` of each block in turn, bit for bit and in the same
+        order (alerts, series, quality changes, spectra; ``levels`` keeps each channel's
+        latest): each accelerometer's own work (levels, the HHT copy) is put off until the
+        vote rules need a level or the batch ends, and then done for all the waiting channels
+        together (one level kernel call per rate). ``on_error(block, exc)``: the step of a
+        block whose processing raised (the caller's containment; default: raise).
+        """
+        step = self._step = Step()
+        self._on_error = on_error
+        try:
+            for block in blocks:
+                try:
+                    self._ingest_one(block, step)
+                except Exception as exc:
+                    if on_error is None:
+                        raise
+                    step.extend(on_error(block, exc))
+            self._flush()
+        finally:
+            self._pending.clear()
+            self._step = self._on_error = None
+        return step
+
+    def _ingest_one(self, block: wire.Block, step: Step) -> None:
         if block.source not in ("ni", "hbm"):
-            return step
+            return
         t0_s = self._t(block.t0_ns)
         note = self.continuity.observe(block)
         kind = getattr(note, "kind", None)
@@ -320,11 +382,12 @@ class BinPipeline:
         ):
             # Never feed a filter twice, backwards, or with a clock at odds with the others.
             self.dropped_blocks += 1
-            return self._finish(step, t0_s)
+            self._finish(step, t0_s)
+            return
         self._high_water_ns[block.key] = max(high or 0, block.end_ns)
         cid = block.channel_id
         if cid in self.accels:
-            step.extend(self._accel(block, t0_s))
+            self._accel(block, t0_s, step)
         elif cid in LOAD_CELLS:
             if self.monitor is not None:
                 self._lc[block.first_sample_index][cid] = block
@@ -332,7 +395,7 @@ class BinPipeline:
                 step.alerts += self._level_rules()  # levels waiting for this flow state
         elif block.quantity == "tray_mass" and self.monitor is not None:
             self._tray.append(block)
-        return self._finish(step, t0_s)
+        self._finish(step, t0_s)
 
     def _finish(self, step: Step, t0_s: float) -> Step:
         if self._first_s is None:
@@ -374,14 +437,14 @@ class BinPipeline:
         return step
 
     # ---------------------------------------------------------------- accelerometers
-    def _accel(self, block: wire.Block, t0_s: float) -> Step:
-        step = Step(accel=[block])
+    def _accel(self, block: wire.Block, t0_s: float, step: Step) -> None:
+        step.accel.append(block)
         a = self.accels[block.channel_id]
         if block.channel_id not in self._live:
             # A block in a bad data-quality state never enters a level, HHT or motion window;
             # the filters start afresh when the channel is back (a gap for them).
             a.last_seq, a.next_ns = -2, None
-            return step
+            return
         # Contiguous in numbering and in time: a clock jump restarts the filters like a gap.
         contiguous = a.last_seq == -1 or (
             a.last_seq >= 0
@@ -392,25 +455,47 @@ class BinPipeline:
         a.next_ns = block.end_ns
         x = block.samples.astype(np.float64)
         end_s = t0_s + block.n / block.sample_rate_hz
-        level = a.levels.update(end_s, x, contiguous)
-        step.levels[block.channel_id] = level
-        if a.hht is not None:
-            if not contiguous:
-                a.decimator.reset()
-            y, offset = a.decimator.update(x)
-            if y.size:
-                t_first_ns = block.t0_ns + round(offset * 1e9 / block.sample_rate_hz)
-                # The engine finds gaps from t0 itself (the decimated blocks have no seq).
-                for res in a.hht.update(t_first_ns, a.decimator.rate_out_hz, y):
-                    step.spectra.append((block.channel_id, res))
+        # its level and HHT copy are the channel's own: done with the batch's others (_flush)
         if a.eom and self.monitor is not None:  # without load cells there is nothing to pair
             self._eom[block.first_sample_index][block.channel_id] = block
             step.extend(self._force())
-        self._tick[block.seq][block.channel_id] = level
+        tick = self._tick[block.seq]
+        tick[block.channel_id] = pending = _Pending(block, x, contiguous, end_s, tick)
+        self._pending.append(pending)
         if a.modes is not None:
             self._tick_x[block.seq][block.channel_id] = (x, contiguous)
         step.alerts += self._level_rules()
-        return step
+
+    def _flush(self) -> None:
+        """The waiting accelerometer blocks' levels (one kernel call per bank) and HHT copies,
+        into the batch's step in block order; an HHT copy that raises goes to the batch's
+        ``on_error`` with its own block."""
+        pending, self._pending = self._pending, []
+        if not pending:
+            return
+        step, on_error = self._step, self._on_error
+        accels = [self.accels[p.block.channel_id] for p in pending]
+        levels = update_many([a.levels for a in accels], [p.t_s for p in pending],
+                             [p.x for p in pending], [p.contiguous for p in pending])  # fmt: skip
+        for p, a, level in zip(pending, accels, levels, strict=True):
+            block = p.block
+            step.levels[block.channel_id] = level
+            p.tick[block.channel_id] = level
+            if a.hht is None:
+                continue
+            try:
+                if not p.contiguous:
+                    a.decimator.reset()
+                y, offset = a.decimator.update(p.x)
+                if y.size:
+                    t_first_ns = block.t0_ns + round(offset * 1e9 / block.sample_rate_hz)
+                    # The engine finds gaps from t0 itself (the decimated blocks have no seq).
+                    for res in a.hht.update(t_first_ns, a.decimator.rate_out_hz, y):
+                        step.spectra.append((block.channel_id, res))
+            except Exception as exc:
+                if on_error is None:
+                    raise
+                step.extend(on_error(block, exc))
 
     def _level_rules(self) -> list[AlertEvent]:
         """Evaluate the vote rules for every block number all live channels have delivered."""
@@ -427,6 +512,8 @@ class BinPipeline:
                 seq > newest - STRAGGLER_BLOCKS
             ):
                 break  # the flow state (a gate opening?) or the modes are not known yet
+            if self._pending:
+                self._flush()  # the levels of the blocks waiting in the batch
             del self._tick[seq]
             fn_hz, mass_kg = self._monitor_at(t_s - MODE_FREQ_LAG_S)
             bands = self._mode_fractions(seq, self._tick_x.pop(seq, {}), fn_hz)

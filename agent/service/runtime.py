@@ -186,6 +186,9 @@ class AgentRuntime:
         self.admission = Admission()
         self._by_key: dict[str, wire.ChannelInfo] = {}  # admitted channels by data key
         self._quarantine: dict[str, float] = {}  # key -> monotonic time its processing resumes
+        # admitted blocks of the read under way, processed together (_flush_batch)
+        self._batch: list[wire.Block] = []
+        self._batch_keys: set[str] = set()
         self._reported = -math.inf  # the first refusal is reported at once, then rate-limited
         self._meta_asked = 0.0
         self._meta = _MetadataWorker(session, bin_id, timeout_s=2.0)
@@ -390,6 +393,7 @@ class AgentRuntime:
                     if self._backfilled and rec.payload in self._backfilled:
                         continue  # read from a driver's cache at the start already
                     self._handle(rec.key, rec.payload, on_step)
+                self._flush_batch(on_step)
                 if self._overlap is not None:
                     self._backfilled, self._overlap = self._overlap, None
                     self._backfilled_until = time.monotonic() + OVERLAP_S
@@ -595,33 +599,51 @@ class AgentRuntime:
             # of the run nor of its clock.
             if _is_input(key):
                 self._unknown = True
+                self._flush_batch(on_step)
                 self._refuse(key, "no channel metadata announced")
             return
+        if key in self._batch_keys:
+            # a new read of this channel: the batch's blocks first (their errors quarantine)
+            self._flush_batch(on_step)
         try:
             block = decoded if decoded is not None else wire.decode_block(payload)
         except wire.WireError as exc:
             self.summary.bad_payloads += 1
+            self._flush_batch(on_step)
             self._emit(self.pipeline.ingest_malformed(key, str(exc)), on_step)
             return
         if key in self._quarantine:
             if time.monotonic() < self._quarantine[key]:
+                self._flush_batch(on_step)  # (a refusal's report says the data time)
                 self._refuse(key, "quarantined after an error")
                 return
             del self._quarantine[key]
         admitted, refused = self.admission.admit(key, block, info, time.monotonic())
+        if refused:
+            self._flush_batch(on_step)
         for reason in refused:
             self._refuse(key, reason)
         for b in admitted:
             self._process(b, on_step)
 
     def _process(self, block: wire.Block, on_step) -> None:
+        """Add an admitted block to the batch (one read of the channels: a channel's next
+        block starts a new batch), processed by ``_flush_batch`` as one step with the same
+        results as block by block (``BinPipeline.ingest_many``). While the resume guard
+        warms up, block by block: it settles held alerts at the data time of each step."""
         self.summary.blocks += 1
-        try:
-            step = self.pipeline.ingest(block)
-        except Exception as exc:  # noqa: BLE001 - contained to the channel that caused it
-            self._channel_error(block.key, exc, on_step)
+        if block.key in self._batch_keys:
+            self._flush_batch(on_step)
+        self._batch.append(block)
+        self._batch_keys.add(block.key)
+        if self.guard is not None and self.guard.warming:
+            self._flush_batch(on_step)
+
+    def _flush_batch(self, on_step) -> None:
+        if not self._batch:
             return
-        self._emit(step, on_step)
+        blocks, self._batch, self._batch_keys = self._batch, [], set()
+        self._emit(self.pipeline.ingest_many(blocks, on_error=self._fault_step), on_step)
 
     def _report_unrecovered(self, final: bool = False) -> None:
         """Blocks Zenoh's backfill could not get back (no longer in a driver's cache, the
@@ -643,11 +665,13 @@ class AgentRuntime:
         self.console(f"agent: {text}")
 
     def _release_held(self, on_step, everything: bool = False) -> None:
-        """Process the short blocks admission held that no block of their seq followed (a
-        driver's last, partial read); ``everything`` at the end of the stream."""
+        """Process the batch, then the short blocks admission held that no block of their seq
+        followed (a driver's last, partial read); ``everything`` at the end of the stream."""
+        self._flush_batch(on_step)
         if self.admission.held:
             for b in self.admission.due(time.monotonic(), everything):
                 self._process(b, on_step)
+            self._flush_batch(on_step)
 
     def _refuse(self, key: str, reason: str) -> None:
         refused = self.summary.refused
@@ -660,15 +684,19 @@ class AgentRuntime:
             self.summary.quality.append(f"{self._data_time_s():8.2f} s  {text}")
             self.console(f"agent: {text}")
 
-    def _channel_error(self, key: str, exc: Exception, on_step) -> None:
+    def _fault_step(self, block: wire.Block, exc: Exception) -> Step:
+        """A block whose processing raised: its channel is set aside for QUARANTINE_S and goes
+        to state ``fault`` (the step saying so), the agent goes on."""
+        key = block.key
         self.summary.channel_errors += 1
         self._quarantine[key] = time.monotonic() + QUARANTINE_S
         detail = f"processing error {type(exc).__name__}: {exc}"[:300]
         self.console(f"agent: {key}: {detail}; channel set aside for {QUARANTINE_S:g} s")
         try:
-            self._emit(self.pipeline.channel_fault(key, detail), on_step)
+            return self.pipeline.channel_fault(key, detail)
         except Exception as exc2:  # noqa: BLE001
             self.console(f"agent: {key}: could not report the fault: {exc2}")
+            return Step()
 
     def _admissible(self, announced: list[wire.ChannelInfo]) -> list[wire.ChannelInfo]:
         """The announced channels this agent can process (new ones only), the others
