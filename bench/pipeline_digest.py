@@ -39,7 +39,7 @@ from replay.mcap_reader import Recording
 SKIPPED_FIELDS = {"compute_s"}  # wall time: differs run to run
 
 
-def _feed(h, value) -> None:
+def feed(h, value) -> None:
     """Hash ``value`` exactly (floats by their bits, arrays by dtype, shape and bytes)."""
     if isinstance(value, np.ndarray):
         a = np.ascontiguousarray(value)
@@ -56,17 +56,17 @@ def _feed(h, value) -> None:
     elif isinstance(value, dict):
         h.update(b"d%d" % len(value))
         for k in sorted(value):
-            _feed(h, k)
-            _feed(h, value[k])
+            feed(h, k)
+            feed(h, value[k])
     elif isinstance(value, list | tuple):
         h.update(b"l%d" % len(value))
         for v in value:
-            _feed(h, v)
+            feed(h, v)
     elif dataclasses.is_dataclass(value):
         h.update(type(value).__name__.encode())
         for f in dataclasses.fields(value):
             if f.name not in SKIPPED_FIELDS:
-                _feed(h, getattr(value, f.name))
+                feed(h, getattr(value, f.name))
     elif value is None:
         h.update(b"N")
     else:  # enums (alert severity) and anything else with a stable repr
@@ -85,16 +85,16 @@ def digest(recording: str, hht: bool = True) -> dict:
         counts["steps"] += 1
         counts["alerts"] += len(step.alerts)
         for item in step.series:
-            _feed(hs["series"], item)
+            feed(hs["series"], item)
         for item in step.levels.items():
-            _feed(hs["levels"], item)
+            feed(hs["levels"], item)
         for item in step.spectra:
-            _feed(hs["spectra"], item)
+            feed(hs["spectra"], item)
         for e in step.alerts:
-            _feed(hs["alerts"], e)
+            feed(hs["alerts"], e)
             hs["alerts"].update(json.dumps(alert_json(run.index, run.start_ns, e, config)).encode())
         for item in step.quality:
-            _feed(hs["quality"], item)
+            feed(hs["quality"], item)
         hashing_s[0] += time.process_time() - t
 
     with Recording(recording) as rec:

@@ -15,7 +15,7 @@ from collections import defaultdict
 
 import pytest
 
-from agent.monitor import levels, residual
+from agent.monitor import pipeline, residual
 from agent.monitor.config import AgentConfig, parse_config
 from agent.monitor.hht import stream as hht_stream
 from agent.monitor.pipeline import BinPipeline
@@ -86,13 +86,15 @@ class Spies:
         self.levels = defaultdict(list)  # id -> [(t_end_s, n, contiguous)]
         self.hht = defaultdict(list)  # id -> [(t0_ns, rate, n)]
         self.monitor = defaultdict(list)  # id -> [("lc"|"acc", t0_s, n)]
-        lv, hh = levels.LevelTracker.update, hht_stream.HHTStream.update
+        # the pipeline feeds its level trackers a read at a time (levels.update_many)
+        lv, hh = pipeline.update_many, hht_stream.HHTStream.update
         mon = residual.SupportMonitor.update
         spies = self
 
-        def lv_update(self, t_end_s, samples, contiguous=True):
-            spies.levels[id(self)].append((t_end_s, len(samples), contiguous))
-            return lv(self, t_end_s, samples, contiguous)
+        def lv_update(trackers, t_end_s, samples, contiguous):
+            for args in zip(trackers, t_end_s, samples, contiguous, strict=True):
+                spies.levels[id(args[0])].append((args[1], len(args[2]), args[3]))
+            return lv(trackers, t_end_s, samples, contiguous)
 
         def hht_update(self, t0_ns, rate, samples, seq=None):
             spies.hht[id(self)].append((t0_ns, rate, len(samples)))
@@ -105,7 +107,7 @@ class Spies:
                 spies.monitor[id(self)].append(("acc", acc_t0, len(acc)))
             return mon(self, lc, lc_t0, acc, acc_t0, *args, **kw)
 
-        monkeypatch.setattr(levels.LevelTracker, "update", lv_update)
+        monkeypatch.setattr(pipeline, "update_many", lv_update)
         monkeypatch.setattr(hht_stream.HHTStream, "update", hht_update)
         monkeypatch.setattr(residual.SupportMonitor, "update", mon_update)
 
@@ -161,6 +163,7 @@ def test_clock_faults_are_reported_and_never_enter_a_window(monkeypatch):
     assert pipe.mass_status == 1  # LC1 (0.5 s off) is left out of the sum: reconstructed
     spies.check_contiguous()
     assert sum(len(v) for v in spies.hht.values()) > 0 and len(spies.monitor) >= 1
+    assert sum(len(v) for v in spies.levels.values()) > 0
     # Continuity kept counting what happened.
     ch = pipe.continuity.channels
     assert ch["silo/tlo1/ni/accel/SN44331"].duplicates == 10
