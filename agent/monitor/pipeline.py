@@ -104,7 +104,7 @@ class Series:
 
 @dataclass
 class Step:
-    """What one block completed."""
+    """What one block, or a batch of them (:meth:`BinPipeline.ingest_many`), completed."""
 
     series: list[Series] = field(default_factory=list)
     levels: dict[str, Level] = field(default_factory=dict)  # channel id -> latest level
@@ -112,6 +112,7 @@ class Step:
     alerts: list[AlertEvent] = field(default_factory=list)
     quality: list[QualityChange] = field(default_factory=list)
     accel: list[wire.Block] = field(default_factory=list)  # raw accelerograms, for display
+    blocks: int = 0  # input blocks it is the step of (a view's queue is bounded in blocks)
 
     def extend(self, other: Step) -> None:
         self.series += other.series
@@ -120,6 +121,7 @@ class Step:
         self.alerts += other.alerts
         self.quality += other.quality
         self.accel += other.accel
+        self.blocks += other.blocks
 
 
 @dataclass
@@ -338,7 +340,7 @@ class BinPipeline:
         together (one level kernel call per rate). ``on_error(block, exc)``: the step of a
         block whose processing raised (the caller's containment; default: raise).
         """
-        step = self._step = Step()
+        step = self._step = Step(blocks=len(blocks))
         self._on_error = on_error
         try:
             for block in blocks:

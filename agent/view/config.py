@@ -33,8 +33,9 @@ def check_sink(rrd: object, spawn: bool, connect: str | None, web: bool) -> None
 class ViewerConfig:
     """Display settings. Times in s (run clock), frequencies in Hz, levels in m/s^2.
 
-    queue_steps : steps held for the worker before the oldest is dropped (one step ~ one block;
-        a 16-accelerometer bin makes ~210 steps/s, so the default covers ~10 s of stall).
+    queue_steps : steps held for the worker before the oldest is dropped, counted in blocks
+        (a step of a read counts its blocks, ``Step.blocks``; a 16-accelerometer bin delivers
+        ~210 blocks/s, so the default covers ~10 s of stall).
     events_max : alerts + quality changes kept from dropped steps.
     accel_bin_s : accelerogram envelope bin (2 points per bin).
     fast_bin_s, medium_bin_s, slow_bin_s : envelope bins of the monitor series: accelerations

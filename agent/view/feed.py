@@ -25,15 +25,25 @@ def worth_drawing(step: Step) -> bool:
                 or step.accel)  # fmt: skip
 
 
+def _weight(step: Step) -> int:
+    """A step's share of the queue's bound: the blocks it is the step of (a step of a read of
+    21 channels holds what 21 steps of one block did), at least 1."""
+    return max(1, step.blocks)
+
+
 class StepQueue:
     """Bounded drop-oldest queue of steps plus the events and levels of dropped ones.
 
-    ``cond`` is the condition variable guarding it (shared with the consumer's own state).
+    ``max_steps`` bounds the queue in steps of one block: a step of several blocks
+    (``Step.blocks``, a read) counts as that many. ``cond`` is the condition variable guarding
+    it (shared with the consumer's own state).
     """
 
     def __init__(self, max_steps: int, events_max: int, cond: threading.Condition | None = None):
         self.cond = cond or threading.Condition()
-        self.steps: collections.deque[Step] = collections.deque(maxlen=int(max_steps))
+        self.max_steps = max(1, int(max_steps))
+        self.steps: collections.deque[Step] = collections.deque()
+        self._held = 0  # total weight of the steps queued
         self.events: collections.deque[AlertEvent | QualityChange] = collections.deque(
             maxlen=int(events_max)
         )
@@ -53,10 +63,14 @@ class StepQueue:
             if self.closed:
                 self.dropped += 1
                 return
-            if len(self.steps) == self.steps.maxlen:
-                self.keep_events(self.steps.popleft())
+            w = _weight(step)
+            while self.steps and self._held + w > self.max_steps:
+                old = self.steps.popleft()
+                self._held -= _weight(old)
+                self.keep_events(old)
                 self.dropped += 1
             self.steps.append(step)
+            self._held += w
             self.cond.notify()
 
     def keep_events(self, step: Step) -> None:
@@ -89,8 +103,10 @@ class StepQueue:
         if max_steps is None or max_steps >= len(self.steps):
             batch = list(self.steps)
             self.steps.clear()
+            self._held = 0
         else:
             batch = [self.steps.popleft() for _ in range(max_steps)]
+            self._held -= sum(_weight(s) for s in batch)
         events = list(self.events)
         self.events.clear()
         kept, self.kept_levels = self.kept_levels, {}
@@ -101,5 +117,6 @@ class StepQueue:
         self.dropped += len(self.steps)
         self.events_dropped += len(self.events)
         self.steps.clear()
+        self._held = 0
         self.events.clear()
         self.kept_levels = {}

@@ -39,6 +39,7 @@ class ViewStep:
     alerts: list = field(default_factory=list)
     quality: list = field(default_factory=list)
     accel: list = field(default_factory=list)
+    blocks: int = 0
 
 
 def _event(ev: Any) -> tuple[str, dict]:
@@ -58,6 +59,7 @@ def _step(step: Any) -> dict:
         "quality": [_event(q) for q in step.quality],
         "accel": [(b.channel_id, b.sample_rate_hz, b.t0_ns, b.end_ns, b.samples)
                   for b in step.accel],
+        "blocks": step.blocks,
     }  # fmt: skip
 
 
@@ -86,6 +88,7 @@ def from_plain(steps: list, events: list, kept: dict) -> tuple[list[ViewStep], l
             alerts=[_unevent(e) for e in d["alerts"]],
             quality=[_unevent(q) for q in d["quality"]],
             accel=[ViewBlock(*b) for b in d["accel"]],
+            blocks=d["blocks"],
         )
         for d in steps
     ]

@@ -45,10 +45,11 @@ if TYPE_CHECKING:
     from agent.monitor.pipeline import Step
 
 STATUS_EVERY_S = 0.5  # wall time between the child's status messages
-# The agent's side holds steps only while the child does not read (busy, restarting): ~2 s of
-# a 16-accelerometer bin; the child's own queue (ViewerConfig.queue_steps) absorbs the view's
-# stalls. The sender wakes every SEND_EVERY_S and sends what queued meanwhile as one message:
-# waking per step would hand the interpreter back and forth with the agent's loop for each one.
+# The agent's side holds steps only while the child does not read (busy, restarting): 400 blocks
+# (a step of a read counts its blocks), ~2 s of a 16-accelerometer bin; the child's own queue
+# (ViewerConfig.queue_steps) absorbs the view's stalls. The sender wakes every SEND_EVERY_S and
+# sends what queued meanwhile as one message: waking per step would hand the interpreter back
+# and forth with the agent's loop for each one.
 AGENT_QUEUE_STEPS, SEND_EVERY_S = 400, 0.05
 RESTART_MIN_S, RESTART_MAX_S, HEALTHY_S = 1.0, 30.0, 60.0  # restart back-off
 
