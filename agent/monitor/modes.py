@@ -81,6 +81,32 @@ def band_sos(f_hz: float, fs: float, band_ratio: float) -> tuple[np.ndarray, flo
     return _band_sos(k, float(fs), float(band_ratio)), math.exp(k * _GRID_STEP)
 
 
+class ModeBandBank:
+    """Envelope filter states and rings of the mode bands of channels of one rate and window,
+    one row per band, so that the bands of one block number of every channel go through one
+    kernel call (:func:`update_levels_many`). Grows as channels join (the rows are copied; a
+    band keeps its row number)."""
+
+    def __init__(self, sample_rate_hz: float, window_n: int) -> None:
+        self.fs = float(sample_rate_hz)
+        self.window_n = int(window_n)
+        self.n = 0
+        self.zi = np.zeros((0, 2, 2))
+        self.prev = np.zeros((0, 1))
+        self.ring = np.zeros((0, self.window_n))
+
+    def add(self, rows: int) -> list[int]:
+        if self.n + rows > self.zi.shape[0]:
+            cap = max(2 * self.zi.shape[0], self.n + rows)
+            for name in ("zi", "prev", "ring"):
+                old = getattr(self, name)
+                grown = np.zeros((cap, *old.shape[1:]))
+                grown[: self.n] = old[: self.n]
+                setattr(self, name, grown)
+        self.n += rows
+        return list(range(self.n - rows, self.n))
+
+
 class ModeBandLevels:
     """Band levels of one channel about ``n_modes`` live mode frequencies, block by block.
 
@@ -89,10 +115,16 @@ class ModeBandLevels:
     sample_rate_hz : channel rate (S/s)
     window_s : sliding window of the envelope RMS (s)
     band_ratios : per mode band, the band edges ``f / ratio`` and ``f x ratio`` (each > 1)
+    bank : a :class:`ModeBandBank` of the same rate and window to keep the bands' states in
+        (default: a bank of its own)
     """
 
     def __init__(
-        self, sample_rate_hz: float, window_s: float, band_ratios: tuple[float, ...]
+        self,
+        sample_rate_hz: float,
+        window_s: float,
+        band_ratios: tuple[float, ...],
+        bank: ModeBandBank | None = None,
     ) -> None:
         if not sample_rate_hz > 0:
             raise ValueError(f"sample_rate_hz must be positive, got {sample_rate_hz}")
@@ -102,12 +134,14 @@ class ModeBandLevels:
         self.band_ratios = tuple(float(r) for r in band_ratios)
         self.n_modes = len(self.band_ratios)
         self.window_n = max(1, round(window_s * self.fs))
-        # per mode: filter state, last filtered sample and envelope ring (kernel arguments, one
-        # array each rather than rows of one: a row view costs ~0.2 us every block), and the
-        # ring position and counts as Python ints (numpy scalars cost as much per operation)
-        self._zi = [np.zeros((2, 2)) for _ in range(self.n_modes)]
-        self._prev = [np.zeros(1) for _ in range(self.n_modes)]
-        self._ring = [np.zeros(self.window_n) for _ in range(self.n_modes)]
+        if bank is None:
+            bank = ModeBandBank(self.fs, self.window_n)
+        elif (bank.fs, bank.window_n) != (self.fs, self.window_n):
+            raise ValueError("the bank holds bands of another rate or window")
+        # per mode: its row in the bank (filter state, last filtered sample, envelope ring), and
+        # the ring position and counts as Python ints (numpy scalars cost as much per operation)
+        self._bank = bank
+        self._rows = bank.add(self.n_modes)
         self._pos = [0] * self.n_modes
         self._seen = [0] * self.n_modes
         self._settle = [0] * self.n_modes
@@ -115,10 +149,12 @@ class ModeBandLevels:
     def reset(self, mode: int | None = None) -> None:
         """Forget the state of one mode band (or all): after a gap, bad data or no frequency."""
         modes = range(self.n_modes) if mode is None else (mode,)
+        b = self._bank
         for m in modes:
-            self._zi[m][:] = 0.0
-            self._prev[m][:] = 0.0
-            self._ring[m][:] = 0.0
+            r = self._rows[m]
+            b.zi[r] = 0.0
+            b.prev[r] = 0.0
+            b.ring[r] = 0.0
             self._pos[m] = 0
             self._seen[m] = 0
 
@@ -133,34 +169,87 @@ class ModeBandLevels:
     def update_levels(
         self, samples: np.ndarray, freqs_hz: Sequence[float], contiguous: bool = True
     ) -> list[float]:
-        """:meth:`update` as a list of floats (the pipeline's per-block path)."""
-        x = np.ascontiguousarray(samples, dtype=np.float64)
-        out = [math.nan] * self.n_modes
-        if not contiguous:
-            self.reset()
-        if not np.isfinite(x).all():
-            self.reset()
-            return out
-        n = x.shape[0]
-        for m in range(self.n_modes):
-            f, ratio = float(freqs_hz[m]), self.band_ratios[m]
-            if not (math.isfinite(f) and MIN_BAND_HZ <= f / ratio and f * ratio < 0.5 * self.fs):
-                self.reset(m)
+        """:meth:`update` as a list of floats."""
+        return update_levels_many([self], [samples], [freqs_hz], [contiguous])[0]
+
+
+def update_levels_many(
+    trackers: list[ModeBandLevels],
+    samples: list[np.ndarray],
+    freqs_hz: list[Sequence[float]],
+    contiguous: list[bool],
+) -> list[list[float]]:
+    """:meth:`ModeBandLevels.update_levels` of each tracker with its block and frequencies,
+    the same levels bit for bit; the bands of trackers of one bank with blocks of one length
+    (one block number of a set of channels) in one kernel call. A tracker may appear more than
+    once: its blocks are fed in order."""
+    out = [[math.nan] * tr.n_modes for tr in trackers]
+    todo = list(range(len(trackers)))
+    while todo:
+        bank, n = trackers[todo[0]]._bank, len(samples[todo[0]])
+        batch, rest, seen_ids = [], [], set()
+        for i in todo:
+            tr = trackers[i]
+            if tr._bank is bank and len(samples[i]) == n and id(tr) not in seen_ids and not rest:
+                batch.append(i)
+                seen_ids.add(id(tr))
+            else:
+                rest.append(i)
+        x = np.empty((len(batch), n))
+        for k, i in enumerate(batch):
+            if not contiguous[i]:
+                trackers[i].reset()
+            x[k] = samples[i]
+        finite = np.isfinite(x).all(axis=1).tolist()
+        # the bands to feed: (tracker, mode) and the kernel's arguments per band
+        bands, xi, soss, rows, pos, filled, w_dt = [], [], [], [], [], [], []
+        for k, i in enumerate(batch):
+            tr = trackers[i]
+            if not finite[k]:
+                tr.reset()
                 continue
-            sos, f_grid = band_sos(f, self.fs, ratio)
-            seen = self._seen[m]
-            if seen == 0:
-                self._settle[m] = math.ceil(SETTLE_PERIODS * self.fs / f_grid)
-            filled = min(seen + n, self.window_n)
-            w_dt = 2.0 * math.sin(math.pi * f_grid / self.fs)  # |1 - e^{-i w dt}| at f
-            rms = _envelope_kernel(
-                x, sos, self._zi[m], self._prev[m], self._ring[m], self._pos[m], filled, w_dt
-            )
-            self._pos[m] = (self._pos[m] + n) % self.window_n
-            self._seen[m] = seen = seen + n
-            if seen >= self._settle[m] + self.window_n:
-                out[m] = rms
-        return out
+            for m in range(tr.n_modes):
+                f, ratio = float(freqs_hz[i][m]), tr.band_ratios[m]
+                if not (math.isfinite(f) and MIN_BAND_HZ <= f / ratio and f * ratio < 0.5 * tr.fs):
+                    tr.reset(m)
+                    continue
+                sos, f_grid = band_sos(f, tr.fs, ratio)
+                if tr._seen[m] == 0:
+                    tr._settle[m] = math.ceil(SETTLE_PERIODS * tr.fs / f_grid)
+                bands.append((i, m))
+                xi.append(k)
+                soss.append(sos)
+                rows.append(tr._rows[m])
+                pos.append(tr._pos[m])
+                filled.append(min(tr._seen[m] + n, tr.window_n))
+                w_dt.append(2.0 * math.sin(math.pi * f_grid / tr.fs))  # |1 - e^{-i w dt}| at f
+        if bands:
+            rms = _envelope_kernel_many(
+                x, np.array(xi, dtype=np.int64), np.array(soss), bank.zi, bank.prev, bank.ring,
+                np.array(rows, dtype=np.int64), np.array(pos, dtype=np.int64),
+                np.array(filled, dtype=np.int64), np.array(w_dt),
+            ).tolist()  # fmt: skip
+            for (i, m), level in zip(bands, rms, strict=True):
+                tr = trackers[i]
+                tr._pos[m] = (tr._pos[m] + n) % tr.window_n
+                tr._seen[m] += n
+                if tr._seen[m] >= tr._settle[m] + tr.window_n:
+                    out[i][m] = level
+        todo = rest
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _envelope_kernel_many(x, xi, sos, zi, prev, ring, rows, pos, filled, w_dt):
+    """:func:`_envelope_kernel` of each band ``j``: block ``x[xi[j]]``, coefficients
+    ``sos[j]``, the bank's row ``rows[j]``; returns the RMS per band."""
+    out = np.empty(xi.shape[0])
+    for j in range(xi.shape[0]):
+        r = rows[j]
+        out[j] = _envelope_kernel(
+            x[xi[j]], sos[j], zi[r], prev[r], ring[r], pos[j], filled[j], w_dt[j]
+        )
+    return out
 
 
 @njit(cache=True, nogil=True)

@@ -37,7 +37,13 @@ from agent.monitor.decimate import Decimator
 from agent.monitor.hht.stream import HHTStream, WindowResult
 from agent.monitor.levels import Level, LevelBank, LevelTracker, update_many
 from agent.monitor.mass import STATE_DISCHARGING, STATE_DISCHARGING_FILLING
-from agent.monitor.modes import MODE_NAMES, ModeBandLevels, mode_frequencies_hz
+from agent.monitor.modes import (
+    MODE_NAMES,
+    ModeBandBank,
+    ModeBandLevels,
+    mode_frequencies_hz,
+    update_levels_many,
+)
 from agent.monitor.quality import BAD_STATES, LoadShareMonitor, QualityChange, QualityMonitor
 from agent.monitor.residual import MonitorBlock, MonitorConfig, SupportMonitor
 from agent.monitor.resonance import ResonanceBlock, ResonanceConfig, ResonanceTracker
@@ -186,6 +192,7 @@ class BinPipeline:
             ]
         )
         self._level_banks: dict[tuple[float, float], LevelBank] = {}  # by (rate, band) Hz
+        self._mode_banks: dict[float, ModeBandBank] = {}  # by rate Hz
         self.add_channels(channels)
         self._lc: dict[int, dict[str, wire.Block]] = defaultdict(dict)
         self._eom: dict[int, dict[str, wire.Block]] = defaultdict(dict)
@@ -271,7 +278,8 @@ class BinPipeline:
                 din4150=cmap.applies_din4150(c),
                 modes=ModeBandLevels(c.sample_rate_hz, LEVEL_WINDOW_S,
                                      tuple(getattr(self.config.modes, f"{m}_band_ratio")
-                                           for m in modes)) if modes else None,
+                                           for m in modes),
+                                     self._mode_bank(c.sample_rate_hz)) if modes else None,
                 mode_index=tuple(MODE_NAMES.index(m) for m in modes),
                 baseline=LaggedBaseline() if "vertical" in modes else None,
             )  # fmt: skip
@@ -293,6 +301,16 @@ class BinPipeline:
                                bank=self._level_banks.get(key))  # fmt: skip
         self._level_banks.setdefault(key, tracker._bank)
         return tracker
+
+    def _mode_bank(self, rate_hz: float) -> ModeBandBank:
+        """The bank of the mode bands of the channels of this rate (one kernel call per block
+        number for all of them)."""
+        bank = self._mode_banks.get(rate_hz)
+        if bank is None:
+            bank = self._mode_banks[rate_hz] = ModeBandBank(
+                rate_hz, max(1, round(LEVEL_WINDOW_S * rate_hz))
+            )
+        return bank
 
     def _make_monitor(self, channels: list[wire.ChannelInfo]) -> SupportMonitor | None:
         by_id = {c.channel_id: c for c in channels}
@@ -565,12 +583,17 @@ class BinPipeline:
             m.vertical_forced_centre,
         ).tolist()
         scale = self._mode_scale
-        for cid, (x, contiguous) in blocks.items():
-            a = self.accels[cid]
+        accels = [self.accels[cid] for cid in blocks]
+        # every channel's bands in one kernel call per bank
+        all_levels = update_levels_many(
+            [a.modes for a in accels],
+            [x for x, _ in blocks.values()],
+            [[freqs[i] for i in a.mode_index] for a in accels],
+            [contiguous and a.mode_seq == seq - 1
+             for a, (_, contiguous) in zip(accels, blocks.values(), strict=True)],
+        )  # fmt: skip
+        for cid, a, levels in zip(blocks, accels, all_levels, strict=True):
             idx = a.mode_index
-            levels = a.modes.update_levels(
-                x, [freqs[i] for i in idx], contiguous and a.mode_seq == seq - 1
-            )
             a.mode_seq = seq
             if not any(math.isfinite(v) for v in levels):
                 continue

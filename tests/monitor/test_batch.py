@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import math
 import pickle
 import random
 
@@ -10,6 +11,7 @@ import numpy as np
 
 from agent.monitor.config import AgentConfig
 from agent.monitor.levels import LevelTracker, update_many
+from agent.monitor.modes import ModeBandBank, ModeBandLevels, update_levels_many
 from agent.monitor.pipeline import BinPipeline, Step
 from bench.pipeline_digest import feed
 from drivers import wire
@@ -106,3 +108,24 @@ def test_update_many_is_update_of_each_tracker():
         got = update_many(banked, [0.1 * k] * 4, xs, cont)
         assert [pickle.dumps(lv) for lv in got] == [pickle.dumps(lv) for lv in expected], k
     assert all(lv.valid for lv in got)
+
+
+def test_update_levels_many_is_update_levels_of_each_tracker():
+    rng = np.random.default_rng(2)
+    ratios = [(1.4, 1.25), (1.3,), (1.4, 1.25)]
+    alone = [ModeBandLevels(2048.0, 0.2, r) for r in ratios]
+    bank = ModeBandBank(2048.0, round(0.2 * 2048.0))
+    banked = [ModeBandLevels(2048.0, 0.2, r, bank) for r in ratios]
+    for k in range(80):
+        n = 204 + k % 2
+        xs = [rng.normal(scale=0.01 * (c + 1), size=n) for c in range(3)]
+        if k == 30:
+            xs[0][3] = np.inf  # that tracker resets, the others go on
+        f = 10.0 + 0.05 * k if k != 50 else math.nan  # a frequency unknown for one block
+        freqs = [[f, 0.4 * f], [0.4 * f], [f, 0.4 * f]]
+        cont = [not (k == 60 and c == 1) for c in range(3)]
+        expected = [t.update_levels(x, fr, c) for t, x, fr, c in zip(alone, xs, freqs, cont,
+                                                                      strict=True)]  # fmt: skip
+        got = update_levels_many(banked, xs, freqs, cont)
+        assert np.array_equal(np.concatenate(got), np.concatenate(expected), equal_nan=True), k
+    assert all(math.isfinite(v) for v in np.concatenate(got))
