@@ -19,6 +19,7 @@ kernel with carried state (``agent.monitor.sosfilt``), no per-sample Python.
 from __future__ import annotations
 
 import functools
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -216,18 +217,8 @@ def update_many(
     bit; trackers of one bank with blocks of one length (one read of a set of channels) in one
     kernel call. A tracker may appear more than once: its blocks are fed in order."""
     out: list[Level | None] = [None] * len(trackers)
-    todo = list(range(len(trackers)))
-    while todo:
-        # one kernel call: the first tracker's bank and block length, each tracker once
-        bank, n = trackers[todo[0]]._bank, len(samples[todo[0]])
-        batch, rest, rows = [], [], set()
-        for i in todo:
-            tr = trackers[i]
-            if tr._bank is bank and len(samples[i]) == n and tr._row not in rows and not rest:
-                batch.append(i)
-                rows.add(tr._row)
-            else:
-                rest.append(i)
+    for batch in bank_batches(trackers, samples):
+        bank, n = trackers[batch[0]]._bank, len(samples[batch[0]])
         x = np.empty((len(batch), n))
         pos = np.empty(len(batch), dtype=np.int64)
         filled = np.empty(len(batch), dtype=np.int64)
@@ -245,8 +236,26 @@ def update_many(
         ).tolist()  # fmt: skip
         for i, f in zip(batch, figures, strict=True):
             out[i] = trackers[i]._level(t_end_s[i], n, *f)
-        todo = rest
     return out
+
+
+def bank_batches(trackers: list, samples: list[np.ndarray]) -> Iterator[list[int]]:
+    """Indices of ``trackers`` (each with a ``_bank``) in runs for one kernel call each: the
+    longest run from the first one left that shares its bank and block length and holds each
+    tracker once, so that a tracker's blocks are fed in order."""
+    todo = list(range(len(trackers)))
+    while todo:
+        bank, n = trackers[todo[0]]._bank, len(samples[todo[0]])
+        ids: set[int] = set()
+        k = 0
+        while k < len(todo):
+            tr = trackers[todo[k]]
+            if tr._bank is not bank or len(samples[todo[k]]) != n or id(tr) in ids:
+                break
+            ids.add(id(tr))
+            k += 1
+        yield todo[:k]
+        todo = todo[k:]
 
 
 @njit(cache=True, nogil=True)

@@ -42,6 +42,7 @@ import numpy as np
 from numba import njit
 from scipy import signal
 
+from agent.monitor.levels import bank_batches
 from agent.monitor.sosfilt import _sosfilt
 
 MODE_NAMES = ("vertical", "torsion", "vertical_forced")
@@ -184,17 +185,8 @@ def update_levels_many(
     (one block number of a set of channels) in one kernel call. A tracker may appear more than
     once: its blocks are fed in order."""
     out = [[math.nan] * tr.n_modes for tr in trackers]
-    todo = list(range(len(trackers)))
-    while todo:
-        bank, n = trackers[todo[0]]._bank, len(samples[todo[0]])
-        batch, rest, seen_ids = [], [], set()
-        for i in todo:
-            tr = trackers[i]
-            if tr._bank is bank and len(samples[i]) == n and id(tr) not in seen_ids and not rest:
-                batch.append(i)
-                seen_ids.add(id(tr))
-            else:
-                rest.append(i)
+    for batch in bank_batches(trackers, samples):
+        bank, n = trackers[batch[0]]._bank, len(samples[batch[0]])
         x = np.empty((len(batch), n))
         for k, i in enumerate(batch):
             if not contiguous[i]:
@@ -235,7 +227,6 @@ def update_levels_many(
                 tr._seen[m] += n
                 if tr._seen[m] >= tr._settle[m] + tr.window_n:
                     out[i][m] = level
-        todo = rest
     return out
 
 
