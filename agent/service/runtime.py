@@ -32,7 +32,13 @@ from agent.monitor.config import (
     bin_differences,
     bin_from_description,
 )
-from agent.monitor.pipeline import LEVEL_WINDOW_S, BinPipeline, Step
+from agent.monitor.pipeline import (
+    LEVEL_WINDOW_S,
+    RULE_TICK_S,
+    STRAGGLER_BLOCKS,
+    BinPipeline,
+    Step,
+)
 from agent.service.resume import (
     MONITOR_RULES,
     MONITOR_WARMUP_S,
@@ -629,14 +635,19 @@ class AgentRuntime:
     def _process(self, block: wire.Block, on_step) -> None:
         """Add an admitted block to the batch (one read of the channels: a channel's next
         block starts a new batch), processed by ``_flush_batch`` as one step with the same
-        results as block by block (``BinPipeline.ingest_many``). While the resume guard
-        warms up, block by block: it settles held alerts at the data time of each step."""
+        results as block by block (``BinPipeline.ingest_many``). While the resume guard can
+        still act, block by block: it settles held alerts, and adopts raises from before its
+        deadlines, at the data time of each step (a level tick may come up to the straggler
+        limit after its time, hence the margin)."""
         self.summary.blocks += 1
         if block.key in self._batch_keys:
             self._flush_batch(on_step)
         self._batch.append(block)
         self._batch_keys.add(block.key)
-        if self.guard is not None and self.guard.warming:
+        g = self.guard
+        if g is not None and (
+            g.warming or self._data_time_s() <= g.monitor_until_s + STRAGGLER_BLOCKS * RULE_TICK_S
+        ):
             self._flush_batch(on_step)
 
     def _flush_batch(self, on_step) -> None:
