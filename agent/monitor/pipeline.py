@@ -495,8 +495,17 @@ class BinPipeline:
             return
         step, on_error = self._step, self._on_error
         accels = [self.accels[p.block.channel_id] for p in pending]
-        levels = update_many([a.levels for a in accels], [p.t_s for p in pending],
-                             [p.x for p in pending], [p.contiguous for p in pending])  # fmt: skip
+        try:
+            levels = update_many([a.levels for a in accels], [p.t_s for p in pending],
+                                 [p.x for p in pending],
+                                 [p.contiguous for p in pending])  # fmt: skip
+        except Exception as exc:
+            if on_error is None:
+                raise
+            # one call for all of them: every waiting channel is reported, none has a level
+            levels = [Level(p.t_s, *[math.nan] * 5, False) for p in pending]
+            for p in pending:
+                step.extend(on_error(p.block, exc))
         for p, a, level in zip(pending, accels, levels, strict=True):
             block = p.block
             step.levels[block.channel_id] = level
