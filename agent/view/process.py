@@ -54,6 +54,37 @@ AGENT_QUEUE_STEPS, SEND_EVERY_S = 400, 0.05
 RESTART_MIN_S, RESTART_MAX_S, HEALTHY_S = 1.0, 30.0, 60.0  # restart back-off
 
 
+class SendLedger:
+    """Steps handed to the current view child and not yet accounted for, so that a batch lost
+    as the child dies is counted dropped once: by the sender, whose write failed, or by the
+    watcher of the child's exit, whichever comes first (they run on two threads, under one
+    lock held by the caller)."""
+
+    def __init__(self) -> None:
+        self.sent = 0
+        self.child = 0  # which child the count is for
+
+    def hand(self, n: int) -> int:
+        """``n`` steps handed to the child; returns the child's number, for :meth:`failed`."""
+        self.sent += n
+        return self.child
+
+    def failed(self, child: int, n: int) -> int:
+        """The write of ``n`` steps to child ``child`` failed: the steps to count dropped (0
+        if that child's end was accounted already, which counted them)."""
+        if child != self.child:
+            return 0
+        self.sent -= n
+        return n
+
+    def ended(self, logged: int, dropped: int, died: bool) -> int:
+        """The child ended, having logged and dropped so many: the steps it lost (if it died)."""
+        lost = max(0, self.sent - logged - dropped) if died else 0
+        self.sent = 0
+        self.child += 1
+        return lost
+
+
 class ViewProcess:
     """A :class:`~agent.view.viewer.RerunView` in a child process, fed without ever blocking.
 
@@ -112,7 +143,7 @@ class ViewProcess:
         self._proc: subprocess.Popen | None = None
         self._conn: Connection | None = None
         self._started = 0.0
-        self._sent = 0  # steps handed to the current child
+        self._ledger = SendLedger()  # steps handed to the current child
         self.send_cpu_s = 0.0  # CPU of the sender thread: pickling and writing (agent side)
         self._send_lock = threading.Lock()  # one writer on the channel at a time
         self._backoff = RESTART_MIN_S
@@ -285,10 +316,10 @@ class ViewProcess:
             last = self._child
             for k in self._done:
                 self._done[k] += last.get(k, last.get("stats", {}).get(k, 0))
-            if not last.get("final"):  # died: what it was sent and never logged is lost
-                lost = self._sent - last.get("logged_steps", 0) - last.get("dropped", 0)
-                self._done["dropped"] += max(0, lost)
-            self._sent = 0
+            # died: what it was sent and never logged is lost
+            self._done["dropped"] += self._ledger.ended(
+                last.get("logged_steps", 0), last.get("dropped", 0), not last.get("final")
+            )
             path = self._spec.get("rrd")
             if path is not None and not self.rrd_files and os.path.exists(path):
                 self.rrd_files.append(path)  # killed before it reported its file
@@ -336,7 +367,7 @@ class ViewProcess:
                     return
                 batch, events, kept = self.queue.take()
                 conn = self._conn
-                self._sent += len(batch)
+                child = self._ledger.hand(len(batch))
             t0 = time.thread_time()
             plain = to_plain(batch, events, kept)  # the child imports no estimator to read it
             data = pickle.dumps(("steps", *plain), protocol=pickle.HIGHEST_PROTOCOL)
@@ -351,8 +382,7 @@ class ViewProcess:
                 # (multiprocessing then writes to handle None); either way the child is gone,
                 # and this thread must live on for the next child
                 with self._cond:  # the child is gone: what it did not get is dropped
-                    self.queue.dropped += len(batch)
-                    self._sent -= len(batch)
+                    self.queue.dropped += self._ledger.failed(child, len(batch))
                     self.queue.events_dropped += len(events)
                     if self._conn is conn:
                         self._conn = None

@@ -14,7 +14,7 @@ import rerun as rr
 from agent.monitor.config import AgentConfig
 from agent.monitor.pipeline import BinPipeline
 from agent.service.runtime import replay_into_agent
-from agent.view.process import AGENT_QUEUE_STEPS, SEND_EVERY_S, ViewProcess
+from agent.view.process import AGENT_QUEUE_STEPS, SEND_EVERY_S, SendLedger, ViewProcess
 from drivers import wire
 from replay.mcap_reader import Recording
 from replay.recorder import record_from_sim
@@ -139,3 +139,20 @@ def test_a_stopped_view_process_never_blocks_the_agent_and_close_ends_it(tmp_pat
     assert any("did not end after closing: killed" in e for e in view.errors)
     with pytest.raises(ProcessLookupError):
         os.kill(pid, 0)  # nothing left running
+
+
+@pytest.mark.parametrize("order", ["write_fails_first", "exit_seen_first"])
+def test_a_batch_lost_as_the_view_child_dies_is_counted_dropped_once(order):
+    """The sender's failed write and the watcher of the child's exit race for the batch in
+    flight: whichever sees it first counts it, the other not again (they once both did, and
+    logged + dropped exceeded what was submitted), and the next child starts from nothing."""
+    ledger = SendLedger()
+    ledger.hand(30)  # logged by the child
+    child = ledger.hand(10)  # in flight as the child dies
+    if order == "write_fails_first":
+        dropped = ledger.failed(child, 10) + ledger.ended(logged=30, dropped=0, died=True)
+    else:
+        dropped = ledger.ended(logged=30, dropped=0, died=True) + ledger.failed(child, 10)
+    assert dropped == 10 and ledger.sent == 0
+    ledger.hand(5)
+    assert ledger.ended(logged=5, dropped=0, died=False) == 0 and ledger.sent == 0
