@@ -60,7 +60,7 @@ class BinConfig:
     outlet_diameter_m: float = 0.4  # model bin: 0.2-0.4 m openings; full scale 1.5 m
     fall_height_m: float = 0.6  # outlet to the tray (or wagon) surface
     # Gate openings and closings (issue 15 item 2): when the live flow state starts or ends a
-    # discharge (0.5-0.9 s after the gate moves on the model bin), the quake level rules need
+    # discharge (0.5-1.3 s after the gate moves on the model bin), the quake level rules need
     # 1 + (opening_level_factor - 1) exp(-t / opening_decay_s) times their raise level: the
     # opening surge and the gate's jolt ring the sway down over about 1 / (zeta omega) (2.9 s
     # at 2.7 Hz and 2 %), while a lock-in that starts at the opening grows through it. A
