@@ -60,11 +60,12 @@ class BinConfig:
     outlet_diameter_m: float = 0.4  # model bin: 0.2-0.4 m openings; full scale 1.5 m
     fall_height_m: float = 0.6  # outlet to the tray (or wagon) surface
     # Gate openings and closings (issue 15 item 2): when the live flow state starts or ends a
-    # discharge (0.5-1.3 s after the gate moves on the model bin), the quake level rules need
-    # 1 + (opening_level_factor - 1) exp(-t / opening_decay_s) times their raise level: the
-    # opening surge and the gate's jolt ring the sway down over about 1 / (zeta omega) (2.9 s
-    # at 2.7 Hz and 2 %), while a lock-in that starts at the opening grows through it. A
-    # choice from the simulator (docs/agent.md); factor 1: no special treatment.
+    # discharge (0.5-1.3 s after the gate moves on the model bin), the quake alarm needs
+    # 1 + (opening_level_factor - 1) exp(-t / opening_decay_s) times its raise level, and the
+    # warning the same lift in m/s^2 (agent.monitor.pipeline): the opening surge and the
+    # gate's jolt ring the sway down over about 1 / (zeta omega) (2.9 s at 2.7 Hz and 2 %),
+    # while a lock-in that starts at the opening grows through it. A choice from the
+    # simulator (docs/agent.md); factor 1: no special treatment.
     opening_level_factor: float = 2.5
     opening_decay_s: float = 3.0
 
